@@ -1,0 +1,51 @@
+//! Element-wise activations and row softmax.
+
+/// Exact GELU `0.5·x·(1 + erf(x/√2))`, in place.
+pub fn gelu(x: &mut [f32]) {
+    for v in x {
+        *v = gelu_scalar(*v);
+    }
+}
+
+/// Exact (erf) GELU of one value.
+#[inline]
+pub fn gelu_scalar(x: f32) -> f32 {
+    0.5 * x * (1.0 + libm::erff(x * core::f32::consts::FRAC_1_SQRT_2))
+}
+
+/// `max(x, 0)`, in place.
+pub fn relu(x: &mut [f32]) {
+    for v in x {
+        *v = v.max(0.0);
+    }
+}
+
+/// `tanh`, in place.
+pub fn tanh(x: &mut [f32]) {
+    for v in x {
+        *v = libm::tanhf(*v);
+    }
+}
+
+/// Logistic sigmoid of one value.
+#[inline]
+pub fn sigmoid(x: f32) -> f32 {
+    1.0 / (1.0 + libm::expf(-x))
+}
+
+/// Softmax over each row of `n` values of `x` (`x.len()` a multiple of `n`),
+/// in place, max-subtracted.
+pub fn softmax_rows(x: &mut [f32], n: usize) {
+    for row in x.chunks_exact_mut(n) {
+        let m = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+        let mut s = 0.0;
+        for v in row.iter_mut() {
+            *v = libm::expf(*v - m);
+            s += *v;
+        }
+        let inv = 1.0 / s;
+        for v in row.iter_mut() {
+            *v *= inv;
+        }
+    }
+}

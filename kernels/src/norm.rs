@@ -1,0 +1,59 @@
+//! LayerNorm, BatchNorm (inference) and L2 normalisation.
+
+/// LayerNorm over each row of `d` values of `x`, in place:
+/// `(x − mean)/sqrt(var + eps)·gamma + beta` with the biased variance.
+pub fn layer_norm(x: &mut [f32], d: usize, gamma: &[f32], beta: &[f32], eps: f32) {
+    for row in x.chunks_exact_mut(d) {
+        let mean = row.iter().sum::<f32>() / d as f32;
+        let var = row.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / d as f32;
+        let inv = 1.0 / libm::sqrtf(var + eps);
+        for (i, v) in row.iter_mut().enumerate() {
+            *v = (*v - mean) * inv * gamma[i] + beta[i];
+        }
+    }
+}
+
+/// LayerNorm of `x` (rows of `d`) written to `out` (same shape).
+pub fn layer_norm_to(x: &[f32], out: &mut [f32], d: usize, gamma: &[f32], beta: &[f32], eps: f32) {
+    out.copy_from_slice(x);
+    layer_norm(out, d, gamma, beta, eps);
+}
+
+/// Inference BatchNorm parameters.
+#[derive(Clone, Copy, Debug)]
+pub struct BatchNorm<'a> {
+    /// Scale `(C)`.
+    pub weight: &'a [f32],
+    /// Shift `(C)`.
+    pub bias: &'a [f32],
+    /// Running mean `(C)`.
+    pub mean: &'a [f32],
+    /// Running variance `(C)`.
+    pub var: &'a [f32],
+    /// Epsilon added to the variance.
+    pub eps: f32,
+}
+
+/// BatchNorm (eval) on a `(C, HW)` map, in place:
+/// `(x − mean)/sqrt(var + eps)·w + b`.
+pub fn batch_norm_chw(x: &mut [f32], c: usize, bn: &BatchNorm<'_>) {
+    let hw = x.len() / c;
+    for ch in 0..c {
+        let inv = 1.0 / libm::sqrtf(bn.var[ch] + bn.eps);
+        let (m, w, b) = (bn.mean[ch], bn.weight[ch], bn.bias[ch]);
+        for v in &mut x[ch * hw..(ch + 1) * hw] {
+            *v = (*v - m) * inv * w + b;
+        }
+    }
+}
+
+/// Divides each row of `d` values by `max(‖row‖₂, eps)` (PyTorch
+/// `F.normalize`), in place.
+pub fn l2_normalize_rows(x: &mut [f32], d: usize, eps: f32) {
+    for row in x.chunks_exact_mut(d) {
+        let n = libm::sqrtf(row.iter().map(|v| v * v).sum::<f32>()).max(eps);
+        for v in row.iter_mut() {
+            *v /= n;
+        }
+    }
+}

@@ -1,0 +1,94 @@
+//! Resizing with PyTorch `F.interpolate` semantics (no antialias).
+
+/// Source coordinate of destination index `d` for `align_corners=False`
+/// (PyTorch `area_pixel_compute_source_index`, cubic = no clamp at 0).
+#[inline]
+fn src_index(scale: f32, d: usize, cubic: bool) -> f32 {
+    let s = scale * (d as f32 + 0.5) - 0.5;
+    if !cubic && s < 0.0 { 0.0 } else { s }
+}
+
+/// Bilinear resize of a channel-major map `x (c, h, w)` to `out (c, ho, wo)`.
+/// `align_corners=false`: half-pixel centres, negative source clamped to 0;
+/// `true`: corners aligned, scale `(in−1)/(out−1)`.
+#[allow(clippy::too_many_arguments)]
+pub fn resize_bilinear(
+    x: &[f32],
+    c: usize,
+    h: usize,
+    w: usize,
+    ho: usize,
+    wo: usize,
+    align_corners: bool,
+    out: &mut [f32],
+) {
+    let axis = |inp: usize, outp: usize, d: usize| -> (usize, usize, f32) {
+        let s = if align_corners {
+            let scale = if outp > 1 { (inp - 1) as f32 / (outp - 1) as f32 } else { 0.0 };
+            scale * d as f32
+        } else {
+            src_index(inp as f32 / outp as f32, d, false)
+        };
+        let i0 = (s as usize).min(inp - 1);
+        let i1 = if i0 < inp - 1 { i0 + 1 } else { i0 };
+        (i0, i1, s - i0 as f32)
+    };
+    for yo in 0..ho {
+        let (y0, y1, ly) = axis(h, ho, yo);
+        for xo in 0..wo {
+            let (x0, x1, lx) = axis(w, wo, xo);
+            for ch in 0..c {
+                let m = &x[ch * h * w..];
+                let v = (1.0 - ly) * ((1.0 - lx) * m[y0 * w + x0] + lx * m[y0 * w + x1])
+                    + ly * ((1.0 - lx) * m[y1 * w + x0] + lx * m[y1 * w + x1]);
+                out[ch * ho * wo + yo * wo + xo] = v;
+            }
+        }
+    }
+}
+
+#[inline]
+fn cubic_weights(t: f32) -> [f32; 4] {
+    const A: f32 = -0.75;
+    let c1 = |x: f32| ((A + 2.0) * x - (A + 3.0)) * x * x + 1.0;
+    let c2 = |x: f32| ((A * x - 5.0 * A) * x + 8.0 * A) * x - 4.0 * A;
+    [c2(t + 1.0), c1(t), c1(1.0 - t), c2(2.0 - t)]
+}
+
+/// Bicubic resize (A = −0.75, `align_corners=False`, taps clamped to the
+/// border) of `x (c, h, w)` to `out (c, ho, wo)`, as PyTorch.
+#[allow(clippy::too_many_arguments)]
+pub fn resize_bicubic(x: &[f32], c: usize, h: usize, w: usize, ho: usize, wo: usize, out: &mut [f32]) {
+    let sy = h as f32 / ho as f32;
+    let sx = w as f32 / wo as f32;
+    for yo in 0..ho {
+        let fy = src_index(sy, yo, true);
+        let iy = libm::floorf(fy);
+        let wy = cubic_weights(fy - iy);
+        for xo in 0..wo {
+            let fx = src_index(sx, xo, true);
+            let ix = libm::floorf(fx);
+            let wx = cubic_weights(fx - ix);
+            for ch in 0..c {
+                let m = &x[ch * h * w..];
+                let mut acc = 0.0;
+                for (a, wya) in wy.iter().enumerate() {
+                    let yy = (iy as isize - 1 + a as isize).clamp(0, h as isize - 1) as usize;
+                    let mut row = 0.0;
+                    for (b, wxb) in wx.iter().enumerate() {
+                        let xx = (ix as isize - 1 + b as isize).clamp(0, w as isize - 1) as usize;
+                        row += wxb * m[yy * w + xx];
+                    }
+                    acc += wya * row;
+                }
+                out[ch * ho * wo + yo * wo + xo] = acc;
+            }
+        }
+    }
+}
+
+/// 1-D linear interpolation with `align_corners=True` of `x (c, n)` to
+/// `out (c, m)` (PyTorch `F.interpolate(mode="linear", align_corners=True)`).
+pub fn interp_linear_1d_ac(x: &[f32], c: usize, n: usize, m: usize, out: &mut [f32]) {
+    resize_bilinear(x, c, 1, n, 1, m, true, out);
+}

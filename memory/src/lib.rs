@@ -1,0 +1,3 @@
+//! Fixed-capacity memories.
+#![no_std]
+extern crate alloc;
