@@ -1,5 +1,8 @@
 //! Track-On v1 online point tracker: weights, configuration and the model graph.
 
+pub mod backbone;
+pub mod layers;
+pub mod tracker;
 pub mod weights;
 
 pub use weights::{Tensor, WeightError, Weights};

@@ -6,6 +6,9 @@
 
 use std::collections::BTreeMap;
 use std::fmt;
+use std::path::Path;
+
+use crate::checkpoint::{self, DType, FileBytes, FileFormat};
 
 /// One dense tensor in f32, row-major (C order).
 #[derive(Clone, Debug, PartialEq)]
@@ -75,6 +78,8 @@ impl std::error::Error for WeightError {}
 #[derive(Clone, Debug, Default)]
 pub struct Weights {
     tensors: BTreeMap<String, Tensor>,
+    /// Source dtype of tensors that were not stored as f32 (absent = f32).
+    dtypes: BTreeMap<String, DType>,
 }
 
 impl Weights {
@@ -83,9 +88,32 @@ impl Weights {
         Self::default()
     }
 
-    /// Adds (or replaces) a tensor.
+    /// Adds (or replaces) a tensor whose source dtype is f32.
     pub fn insert(&mut self, name: impl Into<String>, t: Tensor) {
-        self.tensors.insert(name.into(), t);
+        self.insert_with_dtype(name, t, DType::F32);
+    }
+
+    /// Adds (or replaces) a tensor, recording the dtype it was stored in
+    /// before conversion to f32 (for `inspect` and for writing it back).
+    pub fn insert_with_dtype(&mut self, name: impl Into<String>, t: Tensor, dtype: DType) {
+        let name = name.into();
+        if dtype == DType::F32 {
+            self.dtypes.remove(&name);
+        } else {
+            self.dtypes.insert(name.clone(), dtype);
+        }
+        self.tensors.insert(name, t);
+    }
+
+    /// Removes a tensor, returning it.
+    pub fn remove(&mut self, name: &str) -> Option<Tensor> {
+        self.dtypes.remove(name);
+        self.tensors.remove(name)
+    }
+
+    /// The dtype tensor `name` was stored in (f32 when unknown or absent).
+    pub fn source_dtype(&self, name: &str) -> DType {
+        self.dtypes.get(name).copied().unwrap_or(DType::F32)
     }
 
     /// The tensor `name`, whatever its shape.
@@ -128,50 +156,41 @@ impl Weights {
         self.tensors.is_empty()
     }
 
-    /// Loads a safetensors file; f32, f16, bf16 become f32, integer tensors
-    /// (e.g. BatchNorm `num_batches_tracked`) are converted to f32 too.
-    /// A leading `module.` on names is stripped.
+    /// Loads safetensors bytes; every dtype safetensors has besides the
+    /// 8-bit floats (f32, f16, bf16, f64, integers, bool) becomes f32, the
+    /// source dtype is kept. A leading `module.` on names is stripped; a header
+    /// longer than the file, duplicate names and unsupported dtypes are errors.
     pub fn from_safetensors_bytes(bytes: &[u8]) -> Result<Self, WeightError> {
-        use safetensors::{Dtype, SafeTensors};
-        let st = SafeTensors::deserialize(bytes)
-            .map_err(|e| WeightError::Other(format!("safetensors: {e}")))?;
-        let mut w = Weights::new();
-        for (name, view) in st.tensors() {
-            let shape = view.shape().to_vec();
-            let raw = view.data();
-            let data: Vec<f32> = match view.dtype() {
-                Dtype::F32 => raw
-                    .chunks_exact(4)
-                    .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-                    .collect(),
-                Dtype::F16 => raw
-                    .chunks_exact(2)
-                    .map(|b| half::f16::from_le_bytes([b[0], b[1]]).to_f32())
-                    .collect(),
-                Dtype::BF16 => raw
-                    .chunks_exact(2)
-                    .map(|b| half::bf16::from_le_bytes([b[0], b[1]]).to_f32())
-                    .collect(),
-                Dtype::I64 => raw
-                    .chunks_exact(8)
-                    .map(|b| i64::from_le_bytes(b.try_into().unwrap()) as f32)
-                    .collect(),
-                other => {
-                    return Err(WeightError::Other(format!(
-                        "tensor `{name}`: unsupported dtype {other:?}"
-                    )));
-                }
-            };
-            let name = name.strip_prefix("module.").unwrap_or(&name).to_string();
-            w.insert(name, Tensor::new(shape, data));
-        }
-        Ok(w)
+        Ok(checkpoint::safetensors::load_bytes(bytes)?)
     }
 
-    /// Reads and loads a safetensors file from disk.
-    pub fn from_safetensors_file(path: &std::path::Path) -> Result<Self, WeightError> {
-        let bytes = std::fs::read(path)
-            .map_err(|e| WeightError::Other(format!("{}: {e}", path.display())))?;
-        Self::from_safetensors_bytes(&bytes)
+    /// Memory-maps and loads a safetensors file from disk.
+    pub fn from_safetensors_file(path: &Path) -> Result<Self, WeightError> {
+        Ok(checkpoint::safetensors::load_file(path)?)
+    }
+
+    /// Loads a PyTorch `.pt` checkpoint's state dict (zip or legacy format);
+    /// see [`checkpoint::load_pt_file`] for `args` and the rest.
+    pub fn from_pt_file(path: &Path) -> Result<Self, WeightError> {
+        Ok(checkpoint::load_pt_file(path)?.weights)
+    }
+
+    /// Loads a weights file of any supported format, judged by its first bytes
+    /// (zip / legacy `.pt`, or safetensors).
+    pub fn from_file(path: &Path) -> Result<Self, WeightError> {
+        let f = FileBytes::open(path)?;
+        let named = |e: WeightError| WeightError::Other(format!("{}: {e}", path.display()));
+        match checkpoint::detect_format(f.bytes()) {
+            Some(FileFormat::TorchZip | FileFormat::TorchLegacy) => {
+                Ok(checkpoint::load_pt_bytes(f.bytes())
+                    .map_err(|e| named(e.into()))?
+                    .weights)
+            }
+            Some(FileFormat::Safetensors) => Self::from_safetensors_bytes(f.bytes()).map_err(named),
+            None => Err(WeightError::Other(format!(
+                "{}: not a safetensors file or PyTorch checkpoint",
+                path.display()
+            ))),
+        }
     }
 }

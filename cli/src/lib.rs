@@ -1,0 +1,6 @@
+//! The `trackon` command line: frame sources, query parsing, track writers,
+//! overlays. The binary in `main.rs` wires them to the engine.
+
+pub mod frames;
+pub mod output;
+pub mod queries;

@@ -1,0 +1,78 @@
+//! Which instruction set the kernels use, decided once per process.
+//!
+//! Under `std` the CPU is probed at run time (`is_x86_feature_detected!`) and
+//! the answer cached in an atomic; without `std` the compile-time target
+//! features decide. Setting the environment variable
+//! `TRACKON_FORCE_SCALAR=1` (read once, `std` only) forces every kernel onto
+//! its portable scalar path.
+
+use core::sync::atomic::{AtomicU8, Ordering};
+
+/// An instruction-set tier a kernel can run on.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Isa {
+    /// Portable scalar code (any target).
+    Scalar,
+    /// x86-64 AVX2 + FMA (256-bit vectors, fused multiply-add).
+    Avx2Fma,
+}
+
+const UNKNOWN: u8 = 0;
+const SCALAR: u8 = 1;
+const AVX2: u8 = 2;
+
+static ISA: AtomicU8 = AtomicU8::new(UNKNOWN);
+
+/// The tier every dispatched kernel uses in this process (probed on first
+/// call, then cached).
+#[inline]
+pub fn isa() -> Isa {
+    match ISA.load(Ordering::Relaxed) {
+        SCALAR => Isa::Scalar,
+        AVX2 => Isa::Avx2Fma,
+        _ => {
+            let v = detect();
+            ISA.store(if v == Isa::Avx2Fma { AVX2 } else { SCALAR }, Ordering::Relaxed);
+            v
+        }
+    }
+}
+
+/// True when the AVX2+FMA paths are in use.
+#[inline]
+pub fn avx2() -> bool {
+    isa() == Isa::Avx2Fma
+}
+
+/// Whether `TRACKON_FORCE_SCALAR=1` is set (always false without `std`).
+pub fn forced_scalar() -> bool {
+    #[cfg(feature = "std")]
+    {
+        std::env::var_os("TRACKON_FORCE_SCALAR").is_some_and(|v| v == "1")
+    }
+    #[cfg(not(feature = "std"))]
+    {
+        false
+    }
+}
+
+fn detect() -> Isa {
+    if forced_scalar() {
+        return Isa::Scalar;
+    }
+    #[cfg(all(feature = "std", target_arch = "x86_64"))]
+    {
+        if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+            return Isa::Avx2Fma;
+        }
+        Isa::Scalar
+    }
+    #[cfg(not(all(feature = "std", target_arch = "x86_64")))]
+    {
+        if cfg!(all(target_arch = "x86_64", target_feature = "avx2", target_feature = "fma")) {
+            Isa::Avx2Fma
+        } else {
+            Isa::Scalar
+        }
+    }
+}

@@ -1,0 +1,161 @@
+//! DINOv2 ViT pieces: patch embedding and pre-norm transformer blocks.
+
+use super::dims::{BackboneDims, Grid};
+use crate::layers::linear::Linear;
+use crate::layers::norm::LayerNorm;
+use crate::weights::{WeightError, Weights};
+use trackon_kernels::Par;
+use trackon_kernels::attention::{AttnShape, attention};
+use trackon_kernels::gemm::Act;
+use trackon_kernels::resize::resize_bilinear;
+
+/// `patch x patch` stride-`patch` convolution with bias, as a linear layer
+/// over flattened patches.
+#[derive(Clone, Debug)]
+pub struct PatchEmbed {
+    /// `(C, 3·p·p)` weight (the conv weight `(C, 3, p, p)` flattened) + bias.
+    pub proj: Linear,
+    /// Patch side `p`.
+    pub patch: usize,
+    /// Token grid.
+    pub grid: Grid,
+    /// Input size `(Hin, Win)`.
+    pub input_hw: (usize, usize),
+}
+
+impl PatchEmbed {
+    /// Loads `{prefix}.proj.weight (C, 3, p, p)` and `{prefix}.proj.bias (C)`.
+    pub fn new(w: &Weights, prefix: &str, dims: &BackboneDims) -> Result<Self, WeightError> {
+        let (c, p) = (dims.embed_dim, dims.patch);
+        let weight = w.get(&format!("{prefix}.proj.weight"), &[c, 3, p, p])?.to_vec();
+        let bias = w.get(&format!("{prefix}.proj.bias"), &[c])?.to_vec();
+        Ok(Self {
+            proj: Linear { weight, bias: Some(bias), d_in: 3 * p * p, d_out: c },
+            patch: p,
+            grid: dims.vit_grid(),
+            input_hw: dims.input_hw,
+        })
+    }
+
+    /// `x (3, Hin, Win)` normalised frame → `(Hv·Wv, C)` patch tokens.
+    /// The frame is first bilinearly resized (`align_corners=False`) to the
+    /// floor multiples of the patch size when it is not one already.
+    pub fn forward(&self, x: &[f32], par: Par) -> Vec<f32> {
+        let p = self.patch;
+        let (h, w) = self.input_hw;
+        let (hv, wv) = (self.grid.h * p, self.grid.w * p);
+        let resized;
+        let img = if (hv, wv) == (h, w) {
+            x
+        } else {
+            // (3, hv, wv)
+            let mut r = vec![0.0; 3 * hv * wv];
+            resize_bilinear(x, 3, h, w, hv, wv, false, &mut r);
+            resized = r;
+            &resized
+        };
+        // (Hv·Wv, 3·p·p) patches, each in (channel, ky, kx) order
+        let k = 3 * p * p;
+        let mut patches = vec![0.0; self.grid.len() * k];
+        for gy in 0..self.grid.h {
+            for gx in 0..self.grid.w {
+                let dst = &mut patches[(gy * self.grid.w + gx) * k..][..k];
+                for ch in 0..3 {
+                    for ky in 0..p {
+                        let src = &img[(ch * hv + gy * p + ky) * wv + gx * p..][..p];
+                        dst[(ch * p + ky) * p..][..p].copy_from_slice(src);
+                    }
+                }
+            }
+        }
+        self.proj.apply(&patches, self.grid.len(), par)
+    }
+}
+
+/// One pre-norm DINOv2 block:
+/// `x += ls1 ⊙ Attn(LN1 x)`, `x += ls2 ⊙ MLP(LN2 x)`.
+#[derive(Clone, Debug)]
+pub struct VitBlock {
+    /// Pre-attention LayerNorm.
+    pub norm1: LayerNorm,
+    /// Packed `q, k, v` projection `C → 3C` with bias.
+    pub qkv: Linear,
+    /// Attention output projection `C → C`.
+    pub proj: Linear,
+    /// LayerScale after attention `(C)`.
+    pub ls1: Vec<f32>,
+    /// Pre-MLP LayerNorm.
+    pub norm2: LayerNorm,
+    /// MLP `C → ratio·C` (GELU).
+    pub fc1: Linear,
+    /// MLP `ratio·C → C`.
+    pub fc2: Linear,
+    /// LayerScale after the MLP `(C)`.
+    pub ls2: Vec<f32>,
+    /// Attention heads.
+    pub heads: usize,
+}
+
+impl VitBlock {
+    /// Loads block `{prefix}` (`norm1`, `attn.qkv`, `attn.proj`, `ls1.gamma`,
+    /// `norm2`, `mlp.fc1`, `mlp.fc2`, `ls2.gamma`).
+    pub fn new(w: &Weights, prefix: &str, dims: &BackboneDims) -> Result<Self, WeightError> {
+        let c = dims.embed_dim;
+        let hidden = dims.mlp_ratio * c;
+        let eps = dims.vit_ln_eps;
+        Ok(Self {
+            norm1: LayerNorm::new(w, &format!("{prefix}.norm1"), c, eps)?,
+            qkv: Linear::new(w, &format!("{prefix}.attn.qkv"), c, 3 * c)?,
+            proj: Linear::new(w, &format!("{prefix}.attn.proj"), c, c)?,
+            ls1: w.get(&format!("{prefix}.ls1.gamma"), &[c])?.to_vec(),
+            norm2: LayerNorm::new(w, &format!("{prefix}.norm2"), c, eps)?,
+            fc1: Linear::new(w, &format!("{prefix}.mlp.fc1"), c, hidden)?,
+            fc2: Linear::new(w, &format!("{prefix}.mlp.fc2"), hidden, c)?,
+            ls2: w.get(&format!("{prefix}.ls2.gamma"), &[c])?.to_vec(),
+            heads: dims.num_heads,
+        })
+    }
+
+    /// Runs the block on `x (n, C)` in place.
+    pub fn forward(&self, x: &mut [f32], n: usize, par: Par) {
+        let c = self.proj.d_out;
+        let dh = c / self.heads;
+        // (n, C) LN1 x
+        let y = self.norm1.apply(x);
+        // (n, 3C) packed q | k | v
+        let qkv = self.qkv.apply(&y, n, par);
+        // (n, C) attention, heads concatenated
+        let mut att = vec![0.0; n * c];
+        let shape = AttnShape {
+            batch: 1,
+            nq: n,
+            nk: n,
+            heads: self.heads,
+            dh,
+            ldq: 3 * c,
+            ldk: 3 * c,
+            ldv: 3 * c,
+            ldo: c,
+            scale: (dh as f32).powf(-0.5),
+        };
+        attention(&qkv, &qkv[c..], &qkv[2 * c..], None, &shape, &mut att, par);
+        let o = self.proj.apply(&att, n, par);
+        add_scaled(x, &o, &self.ls1);
+        // (n, ratio·C) MLP hidden
+        let y = self.norm2.apply(x);
+        let mut hdn = vec![0.0; n * self.fc1.d_out];
+        self.fc1.forward_act(&y, n, Act::Gelu, &mut hdn, par);
+        let o = self.fc2.apply(&hdn, n, par);
+        add_scaled(x, &o, &self.ls2);
+    }
+}
+
+/// `x (n, C) += gamma (C) ⊙ y (n, C)`, row by row.
+pub fn add_scaled(x: &mut [f32], y: &[f32], gamma: &[f32]) {
+    let c = gamma.len();
+    for (xr, yr) in x.chunks_exact_mut(c).zip(y.chunks_exact(c)) {
+        for ((a, b), g) in xr.iter_mut().zip(yr).zip(gamma) {
+            *a += g * b;
+        }
+    }
+}

@@ -1,0 +1,484 @@
+//! The globals the reader understands, decoded into data without importing
+//! anything: torch tensor rebuilding and storages, numpy arrays / dtypes /
+//! scalars, `OrderedDict`, `defaultdict`, `argparse.Namespace`, `set`,
+//! `bytearray`, `_codecs.encode`. Anything else becomes an inert call.
+
+use std::rc::Rc;
+
+use super::super::DType;
+use super::super::value::{StorageRef, TensorRef};
+use super::arena::{Dict, Item, Obj};
+use super::{Machine, PickleError};
+
+/// Most dimensions a tensor / array may have.
+const MAX_DIMS: usize = 64;
+
+impl Machine<'_> {
+    fn global_name(&self, it: &Item) -> Option<(Rc<str>, Rc<str>)> {
+        match self.arena.get(it)? {
+            Obj::Global { module, name } => Some((module.clone(), name.clone())),
+            _ => None,
+        }
+    }
+
+    fn inert_call(
+        &mut self,
+        func: Item,
+        args: Item,
+        kwargs: Option<Item>,
+    ) -> Result<Item, PickleError> {
+        self.arena.alloc(
+            Obj::Call {
+                func,
+                args,
+                kwargs,
+                state: None,
+            },
+            self.op_at,
+        )
+    }
+
+    /// `REDUCE` / `NEWOBJ` / `NEWOBJ_EX`: decode a recognised constructor,
+    /// otherwise record the call without making it.
+    pub(super) fn call(
+        &mut self,
+        func: Item,
+        args: Item,
+        kwargs: Option<Item>,
+    ) -> Result<Item, PickleError> {
+        let Some((module, name)) = self.global_name(&func) else {
+            return self.inert_call(func, args, kwargs);
+        };
+        let Some(argv) = self.arena.seq(&args).map(<[Item]>::to_vec) else {
+            return self.inert_call(func, args, kwargs);
+        };
+        let at = self.op_at;
+        match (&*module, &*name) {
+            ("collections", "OrderedDict") | ("collections", "defaultdict") => {
+                let d = self.arena.alloc(Obj::Dict(Dict::default()), at)?;
+                // OrderedDict([(k, v), ...]); defaultdict's argument is its factory.
+                if &*name == "OrderedDict" {
+                    if let Some(pairs) = argv.first().and_then(|p| self.arena.seq(p)) {
+                        let mut flat = Vec::new();
+                        for p in pairs.to_vec() {
+                            match self.arena.seq(&p) {
+                                Some([k, v]) => flat.extend([k.clone(), v.clone()]),
+                                _ => return self.err("OrderedDict item is not a (key, value) pair"),
+                            }
+                        }
+                        self.set_items(&d, flat)?;
+                    }
+                }
+                Ok(d)
+            }
+            ("argparse", "Namespace") => self.arena.alloc(Obj::Namespace(Vec::new()), at),
+            ("torch._utils", "_rebuild_tensor_v2") | ("torch._utils", "_rebuild_tensor") => {
+                self.rebuild_tensor(&argv, None)
+            }
+            ("torch._utils", "_rebuild_tensor_v3") => {
+                let dtype = match argv.get(6).and_then(|d| self.global_name(d)) {
+                    Some((m, n)) if &*m == "torch" => DType::from_torch_dtype(&n),
+                    _ => None,
+                };
+                match dtype {
+                    Some(dt) => self.rebuild_tensor(&argv, Some(dt)),
+                    None => self.err("_rebuild_tensor_v3 without a known torch dtype"),
+                }
+            }
+            ("torch._utils", "_rebuild_parameter")
+            | ("torch._utils", "_rebuild_parameter_with_state") => match argv.first() {
+                Some(t) if matches!(self.arena.get(t), Some(Obj::Tensor(_))) => Ok(t.clone()),
+                _ => self.err("_rebuild_parameter without a tensor"),
+            },
+            ("torch", "Size") => match argv.first() {
+                Some(t) if self.arena.seq(t).is_some() => Ok(t.clone()),
+                _ => self.err("torch.Size without a tuple"),
+            },
+            ("numpy.core.multiarray", "_reconstruct")
+            | ("numpy._core.multiarray", "_reconstruct") => {
+                self.arena.alloc(Obj::PendingArray, at)
+            }
+            ("numpy", "dtype") => match argv.first() {
+                Some(Item::Str(code)) => {
+                    let code = code.clone();
+                    self.arena.alloc(
+                        Obj::NpDtype {
+                            code,
+                            byteorder: '=',
+                        },
+                        at,
+                    )
+                }
+                _ => self.err("numpy.dtype without a type code"),
+            },
+            ("numpy.core.multiarray", "scalar") | ("numpy._core.multiarray", "scalar") => {
+                self.numpy_scalar(&argv)
+            }
+            ("_codecs", "encode") => match argv.as_slice() {
+                [Item::Str(s), Item::Str(enc)]
+                    if matches!(&**enc, "latin1" | "latin-1" | "iso-8859-1") =>
+                {
+                    let mut out = Vec::with_capacity(s.len());
+                    for c in s.chars() {
+                        match u8::try_from(c as u32) {
+                            Ok(b) => out.push(b),
+                            Err(_) => return self.err("_codecs.encode: character beyond latin-1"),
+                        }
+                    }
+                    self.arena.budget.charge(out.len(), at)?;
+                    Ok(Item::Bytes(Rc::new(out)))
+                }
+                [Item::Str(s)] => {
+                    self.arena.budget.charge(s.len(), at)?;
+                    Ok(Item::Bytes(Rc::new(s.as_bytes().to_vec())))
+                }
+                _ => self.inert_call(func, args, kwargs),
+            },
+            ("builtins", "bytearray") | ("__builtin__", "bytearray") => match argv.as_slice() {
+                [] => Ok(Item::Bytes(Rc::new(Vec::new()))),
+                [b @ Item::Bytes(_)] => Ok(b.clone()),
+                _ => self.inert_call(func, args, kwargs),
+            },
+            ("builtins", "set") | ("builtins", "frozenset") => {
+                let xs = match argv.first() {
+                    None => Vec::new(),
+                    Some(l) => match self.arena.seq(l) {
+                        Some(xs) => xs.to_vec(),
+                        None => return self.inert_call(func, args, kwargs),
+                    },
+                };
+                self.arena
+                    .budget
+                    .charge(xs.len() * std::mem::size_of::<Item>(), at)?;
+                self.arena.alloc(Obj::Set(xs), at)
+            }
+            _ => self.inert_call(func, args, kwargs),
+        }
+    }
+
+    /// `BUILD`: apply `state` to the object on top of the stack.
+    pub(super) fn build(&mut self, target: &Item, state: Item) -> Result<(), PickleError> {
+        let i = self.obj_index(target, "BUILD")?;
+        match &self.arena.objs[i] {
+            // Attributes of dict subclasses (e.g. a state dict's `_metadata`) are dropped.
+            Obj::Dict(_) => Ok(()),
+            Obj::Namespace(_) => self.build_namespace(i, state),
+            Obj::NpDtype { .. } => {
+                let bo = match self.arena.seq(&state).and_then(|s| s.get(1)) {
+                    Some(Item::Str(s)) if s.len() == 1 => s.chars().next().unwrap_or('='),
+                    _ => return self.err("numpy dtype state without a byte order"),
+                };
+                if let Obj::NpDtype { byteorder, .. } = &mut self.arena.objs[i] {
+                    *byteorder = bo;
+                }
+                Ok(())
+            }
+            Obj::PendingArray => {
+                let arr = self.numpy_array(&state)?;
+                self.arena.objs[i] = arr;
+                Ok(())
+            }
+            Obj::Call { .. } => {
+                if let Obj::Call { state: s, .. } = &mut self.arena.objs[i] {
+                    *s = Some(state);
+                }
+                Ok(())
+            }
+            other => {
+                let k = other.kind();
+                self.err(format!("BUILD on a {k}"))
+            }
+        }
+    }
+
+    fn build_namespace(&mut self, i: usize, state: Item) -> Result<(), PickleError> {
+        // The state is the instance __dict__, or (dict, slotstate).
+        let dict_item = match self.arena.get(&state) {
+            Some(Obj::Dict(_)) => state,
+            Some(Obj::Tuple(t)) if t.len() == 2 => t[0].clone(),
+            _ => return self.err("Namespace state is not a dict"),
+        };
+        let items = match self.arena.get(&dict_item) {
+            Some(Obj::Dict(d)) => d.items.clone(),
+            Some(_) | None => return self.err("Namespace state is not a dict"),
+        };
+        if items.iter().any(|(k, _)| !matches!(k, Item::Str(_))) {
+            return self.err("Namespace attribute name is not a string");
+        }
+        if let Obj::Namespace(attrs) = &mut self.arena.objs[i] {
+            for (k, v) in items {
+                match attrs.iter_mut().find(|(a, _)| matches!((a, &k), (Item::Str(a), Item::Str(b)) if a == b)) {
+                    Some(slot) => slot.1 = v,
+                    None => attrs.push((k, v)),
+                }
+            }
+        }
+        Ok(())
+    }
+
+    fn uint(&self, it: &Item, what: &str) -> Result<usize, PickleError> {
+        match it {
+            Item::Int(v) if *v >= 0 => match usize::try_from(*v) {
+                Ok(v) => Ok(v),
+                Err(_) => self.err(format!("{what} too large")),
+            },
+            Item::Bool(b) => Ok(*b as usize),
+            _ => self.err(format!("{what} is not a non-negative integer")),
+        }
+    }
+
+    fn dims(&self, it: &Item, what: &str) -> Result<Vec<usize>, PickleError> {
+        let Some(xs) = self.arena.seq(it) else {
+            return self.err(format!("{what} is not a tuple"));
+        };
+        if xs.len() > MAX_DIMS {
+            return self.err(format!("{what} has {} dimensions (max {MAX_DIMS})", xs.len()));
+        }
+        xs.iter().map(|x| self.uint(x, what)).collect()
+    }
+
+    /// `_rebuild_tensor_v2(storage, offset, size, stride, ...)`; `dtype` given
+    /// for `_v3` (untyped storage).
+    fn rebuild_tensor(&mut self, argv: &[Item], dtype: Option<DType>) -> Result<Item, PickleError> {
+        if argv.len() < 4 {
+            return self.err("_rebuild_tensor needs (storage, offset, size, stride)");
+        }
+        let storage = match self.arena.get(&argv[0]) {
+            Some(Obj::Storage(s)) => s.clone(),
+            _ => return self.err("_rebuild_tensor: first argument is not a storage"),
+        };
+        let offset = self.uint(&argv[1], "tensor storage offset")?;
+        let shape = self.dims(&argv[2], "tensor size")?;
+        let stride = self.dims(&argv[3], "tensor stride")?;
+        if shape.len() != stride.len() {
+            return self.err("tensor size and stride differ in length");
+        }
+        let dtype = dtype.unwrap_or(storage.dtype);
+        let numel = shape
+            .iter()
+            .try_fold(1usize, |a, &n| a.checked_mul(n))
+            .ok_or_else(|| PickleError::new(self.op_at, format!("tensor shape {shape:?} overflows")))?;
+        // Elements spanned: offset + sum((n-1)*s) + 1, all checked.
+        let span = if numel == 0 {
+            0
+        } else {
+            shape
+                .iter()
+                .zip(&stride)
+                .try_fold(offset, |a, (&n, &s)| a.checked_add((n - 1).checked_mul(s)?))
+                .and_then(|a| a.checked_add(1))
+                .ok_or_else(|| PickleError::new(self.op_at, "tensor extent overflows"))?
+        };
+        let storage_elems = storage.nbytes / dtype.size() as u64;
+        if span as u64 > storage_elems {
+            return self.err(format!(
+                "tensor of shape {shape:?} (stride {stride:?}, offset {offset}) needs {span} \
+                 elements but its storage `{}` holds {storage_elems}",
+                storage.key
+            ));
+        }
+        if numel as u64 > storage_elems {
+            return self.err(format!(
+                "tensor of shape {shape:?} has more elements than its storage `{}` ({storage_elems}); \
+                 overlapping views are not supported",
+                storage.key
+            ));
+        }
+        self.arena.budget.charge(16 * shape.len() + storage.key.len(), self.op_at)?;
+        self.arena.alloc(
+            Obj::Tensor(TensorRef {
+                storage,
+                dtype,
+                offset,
+                shape,
+                stride,
+            }),
+            self.op_at,
+        )
+    }
+
+    /// `BINPERSID`: torch storages are `('storage', StorageClass, key, location, numel, ...)`.
+    pub(super) fn persistent_load(&mut self, pid: Item) -> Result<Item, PickleError> {
+        let parts = self.arena.seq(&pid).map(<[Item]>::to_vec);
+        let Some(parts) = parts else {
+            return self.arena.alloc(Obj::PersId(pid), self.op_at);
+        };
+        let is_storage = matches!(parts.first(), Some(Item::Str(s)) if &**s == "storage");
+        if !is_storage {
+            return self.arena.alloc(Obj::PersId(pid), self.op_at);
+        }
+        if parts.len() < 5 {
+            return self.err("torch storage id needs (tag, type, key, location, numel)");
+        }
+        let dtype = match self.global_name(&parts[1]) {
+            Some((m, n)) if m.starts_with("torch") => match DType::from_torch_storage(&n) {
+                Some(d) => d,
+                None => return self.err(format!("unsupported torch storage type {m}.{n}")),
+            },
+            Some((m, n)) => return self.err(format!("storage type {m}.{n} is not a torch storage")),
+            None => return self.err("storage type is not a global"),
+        };
+        let key = match &parts[2] {
+            Item::Str(s) => s.to_string(),
+            Item::Int(i) => i.to_string(),
+            _ => return self.err("storage key is not a string"),
+        };
+        let location = match &parts[3] {
+            Item::Str(s) => s.to_string(),
+            _ => String::new(),
+        };
+        let numel = self.uint(&parts[4], "storage size")? as u64;
+        let nbytes = numel
+            .checked_mul(dtype.size() as u64)
+            .ok_or_else(|| PickleError::new(self.op_at, "storage size overflows"))?;
+        self.arena.budget.charge(key.len() + location.len(), self.op_at)?;
+        self.arena.alloc(
+            Obj::Storage(StorageRef {
+                key,
+                location,
+                dtype,
+                nbytes,
+            }),
+            self.op_at,
+        )
+    }
+
+    fn np_dtype(&self, it: &Item) -> Result<(DType, bool), PickleError> {
+        let (code, byteorder) = match self.arena.get(it) {
+            Some(Obj::NpDtype { code, byteorder }) => (code.clone(), *byteorder),
+            _ => return self.err("numpy array state without a dtype"),
+        };
+        let (prefix, bare) = match code.chars().next() {
+            Some(c @ ('<' | '>' | '|' | '=')) => (Some(c), &code[1..]),
+            _ => (None, &*code),
+        };
+        let Some(dt) = DType::from_numpy_code(bare) else {
+            return self.err(format!("unsupported numpy dtype '{code}' (object, string, complex and datetime arrays are not decoded)"));
+        };
+        let big = prefix.unwrap_or(byteorder) == '>';
+        Ok((dt, big))
+    }
+
+    /// The `BUILD` state of an ndarray: `(version, shape, dtype, is_fortran, rawdata)`
+    /// (or the same without `version`).
+    fn numpy_array(&mut self, state: &Item) -> Result<Obj, PickleError> {
+        let Some(st) = self.arena.seq(state).map(<[Item]>::to_vec) else {
+            return self.err("ndarray state is not a tuple");
+        };
+        let st = match st.len() {
+            5 => &st[1..],
+            4 => &st[..],
+            n => return self.err(format!("ndarray state has {n} items, expected 4 or 5")),
+        };
+        let shape = self.dims(&st[0], "ndarray shape")?;
+        let (dtype, big) = self.np_dtype(&st[1])?;
+        let fortran = matches!(st[2], Item::Bool(true) | Item::Int(1));
+        let raw = match &st[3] {
+            Item::Bytes(b) => b.clone(),
+            Item::Str(s) => {
+                // Python 2 `str` decoded as latin-1 by the writer.
+                let mut out = Vec::with_capacity(s.len());
+                for c in s.chars() {
+                    match u8::try_from(c as u32) {
+                        Ok(b) => out.push(b),
+                        Err(_) => return self.err("ndarray raw data string beyond latin-1"),
+                    }
+                }
+                Rc::new(out)
+            }
+            _ => return self.err("ndarray data is not raw bytes (object arrays are not supported)"),
+        };
+        let numel = shape
+            .iter()
+            .try_fold(1usize, |a, &n| a.checked_mul(n))
+            .and_then(|n| n.checked_mul(dtype.size()).map(|b| (n, b)));
+        let Some((_, nbytes)) = numel else {
+            return self.err(format!("ndarray shape {shape:?} overflows"));
+        };
+        if nbytes != raw.len() {
+            return self.err(format!(
+                "ndarray of shape {shape:?} and dtype {dtype} needs {nbytes} bytes, data has {}",
+                raw.len()
+            ));
+        }
+        let data = if big || (fortran && shape.len() > 1) {
+            self.arena.budget.charge(raw.len(), self.op_at)?;
+            let mut v = raw.to_vec();
+            if big {
+                for e in v.chunks_exact_mut(dtype.size()) {
+                    e.reverse();
+                }
+            }
+            if fortran && shape.len() > 1 {
+                v = fortran_to_c(&v, &shape, dtype.size());
+            }
+            Rc::new(v)
+        } else {
+            raw
+        };
+        Ok(Obj::Array { dtype, shape, data })
+    }
+
+    /// `numpy.core.multiarray.scalar(dtype, bytes)`.
+    fn numpy_scalar(&mut self, argv: &[Item]) -> Result<Item, PickleError> {
+        let [d, raw, ..] = argv else {
+            return self.err("numpy scalar needs (dtype, data)");
+        };
+        let (dtype, big) = self.np_dtype(d)?;
+        let Item::Bytes(b) = raw else {
+            return self.err("numpy scalar data is not bytes");
+        };
+        if b.len() != dtype.size() {
+            return self.err(format!("numpy {dtype} scalar with {} bytes", b.len()));
+        }
+        let mut v = b.to_vec();
+        if big {
+            v.reverse();
+        }
+        self.arena.alloc(
+            Obj::Array {
+                dtype,
+                shape: Vec::new(),
+                data: Rc::new(v),
+            },
+            self.op_at,
+        )
+    }
+}
+
+/// Reorders a Fortran-ordered (column-major) buffer into C order.
+fn fortran_to_c(src: &[u8], shape: &[usize], esize: usize) -> Vec<u8> {
+    let n: usize = shape.iter().product();
+    let mut out = vec![0u8; src.len()];
+    // Fortran strides (in elements): 1, d0, d0*d1, ...
+    let mut fstride = vec![1usize; shape.len()];
+    for k in 1..shape.len() {
+        fstride[k] = fstride[k - 1] * shape[k - 1];
+    }
+    let mut idx = vec![0usize; shape.len()];
+    for c in 0..n {
+        let f: usize = idx.iter().zip(&fstride).map(|(i, s)| i * s).sum();
+        out[c * esize..(c + 1) * esize].copy_from_slice(&src[f * esize..(f + 1) * esize]);
+        // Advance the C-order multi-index (last dimension fastest).
+        for k in (0..shape.len()).rev() {
+            idx[k] += 1;
+            if idx[k] < shape[k] {
+                break;
+            }
+            idx[k] = 0;
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::fortran_to_c;
+
+    #[test]
+    fn fortran_reorder() {
+        // 2x3 matrix [[0,1,2],[3,4,5]] stored column-major: 0,3,1,4,2,5.
+        let f = [0u8, 3, 1, 4, 2, 5];
+        assert_eq!(fortran_to_c(&f, &[2, 3], 1), vec![0, 1, 2, 3, 4, 5]);
+    }
+}

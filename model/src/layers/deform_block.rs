@@ -1,0 +1,123 @@
+//! Deformable attention block (`DMSMHA_Block` of the reference):
+//! post-norm MSDA cross-attention followed by a post-norm ReLU FFN.
+//!
+//! `q = LN1(q + MSDA(q, values, ref))`; since the mmcv MSDA already adds
+//! its query this is `LN1(2q + attn)`. Then `q = LN2(q + W2·relu(W1·q))`.
+
+use crate::layers::linear::Linear;
+use crate::layers::msda::Msda;
+use crate::layers::norm::LayerNorm;
+use crate::weights::{WeightError, Weights};
+use trackon_kernels::Par;
+use trackon_kernels::gemm::Act;
+use trackon_kernels::sample::Level;
+
+/// Sizes of a [`DeformBlock`].
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct DeformDims {
+    /// Embedding width `D`.
+    pub dim: usize,
+    /// MSDA heads.
+    pub heads: usize,
+    /// MSDA feature levels.
+    pub levels: usize,
+    /// MSDA points per head and level.
+    pub points: usize,
+    /// FFN hidden width (`4·D` in Track-On).
+    pub hidden: usize,
+    /// LayerNorm epsilon.
+    pub eps: f32,
+}
+
+/// One deformable block: `{prefix}.mha` (MSDA), `.linear1/2`, `.norm1/2`.
+#[derive(Clone, Debug)]
+pub struct DeformBlock {
+    /// Deformable cross-attention (returns `attn + q`).
+    pub mha: Msda,
+    /// FFN up-projection `D → hidden`.
+    pub linear1: Linear,
+    /// FFN down-projection `hidden → D`.
+    pub linear2: Linear,
+    /// Post-attention norm.
+    pub norm1: LayerNorm,
+    /// Post-FFN norm.
+    pub norm2: LayerNorm,
+}
+
+impl DeformBlock {
+    /// Loads the block under `prefix`.
+    pub fn new(w: &Weights, prefix: &str, d: &DeformDims) -> Result<Self, WeightError> {
+        Ok(Self {
+            mha: Msda::new(w, &format!("{prefix}.mha"), d.dim, d.heads, d.levels, d.points)?,
+            linear1: Linear::new(w, &format!("{prefix}.linear1"), d.dim, d.hidden)?,
+            linear2: Linear::new(w, &format!("{prefix}.linear2"), d.hidden, d.dim)?,
+            norm1: LayerNorm::new(w, &format!("{prefix}.norm1"), d.dim, d.eps)?,
+            norm2: LayerNorm::new(w, &format!("{prefix}.norm2"), d.dim, d.eps)?,
+        })
+    }
+
+    /// Embedding width.
+    pub fn dim(&self) -> usize {
+        self.mha.dim
+    }
+
+    /// Projects the value tokens `(nv, D)` with this block's MSDA
+    /// `value_proj` (to share between several [`DeformBlock::forward_projected`] calls).
+    pub fn project_value(&self, value: &[f32], nv: usize, par: Par) -> Vec<f32> {
+        self.mha.project_value(value, nv, None, par)
+    }
+
+    /// Block forward with an already-projected value `(nv, D)`:
+    /// `q (nq, D)`, `ref_points (nq, ref_levels, 2)` normalised `(x, y)`;
+    /// returns the updated queries `(nq, D)`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn forward_projected(
+        &self,
+        q: &[f32],
+        nq: usize,
+        value_proj: &[f32],
+        levels: &[Level],
+        ref_points: &[f32],
+        ref_levels: usize,
+        par: Par,
+    ) -> Vec<f32> {
+        // (nq, D) attn + q
+        let mut x = self.mha.forward_projected(q, nq, value_proj, levels, ref_points, ref_levels, par);
+        for (a, b) in x.iter_mut().zip(q) {
+            *a += b;
+        }
+        self.norm1.forward_inplace(&mut x);
+        self.ffn_inplace(&mut x, nq, par);
+        x
+    }
+
+    /// Block forward on raw value tokens `value (nv, D)` (projected here).
+    #[allow(clippy::too_many_arguments)]
+    pub fn forward(
+        &self,
+        q: &[f32],
+        nq: usize,
+        value: &[f32],
+        levels: &[Level],
+        ref_points: &[f32],
+        ref_levels: usize,
+        par: Par,
+    ) -> Vec<f32> {
+        let nv = value.len() / self.dim();
+        let v = self.project_value(value, nv, par);
+        self.forward_projected(q, nq, &v, levels, ref_points, ref_levels, par)
+    }
+
+    /// `x = LN2(x + W2·relu(W1·x))` on `x (m, D)`, in place.
+    fn ffn_inplace(&self, x: &mut [f32], m: usize, par: Par) {
+        // (m, hidden)
+        let mut h = vec![0.0; m * self.linear1.d_out];
+        self.linear1.forward_act(x, m, Act::Relu, &mut h, par);
+        // (m, D)
+        let y = self.linear2.apply(&h, m, par);
+        for (a, b) in x.iter_mut().zip(&y) {
+            *a += b;
+        }
+        self.norm2.forward_inplace(x);
+    }
+}

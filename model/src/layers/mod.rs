@@ -1,0 +1,8 @@
+//! Reusable layers built from [`crate::Weights`]: each is a small struct
+//! with `new(weights, prefix, dims)` (shape-checked lookups) and `forward`.
+
+pub mod linear;
+pub mod norm;
+pub mod msda;
+pub mod deform_block;
+pub mod mha;

@@ -1,0 +1,91 @@
+//! Multi-scale cosine correlation of queries with a feature map
+//! (reference `TrackOn.correlation`, `cnn_corr = False`).
+//!
+//! `F.normalize(q)`; the map's levels (the grid and avg-pools 2, 4, 8, …)
+//! are pooled *then* L2-normalised per position (eps 1e-12); one dot-product
+//! map per level; each bilinearly upsampled to `H'×W'`
+//! (`align_corners=False`); a 1x1 convolution without bias (one learned
+//! weight per level) sums them into `(N, P)`.
+
+use crate::tracker::levels::{HeadDims, Pyramid};
+use crate::weights::{WeightError, Weights};
+use trackon_kernels::Par;
+use trackon_kernels::gemm::{Act, linear};
+use trackon_kernels::norm::l2_normalize_rows;
+use trackon_kernels::resize::resize_bilinear;
+
+/// `F.normalize` epsilon.
+const NORM_EPS: f32 = 1e-12;
+
+/// A feature map prepared for correlation: every level pooled and
+/// L2-normalised per position (compute once per frame, use for c1 and c2).
+#[derive(Clone, Debug, PartialEq)]
+pub struct CorrTarget {
+    /// The normalised levels; geometry as in [`Pyramid`].
+    pub pyramid: Pyramid,
+    /// Full grid height `H'`.
+    pub h: usize,
+    /// Full grid width `W'`.
+    pub w: usize,
+}
+
+impl CorrTarget {
+    /// Pools `map (h·w, d)` into `n_levels` levels and normalises each token.
+    pub fn new(map: &[f32], h: usize, w: usize, d: usize, n_levels: usize) -> Self {
+        let mut pyramid = Pyramid::new(map, h, w, d, n_levels);
+        l2_normalize_rows(&mut pyramid.tokens, d, NORM_EPS);
+        Self { pyramid, h, w }
+    }
+
+    /// The target of a `(P, D)` map on the heads' grid.
+    pub fn of_map(map: &[f32], dims: &HeadDims) -> Self {
+        Self::new(map, dims.h_prime(), dims.w_prime(), dims.dim, dims.levels)
+    }
+}
+
+/// The learned per-level weights of the correlation (`corr_layer`).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Correlation {
+    /// `(levels)` weights of the 1x1 convolution over the level maps.
+    pub weight: Vec<f32>,
+}
+
+impl Correlation {
+    /// Loads `{prefix}.weight (1, levels, 1, 1)` (no bias).
+    pub fn new(w: &Weights, prefix: &str, levels: usize) -> Result<Self, WeightError> {
+        Ok(Self { weight: w.get(&format!("{prefix}.weight"), &[1, levels, 1, 1])?.to_vec() })
+    }
+
+    /// `corr(q (n, D), target)` → `(n, H'·W')`.
+    pub fn forward(&self, q: &[f32], n: usize, target: &CorrTarget, par: Par) -> Vec<f32> {
+        let d = target.pyramid.dim;
+        let (h, w) = (target.h, target.w);
+        assert_eq!(q.len(), n * d, "correlation: query shape");
+        assert_eq!(target.pyramid.levels.len(), self.weight.len(), "correlation: level count");
+        // (n, D) unit queries
+        let mut qn = q.to_vec();
+        l2_normalize_rows(&mut qn, d, NORM_EPS);
+        // (n, P) weighted sum of the upsampled level maps
+        let mut out = vec![0.0; n * h * w];
+        let mut up = vec![0.0; n * h * w];
+        for (l, lv) in target.pyramid.levels.iter().enumerate() {
+            let pl = lv.h * lv.w;
+            // (n, h_l·w_l) cosine map of level l
+            let mut c = vec![0.0; n * pl];
+            linear(&qn, n, d, target.pyramid.level(l), pl, None, Act::None, &mut c, par);
+            let wl = self.weight[l];
+            if lv.h == h && lv.w == w {
+                for (o, v) in out.iter_mut().zip(&c) {
+                    *o += wl * v;
+                }
+            } else {
+                // (n, H', W') upsampled
+                resize_bilinear(&c, n, lv.h, lv.w, h, w, false, &mut up);
+                for (o, v) in out.iter_mut().zip(&up) {
+                    *o += wl * v;
+                }
+            }
+        }
+        out
+    }
+}

@@ -1,0 +1,53 @@
+//! The feature decoder (reference `Token_Decoder`, no norms): three residual
+//! ReLU linear layers and a final linear map, `f_t → h_t`.
+
+use crate::layers::linear::Linear;
+use crate::tracker::query_decoder::DecoderDims;
+use crate::weights::{WeightError, Weights};
+use trackon_kernels::Par;
+use trackon_kernels::activation::relu;
+
+/// `a = relu(L1 f + f)`, `a = relu(L2 a + a)`, `a = relu(L3 a + a)`,
+/// `h = L4 a`, every `L` a `D → D` linear layer (`feature_decoder.linear{1..4}`).
+#[derive(Clone, Debug)]
+pub struct FeatureDecoder {
+    /// `linear1..linear3`, each followed by the residual add and ReLU.
+    residual: Vec<Linear>,
+    /// `linear4`, the output map.
+    out: Linear,
+    /// Width `D`.
+    dim: usize,
+}
+
+impl FeatureDecoder {
+    /// Loads `feature_decoder.linear{1..4}.{weight (D, D), bias (D)}`.
+    pub fn new(w: &Weights, dims: &DecoderDims) -> Result<Self, WeightError> {
+        let d = dims.dim;
+        let residual = (1..=3)
+            .map(|i| Linear::new(w, &format!("feature_decoder.linear{i}"), d, d))
+            .collect::<Result<Vec<_>, _>>()?;
+        Ok(Self {
+            residual,
+            out: Linear::new(w, "feature_decoder.linear4", d, d)?,
+            dim: d,
+        })
+    }
+
+    /// `f (p, D)` tokens → `h (p, D)`.
+    pub fn forward(&self, f: &[f32], p: usize, par: Par) -> Vec<f32> {
+        let d = self.dim;
+        assert!(f.len() >= p * d, "feature decoder: input shorter than (p, D)");
+        // (p, D) running activation
+        let mut a = f[..p * d].to_vec();
+        let mut y = vec![0.0; p * d];
+        for l in &self.residual {
+            l.forward(&a, p, &mut y, par);
+            for (yi, ai) in y.iter_mut().zip(&a) {
+                *yi += ai;
+            }
+            relu(&mut y);
+            std::mem::swap(&mut a, &mut y);
+        }
+        self.out.apply(&a, p, par)
+    }
+}

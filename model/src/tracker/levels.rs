@@ -1,0 +1,243 @@
+//! Sizes of the tracker heads, and the multi-level token features their
+//! deformable blocks attend to.
+//!
+//! A `(P, D)` token map on the `H'×W'` feature grid becomes a pyramid of
+//! `levels` token lists: the grid itself and average pools with kernel =
+//! stride `2, 4, 8, …` (floor), concatenated (reference
+//! `get_deformable_inputs`). A query's deformable reference point is its
+//! target position divided by `(Win, Hin)` and clamped to `[0, 1]`, the same
+//! on every level.
+
+use crate::layers::deform_block::DeformDims;
+use crate::weights::WeightError;
+use trackon_kernels::conv::avg_pool_hwc;
+use trackon_kernels::sample::Level;
+
+/// Every size the tracker heads (correlation, re-ranking, offset,
+/// visibility, memory write) need.
+#[derive(Clone, Debug, PartialEq)]
+pub struct HeadDims {
+    /// Tracker width `D`.
+    pub dim: usize,
+    /// Feature stride `S` (model pixels per grid cell).
+    pub stride: usize,
+    /// Model input `(Hin, Win)`.
+    pub input_hw: (usize, usize),
+    /// Attention heads of every MSDA / MHA in the heads (8).
+    pub heads: usize,
+    /// Pyramid levels of the deformable blocks and the correlation (4).
+    pub levels: usize,
+    /// MSDA sampling points per head and level (4).
+    pub points: usize,
+    /// FFN hidden width multiplier of the blocks (4).
+    pub ffn_mult: usize,
+    /// LayerNorm epsilon of the blocks and the offset layer (1e-5).
+    pub ln_eps: f32,
+    /// Re-ranked patches per query `K` (`top_k_regions`, 16).
+    pub top_k: usize,
+    /// Deformable blocks of the re-ranking patch encoder.
+    pub rerank_layers: usize,
+    /// MHA blocks fusing the query with its top-k patches.
+    pub rerank_fusion_layers: usize,
+    /// Deformable blocks of the offset head.
+    pub offset_layers: usize,
+    /// Deformable blocks of the spatial-memory writer.
+    pub writer_layers: usize,
+}
+
+impl HeadDims {
+    /// The official Track-On v1 heads: D = 256, stride 4, input 384x512,
+    /// 8 heads, 4 levels, 4 points, top-16, 3 / 1 / 3 / 3 layers.
+    pub fn official() -> Self {
+        Self {
+            dim: 256,
+            stride: 4,
+            input_hw: (384, 512),
+            heads: 8,
+            levels: 4,
+            points: 4,
+            ffn_mult: 4,
+            ln_eps: 1e-5,
+            top_k: 16,
+            rerank_layers: 3,
+            rerank_fusion_layers: 1,
+            offset_layers: 3,
+            writer_layers: 3,
+        }
+    }
+
+    /// Reads the `tracker` section of a golden-case `config.json`
+    /// (`embedding_dim`, `stride`, `input_size`, `nhead`, `msda_num_levels`,
+    /// `msda_num_points`, `mha_ffn_mult`, `layer_norm_eps`, `top_k_regions`,
+    /// `num_layers_rerank`, `num_layers_rerank_fusion`,
+    /// `num_layers_offset_head`, `num_layers_spatial_writer`).
+    pub fn from_config_json(text: &str) -> Result<Self, WeightError> {
+        let v: serde_json::Value =
+            serde_json::from_str(text).map_err(|e| WeightError::Other(format!("config.json: {e}")))?;
+        let bad = |what: &str| WeightError::Other(format!("config.json: missing or invalid `tracker.{what}`"));
+        let t = v.get("tracker").ok_or_else(|| bad(""))?;
+        let uint = |k: &str| -> Result<usize, WeightError> {
+            t.get(k).and_then(|x| x.as_u64()).map(|x| x as usize).ok_or_else(|| bad(k))
+        };
+        let input = t.get("input_size").and_then(|x| x.as_array()).ok_or_else(|| bad("input_size"))?;
+        let side = |i: usize| input.get(i).and_then(|x| x.as_u64()).map(|x| x as usize).ok_or_else(|| bad("input_size"));
+        let d = Self {
+            dim: uint("embedding_dim")?,
+            stride: uint("stride")?,
+            input_hw: (side(0)?, side(1)?),
+            heads: uint("nhead")?,
+            levels: uint("msda_num_levels")?,
+            points: uint("msda_num_points")?,
+            ffn_mult: uint("mha_ffn_mult")?,
+            ln_eps: t.get("layer_norm_eps").and_then(|x| x.as_f64()).ok_or_else(|| bad("layer_norm_eps"))? as f32,
+            top_k: uint("top_k_regions")?,
+            rerank_layers: uint("num_layers_rerank")?,
+            rerank_fusion_layers: uint("num_layers_rerank_fusion")?,
+            offset_layers: uint("num_layers_offset_head")?,
+            writer_layers: uint("num_layers_spatial_writer")?,
+        };
+        d.validate()?;
+        Ok(d)
+    }
+
+    /// Checks that the sizes are usable: the input divides by the stride,
+    /// the coarsest pyramid level is non-empty, `D` divides by the heads and
+    /// `top_k ≤ P`.
+    pub fn validate(&self) -> Result<(), WeightError> {
+        let err = |m: String| Err(WeightError::Other(m));
+        let (h, w) = self.input_hw;
+        if self.stride == 0 || h % self.stride != 0 || w % self.stride != 0 {
+            return err(format!("input {h}x{w} is not a multiple of stride {}", self.stride));
+        }
+        if self.levels == 0 || self.levels > 16 {
+            return err(format!("unsupported level count {}", self.levels));
+        }
+        let k = 1usize << (self.levels - 1);
+        if self.h_prime() < k || self.w_prime() < k {
+            return err(format!("grid {}x{} too small for {} levels", self.h_prime(), self.w_prime(), self.levels));
+        }
+        if self.heads == 0 || self.dim == 0 || self.dim % self.heads != 0 {
+            return err(format!("width {} is not a multiple of {} heads", self.dim, self.heads));
+        }
+        if self.top_k == 0 || self.top_k > self.p() {
+            return err(format!("top_k {} out of range for {} patches", self.top_k, self.p()));
+        }
+        Ok(())
+    }
+
+    /// Grid height `H' = Hin / S`.
+    pub fn h_prime(&self) -> usize {
+        self.input_hw.0 / self.stride
+    }
+
+    /// Grid width `W' = Win / S`.
+    pub fn w_prime(&self) -> usize {
+        self.input_hw.1 / self.stride
+    }
+
+    /// Patches `P = H'·W'`.
+    pub fn p(&self) -> usize {
+        self.h_prime() * self.w_prime()
+    }
+
+    /// Sizes of one deformable block of the heads.
+    pub fn deform_dims(&self) -> DeformDims {
+        DeformDims {
+            dim: self.dim,
+            heads: self.heads,
+            levels: self.levels,
+            points: self.points,
+            hidden: self.ffn_mult * self.dim,
+            eps: self.ln_eps,
+        }
+    }
+
+    /// Centre of patch `k` in model pixels:
+    /// `((k mod W')·S + S/2, (k div W')·S + S/2)`.
+    pub fn patch_centre(&self, k: usize) -> [f32; 2] {
+        let s = self.stride as f32;
+        let wp = self.w_prime();
+        [(k % wp) as f32 * s + 0.5 * s, (k / wp) as f32 * s + 0.5 * s]
+    }
+
+    /// Deformable reference of a model-pixel position `p = (x, y)`:
+    /// `clamp(p / (Win, Hin), 0, 1)`.
+    pub fn ref_point(&self, p: [f32; 2]) -> [f32; 2] {
+        let (h, w) = self.input_hw;
+        [(p[0] / w as f32).clamp(0.0, 1.0), (p[1] / h as f32).clamp(0.0, 1.0)]
+    }
+
+    /// Reference points `(n, 1, 2)` (one level, broadcast by MSDA) of the
+    /// model-pixel positions `points (n, 2)`.
+    pub fn ref_points(&self, points: &[f32]) -> Vec<f32> {
+        points.chunks_exact(2).flat_map(|p| self.ref_point([p[0], p[1]])).collect()
+    }
+}
+
+/// The pooled levels of a token map, concatenated as MSDA value tokens.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Pyramid {
+    /// `(sum_l h_l·w_l, D)` tokens, level 0 (the grid itself) first.
+    pub tokens: Vec<f32>,
+    /// Level geometry, finest first; `levels[l]` is pooled by `2^l`.
+    pub levels: Vec<Level>,
+    /// Token width `D`.
+    pub dim: usize,
+}
+
+impl Pyramid {
+    /// Builds `n_levels` levels of `map (h·w, d)` on an `h×w` grid: the map
+    /// and its average pools with kernel = stride `2^l` (floor).
+    pub fn new(map: &[f32], h: usize, w: usize, d: usize, n_levels: usize) -> Self {
+        assert_eq!(map.len(), h * w * d, "pyramid: map shape");
+        let mut levels = Vec::with_capacity(n_levels);
+        let mut total = 0;
+        for l in 0..n_levels {
+            let k = 1usize << l;
+            let lv = Level { h: h / k, w: w / k, start: total };
+            total += lv.h * lv.w;
+            levels.push(lv);
+        }
+        // (total, d) all levels
+        let mut tokens = vec![0.0; total * d];
+        tokens[..h * w * d].copy_from_slice(map);
+        for (l, lv) in levels.iter().enumerate().skip(1) {
+            let out = &mut tokens[lv.start * d..(lv.start + lv.h * lv.w) * d];
+            avg_pool_hwc(map, h, w, d, 1 << l, out);
+        }
+        Self { tokens, levels, dim: d }
+    }
+
+    /// The pyramid of a `(P, D)` map on the heads' `H'×W'` grid.
+    pub fn of_map(map: &[f32], dims: &HeadDims) -> Self {
+        Self::new(map, dims.h_prime(), dims.w_prime(), dims.dim, dims.levels)
+    }
+
+    /// Number of value tokens (all levels).
+    pub fn len(&self) -> usize {
+        self.tokens.len() / self.dim
+    }
+
+    /// True when the pyramid holds no token.
+    pub fn is_empty(&self) -> bool {
+        self.tokens.is_empty()
+    }
+
+    /// Tokens `(h_l·w_l, D)` of level `l`.
+    pub fn level(&self, l: usize) -> &[f32] {
+        let lv = self.levels[l];
+        &self.tokens[lv.start * self.dim..(lv.start + lv.h * lv.w) * self.dim]
+    }
+}
+
+/// Row-wise concatenation `[a | b]` of `a (n, da)` and `b (n, db)` into
+/// `(n, da + db)` (PyTorch `cat(dim=-1)`).
+pub fn concat_rows(a: &[f32], da: usize, b: &[f32], db: usize, n: usize) -> Vec<f32> {
+    assert!(a.len() == n * da && b.len() == n * db, "concat_rows: shapes");
+    let mut out = Vec::with_capacity(n * (da + db));
+    for i in 0..n {
+        out.extend_from_slice(&a[i * da..(i + 1) * da]);
+        out.extend_from_slice(&b[i * db..(i + 1) * db]);
+    }
+    out
+}

@@ -1,0 +1,11 @@
+//! The per-frame tracker stages after the backbone: multi-level features,
+//! correlation, re-ranking, offset and visibility heads, memory write.
+
+pub mod correlation;
+pub mod levels;
+pub mod memory_write;
+pub mod offset_head;
+pub mod rerank;
+pub mod visibility_head;
+
+pub use levels::HeadDims;

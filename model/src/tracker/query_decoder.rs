@@ -1,0 +1,313 @@
+//! The query decoder (reference `Query_Decoder`) and `projection1`, plus the
+//! sizes shared by the query-side stages ([`DecoderDims`]).
+//!
+//! Per layer `i`, starting from `q_init_t`:
+//! 1. `token_to_query.{i}`: cross-attention block of the queries to all `P`
+//!    frame tokens `f_t` (no mask);
+//! 2. `query_to_query.{i}`: self-attention block among the queries, keys of
+//!    queries not started yet masked;
+//! 3. `memory_to_query.{i}` (context memory): for every query whose last
+//!    `Kc` context slots are not all masked by `past_mask`, the sequence
+//!    `[mem_1 … mem_Kc, q]` plus `γc` (q and k sides only) runs through the
+//!    block as self-attention with mask `[past_mask…, false]`; the query
+//!    takes the last output token and the first `Kc` outputs replace the
+//!    memory for the next layer (this frame only).
+//!
+//! Then `q = projection1(q)`.
+
+use crate::layers::linear::Linear;
+use crate::layers::mha::MhaBlock;
+use crate::weights::{WeightError, Weights};
+use trackon_kernels::Par;
+use trackon_memory::extend_time_embedding;
+
+/// Sizes of the query-side stages: feature decoder, query initialisation,
+/// spatial-memory read and query decoder.
+#[derive(Clone, Debug, PartialEq)]
+pub struct DecoderDims {
+    /// Tracker width `D`.
+    pub dim: usize,
+    /// Attention heads of every MHA block (8).
+    pub heads: usize,
+    /// Feature stride `S` (model pixels per grid cell).
+    pub stride: usize,
+    /// Model input `(Hin, Win)`.
+    pub input_hw: (usize, usize),
+    /// Query-decoder layers (3).
+    pub layers: usize,
+    /// Memory size the checkpoint's time embeddings were trained with
+    /// (`K_train`; they hold `K_train + 1` rows).
+    pub memory_train: usize,
+    /// Context-memory slots `Kc` read by the query decoder (after the
+    /// inference-time extension).
+    pub context_memory: usize,
+    /// Spatial-memory slots `Ks` read by the spatial-memory read.
+    pub spatial_memory: usize,
+    /// Memory self-attention blocks of the spatial-memory read (1).
+    pub spatial_self_layers: usize,
+    /// Query-to-memory blocks of the spatial-memory read (1).
+    pub spatial_cross_layers: usize,
+}
+
+impl DecoderDims {
+    /// The official Track-On v1 sizes: D = 256, 8 heads, stride 4, input
+    /// 384x512, 3 layers, trained with 12 slots, run with `memory` slots for
+    /// both memories (48 for DAVIS), 1 / 1 spatial-read blocks.
+    pub fn official(memory: usize) -> Self {
+        Self {
+            dim: 256,
+            heads: 8,
+            stride: 4,
+            input_hw: (384, 512),
+            layers: 3,
+            memory_train: 12,
+            context_memory: memory,
+            spatial_memory: memory,
+            spatial_self_layers: 1,
+            spatial_cross_layers: 1,
+        }
+    }
+
+    /// Reads the `tracker` section of a golden-case `config.json`
+    /// (`embedding_dim`, `nhead`, `stride`, `input_size`, `num_layers`,
+    /// `memory_size_train`, `memory_size_context`, `memory_size_spatial`,
+    /// `num_layers_spatial_self`, `num_layers_spatial_cross`).
+    pub fn from_config_json(text: &str) -> Result<Self, WeightError> {
+        let v: serde_json::Value = serde_json::from_str(text)
+            .map_err(|e| WeightError::Other(format!("config.json: {e}")))?;
+        let bad = |what: &str| {
+            WeightError::Other(format!(
+                "config.json: missing or invalid `tracker.{what}`"
+            ))
+        };
+        let t = v.get("tracker").ok_or_else(|| bad(""))?;
+        let uint = |k: &str| -> Result<usize, WeightError> {
+            t.get(k)
+                .and_then(|x| x.as_u64())
+                .map(|x| x as usize)
+                .ok_or_else(|| bad(k))
+        };
+        let side = |i: usize| -> Result<usize, WeightError> {
+            t.get("input_size")
+                .and_then(|x| x.get(i))
+                .and_then(|x| x.as_u64())
+                .map(|x| x as usize)
+                .ok_or_else(|| bad("input_size"))
+        };
+        let d = Self {
+            dim: uint("embedding_dim")?,
+            heads: uint("nhead")?,
+            stride: uint("stride")?,
+            input_hw: (side(0)?, side(1)?),
+            layers: uint("num_layers")?,
+            memory_train: uint("memory_size_train")?,
+            context_memory: uint("memory_size_context")?,
+            spatial_memory: uint("memory_size_spatial")?,
+            spatial_self_layers: uint("num_layers_spatial_self")?,
+            spatial_cross_layers: uint("num_layers_spatial_cross")?,
+        };
+        d.validate()?;
+        Ok(d)
+    }
+
+    /// Checks that the sizes are usable: `D` a positive multiple of the
+    /// heads, the input a multiple of the stride, every memory non-empty.
+    pub fn validate(&self) -> Result<(), WeightError> {
+        let err = |m: String| Err(WeightError::Other(m));
+        if self.heads == 0 || self.dim == 0 || self.dim % self.heads != 0 {
+            return err(format!(
+                "width {} is not a positive multiple of {} heads",
+                self.dim, self.heads
+            ));
+        }
+        let (h, w) = self.input_hw;
+        if self.stride == 0 || h % self.stride != 0 || w % self.stride != 0 || h == 0 || w == 0 {
+            return err(format!(
+                "input {h}x{w} is not a positive multiple of stride {}",
+                self.stride
+            ));
+        }
+        if self.memory_train == 0 || self.context_memory == 0 || self.spatial_memory == 0 {
+            return err(format!(
+                "memory sizes must be positive (trained {}, context {}, spatial {})",
+                self.memory_train, self.context_memory, self.spatial_memory
+            ));
+        }
+        Ok(())
+    }
+
+    /// Grid height `H' = Hin / S`.
+    pub fn h_prime(&self) -> usize {
+        self.input_hw.0 / self.stride
+    }
+
+    /// Grid width `W' = Win / S`.
+    pub fn w_prime(&self) -> usize {
+        self.input_hw.1 / self.stride
+    }
+
+    /// Patches `P = H'·W'`.
+    pub fn p(&self) -> usize {
+        self.h_prime() * self.w_prime()
+    }
+}
+
+/// Loads `{name} (1, K_train + 1, D)` and extends it to `(k + 1, D)`
+/// (past rows linearly interpolated, align_corners=True; "now" row kept).
+pub fn load_time_embedding(
+    w: &Weights,
+    name: &str,
+    dims: &DecoderDims,
+    k: usize,
+) -> Result<Vec<f32>, WeightError> {
+    let kt = dims.memory_train;
+    let te = w.get(name, &[1, kt + 1, dims.dim])?;
+    if k == 0 {
+        return Err(WeightError::Other(format!("{name}: memory size must be positive")));
+    }
+    Ok(extend_time_embedding(te, kt, dims.dim, k))
+}
+
+/// Outputs of [`QueryDecoder::forward`].
+#[derive(Clone, Debug, PartialEq)]
+pub struct QueryDecoderOutput {
+    /// `(n, D)` decoder output before `projection1` (the reference's
+    /// `query_decoder(...)` return).
+    pub decoded: Vec<f32>,
+    /// `(n, D)` `projection1(decoded)`, the query fed to correlation 1.
+    pub projected: Vec<f32>,
+}
+
+/// `query_decoder.*` (3 layers of cross-, self- and memory-attention
+/// blocks, `time_embedding` extended to `Kc`) and `projection1`.
+#[derive(Clone, Debug)]
+pub struct QueryDecoder {
+    /// `query_decoder.token_to_query.{i}`.
+    token_to_query: Vec<MhaBlock>,
+    /// `query_decoder.query_to_query.{i}`.
+    query_to_query: Vec<MhaBlock>,
+    /// `query_decoder.memory_to_query.{i}`.
+    memory_to_query: Vec<MhaBlock>,
+    /// `(Kc + 1, D)` extended `γc`: slot `j` pairs with row `j`, the current
+    /// query with row `Kc`.
+    time_embedding: Vec<f32>,
+    /// `projection1`: `D → D`.
+    projection1: Linear,
+    /// Width `D`.
+    dim: usize,
+    /// Context slots `Kc`.
+    slots: usize,
+}
+
+impl QueryDecoder {
+    /// Loads the decoder layers, `query_decoder.time_embedding` (extended
+    /// from `dims.memory_train` to `dims.context_memory` slots) and
+    /// `projection1`.
+    pub fn new(w: &Weights, dims: &DecoderDims) -> Result<Self, WeightError> {
+        dims.validate()?;
+        let (d, h) = (dims.dim, dims.heads);
+        let blocks = |name: &str| {
+            (0..dims.layers)
+                .map(|i| MhaBlock::new(w, &format!("query_decoder.{name}.{i}"), d, h))
+                .collect::<Result<Vec<_>, _>>()
+        };
+        Ok(Self {
+            token_to_query: blocks("token_to_query")?,
+            query_to_query: blocks("query_to_query")?,
+            memory_to_query: blocks("memory_to_query")?,
+            time_embedding: load_time_embedding(
+                w,
+                "query_decoder.time_embedding",
+                dims,
+                dims.context_memory,
+            )?,
+            projection1: Linear::new(w, "projection1", d, d)?,
+            dim: d,
+            slots: dims.context_memory,
+        })
+    }
+
+    /// The extended context time embedding `γc (Kc + 1, D)`.
+    pub fn time_embedding(&self) -> &[f32] {
+        &self.time_embedding
+    }
+
+    /// Decodes `n` queries.
+    ///
+    /// * `q_init_t (n, D)`: spatial-memory-updated initial queries;
+    /// * `f_t (p, D)`: frame tokens;
+    /// * `context (n, m, D)` and `past_mask (n, m)`: context memory, oldest
+    ///   slot first, `m ≥ Kc` (the last `Kc` slots are read);
+    /// * `not_started (n)`: key padding mask of the query self-attention
+    ///   (`true` = query not started; an engine passing only started
+    ///   queries gives `None`).
+    #[allow(clippy::too_many_arguments)]
+    pub fn forward(
+        &self,
+        q_init_t: &[f32],
+        n: usize,
+        f_t: &[f32],
+        p: usize,
+        context: &[f32],
+        past_mask: &[bool],
+        m: usize,
+        not_started: Option<&[bool]>,
+        par: Par,
+    ) -> QueryDecoderOutput {
+        let (d, kc) = (self.dim, self.slots);
+        assert!(m >= kc, "query decoder: {m} memory slots, need {kc}");
+        assert!(q_init_t.len() >= n * d && f_t.len() >= p * d, "query decoder: input shape");
+        assert!(
+            context.len() >= n * m * d && past_mask.len() >= n * m,
+            "query decoder: memory shape"
+        );
+        // Queries with at least one unmasked context slot among the last Kc.
+        let active: Vec<usize> = (0..n)
+            .filter(|&i| past_mask[i * m + m - kc..(i + 1) * m].iter().any(|&b| !b))
+            .collect();
+        let u = active.len();
+        let s = kc + 1;
+        // (u, Kc, D) working copy of the active queries' memory
+        let mut memory = Vec::with_capacity(u * kc * d);
+        // (u, Kc + 1) attention mask [past_mask…, false]
+        let mut mask = Vec::with_capacity(u * s);
+        for &i in &active {
+            memory.extend_from_slice(&context[(i * m + m - kc) * d..(i + 1) * m * d]);
+            mask.extend_from_slice(&past_mask[i * m + m - kc..(i + 1) * m]);
+            mask.push(false);
+        }
+        let f_t = &f_t[..p * d];
+        // (n, D) running queries
+        let mut q = q_init_t[..n * d].to_vec();
+        for layer in 0..self.token_to_query.len() {
+            q = self.token_to_query[layer].forward(&q, f_t, f_t, 1, n, p, None, par);
+            q = self.query_to_query[layer].forward(&q, &q, &q, 1, n, n, not_started, par);
+            if u == 0 {
+                continue;
+            }
+            // (u, Kc + 1, D) values [mem…, q] and q/k sides + γc
+            let mut seq = Vec::with_capacity(u * s * d);
+            for (a, &i) in active.iter().enumerate() {
+                seq.extend_from_slice(&memory[a * kc * d..(a + 1) * kc * d]);
+                seq.extend_from_slice(&q[i * d..(i + 1) * d]);
+            }
+            let mut qk = seq.clone();
+            for row in qk.chunks_exact_mut(s * d) {
+                for (x, g) in row.iter_mut().zip(&self.time_embedding) {
+                    *x += g;
+                }
+            }
+            let out = self.memory_to_query[layer].forward(&qk, &qk, &seq, u, s, s, Some(&mask), par);
+            for (a, &i) in active.iter().enumerate() {
+                let o = &out[a * s * d..(a + 1) * s * d];
+                memory[a * kc * d..(a + 1) * kc * d].copy_from_slice(&o[..kc * d]);
+                q[i * d..(i + 1) * d].copy_from_slice(&o[kc * d..]);
+            }
+        }
+        let projected = self.projection1.apply(&q, n, par);
+        QueryDecoderOutput {
+            decoded: q,
+            projected,
+        }
+    }
+}
