@@ -1,6 +1,9 @@
 //! The `trackon` command line: frame sources, query parsing, track writers,
 //! overlays. The binary in `main.rs` wires them to the engine.
 
+pub mod args;
 pub mod frames;
 pub mod output;
+pub mod overlay;
 pub mod queries;
+pub mod run;

@@ -1,7 +1,14 @@
-//! Element-wise activations and row softmax.
+//! Element-wise activations and row softmax (AVX2+FMA dispatched, with
+//! scalar twins `*_scalar`).
 
-/// Exact GELU `0.5·x·(1 + erf(x/√2))`, in place.
+/// Exact GELU `0.5·x·(1 + erf(x/√2))`, in place. The AVX2 path evaluates
+/// `erf` with libm's own algorithm (within 1e-6 relative of `erff`).
 pub fn gelu(x: &mut [f32]) {
+    crate::simd::gelu_slice(x);
+}
+
+/// Scalar twin of [`gelu`] (libm `erff`).
+pub fn gelu_slice_scalar(x: &mut [f32]) {
     for v in x {
         *v = gelu_scalar(*v);
     }
@@ -15,6 +22,16 @@ pub fn gelu_scalar(x: f32) -> f32 {
 
 /// `max(x, 0)`, in place.
 pub fn relu(x: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if crate::cpu::avx2() {
+        // SAFETY: AVX2+FMA were detected.
+        return unsafe { crate::simd::avx2::relu(x) };
+    }
+    relu_scalar(x);
+}
+
+/// Scalar twin of [`relu`].
+pub fn relu_scalar(x: &mut [f32]) {
     for v in x {
         *v = v.max(0.0);
     }
@@ -36,6 +53,16 @@ pub fn sigmoid(x: f32) -> f32 {
 /// Softmax over each row of `n` values of `x` (`x.len()` a multiple of `n`),
 /// in place, max-subtracted.
 pub fn softmax_rows(x: &mut [f32], n: usize) {
+    #[cfg(target_arch = "x86_64")]
+    if crate::cpu::avx2() {
+        // SAFETY: AVX2+FMA were detected.
+        return unsafe { crate::simd::avx2::softmax_rows(x, n) };
+    }
+    softmax_rows_scalar(x, n);
+}
+
+/// Scalar twin of [`softmax_rows`].
+pub fn softmax_rows_scalar(x: &mut [f32], n: usize) {
     for row in x.chunks_exact_mut(n) {
         let m = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
         let mut s = 0.0;

@@ -1,7 +1,19 @@
 //! f32 GEMM `C = alpha·A·B + beta·C` with strides, and the `linear` layer
 //! built on it.
+//!
+//! Paths: a cache-blocked driver ([`blocked`]) around an AVX2+FMA 6×16
+//! register tile (chosen at run time) or a portable 4×8 tile (the scalar
+//! path, also under `TRACKON_FORCE_SCALAR=1`); threads split C into column
+//! or row bands under [`Par::Rayon`]. [`gemm_faer`] runs faer's matmul on the
+//! same views (used where it is faster, and as the benchmark baseline);
+//! [`gemm_scalar`] is the naive reference.
+
+#[cfg(target_arch = "x86_64")]
+mod avx2;
+mod blocked;
 
 use crate::Par;
+use blocked::{CPtr, Epilogue, MicroKernel};
 
 /// A read-only strided matrix view: element `(i, j)` is
 /// `data[i * rs + j * cs]`.
@@ -59,14 +71,168 @@ impl<'a> MatMut<'a> {
 /// `C (m×n) = alpha · A (m×k) · B (k×n) + beta · C`.
 ///
 /// Contract: `a.rows == c.rows`, `a.cols == b.rows`, `b.cols == c.cols`
-/// (panics otherwise). If `beta == 0`, `C` is not read (NaN in `C` is
-/// overwritten). Views must not alias.
+/// (panics otherwise, and when a view addresses data outside its slice). If
+/// `beta == 0`, `C` is not read (NaN in `C` is overwritten). Views must not
+/// alias.
 pub fn gemm(alpha: f32, a: MatRef<'_>, b: MatRef<'_>, beta: f32, c: MatMut<'_>, par: Par) {
+    check_shapes(&a, &b, &c);
+    gemm_epilogue(alpha, &a, &b, beta, c, &Epilogue::NONE, par);
+}
+
+fn check_shapes(a: &MatRef<'_>, b: &MatRef<'_>, c: &MatMut<'_>) {
     assert_eq!(a.rows, c.rows, "gemm: A rows != C rows");
     assert_eq!(a.cols, b.rows, "gemm: A cols != B rows");
     assert_eq!(b.cols, c.cols, "gemm: B cols != C cols");
-    let _ = par;
-    gemm_scalar(alpha, a, b, beta, c);
+    assert!(fits(a.data.len(), a.rows, a.cols, a.rs, a.cs), "gemm: A view outside its data");
+    assert!(fits(b.data.len(), b.rows, b.cols, b.rs, b.cs), "gemm: B view outside its data");
+    assert!(fits(c.data.len(), c.rows, c.cols, c.rs, c.cs), "gemm: C view outside its data");
+}
+
+/// Whether every element of a `rows × cols` view with strides `(rs, cs)`
+/// lies inside `len` elements.
+fn fits(len: usize, rows: usize, cols: usize, rs: usize, cs: usize) -> bool {
+    rows == 0 || cols == 0 || (rows - 1) * rs + (cols - 1) * cs < len
+}
+
+/// Whether distinct elements of the view are distinct memory (so that
+/// disjoint tiles may be written from different threads).
+fn no_self_overlap(rows: usize, cols: usize, rs: usize, cs: usize) -> bool {
+    rows <= 1 && (cols <= 1 || cs > 0)
+        || cols <= 1 && rs > 0
+        || (cs > 0 && rs >= cs * cols)
+        || (rs > 0 && cs >= rs * rows)
+}
+
+/// Minimum `m·n·k` for which a GEMM is split over threads.
+const PAR_MIN_FLOPS: usize = 1 << 21;
+
+/// The dispatched GEMM with a fused epilogue (shapes already checked).
+fn gemm_epilogue(
+    alpha: f32,
+    a: &MatRef<'_>,
+    b: &MatRef<'_>,
+    beta: f32,
+    c: MatMut<'_>,
+    epi: &Epilogue<'_>,
+    par: Par,
+) {
+    let (m, n, k) = (c.rows, c.cols, a.cols);
+    if m == 0 || n == 0 {
+        return;
+    }
+    if let Some(bias) = epi.bias {
+        assert!(bias.len() >= n, "gemm: bias shorter than n");
+    }
+    let cp = CPtr { ptr: c.data.as_mut_ptr(), rs: c.rs, cs: c.cs };
+    let threads = if m * n * k.max(1) >= PAR_MIN_FLOPS && no_self_overlap(m, n, c.rs, c.cs) {
+        par.threads()
+    } else {
+        1
+    };
+    #[cfg(target_arch = "x86_64")]
+    if crate::cpu::avx2() {
+        return split_run(&avx2::Avx2Kernel, alpha, a, b, beta, cp, m, n, epi, threads);
+    }
+    split_run(&blocked::Portable, alpha, a, b, beta, cp, m, n, epi, threads);
+}
+
+/// Runs the blocked GEMM on `threads` bands of C (columns when C is at least
+/// as wide as tall, rows otherwise), each band sequentially.
+#[allow(clippy::too_many_arguments)]
+fn split_run<K: MicroKernel>(
+    kern: &K,
+    alpha: f32,
+    a: &MatRef<'_>,
+    b: &MatRef<'_>,
+    beta: f32,
+    c: CPtr,
+    m: usize,
+    n: usize,
+    epi: &Epilogue<'_>,
+    threads: usize,
+) {
+    let by_cols = n >= m;
+    let (len, unit) = if by_cols { (n, K::NR) } else { (m, K::MR) };
+    let units = len.div_ceil(unit);
+    let t = threads.min(units).max(1);
+    if t == 1 {
+        // SAFETY: the caller checked that C addresses all m×n elements and
+        // holds the only access to them (exclusive borrow of `c.data`).
+        unsafe { blocked::gemm_seq(kern, alpha, a, b, beta, c, m, n, epi) };
+        return;
+    }
+    let band = |idx: usize| -> (usize, usize) {
+        let lo = units * idx / t * unit;
+        let hi = (units * (idx + 1) / t * unit).min(len);
+        (lo, hi)
+    };
+    let job = |idx: usize| {
+        let (lo, hi) = band(idx);
+        if lo >= hi {
+            return;
+        }
+        if by_cols {
+            let bs = MatRef { data: &b.data[lo * b.cs..], rows: b.rows, cols: hi - lo, rs: b.rs, cs: b.cs };
+            let cs = c.offset(lo * c.cs);
+            let e = Epilogue { bias: epi.bias.map(|x| &x[lo..]), act: epi.act };
+            // SAFETY: columns [lo, hi) of C; bands are disjoint and C does not
+            // overlap itself (checked), so no other job touches them.
+            unsafe { blocked::gemm_seq(kern, alpha, a, &bs, beta, cs, m, hi - lo, &e) };
+        } else {
+            let asub = MatRef { data: &a.data[lo * a.rs..], rows: hi - lo, cols: a.cols, rs: a.rs, cs: a.cs };
+            let cs = c.offset(lo * c.rs);
+            // SAFETY: rows [lo, hi) of C; disjoint as above.
+            unsafe { blocked::gemm_seq(kern, alpha, &asub, b, beta, cs, hi - lo, n, epi) };
+        }
+    };
+    #[cfg(feature = "rayon")]
+    rayon::scope(|s| {
+        for idx in 1..t {
+            let job = &job;
+            s.spawn(move |_| job(idx));
+        }
+        job(0);
+    });
+    #[cfg(not(feature = "rayon"))]
+    for idx in 0..t {
+        job(idx);
+    }
+}
+
+/// The same contract as [`gemm`], computed by faer's
+/// `faer::linalg::matmul::matmul` (with its own threading under `par`).
+pub fn gemm_faer(alpha: f32, a: MatRef<'_>, b: MatRef<'_>, beta: f32, c: MatMut<'_>, par: Par) {
+    check_shapes(&a, &b, &c);
+    let (m, n, k) = (c.rows, c.cols, a.cols);
+    if m == 0 || n == 0 {
+        return;
+    }
+    let accum = if beta == 0.0 {
+        faer::Accum::Replace
+    } else {
+        if beta != 1.0 {
+            for i in 0..m {
+                for j in 0..n {
+                    c.data[i * c.rs + j * c.cs] *= beta;
+                }
+            }
+        }
+        faer::Accum::Add
+    };
+    let fpar = match par.threads() {
+        #[cfg(feature = "rayon")]
+        t if t > 1 => faer::Par::Rayon(core::num::NonZeroUsize::new(t).unwrap_or(core::num::NonZeroUsize::MIN)),
+        _ => faer::Par::Seq,
+    };
+    // SAFETY: check_shapes verified that every element of each view lies in
+    // its slice; `c` is borrowed exclusively and A, B only read; strides fit
+    // isize because the slices do.
+    unsafe {
+        let fa = faer::MatRef::<f32>::from_raw_parts(a.data.as_ptr(), m, k, a.rs as isize, a.cs as isize);
+        let fb = faer::MatRef::<f32>::from_raw_parts(b.data.as_ptr(), k, n, b.rs as isize, b.cs as isize);
+        let fc = faer::MatMut::<f32>::from_raw_parts_mut(c.data.as_mut_ptr(), m, n, c.rs as isize, c.cs as isize);
+        faer::linalg::matmul::matmul(fc, accum, fa, fb, alpha, fpar);
+    }
 }
 
 /// Portable reference GEMM (same contract as [`gemm`]).
@@ -112,24 +278,12 @@ pub fn linear(
     par: Par,
 ) {
     assert!(x.len() >= m * k && w.len() >= n * k && y.len() >= m * n, "linear: slice too short");
-    gemm(
-        1.0,
-        MatRef::row_major(x, m, k),
-        MatRef::row_major(w, n, k).t(),
-        0.0,
-        MatMut::row_major(&mut y[..m * n], m, n),
-        par,
-    );
-    if let Some(b) = bias {
-        for row in y[..m * n].chunks_exact_mut(n) {
-            for (v, bb) in row.iter_mut().zip(b) {
-                *v += bb;
-            }
-        }
+    let a = MatRef::row_major(x, m, k);
+    let b = MatRef::row_major(w, n, k).t();
+    let c = MatMut::row_major(&mut y[..m * n], m, n);
+    check_shapes(&a, &b, &c);
+    if let Some(bias) = bias {
+        assert!(bias.len() >= n, "linear: bias shorter than n");
     }
-    match act {
-        Act::None => {}
-        Act::Relu => crate::activation::relu(&mut y[..m * n]),
-        Act::Gelu => crate::activation::gelu(&mut y[..m * n]),
-    }
+    gemm_epilogue(1.0, &a, &b, 0.0, c, &Epilogue { bias, act }, par);
 }

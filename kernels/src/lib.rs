@@ -19,11 +19,13 @@ extern crate std;
 pub mod activation;
 pub mod attention;
 pub mod conv;
+pub mod cpu;
 pub mod gemm;
 pub mod norm;
 pub mod par;
 pub mod resize;
 pub mod sample;
 pub mod select;
+mod simd;
 
 pub use par::Par;

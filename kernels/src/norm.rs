@@ -3,6 +3,16 @@
 /// LayerNorm over each row of `d` values of `x`, in place:
 /// `(x − mean)/sqrt(var + eps)·gamma + beta` with the biased variance.
 pub fn layer_norm(x: &mut [f32], d: usize, gamma: &[f32], beta: &[f32], eps: f32) {
+    #[cfg(target_arch = "x86_64")]
+    if crate::cpu::avx2() {
+        // SAFETY: AVX2+FMA were detected.
+        return unsafe { crate::simd::avx2::layer_norm_inplace(x, d, gamma, beta, eps) };
+    }
+    layer_norm_scalar(x, d, gamma, beta, eps);
+}
+
+/// Scalar twin of [`layer_norm`].
+pub fn layer_norm_scalar(x: &mut [f32], d: usize, gamma: &[f32], beta: &[f32], eps: f32) {
     for row in x.chunks_exact_mut(d) {
         let mean = row.iter().sum::<f32>() / d as f32;
         let var = row.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / d as f32;
@@ -15,8 +25,14 @@ pub fn layer_norm(x: &mut [f32], d: usize, gamma: &[f32], beta: &[f32], eps: f32
 
 /// LayerNorm of `x` (rows of `d`) written to `out` (same shape).
 pub fn layer_norm_to(x: &[f32], out: &mut [f32], d: usize, gamma: &[f32], beta: &[f32], eps: f32) {
+    #[cfg(target_arch = "x86_64")]
+    if crate::cpu::avx2() {
+        assert_eq!(x.len(), out.len(), "layer_norm_to: x and out differ in length");
+        // SAFETY: AVX2+FMA were detected.
+        return unsafe { crate::simd::avx2::layer_norm_to(x, out, d, gamma, beta, eps) };
+    }
     out.copy_from_slice(x);
-    layer_norm(out, d, gamma, beta, eps);
+    layer_norm_scalar(out, d, gamma, beta, eps);
 }
 
 /// Inference BatchNorm parameters.

@@ -1,6 +1,9 @@
 //! Track-On v1 online point tracker: weights, configuration and the model graph.
 
 pub mod backbone;
+pub mod checkpoint;
+pub mod engine;
+pub mod config;
 pub mod layers;
 pub mod tracker;
 pub mod weights;

@@ -25,6 +25,20 @@ fn module(k: &HashMap<String, G>) -> (Weights, usize) {
     (w, d)
 }
 
+/// Prints the max error relative to `want`'s max magnitude, then asserts.
+fn check(name: &str, got: &[f32], want: &[f32], rel: f32) {
+    let maxmag = want.iter().fold(0.0f32, |a, b| a.max(b.abs()));
+    let err = got
+        .iter()
+        .zip(want)
+        .fold(0.0f32, |a, (g, w)| a.max((g - w).abs()));
+    println!(
+        "{name}: max abs err {err:.3e}, relative {:.3e} (tolerance {rel:e})",
+        err / maxmag.max(1e-30)
+    );
+    assert_close(name, got, want, rel);
+}
+
 fn mask(g: &G) -> Vec<bool> {
     g.ints.iter().map(|&b| b != 0).collect()
 }
@@ -40,7 +54,7 @@ fn mha_cross_matches_golden() {
     let (b, nq, nk) = (q.shape[0], q.shape[1], kk.shape[1]);
     let m = mask(&k["kern.mha_cross.key_padding_mask"]);
     let out = mha.forward(&q.data, &kk.data, &v.data, b, nq, nk, Some(&m), Par::Seq);
-    assert_close("mha_cross", &out, &k["kern.mha_cross.output"].data, 1e-5);
+    check("mha_cross", &out, &k["kern.mha_cross.output"].data, 1e-5);
 }
 
 #[test]
@@ -54,14 +68,17 @@ fn mha_self_fastpath_matches_golden() {
     // packed path: q, k, v are the same slice
     let out = mha.forward(&x.data, &x.data, &x.data, b, n, n, Some(&m), Par::Seq);
     let want = &k["kern.mha_self_fastpath.output"].data;
-    assert_close("mha_self_fastpath (packed)", &out, want, 1e-5);
+    check("mha_self_fastpath (packed)", &out, want, 1e-5);
     // separate-projection path on copies gives the same result
     let (x2, x3) = (x.data.clone(), x.data.clone());
     let out = mha.forward(&x.data, &x2, &x3, b, n, n, Some(&m), Par::Seq);
-    assert_close("mha_self_fastpath (separate)", &out, want, 1e-5);
+    check("mha_self_fastpath (separate)", &out, want, 1e-5);
+    // shared q/k path
+    let out = mha.forward(&x.data, &x.data, &x2, b, n, n, Some(&m), Par::Seq);
+    check("mha_self_fastpath (shared qk)", &out, want, 1e-5);
     // shared k/v path
     let out = mha.forward(&x2, &x.data, &x.data, b, n, n, Some(&m), Par::Seq);
-    assert_close("mha_self_fastpath (shared kv)", &out, want, 1e-5);
+    check("mha_self_fastpath (shared kv)", &out, want, 1e-5);
 }
 
 #[test]

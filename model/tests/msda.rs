@@ -13,10 +13,18 @@ use trackon_model::{Tensor, Weights};
 /// The MSDA weights of kernel case `case` as a weight store under `m.`.
 fn case_weights(k: &HashMap<String, G>, case: &str) -> Weights {
     let mut w = Weights::new();
-    for layer in ["sampling_offsets", "attention_weights", "value_proj", "output_proj"] {
+    for layer in [
+        "sampling_offsets",
+        "attention_weights",
+        "value_proj",
+        "output_proj",
+    ] {
         for part in ["weight", "bias"] {
             let g = &k[&format!("kern.{case}.{layer}_{part}")];
-            w.insert(format!("m.{layer}.{part}"), Tensor::new(g.shape.clone(), g.data.clone()));
+            w.insert(
+                format!("m.{layer}.{part}"),
+                Tensor::new(g.shape.clone(), g.data.clone()),
+            );
         }
     }
     w
@@ -57,7 +65,17 @@ fn run_case(case: &str, heads: usize, rel: f32) {
         mask.as_deref(),
         Par::Seq,
     );
-    assert_close(case, &out, &g("output").data, rel);
+    let want = &g("output").data;
+    let maxmag = want.iter().fold(0.0f32, |a, b| a.max(b.abs()));
+    let err = out
+        .iter()
+        .zip(want)
+        .fold(0.0f32, |a, (x, y)| a.max((x - y).abs()));
+    eprintln!(
+        "{case}: max abs err {err:.3e}, rel {:.3e} (tol {rel:e})",
+        err / maxmag
+    );
+    assert_close(case, &out, want, rel);
 }
 
 #[test]
@@ -85,5 +103,8 @@ fn msda_rejects_bad_heads() {
     let k = load("tiny/kernels.safetensors");
     let w = case_weights(&k, "msda_1level");
     assert!(Msda::new(&w, "m", 48, 5, 1, 4).is_err());
-    assert!(Msda::new(&w, "m", 48, 6, 2, 4).is_err(), "offset shape mismatch is an error");
+    assert!(
+        Msda::new(&w, "m", 48, 6, 2, 4).is_err(),
+        "offset shape mismatch is an error"
+    );
 }

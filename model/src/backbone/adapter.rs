@@ -34,7 +34,11 @@ pub fn levels_of(grids: &[Grid]) -> Vec<Level> {
     grids
         .iter()
         .map(|g| {
-            let l = Level { h: g.h, w: g.w, start };
+            let l = Level {
+                h: g.h,
+                w: g.w,
+                start,
+            };
             start += g.len();
             l
         })
@@ -62,7 +66,14 @@ impl Injector {
         Ok(Self {
             query_norm: LayerNorm::new(w, &format!("{prefix}.query_norm"), c, eps)?,
             feat_norm: LayerNorm::new(w, &format!("{prefix}.feat_norm"), c, eps)?,
-            attn: Msda::new(w, &format!("{prefix}.attn"), c, dims.deform_heads, 3, dims.n_points)?,
+            attn: Msda::new(
+                w,
+                &format!("{prefix}.attn"),
+                c,
+                dims.deform_heads,
+                3,
+                dims.n_points,
+            )?,
             gamma: w.get(&format!("{prefix}.gamma"), &[c])?.to_vec(),
         })
     }
@@ -102,7 +113,14 @@ impl Extractor {
         Ok(Self {
             query_norm: LayerNorm::new(w, &format!("{prefix}.query_norm"), c, eps)?,
             feat_norm: LayerNorm::new(w, &format!("{prefix}.feat_norm"), c, eps)?,
-            attn: Msda::new(w, &format!("{prefix}.attn"), c, dims.deform_heads, 1, dims.n_points)?,
+            attn: Msda::new(
+                w,
+                &format!("{prefix}.attn"),
+                c,
+                dims.deform_heads,
+                1,
+                dims.n_points,
+            )?,
             ffn_norm: LayerNorm::new(w, &format!("{prefix}.ffn_norm"), c, eps)?,
             ffn: ConvFfn::new(w, &format!("{prefix}.ffn"), c, dims.cffn_hidden())?,
         })
@@ -111,7 +129,15 @@ impl Extractor {
     /// `c (nc, C)` adapter tokens updated in place from `x (nv, C)`; `refs`
     /// `(nc, 1, 2)` the c2, c3, c4 cell centres, `vit` the single value
     /// level, `c_grids` the c2, c3, c4 grids.
-    pub fn forward(&self, c: &mut [f32], x: &[f32], refs: &[f32], vit: Level, c_grids: &[Grid], par: Par) {
+    pub fn forward(
+        &self,
+        c: &mut [f32],
+        x: &[f32],
+        refs: &[f32],
+        vit: Level,
+        c_grids: &[Grid],
+        par: Par,
+    ) {
         let nc = c.len() / self.query_norm.dim();
         let q = self.query_norm.apply(c);
         let f = self.feat_norm.apply(x);
@@ -178,7 +204,11 @@ impl AdapterGeometry {
             c_refs: reference_points(&c_grids),
             c_levels: levels_of(&c_grids),
             c_grids,
-            vit_level: Level { h: vit.h, w: vit.w, start: 0 },
+            vit_level: Level {
+                h: vit.h,
+                w: vit.w,
+                start: 0,
+            },
         }
     }
 }
@@ -210,7 +240,8 @@ impl InteractionBlock {
     /// Runs the block on `s` in place.
     pub fn forward(&self, s: &mut AdapterState, geo: &AdapterGeometry, par: Par) {
         let cdim = s.cls.len();
-        self.injector.forward(&mut s.x, &s.c, &geo.vit_refs, &geo.c_levels, par);
+        self.injector
+            .forward(&mut s.x, &s.c, &geo.vit_refs, &geo.c_levels, par);
         // (1 + Hv·Wv, C) class token first
         let n = 1 + s.x.len() / cdim;
         let mut t = Vec::with_capacity(n * cdim);
@@ -222,7 +253,14 @@ impl InteractionBlock {
         s.cls.copy_from_slice(&t[..cdim]);
         s.x.copy_from_slice(&t[cdim..]);
         for e in std::iter::once(&self.extractor).chain(&self.extra_extractors) {
-            e.forward(&mut s.c, &s.x, &geo.c_refs, geo.vit_level, &geo.c_grids, par);
+            e.forward(
+                &mut s.c,
+                &s.x,
+                &geo.c_refs,
+                geo.vit_level,
+                &geo.c_grids,
+                par,
+            );
         }
     }
 }

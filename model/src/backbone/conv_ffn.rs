@@ -27,8 +27,15 @@ impl ConvFfn {
     pub fn new(w: &Weights, prefix: &str, c: usize, hidden: usize) -> Result<Self, WeightError> {
         Ok(Self {
             fc1: Linear::new(w, &format!("{prefix}.fc1"), c, hidden)?,
-            dw_weight: w.get(&format!("{prefix}.dwconv.dwconv.weight"), &[hidden, 1, 3, 3])?.to_vec(),
-            dw_bias: w.get(&format!("{prefix}.dwconv.dwconv.bias"), &[hidden])?.to_vec(),
+            dw_weight: w
+                .get(
+                    &format!("{prefix}.dwconv.dwconv.weight"),
+                    &[hidden, 1, 3, 3],
+                )?
+                .to_vec(),
+            dw_bias: w
+                .get(&format!("{prefix}.dwconv.dwconv.bias"), &[hidden])?
+                .to_vec(),
             fc2: Linear::new(w, &format!("{prefix}.fc2"), hidden, c)?,
         })
     }
@@ -40,14 +47,31 @@ impl ConvFfn {
         let hid = self.fc1.d_out;
         // (n, hidden)
         let mut h = self.fc1.apply(x, n, par);
-        let cv = Conv2d { cin: hid, cout: hid, kh: 3, kw: 3, stride: 1, pad: 1, groups: hid };
+        let cv = Conv2d {
+            cin: hid,
+            cout: hid,
+            kh: 3,
+            kw: 3,
+            stride: 1,
+            pad: 1,
+            groups: hid,
+        };
         let mut start = 0;
         for g in grids {
             let rows = &mut h[start * hid..(start + g.len()) * hid];
             // (hidden, gh, gw) map of this level, zero-padded on its own
             let chw = transpose(rows, g.len(), hid);
             let mut out = vec![0.0; hid * g.len()];
-            conv2d(&chw, g.h, g.w, &cv, &self.dw_weight, Some(&self.dw_bias), &mut out, par);
+            conv2d(
+                &chw,
+                g.h,
+                g.w,
+                &cv,
+                &self.dw_weight,
+                Some(&self.dw_bias),
+                &mut out,
+                par,
+            );
             rows.copy_from_slice(&transpose(&out, hid, g.len()));
             start += g.len();
         }

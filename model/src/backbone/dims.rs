@@ -106,9 +106,10 @@ impl BackboneDims {
     /// Reads the sizes from a golden-case `config.json` (sections `args`
     /// and `backbone`, as written by the reference dump script).
     pub fn from_config_json(text: &str) -> Result<Self, WeightError> {
-        let bad = |what: &str| WeightError::Other(format!("config.json: missing or invalid `{what}`"));
-        let v: serde_json::Value =
-            serde_json::from_str(text).map_err(|e| WeightError::Other(format!("config.json: {e}")))?;
+        let bad =
+            |what: &str| WeightError::Other(format!("config.json: missing or invalid `{what}`"));
+        let v: serde_json::Value = serde_json::from_str(text)
+            .map_err(|e| WeightError::Other(format!("config.json: {e}")))?;
         let num = |path: &[&str]| -> Result<f64, WeightError> {
             let mut cur = &v;
             for p in path {
@@ -129,7 +130,9 @@ impl BackboneDims {
                 cur = cur.get(p).ok_or_else(|| bad(&path.join(".")))?;
             }
             let a = cur.as_array().ok_or_else(|| bad(&path.join(".")))?;
-            a.iter().map(|x| x.as_f64().ok_or_else(|| bad(&path.join(".")))).collect()
+            a.iter()
+                .map(|x| x.as_f64().ok_or_else(|| bad(&path.join("."))))
+                .collect()
         };
         let three = |path: &[&str]| -> Result<[f32; 3], WeightError> {
             let a = arr(path)?;
@@ -199,23 +202,32 @@ impl BackboneDims {
     pub fn validate(&self) -> Result<(), WeightError> {
         let err = |m: String| Err(WeightError::Other(format!("backbone dims: {m}")));
         let (h, w) = self.input_hw;
-        if h == 0 || w == 0 || h % 32 != 0 || w % 32 != 0 {
+        if h == 0 || w == 0 || !h.is_multiple_of(32) || !w.is_multiple_of(32) {
             return err(format!("input {h}x{w} must be non-empty multiples of 32"));
         }
         if self.patch == 0 || h < self.patch || w < self.patch {
             return err(format!("input {h}x{w} smaller than patch {}", self.patch));
         }
-        if self.embed_dim == 0 || self.num_heads == 0 || self.embed_dim % self.num_heads != 0 {
-            return err(format!("width {} not divisible by {} heads", self.embed_dim, self.num_heads));
+        if self.embed_dim == 0
+            || self.num_heads == 0
+            || !self.embed_dim.is_multiple_of(self.num_heads)
+        {
+            return err(format!(
+                "width {} not divisible by {} heads",
+                self.embed_dim, self.num_heads
+            ));
         }
-        if self.deform_heads == 0 || self.embed_dim % self.deform_heads != 0 {
+        if self.deform_heads == 0 || !self.embed_dim.is_multiple_of(self.deform_heads) {
             return err(format!(
                 "width {} not divisible by {} deformable heads",
                 self.embed_dim, self.deform_heads
             ));
         }
         if self.deform_ratio != 1.0 {
-            return err(format!("deform_ratio {} (only 1.0 is supported)", self.deform_ratio));
+            return err(format!(
+                "deform_ratio {} (only 1.0 is supported)",
+                self.deform_ratio
+            ));
         }
         if self.cffn_hidden() == 0 {
             return err("ConvFFN hidden width is 0".into());
@@ -273,6 +285,9 @@ impl BackboneDims {
     /// ViT token grid `(Hin/14, Win/14)`.
     pub fn vit_grid(&self) -> Grid {
         let (h, w) = self.input_hw;
-        Grid { h: h / self.patch, w: w / self.patch }
+        Grid {
+            h: h / self.patch,
+            w: w / self.patch,
+        }
     }
 }

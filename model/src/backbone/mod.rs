@@ -76,7 +76,9 @@ impl Backbone {
         Ok(Self {
             dims: dims.clone(),
             spm: Spm::new(w, &format!("{VIT_PREFIX}.spm"), dims)?,
-            level_embed: w.get(&format!("{VIT_PREFIX}.level_embed"), &[3, c])?.to_vec(),
+            level_embed: w
+                .get(&format!("{VIT_PREFIX}.level_embed"), &[3, c])?
+                .to_vec(),
             patch_embed: PatchEmbed::new(w, &format!("{VIT_PREFIX}.patch_embed"), dims)?,
             pos_embed: PosEmbed::new(w, VIT_PREFIX, dims, dims.vit_grid())?,
             interactions,
@@ -87,6 +89,9 @@ impl Backbone {
     }
 
     /// Raw RGB frame `(hraw, wraw, 3)` → `f_t (P, D)`.
+    ///
+    /// # Panics
+    /// If `raw.len() != hraw·wraw·3`.
     pub fn encode(&self, raw: &[u8], hraw: usize, wraw: usize, par: Par) -> Vec<f32> {
         let frame = self.preprocess(raw, hraw, wraw);
         self.encode_frame(&frame, par)
@@ -128,7 +133,10 @@ impl Backbone {
     pub fn adapter_tokens(&self, spm: &SpmOut) -> Vec<f32> {
         let c = self.dims.embed_dim;
         let mut out = Vec::with_capacity(self.dims.n_c() * c);
-        for (level, le) in [&spm.c2, &spm.c3, &spm.c4].into_iter().zip(self.level_embed.chunks_exact(c)) {
+        for (level, le) in [&spm.c2, &spm.c3, &spm.c4]
+            .into_iter()
+            .zip(self.level_embed.chunks_exact(c))
+        {
             for row in level.chunks_exact(c) {
                 out.extend(row.iter().zip(le).map(|(a, b)| a + b));
             }

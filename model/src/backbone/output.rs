@@ -31,11 +31,21 @@ impl F1Head {
     /// Loads `{prefix}.up` and the BatchNorm `{prefix}.norm1`.
     pub fn new(w: &Weights, prefix: &str, dims: &BackboneDims) -> Result<Self, WeightError> {
         let c = dims.embed_dim;
-        let bn = |k: &str| w.get(&format!("{prefix}.norm1.{k}"), &[c]).map(<[f32]>::to_vec);
+        let bn = |k: &str| {
+            w.get(&format!("{prefix}.norm1.{k}"), &[c])
+                .map(<[f32]>::to_vec)
+        };
         Ok(Self {
-            up_weight: w.get(&format!("{prefix}.up.weight"), &[c, c, 2, 2])?.to_vec(),
+            up_weight: w
+                .get(&format!("{prefix}.up.weight"), &[c, c, 2, 2])?
+                .to_vec(),
             up_bias: w.get(&format!("{prefix}.up.bias"), &[c])?.to_vec(),
-            bn: [bn("weight")?, bn("bias")?, bn("running_mean")?, bn("running_var")?],
+            bn: [
+                bn("weight")?,
+                bn("bias")?,
+                bn("running_mean")?,
+                bn("running_var")?,
+            ],
             eps: dims.bn_eps,
             c,
             c2: dims.c_grids()[0],
@@ -50,11 +60,26 @@ impl F1Head {
         let c2 = transpose(&c[..g.len() * self.c], g.len(), self.c);
         // (C, H/4, W/4)
         let mut f1 = vec![0.0; self.c * 4 * g.len()];
-        conv_transpose2x2_s2(&c2, self.c, g.h, g.w, &self.up_weight, self.c, Some(&self.up_bias), &mut f1);
+        conv_transpose2x2_s2(
+            &c2,
+            self.c,
+            g.h,
+            g.w,
+            &self.up_weight,
+            self.c,
+            Some(&self.up_bias),
+            &mut f1,
+        );
         for (a, b) in f1.iter_mut().zip(c1) {
             *a += b;
         }
-        let bn = BatchNorm { weight: &self.bn[0], bias: &self.bn[1], mean: &self.bn[2], var: &self.bn[3], eps: self.eps };
+        let bn = BatchNorm {
+            weight: &self.bn[0],
+            bias: &self.bn[1],
+            mean: &self.bn[2],
+            var: &self.bn[3],
+            eps: self.eps,
+        };
         batch_norm_chw(&mut f1, self.c, &bn);
         f1
     }

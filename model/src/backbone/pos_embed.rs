@@ -18,13 +18,25 @@ impl PosEmbed {
     /// Loads `{prefix}.pos_embed (1, 1 + G², C)` and `{prefix}.cls_token
     /// (1, 1, C)` and resizes the `G x G` grid bicubically (A = −0.75,
     /// `align_corners=False`, by target size) to `vit`.
-    pub fn new(w: &Weights, prefix: &str, dims: &BackboneDims, vit: Grid) -> Result<Self, WeightError> {
+    pub fn new(
+        w: &Weights,
+        prefix: &str,
+        dims: &BackboneDims,
+        vit: Grid,
+    ) -> Result<Self, WeightError> {
         let c = dims.embed_dim;
         let g = dims.pos_grid;
         let pos = w.get(&format!("{prefix}.pos_embed"), &[1, 1 + g * g, c])?;
         let cls_token = w.get(&format!("{prefix}.cls_token"), &[1, 1, c])?;
-        let cls = cls_token.iter().zip(&pos[..c]).map(|(a, b)| a + b).collect();
-        Ok(Self { grid: resize_tokens_bicubic(&pos[c..], g, g, c, vit), cls })
+        let cls = cls_token
+            .iter()
+            .zip(&pos[..c])
+            .map(|(a, b)| a + b)
+            .collect();
+        Ok(Self {
+            grid: resize_tokens_bicubic(&pos[c..], g, g, c, vit),
+            cls,
+        })
     }
 }
 

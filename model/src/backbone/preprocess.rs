@@ -15,7 +15,11 @@ pub fn preprocess(
     mean: &[f32; 3],
     std: &[f32; 3],
 ) -> Vec<f32> {
-    assert_eq!(raw.len(), hraw * wraw * 3, "preprocess: frame is not {hraw}x{wraw}x3");
+    assert_eq!(
+        raw.len(),
+        hraw * wraw * 3,
+        "preprocess: frame is not {hraw}x{wraw}x3"
+    );
     // (3, hraw, wraw) in [0, 1]
     let plane = hraw * wraw;
     let mut chw = vec![0.0f32; 3 * plane];

@@ -41,7 +41,15 @@ impl ConvBnRelu {
             .flat_map(|(row, &s)| row.iter().map(move |&v| (v as f64 * s) as f32))
             .collect();
         Ok(Self {
-            conv: Conv2d { cin, cout, kh: 3, kw: 3, stride, pad: 1, groups: 1 },
+            conv: Conv2d {
+                cin,
+                cout,
+                kh: 3,
+                kw: 3,
+                stride,
+                pad: 1,
+                groups: 1,
+            },
             weight,
             bias: shift,
         })
@@ -51,7 +59,16 @@ impl ConvBnRelu {
     pub fn forward(&self, x: &[f32], h: usize, w: usize, par: Par) -> (Vec<f32>, usize, usize) {
         let (ho, wo) = self.conv.out_size(h, w);
         let mut out = vec![0.0; self.conv.cout * ho * wo];
-        conv2d(x, h, w, &self.conv, &self.weight, Some(&self.bias), &mut out, par);
+        conv2d(
+            x,
+            h,
+            w,
+            &self.conv,
+            &self.weight,
+            Some(&self.bias),
+            &mut out,
+            par,
+        );
         relu(&mut out);
         (out, ho, wo)
     }
@@ -69,8 +86,12 @@ pub fn fold_batch_norm(
     let b = w.get(&format!("{prefix}.bias"), &[c])?;
     let m = w.get(&format!("{prefix}.running_mean"), &[c])?;
     let v = w.get(&format!("{prefix}.running_var"), &[c])?;
-    let scale: Vec<f64> = (0..c).map(|i| g[i] as f64 / (v[i] as f64 + eps as f64).sqrt()).collect();
-    let shift = (0..c).map(|i| (b[i] as f64 - m[i] as f64 * scale[i]) as f32).collect();
+    let scale: Vec<f64> = (0..c)
+        .map(|i| g[i] as f64 / (v[i] as f64 + eps as f64).sqrt())
+        .collect();
+    let shift = (0..c)
+        .map(|i| (b[i] as f64 - m[i] as f64 * scale[i]) as f32)
+        .collect();
     Ok((scale, shift))
 }
 
@@ -107,9 +128,21 @@ impl Spm {
         let i = dims.conv_inplane;
         let eps = dims.bn_eps;
         let cb = |conv: &str, bn: &str, cin, cout, s| {
-            ConvBnRelu::new(w, &format!("{prefix}.{conv}"), &format!("{prefix}.{bn}"), cin, cout, s, eps)
+            ConvBnRelu::new(
+                w,
+                &format!("{prefix}.{conv}"),
+                &format!("{prefix}.{bn}"),
+                cin,
+                cout,
+                s,
+                eps,
+            )
         };
-        let stem = [cb("stem.0", "stem.1", 3, i, 2)?, cb("stem.3", "stem.4", i, i, 1)?, cb("stem.6", "stem.7", i, i, 1)?];
+        let stem = [
+            cb("stem.0", "stem.1", 3, i, 2)?,
+            cb("stem.3", "stem.4", i, i, 1)?,
+            cb("stem.6", "stem.7", i, i, 1)?,
+        ];
         let convs = [
             cb("conv2.0", "conv2.1", i, 2 * i, 2)?,
             cb("conv3.0", "conv3.1", 2 * i, 4 * i, 2)?,
@@ -119,7 +152,12 @@ impl Spm {
         let fc = |k: usize, cin: usize| Linear::new_conv1x1(w, &format!("{prefix}.fc{k}"), cin, c);
         let fcs = [fc(1, i)?, fc(2, 2 * i)?, fc(3, 4 * i)?, fc(4, 4 * i)?];
         let [g2, g3, g4] = dims.c_grids();
-        Ok(Self { stem, convs, fcs, grids: [dims.f_grid(), g2, g3, g4] })
+        Ok(Self {
+            stem,
+            convs,
+            fcs,
+            grids: [dims.f_grid(), g2, g3, g4],
+        })
     }
 
     /// `x (3, H, W)` normalised frame → c1 map and c2..c4 tokens.
@@ -155,7 +193,13 @@ impl Spm {
 pub fn conv1x1_tokens(fc: &Linear, x: &[f32], hw: usize, par: Par) -> Vec<f32> {
     let mut y = vec![0.0; hw * fc.d_out];
     // (hw, cin) view of the (cin, hw) map times Wᵀ (cin, cout)
-    let a = MatRef { data: x, rows: hw, cols: fc.d_in, rs: 1, cs: hw };
+    let a = MatRef {
+        data: x,
+        rows: hw,
+        cols: fc.d_in,
+        rs: 1,
+        cs: hw,
+    };
     let b = MatRef::row_major(&fc.weight, fc.d_out, fc.d_in).t();
     gemm(1.0, a, b, 0.0, MatMut::row_major(&mut y, hw, fc.d_out), par);
     if let Some(bias) = &fc.bias {

@@ -27,10 +27,17 @@ impl PatchEmbed {
     /// Loads `{prefix}.proj.weight (C, 3, p, p)` and `{prefix}.proj.bias (C)`.
     pub fn new(w: &Weights, prefix: &str, dims: &BackboneDims) -> Result<Self, WeightError> {
         let (c, p) = (dims.embed_dim, dims.patch);
-        let weight = w.get(&format!("{prefix}.proj.weight"), &[c, 3, p, p])?.to_vec();
+        let weight = w
+            .get(&format!("{prefix}.proj.weight"), &[c, 3, p, p])?
+            .to_vec();
         let bias = w.get(&format!("{prefix}.proj.bias"), &[c])?.to_vec();
         Ok(Self {
-            proj: Linear { weight, bias: Some(bias), d_in: 3 * p * p, d_out: c },
+            proj: Linear {
+                weight,
+                bias: Some(bias),
+                d_in: 3 * p * p,
+                d_out: c,
+            },
             patch: p,
             grid: dims.vit_grid(),
             input_hw: dims.input_hw,
@@ -136,7 +143,8 @@ impl VitBlock {
             ldk: 3 * c,
             ldv: 3 * c,
             ldo: c,
-            scale: (dh as f32).powf(-0.5),
+            // `head_dim ** -0.5` is a Python double, cast to f32 in the product
+            scale: (dh as f64).powf(-0.5) as f32,
         };
         attention(&qkv, &qkv[c..], &qkv[2 * c..], None, &shape, &mut att, par);
         let o = self.proj.apply(&att, n, par);

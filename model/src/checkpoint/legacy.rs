@@ -16,17 +16,29 @@ fn fmt_err(m: impl Into<String>) -> CheckpointError {
     CheckpointError::Format(m.into())
 }
 
+/// A decoded legacy file.
+pub struct Legacy<'a> {
+    /// The saved object.
+    pub value: Value,
+    /// Each storage's bytes by key.
+    pub storages: HashMap<String, &'a [u8]>,
+    /// Globals named by the pickles.
+    pub globals: Vec<String>,
+}
+
 /// Decodes a legacy checkpoint: the object tree and each storage's bytes by key.
-pub fn read(bytes: &[u8]) -> Result<(Value, HashMap<String, &[u8]>), CheckpointError> {
+pub fn read(bytes: &[u8]) -> Result<Legacy<'_>, CheckpointError> {
     let limits = Limits::default();
     let mut pos = 0usize;
+    let mut globals = Vec::new();
     let mut next = |pos: &mut usize| -> Result<Value, CheckpointError> {
-        let (v, used) = pickle::load_prefix(&bytes[*pos..], &limits).map_err(|mut e| {
+        let d = pickle::load_prefix(&bytes[*pos..], &limits).map_err(|mut e| {
             e.offset += *pos;
             CheckpointError::Pickle(e)
         })?;
-        *pos += used;
-        Ok(v)
+        *pos += d.end;
+        globals.extend(d.globals);
+        Ok(d.value)
     };
     match next(&mut pos)? {
         Value::BigInt(b) if b == MAGIC => {}
@@ -76,7 +88,12 @@ pub fn read(bytes: &[u8]) -> Result<(Value, HashMap<String, &[u8]>), CheckpointE
         out.insert(key.to_string(), &bytes[pos..pos + n as usize]);
         pos += n as usize;
     }
-    Ok((value, out))
+    drop(next);
+    Ok(Legacy {
+        value,
+        storages: out,
+        globals,
+    })
 }
 
 /// Every storage referenced by a tensor in the tree, by key.

@@ -76,16 +76,27 @@ impl fmt::Display for PickleError {
 
 impl std::error::Error for PickleError {}
 
+/// A decoded pickle with what the reader saw on the way.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Decoded {
+    /// The object tree.
+    pub value: Value,
+    /// Offset just past the `STOP` opcode.
+    pub end: usize,
+    /// Every global the pickle named (`module.name`), recognised or not, in
+    /// first-seen order without repeats.
+    pub globals: Vec<String>,
+}
+
 /// Decodes one pickle with the default [`Limits`]. Trailing bytes after
 /// `STOP` are ignored (see [`load_prefix`] to learn where it ended).
 pub fn load(bytes: &[u8]) -> Result<Value, PickleError> {
-    load_prefix(bytes, &Limits::default()).map(|(v, _)| v)
+    load_prefix(bytes, &Limits::default()).map(|d| d.value)
 }
 
-/// Decodes the pickle at the start of `bytes`; returns it and the offset just
-/// past its `STOP` opcode (the legacy torch format stores several pickles back
-/// to back).
-pub fn load_prefix(bytes: &[u8], limits: &Limits) -> Result<(Value, usize), PickleError> {
+/// Decodes the pickle at the start of `bytes` (the legacy torch format stores
+/// several pickles back to back, so trailing bytes are allowed).
+pub fn load_prefix(bytes: &[u8], limits: &Limits) -> Result<Decoded, PickleError> {
     let budget = limits
         .alloc_floor
         .saturating_add(limits.alloc_factor.saturating_mul(bytes.len()));
@@ -96,6 +107,7 @@ pub fn load_prefix(bytes: &[u8], limits: &Limits) -> Result<(Value, usize), Pick
         stack: Vec::new(),
         marks: Vec::new(),
         memo: HashMap::new(),
+        globals: Vec::new(),
         arena: Arena {
             objs: Vec::new(),
             budget: Budget::new(budget),
@@ -104,8 +116,13 @@ pub fn load_prefix(bytes: &[u8], limits: &Limits) -> Result<(Value, usize), Pick
     };
     let root = m.run()?;
     let end = m.pos;
+    let globals = std::mem::take(&mut m.globals);
     let value = m.finish(root)?;
-    Ok((value, end))
+    Ok(Decoded {
+        value,
+        end,
+        globals,
+    })
 }
 
 /// The unpickler state.
@@ -118,6 +135,8 @@ struct Machine<'a> {
     /// Stack lengths at each open `MARK`.
     marks: Vec<usize>,
     memo: HashMap<u32, Item>,
+    /// Distinct globals named so far.
+    globals: Vec<String>,
     arena: Arena,
     limits: &'a Limits,
 }
@@ -349,6 +368,13 @@ impl<'a> Machine<'a> {
 
     fn global(&mut self, module: &str, name: &str) -> Result<Item, PickleError> {
         self.arena.budget.charge(module.len() + name.len(), self.op_at)?;
+        let full = format!("{module}.{name}");
+        if !self.globals.contains(&full) {
+            if self.globals.len() >= 4096 {
+                return self.err("more than 4096 distinct globals");
+            }
+            self.globals.push(full);
+        }
         self.arena.alloc(
             Obj::Global {
                 module: Rc::from(module),

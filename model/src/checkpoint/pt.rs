@@ -31,8 +31,11 @@ pub struct Checkpoint {
     pub top_level_keys: Vec<String>,
     /// State-dict entries that were not tensors and were skipped, as `name: kind`.
     pub skipped: Vec<String>,
-    /// Every global the pickle referenced (`module.name`), for reporting.
+    /// Every global the pickle named (`module.name`), for reporting.
     pub globals: Vec<String>,
+    /// Globals left uninterpreted in the decoded tree (inert, never called):
+    /// anything here beyond the usual torch / collections names deserves a look.
+    pub unrecognised: Vec<String>,
 }
 
 /// Loads a `.pt` file (zip or legacy format).
@@ -49,12 +52,18 @@ pub fn load_pt_bytes(bytes: &[u8]) -> Result<Checkpoint, CheckpointError> {
     match detect_format(bytes) {
         Some(FileFormat::TorchZip) => load_zip(bytes),
         Some(FileFormat::TorchLegacy) => {
-            let (value, storages) = legacy::read(bytes)?;
-            from_value(value, |s| {
-                storages.get(&s.key).copied().ok_or_else(|| {
-                    CheckpointError::Format(format!("storage `{}` missing from the file", s.key))
-                })
-            }, false)
+            let l = legacy::read(bytes)?;
+            let storages = l.storages;
+            from_value(
+                l.value,
+                l.globals,
+                |s| {
+                    storages.get(&s.key).copied().ok_or_else(|| {
+                        CheckpointError::Format(format!("storage `{}` missing from the file", s.key))
+                    })
+                },
+                false,
+            )
         }
         _ => Err(CheckpointError::Format(
             "not a PyTorch checkpoint (neither a zip archive nor a pickle)".into(),
@@ -93,10 +102,11 @@ fn load_zip(bytes: &[u8]) -> Result<Checkpoint, CheckpointError> {
         },
         None => false,
     };
-    let value = pickle::load(zip.read_name(pkl)?)?;
+    let d = pickle::load_prefix(zip.read_name(pkl)?, &pickle::Limits::default())?;
     let mut cache: HashMap<String, &[u8]> = HashMap::new();
     from_value(
-        value,
+        d.value,
+        d.globals,
         |s| {
             if let Some(b) = cache.get(&s.key) {
                 return Ok(*b);
@@ -112,10 +122,11 @@ fn load_zip(bytes: &[u8]) -> Result<Checkpoint, CheckpointError> {
 /// Builds the checkpoint from a decoded pickle; `storage` returns the bytes of a storage.
 fn from_value<'a>(
     value: Value,
+    globals: Vec<String>,
     mut storage: impl FnMut(&StorageRef) -> Result<&'a [u8], CheckpointError>,
     big_endian: bool,
 ) -> Result<Checkpoint, CheckpointError> {
-    let globals = value.globals();
+    let unrecognised = value.globals();
     let Value::Dict(top) = value else {
         return Err(CheckpointError::Format(format!(
             "top level is a {}, not a dict",
@@ -129,6 +140,7 @@ fn from_value<'a>(
     let mut ck = Checkpoint {
         top_level_keys,
         globals,
+        unrecognised,
         ..Checkpoint::default()
     };
     let mut state: Option<Vec<(Value, Value)>> = None;

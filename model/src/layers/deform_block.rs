@@ -48,7 +48,14 @@ impl DeformBlock {
     /// Loads the block under `prefix`.
     pub fn new(w: &Weights, prefix: &str, d: &DeformDims) -> Result<Self, WeightError> {
         Ok(Self {
-            mha: Msda::new(w, &format!("{prefix}.mha"), d.dim, d.heads, d.levels, d.points)?,
+            mha: Msda::new(
+                w,
+                &format!("{prefix}.mha"),
+                d.dim,
+                d.heads,
+                d.levels,
+                d.points,
+            )?,
             linear1: Linear::new(w, &format!("{prefix}.linear1"), d.dim, d.hidden)?,
             linear2: Linear::new(w, &format!("{prefix}.linear2"), d.hidden, d.dim)?,
             norm1: LayerNorm::new(w, &format!("{prefix}.norm1"), d.dim, d.eps)?,
@@ -82,7 +89,9 @@ impl DeformBlock {
         par: Par,
     ) -> Vec<f32> {
         // (nq, D) attn + q
-        let mut x = self.mha.forward_projected(q, nq, value_proj, levels, ref_points, ref_levels, par);
+        let mut x = self
+            .mha
+            .forward_projected(q, nq, value_proj, levels, ref_points, ref_levels, par);
         for (a, b) in x.iter_mut().zip(q) {
             *a += b;
         }

@@ -38,7 +38,7 @@ impl MultiheadAttention {
     ///
     /// `dim` must be a positive multiple of `heads`.
     pub fn new(w: &Weights, prefix: &str, dim: usize, heads: usize) -> Result<Self, WeightError> {
-        if heads == 0 || dim == 0 || dim % heads != 0 {
+        if heads == 0 || dim == 0 || !dim.is_multiple_of(heads) {
             return Err(WeightError::Other(format!(
                 "{prefix}: width {dim} is not a positive multiple of {heads} heads"
             )));
@@ -95,8 +95,8 @@ impl MultiheadAttention {
     /// (PyTorch would give NaN); callers skip such sequences.
     ///
     /// When `q`, `k` and `v` are the same slice the projection runs as one
-    /// packed `(n, 3D)` GEMM; when only `k` and `v` are, keys and values
-    /// share one `(nk, 2D)` GEMM.
+    /// packed `(n, 3D)` GEMM; when only `q` and `k` (or only `k` and `v`)
+    /// are, those two share one `(n, 2D)` GEMM.
     #[allow(clippy::too_many_arguments)]
     pub fn forward(
         &self,
@@ -139,12 +139,18 @@ impl MultiheadAttention {
         // (batch·nq, D) per-head attention outputs, heads concatenated
         let mut attn = vec![0.0; mq * d];
         let mask = key_padding_mask.map(|m| &m[..mk]);
-        let self_attention = std::ptr::eq(q, k) && std::ptr::eq(k, v) && nq == nk;
-        if self_attention {
+        let shared_qk = std::ptr::eq(q, k) && nq == nk;
+        if shared_qk && std::ptr::eq(k, v) {
             // (n, 3D) packed [q | k | v]
             let qkv = self.project(q, mq, 0, 3, par);
             let s = shape(3 * d, 3 * d, 3 * d);
             attention(&qkv, &qkv[d..], &qkv[2 * d..], mask, &s, &mut attn, par);
+        } else if shared_qk {
+            // (n, 2D) packed [q | k], (n, D) values
+            let qk = self.project(q, mq, 0, 2, par);
+            let vp = self.project(v, mk, 2, 3, par);
+            let s = shape(2 * d, 2 * d, d);
+            attention(&qk, &qk[d..], &vp, mask, &s, &mut attn, par);
         } else if std::ptr::eq(k, v) {
             // (nq, D) queries, (nk, 2D) packed [k | v]
             let qp = self.project(q, mq, 0, 1, par);

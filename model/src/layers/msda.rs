@@ -46,7 +46,7 @@ impl Msda {
         levels: usize,
         points: usize,
     ) -> Result<Self, WeightError> {
-        if heads == 0 || dim % heads != 0 {
+        if heads == 0 || !dim.is_multiple_of(heads) {
             return Err(WeightError::Other(format!(
                 "{prefix}: MSDA width {dim} is not divisible by {heads} heads"
             )));
@@ -109,9 +109,16 @@ impl Msda {
     ) -> Vec<f32> {
         let (d, nh, nl, np) = (self.dim, self.heads, self.levels, self.points);
         assert_eq!(levels.len(), nl, "MSDA: level count");
-        assert!(ref_levels == 1 || ref_levels == nl, "MSDA: reference level count");
+        assert!(
+            ref_levels == 1 || ref_levels == nl,
+            "MSDA: reference level count"
+        );
         assert_eq!(query.len(), nq * d, "MSDA: query shape");
-        assert_eq!(ref_points.len(), nq * ref_levels * 2, "MSDA: reference shape");
+        assert_eq!(
+            ref_points.len(),
+            nq * ref_levels * 2,
+            "MSDA: reference shape"
+        );
 
         // (nq, heads, levels, points, 2) offsets in level cells, then locations
         let mut loc = self.sampling_offsets.apply(query, nq, par);
@@ -137,7 +144,17 @@ impl Msda {
 
         // (nq, dim) sampled, heads concatenated
         let mut sampled = vec![0.0; nq * d];
-        msda_sample(value_proj, levels, nh, d / nh, np, nq, &loc, &attn, &mut sampled);
+        msda_sample(
+            value_proj,
+            levels,
+            nh,
+            d / nh,
+            np,
+            nq,
+            &loc,
+            &attn,
+            &mut sampled,
+        );
 
         // (nq, dim) output_proj(sampled) + query
         let mut out = self.output_proj.apply(&sampled, nq, par);

@@ -53,7 +53,11 @@ pub struct Correlation {
 impl Correlation {
     /// Loads `{prefix}.weight (1, levels, 1, 1)` (no bias).
     pub fn new(w: &Weights, prefix: &str, levels: usize) -> Result<Self, WeightError> {
-        Ok(Self { weight: w.get(&format!("{prefix}.weight"), &[1, levels, 1, 1])?.to_vec() })
+        Ok(Self {
+            weight: w
+                .get(&format!("{prefix}.weight"), &[1, levels, 1, 1])?
+                .to_vec(),
+        })
     }
 
     /// `corr(q (n, D), target)` → `(n, H'·W')`.
@@ -61,7 +65,11 @@ impl Correlation {
         let d = target.pyramid.dim;
         let (h, w) = (target.h, target.w);
         assert_eq!(q.len(), n * d, "correlation: query shape");
-        assert_eq!(target.pyramid.levels.len(), self.weight.len(), "correlation: level count");
+        assert_eq!(
+            target.pyramid.levels.len(),
+            self.weight.len(),
+            "correlation: level count"
+        );
         // (n, D) unit queries
         let mut qn = q.to_vec();
         l2_normalize_rows(&mut qn, d, NORM_EPS);
@@ -72,7 +80,17 @@ impl Correlation {
             let pl = lv.h * lv.w;
             // (n, h_l·w_l) cosine map of level l
             let mut c = vec![0.0; n * pl];
-            linear(&qn, n, d, target.pyramid.level(l), pl, None, Act::None, &mut c, par);
+            linear(
+                &qn,
+                n,
+                d,
+                target.pyramid.level(l),
+                pl,
+                None,
+                Act::None,
+                &mut c,
+                par,
+            );
             let wl = self.weight[l];
             if lv.h == h && lv.w == w {
                 for (o, v) in out.iter_mut().zip(&c) {

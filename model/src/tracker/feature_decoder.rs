@@ -36,7 +36,10 @@ impl FeatureDecoder {
     /// `f (p, D)` tokens → `h (p, D)`.
     pub fn forward(&self, f: &[f32], p: usize, par: Par) -> Vec<f32> {
         let d = self.dim;
-        assert!(f.len() >= p * d, "feature decoder: input shorter than (p, D)");
+        assert!(
+            f.len() >= p * d,
+            "feature decoder: input shorter than (p, D)"
+        );
         // (p, D) running activation
         let mut a = f[..p * d].to_vec();
         let mut y = vec![0.0; p * d];

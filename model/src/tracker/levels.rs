@@ -72,15 +72,29 @@ impl HeadDims {
     /// `num_layers_rerank`, `num_layers_rerank_fusion`,
     /// `num_layers_offset_head`, `num_layers_spatial_writer`).
     pub fn from_config_json(text: &str) -> Result<Self, WeightError> {
-        let v: serde_json::Value =
-            serde_json::from_str(text).map_err(|e| WeightError::Other(format!("config.json: {e}")))?;
-        let bad = |what: &str| WeightError::Other(format!("config.json: missing or invalid `tracker.{what}`"));
+        let v: serde_json::Value = serde_json::from_str(text)
+            .map_err(|e| WeightError::Other(format!("config.json: {e}")))?;
+        let bad = |what: &str| {
+            WeightError::Other(format!("config.json: missing or invalid `tracker.{what}`"))
+        };
         let t = v.get("tracker").ok_or_else(|| bad(""))?;
         let uint = |k: &str| -> Result<usize, WeightError> {
-            t.get(k).and_then(|x| x.as_u64()).map(|x| x as usize).ok_or_else(|| bad(k))
+            t.get(k)
+                .and_then(|x| x.as_u64())
+                .map(|x| x as usize)
+                .ok_or_else(|| bad(k))
         };
-        let input = t.get("input_size").and_then(|x| x.as_array()).ok_or_else(|| bad("input_size"))?;
-        let side = |i: usize| input.get(i).and_then(|x| x.as_u64()).map(|x| x as usize).ok_or_else(|| bad("input_size"));
+        let input = t
+            .get("input_size")
+            .and_then(|x| x.as_array())
+            .ok_or_else(|| bad("input_size"))?;
+        let side = |i: usize| {
+            input
+                .get(i)
+                .and_then(|x| x.as_u64())
+                .map(|x| x as usize)
+                .ok_or_else(|| bad("input_size"))
+        };
         let d = Self {
             dim: uint("embedding_dim")?,
             stride: uint("stride")?,
@@ -89,7 +103,10 @@ impl HeadDims {
             levels: uint("msda_num_levels")?,
             points: uint("msda_num_points")?,
             ffn_mult: uint("mha_ffn_mult")?,
-            ln_eps: t.get("layer_norm_eps").and_then(|x| x.as_f64()).ok_or_else(|| bad("layer_norm_eps"))? as f32,
+            ln_eps: t
+                .get("layer_norm_eps")
+                .and_then(|x| x.as_f64())
+                .ok_or_else(|| bad("layer_norm_eps"))? as f32,
             top_k: uint("top_k_regions")?,
             rerank_layers: uint("num_layers_rerank")?,
             rerank_fusion_layers: uint("num_layers_rerank_fusion")?,
@@ -106,21 +123,36 @@ impl HeadDims {
     pub fn validate(&self) -> Result<(), WeightError> {
         let err = |m: String| Err(WeightError::Other(m));
         let (h, w) = self.input_hw;
-        if self.stride == 0 || h % self.stride != 0 || w % self.stride != 0 {
-            return err(format!("input {h}x{w} is not a multiple of stride {}", self.stride));
+        if self.stride == 0 || !h.is_multiple_of(self.stride) || !w.is_multiple_of(self.stride) {
+            return err(format!(
+                "input {h}x{w} is not a multiple of stride {}",
+                self.stride
+            ));
         }
         if self.levels == 0 || self.levels > 16 {
             return err(format!("unsupported level count {}", self.levels));
         }
         let k = 1usize << (self.levels - 1);
         if self.h_prime() < k || self.w_prime() < k {
-            return err(format!("grid {}x{} too small for {} levels", self.h_prime(), self.w_prime(), self.levels));
+            return err(format!(
+                "grid {}x{} too small for {} levels",
+                self.h_prime(),
+                self.w_prime(),
+                self.levels
+            ));
         }
-        if self.heads == 0 || self.dim == 0 || self.dim % self.heads != 0 {
-            return err(format!("width {} is not a multiple of {} heads", self.dim, self.heads));
+        if self.heads == 0 || self.dim == 0 || !self.dim.is_multiple_of(self.heads) {
+            return err(format!(
+                "width {} is not a multiple of {} heads",
+                self.dim, self.heads
+            ));
         }
         if self.top_k == 0 || self.top_k > self.p() {
-            return err(format!("top_k {} out of range for {} patches", self.top_k, self.p()));
+            return err(format!(
+                "top_k {} out of range for {} patches",
+                self.top_k,
+                self.p()
+            ));
         }
         Ok(())
     }
@@ -164,13 +196,19 @@ impl HeadDims {
     /// `clamp(p / (Win, Hin), 0, 1)`.
     pub fn ref_point(&self, p: [f32; 2]) -> [f32; 2] {
         let (h, w) = self.input_hw;
-        [(p[0] / w as f32).clamp(0.0, 1.0), (p[1] / h as f32).clamp(0.0, 1.0)]
+        [
+            (p[0] / w as f32).clamp(0.0, 1.0),
+            (p[1] / h as f32).clamp(0.0, 1.0),
+        ]
     }
 
     /// Reference points `(n, 1, 2)` (one level, broadcast by MSDA) of the
     /// model-pixel positions `points (n, 2)`.
     pub fn ref_points(&self, points: &[f32]) -> Vec<f32> {
-        points.chunks_exact(2).flat_map(|p| self.ref_point([p[0], p[1]])).collect()
+        points
+            .chunks_exact(2)
+            .flat_map(|p| self.ref_point([p[0], p[1]]))
+            .collect()
     }
 }
 
@@ -194,7 +232,11 @@ impl Pyramid {
         let mut total = 0;
         for l in 0..n_levels {
             let k = 1usize << l;
-            let lv = Level { h: h / k, w: w / k, start: total };
+            let lv = Level {
+                h: h / k,
+                w: w / k,
+                start: total,
+            };
             total += lv.h * lv.w;
             levels.push(lv);
         }
@@ -205,7 +247,11 @@ impl Pyramid {
             let out = &mut tokens[lv.start * d..(lv.start + lv.h * lv.w) * d];
             avg_pool_hwc(map, h, w, d, 1 << l, out);
         }
-        Self { tokens, levels, dim: d }
+        Self {
+            tokens,
+            levels,
+            dim: d,
+        }
     }
 
     /// The pyramid of a `(P, D)` map on the heads' `H'×W'` grid.
@@ -233,7 +279,10 @@ impl Pyramid {
 /// Row-wise concatenation `[a | b]` of `a (n, da)` and `b (n, db)` into
 /// `(n, da + db)` (PyTorch `cat(dim=-1)`).
 pub fn concat_rows(a: &[f32], da: usize, b: &[f32], db: usize, n: usize) -> Vec<f32> {
-    assert!(a.len() == n * da && b.len() == n * db, "concat_rows: shapes");
+    assert!(
+        a.len() == n * da && b.len() == n * db,
+        "concat_rows: shapes"
+    );
     let mut out = Vec::with_capacity(n * (da + db));
     for i in 0..n {
         out.extend_from_slice(&a[i * da..(i + 1) * da]);

@@ -31,15 +31,30 @@ impl MemoryWriter {
         let blocks = (0..dims.writer_layers)
             .map(|i| DeformBlock::new(w, &format!("{prefix}.query_to_feature.{i}"), &dd))
             .collect::<Result<_, _>>()?;
-        Ok(Self { augment: Linear::new(w, &format!("{prefix}.augment_layer"), 2 * d, d)?, blocks, dims: dims.clone() })
+        Ok(Self {
+            augment: Linear::new(w, &format!("{prefix}.augment_layer"), 2 * d, d)?,
+            blocks,
+            dims: dims.clone(),
+        })
     }
 
     /// `q (n, D)` re-ranked queries (before `projection2`), `q_init (n, D)`
     /// their initial features, `f` the `f_t` pyramid, `p (n, 2)` final points
     /// in model pixels; returns `q_aug (n, D)`.
-    pub fn forward(&self, q: &[f32], q_init: &[f32], n: usize, f: &Pyramid, p: &[f32], par: Par) -> Vec<f32> {
+    pub fn forward(
+        &self,
+        q: &[f32],
+        q_init: &[f32],
+        n: usize,
+        f: &Pyramid,
+        p: &[f32],
+        par: Par,
+    ) -> Vec<f32> {
         let d = self.dims.dim;
-        assert!(q.len() == n * d && q_init.len() == n * d, "memory write: query shapes");
+        assert!(
+            q.len() == n * d && q_init.len() == n * d,
+            "memory write: query shapes"
+        );
         assert_eq!(p.len(), n * 2, "memory write: point shape");
         let refs = self.dims.ref_points(p);
         // (n, D) augment_layer([q, q_init])

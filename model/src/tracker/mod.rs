@@ -7,5 +7,9 @@ pub mod memory_write;
 pub mod offset_head;
 pub mod rerank;
 pub mod visibility_head;
+pub mod feature_decoder;
+pub mod query_decoder;
+pub mod query_init;
+pub mod spatial_read;
 
 pub use levels::HeadDims;

@@ -45,7 +45,12 @@ impl OffsetHead {
             .collect::<Result<_, _>>()?;
         Ok(Self {
             blocks,
-            norm: LayerNorm::new(w, &format!("{prefix}.offset_layer.0"), dims.dim, dims.ln_eps)?,
+            norm: LayerNorm::new(
+                w,
+                &format!("{prefix}.offset_layer.0"),
+                dims.dim,
+                dims.ln_eps,
+            )?,
             linear: Linear::new(w, &format!("{prefix}.offset_layer.1"), dims.dim, 2)?,
             dims: dims.clone(),
         })
@@ -53,7 +58,14 @@ impl OffsetHead {
 
     /// `qc (n, D)` projected queries, `h` the `h_t` pyramid, `p_patch (n, 2)`
     /// patch centres in model pixels.
-    pub fn forward(&self, qc: &[f32], n: usize, h: &Pyramid, p_patch: &[f32], par: Par) -> OffsetOut {
+    pub fn forward(
+        &self,
+        qc: &[f32],
+        n: usize,
+        h: &Pyramid,
+        p_patch: &[f32],
+        par: Par,
+    ) -> OffsetOut {
         let d = self.dims.dim;
         assert_eq!(qc.len(), n * d, "offset head: query shape");
         assert_eq!(p_patch.len(), n * 2, "offset head: point shape");
@@ -72,7 +84,11 @@ impl OffsetHead {
         }
         // (n, 2) p_patch + last offset (no block: the patch centre)
         let p = match offsets.len().checked_sub(n * 2) {
-            Some(s) if !self.blocks.is_empty() => p_patch.iter().zip(&offsets[s..]).map(|(a, b)| a + b).collect(),
+            Some(s) if !self.blocks.is_empty() => p_patch
+                .iter()
+                .zip(&offsets[s..])
+                .map(|(a, b)| a + b)
+                .collect(),
             _ => p_patch.to_vec(),
         };
         OffsetOut { offsets, p }

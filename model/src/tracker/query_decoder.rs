@@ -76,9 +76,7 @@ impl DecoderDims {
         let v: serde_json::Value = serde_json::from_str(text)
             .map_err(|e| WeightError::Other(format!("config.json: {e}")))?;
         let bad = |what: &str| {
-            WeightError::Other(format!(
-                "config.json: missing or invalid `tracker.{what}`"
-            ))
+            WeightError::Other(format!("config.json: missing or invalid `tracker.{what}`"))
         };
         let t = v.get("tracker").ok_or_else(|| bad(""))?;
         let uint = |k: &str| -> Result<usize, WeightError> {
@@ -114,14 +112,19 @@ impl DecoderDims {
     /// heads, the input a multiple of the stride, every memory non-empty.
     pub fn validate(&self) -> Result<(), WeightError> {
         let err = |m: String| Err(WeightError::Other(m));
-        if self.heads == 0 || self.dim == 0 || self.dim % self.heads != 0 {
+        if self.heads == 0 || self.dim == 0 || !self.dim.is_multiple_of(self.heads) {
             return err(format!(
                 "width {} is not a positive multiple of {} heads",
                 self.dim, self.heads
             ));
         }
         let (h, w) = self.input_hw;
-        if self.stride == 0 || h % self.stride != 0 || w % self.stride != 0 || h == 0 || w == 0 {
+        if self.stride == 0
+            || !h.is_multiple_of(self.stride)
+            || !w.is_multiple_of(self.stride)
+            || h == 0
+            || w == 0
+        {
             return err(format!(
                 "input {h}x{w} is not a positive multiple of stride {}",
                 self.stride
@@ -163,7 +166,9 @@ pub fn load_time_embedding(
     let kt = dims.memory_train;
     let te = w.get(name, &[1, kt + 1, dims.dim])?;
     if k == 0 {
-        return Err(WeightError::Other(format!("{name}: memory size must be positive")));
+        return Err(WeightError::Other(format!(
+            "{name}: memory size must be positive"
+        )));
     }
     Ok(extend_time_embedding(te, kt, dims.dim, k))
 }
@@ -256,7 +261,10 @@ impl QueryDecoder {
     ) -> QueryDecoderOutput {
         let (d, kc) = (self.dim, self.slots);
         assert!(m >= kc, "query decoder: {m} memory slots, need {kc}");
-        assert!(q_init_t.len() >= n * d && f_t.len() >= p * d, "query decoder: input shape");
+        assert!(
+            q_init_t.len() >= n * d && f_t.len() >= p * d,
+            "query decoder: input shape"
+        );
         assert!(
             context.len() >= n * m * d && past_mask.len() >= n * m,
             "query decoder: memory shape"
@@ -297,7 +305,8 @@ impl QueryDecoder {
                     *x += g;
                 }
             }
-            let out = self.memory_to_query[layer].forward(&qk, &qk, &seq, u, s, s, Some(&mask), par);
+            let out =
+                self.memory_to_query[layer].forward(&qk, &qk, &seq, u, s, s, Some(&mask), par);
             for (a, &i) in active.iter().enumerate() {
                 let o = &out[a * s * d..(a + 1) * s * d];
                 memory[a * kc * d..(a + 1) * kc * d].copy_from_slice(&o[..kc * d]);

@@ -8,6 +8,12 @@
 //! `sample_uncertainty(s)`; the fusion MHA blocks attend from the query (one
 //! token) to its `K` projected patches (no mask); finally
 //! `q = sample_query_fusion([q, fused])`.
+//!
+//! Reference quirk (kept: checkpoints were trained with it): the module
+//! builds its own 4-level value pyramid, and its coarsest level is pooled
+//! *after* the level-0 map was reshaped to tokens, i.e. `avg_pool2d(8)`
+//! runs over the `(P, D)` token matrix itself and the `(P/8, D/8)` result
+//! is reinterpreted as `(D, P/64)` and transposed. See [`rerank_pyramid`].
 
 use crate::layers::deform_block::DeformBlock;
 use crate::layers::linear::Linear;
@@ -15,7 +21,66 @@ use crate::layers::mha::MhaBlock;
 use crate::tracker::levels::{HeadDims, Pyramid, concat_rows};
 use crate::weights::{WeightError, Weights};
 use trackon_kernels::Par;
+use trackon_kernels::sample::Level;
 use trackon_kernels::select::topk_desc;
+
+/// Levels of the re-ranking pyramid in the reference (`num_level = 4`);
+/// its coarsest one carries the token-matrix pooling quirk.
+const QUIRK_LEVELS: usize = 4;
+
+/// Whether the reference's coarsest re-ranking level exists for these
+/// sizes: `(P/k)·(D/k) == D·(H'/k)·(W'/k)` with `k = 2^(levels−1)`, else the
+/// reference's `view` fails.
+fn quirk_level_fits(dims: &HeadDims) -> bool {
+    let k = 1usize << (dims.levels - 1);
+    (dims.p() / k) * (dims.dim / k) == dims.dim * (dims.h_prime() / k) * (dims.w_prime() / k)
+}
+
+/// The value pyramid the re-ranking module samples from `h_t (P, D)`.
+///
+/// Levels `0..L−1` are the usual grid and avg-pools (2, 4); with the
+/// reference's 4 levels the last one reproduces its quirk: the `(P, D)`
+/// token matrix `X` is average-pooled in `k×k` blocks (`k = 8`,
+/// `Y[i][j] = mean X[k·i + a][k·j + b]`, `(P/k, D/k)` row-major), that
+/// buffer is read as `(D, P_L)` (`P_L` = cells of the coarsest grid) and
+/// transposed into `P_L` tokens of width `D`.
+pub fn rerank_pyramid(h_t: &[f32], dims: &HeadDims) -> Pyramid {
+    let mut pyr = Pyramid::of_map(h_t, dims);
+    if dims.levels != QUIRK_LEVELS {
+        return pyr;
+    }
+    assert!(
+        quirk_level_fits(dims),
+        "rerank pyramid: sizes the reference cannot reshape"
+    );
+    let (p, d) = (dims.p(), dims.dim);
+    let k = 1usize << (dims.levels - 1);
+    let (rows, cols) = (p / k, d / k);
+    let inv = (k * k) as f32;
+    // (P/k · D/k) block means of the token matrix, row-major
+    let mut y = vec![0.0f32; rows * cols];
+    for i in 0..rows {
+        for j in 0..cols {
+            let mut s = 0.0f32;
+            for a in 0..k {
+                for b in 0..k {
+                    s += h_t[(k * i + a) * d + k * j + b];
+                }
+            }
+            y[i * cols + j] = s / inv;
+        }
+    }
+    let last: Level = pyr.levels[dims.levels - 1];
+    let pl = last.h * last.w;
+    // (P_L, D) tokens: token q, channel c = y[c·P_L + q]
+    let out = &mut pyr.tokens[last.start * d..(last.start + pl) * d];
+    for q in 0..pl {
+        for c in 0..d {
+            out[q * d + c] = y[c * pl + q];
+        }
+    }
+    pyr
+}
 
 /// Results of [`Rerank::forward`] for `n` queries.
 #[derive(Clone, Debug, PartialEq)]
@@ -49,7 +114,18 @@ pub struct Rerank {
 
 impl Rerank {
     /// Loads the module under `prefix` (`rerank_module` in the checkpoint).
+    ///
+    /// Fails when the sizes do not allow the reference's re-ranking pyramid
+    /// (see [`rerank_pyramid`]).
     pub fn new(w: &Weights, prefix: &str, dims: &HeadDims) -> Result<Self, WeightError> {
+        if dims.levels == QUIRK_LEVELS && !quirk_level_fits(dims) {
+            return Err(WeightError::Other(format!(
+                "{prefix}: D = {} and a {}x{} grid do not fit the reference's re-ranking pyramid",
+                dims.dim,
+                dims.h_prime(),
+                dims.w_prime()
+            )));
+        }
         let d = dims.dim;
         let dd = dims.deform_dims();
         let encoder = (0..dims.rerank_layers)
@@ -63,7 +139,12 @@ impl Rerank {
             decoder,
             sample_projection: Linear::new(w, &format!("{prefix}.sample_projection"), 2 * d, d)?,
             sample_uncertainty: Linear::new(w, &format!("{prefix}.sample_uncertainty"), d, 1)?,
-            sample_query_fusion: Linear::new(w, &format!("{prefix}.sample_query_fusion"), 2 * d, d)?,
+            sample_query_fusion: Linear::new(
+                w,
+                &format!("{prefix}.sample_query_fusion"),
+                2 * d,
+                d,
+            )?,
             dims: dims.clone(),
         })
     }
@@ -81,25 +162,40 @@ impl Rerank {
     }
 
     /// Full module: `q (n, D)` (= `projection1` output), `c1 (n, P)`,
-    /// `h` the `h_t` pyramid.
+    /// `h` the re-ranking pyramid of `h_t` from [`rerank_pyramid`] (not the
+    /// plain [`Pyramid`] the other heads use).
     pub fn forward(&self, q: &[f32], n: usize, c1: &[f32], h: &Pyramid, par: Par) -> RerankOut {
         let idx = self.topk(c1, n);
         self.forward_topk(q, n, idx, h, par)
     }
 
-    /// The module after top-k selection, from given `topk_idx (n, K)`.
-    pub fn forward_topk(&self, q: &[f32], n: usize, topk_idx: Vec<usize>, h: &Pyramid, par: Par) -> RerankOut {
+    /// The module after top-k selection, from given `topk_idx (n, K)`;
+    /// `h` from [`rerank_pyramid`].
+    pub fn forward_topk(
+        &self,
+        q: &[f32],
+        n: usize,
+        topk_idx: Vec<usize>,
+        h: &Pyramid,
+        par: Par,
+    ) -> RerankOut {
         let (d, k) = (self.dims.dim, self.dims.top_k);
         assert_eq!(q.len(), n * d, "rerank: query shape");
         assert_eq!(topk_idx.len(), n * k, "rerank: top-k shape");
         let nk = n * k;
 
         // (n·K, 2) patch centres and their (n·K, 1, 2) references
-        let topk_coords: Vec<f32> = topk_idx.iter().flat_map(|&i| self.dims.patch_centre(i)).collect();
+        let topk_coords: Vec<f32> = topk_idx
+            .iter()
+            .flat_map(|&i| self.dims.patch_centre(i))
+            .collect();
         let refs = self.dims.ref_points(&topk_coords);
 
         // (n·K, D) one copy of each query per patch
-        let q_rep: Vec<f32> = q.chunks_exact(d).flat_map(|r| (0..k).flat_map(move |_| r.iter().copied())).collect();
+        let q_rep: Vec<f32> = q
+            .chunks_exact(d)
+            .flat_map(|r| (0..k).flat_map(move |_| r.iter().copied()))
+            .collect();
         let mut local = q_rep.clone();
         for block in &self.encoder {
             let v = block.project_value(&h.tokens, h.len(), par);
@@ -107,7 +203,9 @@ impl Rerank {
         }
 
         // (n·K, D) s = sample_projection([q, patch])
-        let s = self.sample_projection.apply(&concat_rows(&q_rep, d, &local, d, nk), nk, par);
+        let s = self
+            .sample_projection
+            .apply(&concat_rows(&q_rep, d, &local, d, nk), nk, par);
         // (n·K) uncertainty logits
         let topk_unc = self.sample_uncertainty.apply(&s, nk, par);
 
@@ -118,7 +216,14 @@ impl Rerank {
         }
 
         // (n, D) sample_query_fusion([q, fused])
-        let q_out = self.sample_query_fusion.apply(&concat_rows(q, d, &fused, d, n), n, par);
-        RerankOut { topk_idx, topk_coords, topk_unc, q: q_out }
+        let q_out = self
+            .sample_query_fusion
+            .apply(&concat_rows(q, d, &fused, d, n), n, par);
+        RerankOut {
+            topk_idx,
+            topk_coords,
+            topk_unc,
+            q: q_out,
+        }
     }
 }

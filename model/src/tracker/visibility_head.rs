@@ -51,9 +51,14 @@ impl VisibilityHead {
         assert_eq!(p.len(), n * 2, "visibility head: point shape");
         let refs = self.dims.ref_points(p);
         // (n, D) local feature
-        let local = self.block.forward(q, n, &h.tokens, &h.levels, &refs, 1, par);
+        let local = self
+            .block
+            .forward(q, n, &h.tokens, &h.levels, &refs, 1, par);
         // (n, 2D) [q, local]
         let qq = concat_rows(q, d, &local, d, n);
-        VisibilityOut { vis: self.vis_layer.apply(&qq, n, par), unc: self.unc_layer.apply(&qq, n, par) }
+        VisibilityOut {
+            vis: self.vis_layer.apply(&qq, n, par),
+            unc: self.unc_layer.apply(&qq, n, par),
+        }
     }
 }

@@ -4,7 +4,7 @@
 use std::collections::HashMap;
 use std::rc::Rc;
 
-use super::super::value::{NdArray, StorageRef, TensorRef};
+use super::super::value::{StorageRef, TensorRef};
 use super::PickleError;
 
 /// A stack / memo entry. Scalars and immutable data are held directly (shared

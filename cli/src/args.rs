@@ -1,0 +1,130 @@
+//! Command-line syntax (clap derive), kept apart from the work.
+
+use crate::output::Format;
+use clap::{Args, Parser, Subcommand};
+use std::path::PathBuf;
+
+/// Online point tracking with Track-On v1, on the CPU.
+#[derive(Debug, Parser)]
+#[command(name = "trackon", version, about, propagate_version = true)]
+pub struct Cli {
+    /// What to do.
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+/// Subcommands.
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Track query points through frames from a directory or stdin.
+    Track(TrackArgs),
+    /// Print a checkpoint's configuration, parameter count, dtypes and modules.
+    Inspect(InspectArgs),
+    /// Convert a checkpoint (.pt or .safetensors) to safetensors.
+    Convert(ConvertArgs),
+}
+
+/// `trackon track`.
+#[derive(Debug, Args)]
+pub struct TrackArgs {
+    /// Checkpoint: a `torch.save` file (.pt/.pth) or safetensors.
+    #[arg(long, value_name = "FILE")]
+    pub checkpoint: PathBuf,
+    /// Configuration JSON (the layout of the golden `config.json`).
+    #[arg(long, value_name = "FILE.json")]
+    pub config: Option<PathBuf>,
+    /// Read frames (PNG/JPEG/PPM, natural order) from this directory.
+    #[arg(long, value_name = "DIR", conflicts_with = "stdin", required_unless_present = "stdin")]
+    pub frames: Option<PathBuf>,
+    /// Read frames from stdin: raw rgb24 with --size, else a PPM (P6) stream.
+    #[arg(long)]
+    pub stdin: bool,
+    /// Frame size WxH of raw rgb24 frames on stdin.
+    #[arg(long, value_name = "WxH", requires = "stdin", value_parser = parse_size)]
+    pub size: Option<(usize, usize)>,
+    /// Query file: `t,x,y` lines or a JSON array of [t, x, y] (raw pixels).
+    #[arg(long, value_name = "FILE")]
+    pub queries: Option<PathBuf>,
+    /// One query `t,x,y` (repeatable).
+    #[arg(long = "query", value_name = "t,x,y", allow_hyphen_values = true)]
+    pub query: Vec<String>,
+    /// N×N queries spread over the first frame, starting at frame 0.
+    #[arg(long, value_name = "N")]
+    pub grid: Option<usize>,
+    /// Memory slots at inference, temporal embeddings interpolated
+    /// [default: the config file's, else 48].
+    #[arg(long, value_name = "K")]
+    pub memory_size: Option<usize>,
+    /// Visibility threshold on sigmoid(logit) [default: the config file's,
+    /// else 0.8].
+    #[arg(long, value_name = "T")]
+    pub visibility_threshold: Option<f32>,
+    /// Side of the support grid of extra queries, 0 = off; changes results
+    /// [default: the config file's, else 20].
+    #[arg(long, value_name = "N")]
+    pub support_grid: Option<usize>,
+    /// Clamp query positions outside the frame onto its border instead of
+    /// refusing them.
+    #[arg(long)]
+    pub clamp_queries: bool,
+    /// Output format.
+    #[arg(long, value_enum, default_value_t = Format::Jsonl)]
+    pub format: Format,
+    /// Write tracks here instead of stdout.
+    #[arg(long, value_name = "FILE")]
+    pub output: Option<PathBuf>,
+    /// Write one PNG per frame with the tracks drawn into this directory.
+    #[arg(long, value_name = "DIR")]
+    pub overlay: Option<PathBuf>,
+    /// Worker threads (default: all cores).
+    #[arg(long, value_name = "N")]
+    pub threads: Option<usize>,
+    /// Show a progress line on stderr even when it is not a terminal.
+    #[arg(long, overrides_with = "no_progress")]
+    pub progress: bool,
+    /// Never show the progress line.
+    #[arg(long)]
+    pub no_progress: bool,
+}
+
+/// `trackon inspect`.
+#[derive(Debug, Args)]
+pub struct InspectArgs {
+    /// Checkpoint file.
+    pub file: PathBuf,
+    /// Configuration JSON applied on top of the checkpoint's.
+    #[arg(long, value_name = "FILE.json")]
+    pub config: Option<PathBuf>,
+}
+
+/// Stored dtype of `convert`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum StoreDtype {
+    /// 32-bit floats (exact).
+    F32,
+    /// 16-bit floats (half the size; rounding documented).
+    F16,
+}
+
+/// `trackon convert`.
+#[derive(Debug, Args)]
+pub struct ConvertArgs {
+    /// Input checkpoint (.pt or .safetensors).
+    pub input: PathBuf,
+    /// Output safetensors file.
+    pub output: PathBuf,
+    /// Stored dtype of floating-point tensors.
+    #[arg(long, value_enum, default_value_t = StoreDtype::F32)]
+    pub dtype: StoreDtype,
+}
+
+/// Parses `WxH`.
+pub fn parse_size(s: &str) -> Result<(usize, usize), String> {
+    let (w, h) = s.split_once(['x', 'X']).ok_or_else(|| format!("`{s}` is not WxH"))?;
+    let w: usize = w.trim().parse().map_err(|_| format!("`{s}`: bad width"))?;
+    let h: usize = h.trim().parse().map_err(|_| format!("`{s}`: bad height"))?;
+    if w == 0 || h == 0 {
+        return Err(format!("`{s}`: width and height must be positive"));
+    }
+    Ok((w, h))
+}

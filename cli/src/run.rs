@@ -1,0 +1,257 @@
+//! What each subcommand does.
+
+use crate::args::{Cli, Command, ConvertArgs, InspectArgs, TrackArgs};
+use crate::frames::{DirSource, Frame, FrameSource, PpmSource, RawSource};
+use crate::output::{PointOut, TrackWriter};
+use crate::overlay::Overlay;
+use crate::queries::{QuerySpec, grid_queries, parse_queries, parse_triple};
+use std::io::{BufWriter, IsTerminal, Write};
+use std::time::Instant;
+use trackon_kernels::Par;
+use trackon_model::engine::{Model, ModelDims, Tracker, TrackerOptions, load_checkpoint};
+
+/// Memory slots used when neither `--memory-size` nor a configuration
+/// file sets them (the paper's DAVIS setting).
+pub const DEFAULT_MEMORY_SIZE: usize = 48;
+
+/// How a command failed.
+#[derive(Debug)]
+pub enum Failure {
+    /// Bad input or a runtime failure (exit 1).
+    Input(String),
+    /// Wrong usage (exit 2).
+    Usage(String),
+    /// The reader of stdout went away (exit 0).
+    BrokenPipe,
+}
+
+fn io_fail(e: std::io::Error, what: &str) -> Failure {
+    if e.kind() == std::io::ErrorKind::BrokenPipe {
+        Failure::BrokenPipe
+    } else {
+        Failure::Input(format!("{what}: {e}"))
+    }
+}
+
+/// Runs a parsed command line.
+pub fn run(cli: Cli) -> Result<(), Failure> {
+    match cli.command {
+        Command::Track(a) => track(a),
+        Command::Inspect(a) => inspect(a),
+        Command::Convert(a) => convert(a),
+    }
+}
+
+/// Bytes of working memory per started query for a model, an upper-bound
+/// estimate: both rings (`2·K·D`), the correlation maps (`2·P`), the
+/// re-ranking tokens (`top_k·6·D`) and the memory-attention working set
+/// (`8·K·D`), in f32.
+pub fn bytes_per_query(dims: &ModelDims) -> u64 {
+    let d = dims.dim() as u64;
+    let k = dims.decoder.context_memory.max(dims.decoder.spatial_memory) as u64;
+    let p = (dims.heads.h_prime() * dims.heads.w_prime()) as u64;
+    let top = dims.heads.top_k as u64;
+    4 * (2 * k * d + 2 * p + top * 6 * d + 8 * k * d)
+}
+
+fn mem_available() -> u64 {
+    std::fs::read_to_string("/proc/meminfo")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("MemAvailable:"))
+                .and_then(|l| l.split_whitespace().nth(1)?.parse::<u64>().ok())
+        })
+        .map_or(8 << 30, |kb| kb * 1024)
+}
+
+fn track(a: TrackArgs) -> Result<(), Failure> {
+    // Queries first: a malformed query file fails before any heavy work.
+    let mut queries: Vec<QuerySpec> = Vec::new();
+    if let Some(path) = &a.queries {
+        let text = std::fs::read_to_string(path).map_err(|e| Failure::Input(format!("query file {}: {e}", path.display())))?;
+        queries.extend(parse_queries(&text, &path.display().to_string()).map_err(|e| Failure::Input(e.to_string()))?);
+    }
+    for (i, q) in a.query.iter().enumerate() {
+        queries.push(parse_triple(q, &format!("--query #{}", i + 1)).map_err(|e| Failure::Usage(e.to_string()))?);
+    }
+    if queries.is_empty() && a.grid.is_none() {
+        return Err(Failure::Usage("no queries: give --queries FILE, --query t,x,y or --grid N".into()));
+    }
+    if a.grid == Some(0) {
+        return Err(Failure::Usage("--grid needs N ≥ 1".into()));
+    }
+    let threads = a.threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    if threads == 0 {
+        return Err(Failure::Usage("--threads needs N ≥ 1".into()));
+    }
+    let _ = rayon::ThreadPoolBuilder::new().num_threads(threads).build_global();
+
+    // Configuration and model.
+    let cfg_text = match &a.config {
+        Some(p) => Some(std::fs::read_to_string(p).map_err(|e| Failure::Input(format!("config {}: {e}", p.display())))?),
+        None => None,
+    };
+    let dims = match &cfg_text {
+        Some(t) => ModelDims::from_config_json(t).map_err(|e| Failure::Input(e.to_string()))?,
+        None => ModelDims::official(DEFAULT_MEMORY_SIZE),
+    };
+    // Precedence: the flag, then the configuration file, then the default.
+    let dims = match a.memory_size {
+        Some(0) => return Err(Failure::Usage("--memory-size needs K ≥ 1".into())),
+        Some(k) => dims.with_memory_size(k),
+        None => dims,
+    };
+    let support_grid = a.support_grid.unwrap_or(dims.support_grid);
+    let total_queries = queries.len() as u64 + a.grid.map_or(0, |g| (g * g) as u64) + (support_grid * support_grid) as u64;
+    let need = total_queries.saturating_mul(bytes_per_query(&dims));
+    let have = mem_available();
+    if need > have / 2 {
+        return Err(Failure::Input(format!(
+            "{total_queries} queries would need about {} MiB of working memory ({} KiB each); {} MiB is available",
+            need >> 20,
+            bytes_per_query(&dims) >> 10,
+            have >> 20
+        )));
+    }
+    let ckpt = load_checkpoint(&a.checkpoint).map_err(|e| Failure::Input(format!("checkpoint {}: {e}", a.checkpoint.display())))?;
+    let model = Model::new(&ckpt.weights, dims).map_err(|e| Failure::Input(format!("checkpoint {}: {e}", a.checkpoint.display())))?;
+
+    // Frames.
+    let mut source: Box<dyn FrameSource> = match (&a.frames, a.stdin, a.size) {
+        (Some(dir), _, _) => Box::new(DirSource::new(dir).map_err(Failure::Input)?),
+        (None, true, Some((w, h))) => Box::new(RawSource::new(std::io::stdin().lock(), w, h).map_err(Failure::Usage)?),
+        (None, true, None) => Box::new(PpmSource::new(std::io::stdin().lock())),
+        _ => return Err(Failure::Usage("give --frames DIR or --stdin".into())),
+    };
+    if let Some(n) = source.len_hint() {
+        if let Some(q) = queries.iter().position(|q| q.t >= n) {
+            return Err(Failure::Input(format!(
+                "query {q} starts at frame {}, but {} holds only {n} frames",
+                queries[q].t,
+                a.frames.as_ref().unwrap().display()
+            )));
+        }
+    }
+
+    // Output.
+    let sink: Box<dyn Write> = match &a.output {
+        Some(p) => Box::new(std::fs::File::create(p).map_err(|e| Failure::Input(format!("output {}: {e}", p.display())))?),
+        None => Box::new(std::io::stdout().lock()),
+    };
+    let mut writer = TrackWriter::new(a.format, BufWriter::new(sink)).map_err(|e| io_fail(e, "writing output"))?;
+    let progress = !a.no_progress && (a.progress || std::io::stderr().is_terminal());
+
+    let opts = TrackerOptions {
+        visibility_threshold: a.visibility_threshold,
+        support_grid: Some(support_grid),
+        par: Par::Rayon(threads),
+    };
+    let mut tracker = Tracker::new(&model, opts);
+    let mut overlay: Option<Overlay> = None;
+    let start = Instant::now();
+    let mut t = 0usize;
+    let result = loop {
+        let frame: Frame = match source.next_frame() {
+            Ok(Some(f)) => f,
+            Ok(None) => break Ok(()),
+            Err(e) => break Err(Failure::Input(e.to_string())),
+        };
+        if t == 0 {
+            if let Some(g) = a.grid {
+                queries.extend(grid_queries(g, frame.width, frame.height));
+            }
+            let (fw, fh) = (frame.width as f32, frame.height as f32);
+            let mut outside = None;
+            for (i, q) in queries.iter_mut().enumerate() {
+                if q.x >= 0.0 && q.y >= 0.0 && q.x <= fw && q.y <= fh {
+                    continue;
+                }
+                if a.clamp_queries {
+                    q.x = q.x.clamp(0.0, fw);
+                    q.y = q.y.clamp(0.0, fh);
+                } else {
+                    outside = Some((i, *q));
+                    break;
+                }
+            }
+            if let Some((i, q)) = outside {
+                break Err(Failure::Input(format!(
+                    "query {i} at ({}, {}) lies outside the {}x{} frame (use --clamp-queries to move it onto the border)",
+                    q.x, q.y, frame.width, frame.height
+                )));
+            }
+            if let Some(e) = queries.iter().find_map(|q| tracker.add_query(q.t, q.x, q.y).err()) {
+                break Err(Failure::Input(e.to_string()));
+            }
+            if let Some(dir) = &a.overlay {
+                match Overlay::new(dir, queries.len()) {
+                    Ok(o) => overlay = Some(o),
+                    Err(e) => break Err(Failure::Input(format!("overlay directory {}: {e}", dir.display()))),
+                }
+            }
+        }
+        let r = match tracker.step(&frame.rgb, frame.width, frame.height) {
+            Ok(r) => r,
+            Err(e) => break Err(Failure::Input(e.to_string())),
+        };
+        let pts: Vec<Option<PointOut>> = r
+            .points
+            .iter()
+            .map(|p| p.map(|p| PointOut { x: p.x, y: p.y, visible: p.visible }))
+            .collect();
+        if let Err(e) = writer.write_frame(t, &pts) {
+            break Err(io_fail(e, "writing output"));
+        }
+        if let Some(o) = overlay.as_mut() {
+            if let Err(e) = o.write(t, &frame, &pts) {
+                break Err(Failure::Input(e));
+            }
+        }
+        t += 1;
+        if progress {
+            let fps = t as f64 / start.elapsed().as_secs_f64().max(1e-9);
+            let total = source.len_hint().map(|n| format!("/{n}")).unwrap_or_default();
+            eprint!("\rframe {t}{total}  {fps:.2} frames/s ");
+        }
+    };
+    if progress {
+        eprintln!();
+    }
+    // Whatever happened, keep what was produced.
+    if !matches!(result, Err(Failure::BrokenPipe)) {
+        writer.finish(&queries).map_err(|e| io_fail(e, "writing output"))?;
+    }
+    result?;
+    if let Some(q) = queries.iter().position(|q| q.t >= t) {
+        return Err(Failure::Input(format!(
+            "query {q} starts at frame {}, but the stream ended after {t} frames",
+            queries[q].t
+        )));
+    }
+    let secs = start.elapsed().as_secs_f64();
+    eprintln!(
+        "trackon: {t} frames, {} queries, {:.2} s ({:.2} frames/s)",
+        queries.len(),
+        secs,
+        t as f64 / secs.max(1e-9)
+    );
+    Ok(())
+}
+
+fn inspect(a: InspectArgs) -> Result<(), Failure> {
+    let ckpt = load_checkpoint(&a.file).map_err(|e| Failure::Input(format!("{}: {e}", a.file.display())))?;
+    let total: usize = ckpt.weights.iter().map(|(_, t)| t.len()).sum();
+    println!("file: {}", a.file.display());
+    println!("tensors: {}  parameters: {total}", ckpt.weights.len());
+    if let Some(args) = &ckpt.args {
+        println!("args: {}", serde_json::Value::Object(args.clone()));
+    }
+    let _ = a.config;
+    Ok(())
+}
+
+fn convert(a: ConvertArgs) -> Result<(), Failure> {
+    let _ = a;
+    Err(Failure::Input("convert is not available yet".into()))
+}

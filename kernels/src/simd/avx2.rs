@@ -1,0 +1,377 @@
+//! AVX2+FMA bodies of the element-wise and row kernels, and the vector math
+//! (`exp`, `erf`) they use. Every function here needs AVX2 and FMA; callers
+//! dispatch through [`crate::cpu::isa`].
+
+use core::arch::x86_64::*;
+
+/// Horizontal sum of 8 lanes.
+#[inline]
+#[target_feature(enable = "avx2,fma")]
+pub(crate) fn hsum(v: __m256) -> f32 {
+    let lo = _mm256_castps256_ps128(v);
+    let hi = _mm256_extractf128_ps::<1>(v);
+    let s = _mm_add_ps(lo, hi);
+    let s = _mm_add_ps(s, _mm_movehl_ps(s, s));
+    let s = _mm_add_ss(s, _mm_shuffle_ps::<0b01>(s, s));
+    _mm_cvtss_f32(s)
+}
+
+/// Horizontal max of 8 lanes.
+#[inline]
+#[target_feature(enable = "avx2,fma")]
+pub(crate) fn hmax(v: __m256) -> f32 {
+    let lo = _mm256_castps256_ps128(v);
+    let hi = _mm256_extractf128_ps::<1>(v);
+    let s = _mm_max_ps(lo, hi);
+    let s = _mm_max_ps(s, _mm_movehl_ps(s, s));
+    let s = _mm_max_ss(s, _mm_shuffle_ps::<0b01>(s, s));
+    _mm_cvtss_f32(s)
+}
+
+/// `e^x` per lane (Cephes polynomial, about 1 ulp); `x < -87.33` gives 0,
+/// `x > 88.37` gives +inf, NaN propagates.
+#[inline]
+#[target_feature(enable = "avx2,fma")]
+pub(crate) fn exp_ps(x: __m256) -> __m256 {
+    let hi = _mm256_set1_ps(88.376_26);
+    let lo = _mm256_set1_ps(-87.336_55);
+    let xc = _mm256_max_ps(_mm256_min_ps(x, hi), lo);
+    let fx = _mm256_round_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(_mm256_mul_ps(
+        xc,
+        _mm256_set1_ps(core::f32::consts::LOG2_E),
+    ));
+    let r = _mm256_fnmadd_ps(fx, _mm256_set1_ps(0.693_359_4), xc);
+    let r = _mm256_fnmadd_ps(fx, _mm256_set1_ps(-2.121_944_4e-4), r);
+    let mut y = _mm256_set1_ps(1.987_569_1e-4);
+    y = _mm256_fmadd_ps(y, r, _mm256_set1_ps(1.398_2e-3));
+    y = _mm256_fmadd_ps(y, r, _mm256_set1_ps(8.333_452e-3));
+    y = _mm256_fmadd_ps(y, r, _mm256_set1_ps(4.166_579_6e-2));
+    y = _mm256_fmadd_ps(y, r, _mm256_set1_ps(1.666_666_5e-1));
+    y = _mm256_fmadd_ps(y, r, _mm256_set1_ps(5.000_000_1e-1));
+    let r2 = _mm256_mul_ps(r, r);
+    y = _mm256_fmadd_ps(y, r2, _mm256_add_ps(r, _mm256_set1_ps(1.0)));
+    // 2^fx; fx in [-126, 128)
+    let n = _mm256_cvtps_epi32(fx);
+    let pow2 = _mm256_castsi256_ps(_mm256_slli_epi32::<23>(_mm256_add_epi32(n, _mm256_set1_epi32(127))));
+    let mut out = _mm256_mul_ps(y, pow2);
+    // x > 88.37 → inf (pow2 overflows to inf only for n = 128)
+    out = _mm256_blendv_ps(out, _mm256_set1_ps(f32::INFINITY), _mm256_cmp_ps::<_CMP_GT_OQ>(x, hi));
+    out = _mm256_blendv_ps(out, _mm256_setzero_ps(), _mm256_cmp_ps::<_CMP_LT_OQ>(x, lo));
+    // NaN in → NaN out
+    _mm256_blendv_ps(out, x, _mm256_cmp_ps::<_CMP_UNORD_Q>(x, x))
+}
+
+#[inline]
+#[target_feature(enable = "avx2,fma")]
+fn poly(s: __m256, c: &[f32]) -> __m256 {
+    // c[0] + s·(c[1] + s·(… c[n-1]))
+    let mut acc = _mm256_set1_ps(c[c.len() - 1]);
+    for &k in c[..c.len() - 1].iter().rev() {
+        acc = _mm256_fmadd_ps(acc, s, _mm256_set1_ps(k));
+    }
+    acc
+}
+
+/// `erf(x)` per lane: the FreeBSD/musl `erff` algorithm (same coefficients
+/// and intervals) with every branch evaluated and blended; within 1e-6
+/// relative of libm's `erff`.
+#[inline]
+#[target_feature(enable = "avx2,fma")]
+pub(crate) fn erf_ps(x: __m256) -> __m256 {
+    const PP: [f32; 5] = [1.283_791_7e-1, -3.250_421e-1, -2.848_175e-2, -5.770_270_2e-3, -2.376_301_7e-5];
+    const QQ: [f32; 6] = [1.0, 3.979_172e-1, 6.502_225e-2, 5.081_306e-3, 1.324_947_4e-4, -3.960_228e-6];
+    const PA: [f32; 7] = [
+        -2.362_118_6e-3,
+        4.148_561e-1,
+        -3.722_078_8e-1,
+        3.183_466_2e-1,
+        -1.108_946_9e-1,
+        3.547_830_5e-2,
+        -2.166_375_5e-3,
+    ];
+    const QA: [f32; 7] =
+        [1.0, 1.064_208_8e-1, 5.403_979_5e-1, 7.182_865_6e-2, 1.261_712_1e-1, 1.363_708_4e-2, 1.198_450_0e-2];
+    const RA: [f32; 8] = [
+        -9.864_944e-3,
+        -6.938_586e-1,
+        -1.055_862_6e1,
+        -6.237_533e1,
+        -1.623_966_7e2,
+        -1.846_050_9e2,
+        -8.128_744e1,
+        -9.814_329,
+    ];
+    const SA: [f32; 9] = [
+        1.0,
+        1.965_127_2e1,
+        1.376_577_6e2,
+        4.345_658_9e2,
+        6.453_872_7e2,
+        4.290_081_5e2,
+        1.086_350_0e2,
+        6.570_249_6,
+        -6.042_441_4e-2,
+    ];
+    const RB: [f32; 7] =
+        [-9.864_943e-3, -7.992_833e-1, -1.775_795_6e1, -1.606_363_8e2, -6.375_664_7e2, -1.025_095_1e3, -4.835_192e2];
+    const SB: [f32; 8] = [
+        1.0,
+        3.033_806e1,
+        3.257_925e2,
+        1.536_729_6e3,
+        3.199_858_2e3,
+        2.553_050_3e3,
+        4.745_285_3e2,
+        -2.244_095_2e1,
+    ];
+    const ERX: f32 = 8.450_629e-1;
+    let sign_mask = _mm256_set1_ps(-0.0);
+    let ax = _mm256_andnot_ps(sign_mask, x);
+    let sign = _mm256_and_ps(sign_mask, x);
+    let one = _mm256_set1_ps(1.0);
+    // |x| < 0.84375: x + x·P(z)/Q(z), z = x²
+    let z = _mm256_mul_ps(x, x);
+    let small = _mm256_fmadd_ps(x, _mm256_div_ps(poly(z, &PP), poly(z, &QQ)), x);
+    // 0.84375 ≤ |x| < 1.25: erx + P(s)/Q(s), s = |x| − 1
+    let s1 = _mm256_sub_ps(ax, one);
+    let mid = _mm256_add_ps(_mm256_set1_ps(ERX), _mm256_div_ps(poly(s1, &PA), poly(s1, &QA)));
+    // 1.25 ≤ |x| < 6: 1 − exp(−z²−0.5625)·exp((z−x)(z+x) + R/S)/x
+    let s = _mm256_div_ps(one, _mm256_mul_ps(ax, ax));
+    let near = _mm256_cmp_ps::<_CMP_LT_OQ>(ax, _mm256_set1_ps(1.0 / 0.35));
+    let r = _mm256_blendv_ps(poly(s, &RB), poly(s, &RA), near);
+    let bs = _mm256_blendv_ps(poly(s, &SB), poly(s, &SA), near);
+    let zt = _mm256_castsi256_ps(_mm256_and_si256(_mm256_castps_si256(ax), _mm256_set1_epi32(0xffff_e000_u32 as i32)));
+    let e1 = exp_ps(_mm256_fnmadd_ps(zt, zt, _mm256_set1_ps(-0.5625)));
+    let e2 = exp_ps(_mm256_fmadd_ps(_mm256_sub_ps(zt, ax), _mm256_add_ps(zt, ax), _mm256_div_ps(r, bs)));
+    let far = _mm256_sub_ps(one, _mm256_div_ps(_mm256_mul_ps(e1, e2), ax));
+    let mut y = _mm256_blendv_ps(far, mid, _mm256_cmp_ps::<_CMP_LT_OQ>(ax, _mm256_set1_ps(1.25)));
+    y = _mm256_blendv_ps(y, one, _mm256_cmp_ps::<_CMP_GE_OQ>(ax, _mm256_set1_ps(6.0)));
+    y = _mm256_or_ps(y, sign);
+    let out = _mm256_blendv_ps(y, small, _mm256_cmp_ps::<_CMP_LT_OQ>(ax, _mm256_set1_ps(0.84375)));
+    // NaN in → NaN out
+    _mm256_blendv_ps(out, x, _mm256_cmp_ps::<_CMP_UNORD_Q>(x, x))
+}
+
+/// Exact GELU `0.5·x·(1 + erf(x/√2))` per lane.
+#[inline]
+#[target_feature(enable = "avx2,fma")]
+pub(crate) fn gelu_ps(x: __m256) -> __m256 {
+    let e = erf_ps(_mm256_mul_ps(x, _mm256_set1_ps(core::f32::consts::FRAC_1_SQRT_2)));
+    _mm256_mul_ps(_mm256_mul_ps(_mm256_set1_ps(0.5), x), _mm256_add_ps(_mm256_set1_ps(1.0), e))
+}
+
+/// GELU in place over a slice.
+#[target_feature(enable = "avx2,fma")]
+pub(crate) fn gelu(x: &mut [f32]) {
+    let mut chunks = x.chunks_exact_mut(8);
+    for c in &mut chunks {
+        // SAFETY: c holds exactly 8 floats.
+        unsafe { _mm256_storeu_ps(c.as_mut_ptr(), gelu_ps(_mm256_loadu_ps(c.as_ptr()))) };
+    }
+    let rest = chunks.into_remainder();
+    if !rest.is_empty() {
+        let mut buf = [0.0f32; 8];
+        buf[..rest.len()].copy_from_slice(rest);
+        // SAFETY: buf holds 8 floats.
+        unsafe { _mm256_storeu_ps(buf.as_mut_ptr(), gelu_ps(_mm256_loadu_ps(buf.as_ptr()))) };
+        rest.copy_from_slice(&buf[..rest.len()]);
+    }
+}
+
+/// `max(x, 0)` in place.
+#[target_feature(enable = "avx2,fma")]
+pub(crate) fn relu(x: &mut [f32]) {
+    let z = _mm256_setzero_ps();
+    let mut chunks = x.chunks_exact_mut(8);
+    for c in &mut chunks {
+        // SAFETY: c holds exactly 8 floats.
+        unsafe { _mm256_storeu_ps(c.as_mut_ptr(), _mm256_max_ps(_mm256_loadu_ps(c.as_ptr()), z)) };
+    }
+    for v in chunks.into_remainder() {
+        *v = v.max(0.0);
+    }
+}
+
+/// Loads up to 8 floats of `x` (missing lanes = `fill`).
+#[inline]
+#[target_feature(enable = "avx2,fma")]
+pub(crate) fn load_partial(x: &[f32], fill: f32) -> __m256 {
+    let mut buf = [fill; 8];
+    let n = x.len().min(8);
+    buf[..n].copy_from_slice(&x[..n]);
+    // SAFETY: buf holds 8 floats.
+    unsafe { _mm256_loadu_ps(buf.as_ptr()) }
+}
+
+/// Σ a·b.
+#[inline]
+#[target_feature(enable = "avx2,fma")]
+pub(crate) fn dot(a: &[f32], b: &[f32]) -> f32 {
+    let n = a.len().min(b.len());
+    let (mut s0, mut s1) = (_mm256_setzero_ps(), _mm256_setzero_ps());
+    let mut i = 0;
+    while i + 16 <= n {
+        // SAFETY: i + 16 ≤ n ≤ both lengths.
+        unsafe {
+            s0 = _mm256_fmadd_ps(_mm256_loadu_ps(a.as_ptr().add(i)), _mm256_loadu_ps(b.as_ptr().add(i)), s0);
+            s1 = _mm256_fmadd_ps(_mm256_loadu_ps(a.as_ptr().add(i + 8)), _mm256_loadu_ps(b.as_ptr().add(i + 8)), s1);
+        }
+        i += 16;
+    }
+    if i + 8 <= n {
+        // SAFETY: i + 8 ≤ n ≤ both lengths.
+        unsafe {
+            s0 = _mm256_fmadd_ps(_mm256_loadu_ps(a.as_ptr().add(i)), _mm256_loadu_ps(b.as_ptr().add(i)), s0);
+        }
+        i += 8;
+    }
+    let mut s = hsum(_mm256_add_ps(s0, s1));
+    for j in i..n {
+        s += a[j] * b[j];
+    }
+    s
+}
+
+/// `y += alpha · x`.
+#[inline]
+#[target_feature(enable = "avx2,fma")]
+pub(crate) fn axpy(alpha: f32, x: &[f32], y: &mut [f32]) {
+    let n = x.len().min(y.len());
+    let va = _mm256_set1_ps(alpha);
+    let mut i = 0;
+    while i + 8 <= n {
+        // SAFETY: i + 8 ≤ n ≤ both lengths.
+        unsafe {
+            let p = y.as_mut_ptr().add(i);
+            _mm256_storeu_ps(p, _mm256_fmadd_ps(va, _mm256_loadu_ps(x.as_ptr().add(i)), _mm256_loadu_ps(p)));
+        }
+        i += 8;
+    }
+    for j in i..n {
+        y[j] += alpha * x[j];
+    }
+}
+
+/// `y *= alpha`.
+#[inline]
+#[target_feature(enable = "avx2,fma")]
+pub(crate) fn scale(alpha: f32, y: &mut [f32]) {
+    let va = _mm256_set1_ps(alpha);
+    let mut chunks = y.chunks_exact_mut(8);
+    for c in &mut chunks {
+        // SAFETY: c holds exactly 8 floats.
+        unsafe { _mm256_storeu_ps(c.as_mut_ptr(), _mm256_mul_ps(va, _mm256_loadu_ps(c.as_ptr()))) };
+    }
+    for v in chunks.into_remainder() {
+        *v *= alpha;
+    }
+}
+
+/// Softmax over each row of `n` values, max-subtracted, in place.
+#[target_feature(enable = "avx2,fma")]
+pub(crate) fn softmax_rows(x: &mut [f32], n: usize) {
+    for row in x.chunks_exact_mut(n) {
+        let mut vm = _mm256_set1_ps(f32::NEG_INFINITY);
+        let mut chunks = row.chunks_exact(8);
+        for c in &mut chunks {
+            vm = _mm256_max_ps(vm, load_partial(c, f32::NEG_INFINITY));
+        }
+        let mut m = hmax(vm);
+        for &v in chunks.remainder() {
+            m = m.max(v);
+        }
+        let vmx = _mm256_set1_ps(m);
+        let mut vs = _mm256_setzero_ps();
+        let mut chunks = row.chunks_exact_mut(8);
+        for c in &mut chunks {
+            // SAFETY: c holds exactly 8 floats.
+            unsafe {
+                let e = exp_ps(_mm256_sub_ps(_mm256_loadu_ps(c.as_ptr()), vmx));
+                vs = _mm256_add_ps(vs, e);
+                _mm256_storeu_ps(c.as_mut_ptr(), e);
+            }
+        }
+        let rest = chunks.into_remainder();
+        let mut s = 0.0;
+        if !rest.is_empty() {
+            let mut buf = [f32::NEG_INFINITY; 8];
+            buf[..rest.len()].copy_from_slice(rest);
+            // SAFETY: buf holds 8 floats.
+            unsafe {
+                let e = exp_ps(_mm256_sub_ps(_mm256_loadu_ps(buf.as_ptr()), vmx));
+                _mm256_storeu_ps(buf.as_mut_ptr(), e);
+            }
+            rest.copy_from_slice(&buf[..rest.len()]);
+            s = rest.iter().sum::<f32>();
+        }
+        s += hsum(vs);
+        scale(1.0 / s, row);
+    }
+}
+
+/// LayerNorm of each row of `d` values (biased variance), `x` → `out`
+/// (`out` may be `x` itself through [`layer_norm_inplace`]).
+#[target_feature(enable = "avx2,fma")]
+fn layer_norm_row(x: &[f32], out: &mut [f32], gamma: &[f32], beta: &[f32], eps: f32) {
+    let d = x.len();
+    let mut vs = _mm256_setzero_ps();
+    let mut i = 0;
+    while i + 8 <= d {
+        // SAFETY: i + 8 ≤ d.
+        vs = _mm256_add_ps(vs, unsafe { _mm256_loadu_ps(x.as_ptr().add(i)) });
+        i += 8;
+    }
+    let mut s = hsum(vs);
+    for &v in &x[i..] {
+        s += v;
+    }
+    let mean = s / d as f32;
+    let vmean = _mm256_set1_ps(mean);
+    let mut vv = _mm256_setzero_ps();
+    i = 0;
+    while i + 8 <= d {
+        // SAFETY: i + 8 ≤ d.
+        let c = _mm256_sub_ps(unsafe { _mm256_loadu_ps(x.as_ptr().add(i)) }, vmean);
+        vv = _mm256_fmadd_ps(c, c, vv);
+        i += 8;
+    }
+    let mut var = hsum(vv);
+    for &v in &x[i..] {
+        var += (v - mean) * (v - mean);
+    }
+    let inv = 1.0 / libm::sqrtf(var / d as f32 + eps);
+    let vinv = _mm256_set1_ps(inv);
+    i = 0;
+    while i + 8 <= d {
+        // SAFETY: i + 8 ≤ d = out.len() = gamma.len() = beta.len() (checked by caller).
+        unsafe {
+            let c = _mm256_mul_ps(_mm256_sub_ps(_mm256_loadu_ps(x.as_ptr().add(i)), vmean), vinv);
+            let r = _mm256_fmadd_ps(c, _mm256_loadu_ps(gamma.as_ptr().add(i)), _mm256_loadu_ps(beta.as_ptr().add(i)));
+            _mm256_storeu_ps(out.as_mut_ptr().add(i), r);
+        }
+        i += 8;
+    }
+    for j in i..d {
+        out[j] = (x[j] - mean) * inv * gamma[j] + beta[j];
+    }
+}
+
+/// LayerNorm of rows of `d`, `x` → `out`.
+#[target_feature(enable = "avx2,fma")]
+pub(crate) fn layer_norm_to(x: &[f32], out: &mut [f32], d: usize, gamma: &[f32], beta: &[f32], eps: f32) {
+    let (g, b) = (&gamma[..d], &beta[..d]);
+    for (xr, or) in x.chunks_exact(d).zip(out.chunks_exact_mut(d)) {
+        layer_norm_row(xr, or, g, b, eps);
+    }
+}
+
+/// LayerNorm of rows of `d`, in place.
+#[target_feature(enable = "avx2,fma")]
+pub(crate) fn layer_norm_inplace(x: &mut [f32], d: usize, gamma: &[f32], beta: &[f32], eps: f32) {
+    let (g, b) = (&gamma[..d], &beta[..d]);
+    let mut tmp = alloc::vec![0.0f32; d];
+    for row in x.chunks_exact_mut(d) {
+        tmp.copy_from_slice(row);
+        layer_norm_row(&tmp, row, g, b, eps);
+    }
+}

@@ -1,0 +1,225 @@
+//! Every dispatched kernel against its scalar twin over awkward sizes
+//! (1, 3, 7, 63, 64, 65, 1023, non-multiples of the register tile, strided
+//! views), by relative error. On a machine without AVX2+FMA, or under
+//! `TRACKON_FORCE_SCALAR=1`, both sides run the scalar path and the
+//! comparison still checks the blocked scalar GEMM against the naive one.
+
+mod common;
+
+use common::rel_err;
+use trackon_kernels::Par;
+use trackon_kernels::activation::{gelu, gelu_slice_scalar, relu, relu_scalar, softmax_rows, softmax_rows_scalar};
+use trackon_kernels::gemm::{Act, MatMut, MatRef, gemm, gemm_faer, gemm_scalar, linear};
+use trackon_kernels::norm::{layer_norm, layer_norm_scalar, layer_norm_to};
+
+/// Deterministic pseudo-random values in [-1, 1).
+pub fn rand_vec(n: usize, seed: u64) -> Vec<f32> {
+    let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15).wrapping_add(1);
+    (0..n)
+        .map(|_| {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            ((s >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+        })
+        .collect()
+}
+
+const SIZES: [usize; 9] = [1, 3, 7, 16, 63, 64, 65, 97, 1023];
+
+#[test]
+fn reports_isa() {
+    eprintln!("kernel ISA: {:?} (forced scalar: {})", trackon_kernels::cpu::isa(), trackon_kernels::cpu::forced_scalar());
+}
+
+fn check_gemm(m: usize, n: usize, k: usize, trans_a: bool, trans_b: bool, beta: f32, par: Par) {
+    let a = rand_vec(m * k, (m * 31 + k) as u64);
+    let b = rand_vec(k * n, (k * 17 + n) as u64);
+    let av = if trans_a { MatRef::row_major(&a, k, m).t() } else { MatRef::row_major(&a, m, k) };
+    let bv = if trans_b { MatRef::row_major(&b, n, k).t() } else { MatRef::row_major(&b, k, n) };
+    // C with a padded row stride (a strided view)
+    let ldc = n + 3;
+    let c0 = rand_vec(m * ldc, 7);
+    let mut want = c0.clone();
+    gemm_scalar(1.5, av, bv, beta, MatMut { data: &mut want, rows: m, cols: n, rs: ldc, cs: 1 });
+    let mut got = if beta == 0.0 { vec![f32::NAN; m * ldc] } else { c0.clone() };
+    if beta == 0.0 {
+        // padding must stay untouched even though C is not read
+        for i in 0..m {
+            got[i * ldc + n..(i + 1) * ldc].copy_from_slice(&c0[i * ldc + n..(i + 1) * ldc]);
+        }
+    }
+    gemm(1.5, av, bv, beta, MatMut { data: &mut got, rows: m, cols: n, rs: ldc, cs: 1 }, par);
+    let e = rel_err(&got, &want);
+    assert!(e < 1e-5, "gemm {m}x{n}x{k} ta={trans_a} tb={trans_b} beta={beta} {par:?}: rel err {e:e}");
+}
+
+#[test]
+fn gemm_matches_scalar_awkward_shapes() {
+    for &m in &SIZES[..8] {
+        for &n in &[1usize, 7, 16, 17, 65] {
+            for &k in &[1usize, 3, 64, 257] {
+                check_gemm(m, n, k, false, true, 0.0, Par::Seq);
+            }
+        }
+    }
+    check_gemm(1023, 65, 63, false, false, 0.0, Par::Seq);
+    check_gemm(63, 1023, 7, true, false, 1.0, Par::Seq);
+    check_gemm(65, 97, 300, true, true, 0.5, Par::Seq);
+}
+
+#[test]
+fn gemm_threads_match_scalar() {
+    for (m, n, k) in [(300, 200, 70), (97, 1023, 65), (1023, 64, 128), (6, 4000, 100)] {
+        for beta in [0.0, 1.0, -0.5] {
+            check_gemm(m, n, k, false, true, beta, Par::Rayon(2));
+            check_gemm(m, n, k, true, false, beta, Par::Rayon(3));
+        }
+    }
+}
+
+#[test]
+fn gemm_column_major_c_and_faer() {
+    // column-major C (rs = 1) and faer on the same views
+    let (m, n, k) = (65, 33, 129);
+    let a = rand_vec(m * k, 1);
+    let b = rand_vec(k * n, 2);
+    let av = MatRef::row_major(&a, m, k);
+    let bv = MatRef::row_major(&b, k, n);
+    let mut want = vec![0.0; m * n];
+    gemm_scalar(1.0, av, bv, 0.0, MatMut { data: &mut want, rows: m, cols: n, rs: 1, cs: m });
+    for par in [Par::Seq, Par::Rayon(2)] {
+        let mut got = vec![f32::NAN; m * n];
+        gemm(1.0, av, bv, 0.0, MatMut { data: &mut got, rows: m, cols: n, rs: 1, cs: m }, par);
+        assert!(rel_err(&got, &want) < 1e-5);
+        let mut gf = vec![f32::NAN; m * n];
+        gemm_faer(1.0, av, bv, 0.0, MatMut { data: &mut gf, rows: m, cols: n, rs: 1, cs: m }, par);
+        assert!(rel_err(&gf, &want) < 1e-5);
+    }
+}
+
+#[test]
+fn gemm_k_zero_scales_c() {
+    let mut c = vec![2.0f32; 12];
+    gemm(1.0, MatRef::row_major(&[], 3, 0), MatRef::row_major(&[], 0, 4), 0.5, MatMut::row_major(&mut c, 3, 4), Par::Seq);
+    assert!(c.iter().all(|&v| v == 1.0));
+    let mut c = vec![f32::NAN; 12];
+    gemm(1.0, MatRef::row_major(&[], 3, 0), MatRef::row_major(&[], 0, 4), 0.0, MatMut::row_major(&mut c, 3, 4), Par::Seq);
+    assert!(c.iter().all(|&v| v == 0.0));
+}
+
+fn linear_ref(x: &[f32], m: usize, k: usize, w: &[f32], n: usize, bias: Option<&[f32]>, act: Act) -> Vec<f32> {
+    let mut y = vec![0.0; m * n];
+    gemm_scalar(1.0, MatRef::row_major(x, m, k), MatRef::row_major(w, n, k).t(), 0.0, MatMut::row_major(&mut y, m, n));
+    for row in y.chunks_exact_mut(n) {
+        for (j, v) in row.iter_mut().enumerate() {
+            if let Some(b) = bias {
+                *v += b[j];
+            }
+            *v = match act {
+                Act::None => *v,
+                Act::Relu => v.max(0.0),
+                Act::Gelu => trackon_kernels::activation::gelu_scalar(*v),
+            };
+        }
+    }
+    y
+}
+
+#[test]
+fn linear_fused_epilogue_matches_scalar() {
+    for (m, k, n) in [(1, 64, 64), (7, 33, 17), (65, 64, 256), (405, 256, 1024), (13, 300, 16), (64, 1023, 3)] {
+        let x = rand_vec(m * k, 3);
+        let w = rand_vec(n * k, 4);
+        let b = rand_vec(n, 5);
+        for act in [Act::None, Act::Relu, Act::Gelu] {
+            for bias in [None, Some(&b[..])] {
+                let want = linear_ref(&x, m, k, &w, n, bias, act);
+                for par in [Par::Seq, Par::Rayon(2)] {
+                    let mut y = vec![f32::NAN; m * n];
+                    linear(&x, m, k, &w, n, bias, act, &mut y, par);
+                    let e = rel_err(&y, &want);
+                    assert!(e < 1e-5, "linear {m}x{k}->{n} {act:?} bias={} {par:?}: {e:e}", bias.is_some());
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn gelu_matches_libm_erf() {
+    // dense sweep over [-10, 10] plus specials; erf compared through GELU:
+    // |gelu_simd − gelu_libm| ≤ 1e-6·|0.5x|·max(|1 + erf|, …) is implied by
+    // erf within 1e-6 relative, checked directly below.
+    let mut x: Vec<f32> = (-200_000..=200_000).map(|i| i as f32 * 5e-5).collect();
+    x.extend([0.0, -0.0, 1e-30, -1e-30, 5.9999, 6.0, 6.0001, 30.0, -30.0, 1e-8, 0.84375, 1.25, 2.857_143]);
+    let mut got = x.clone();
+    gelu(&mut got);
+    let mut want = x.clone();
+    gelu_slice_scalar(&mut want);
+    for (i, (&g, &w)) in got.iter().zip(&want).enumerate() {
+        // back out erf: erf = 2·gelu/x − 1 is ill-conditioned for x→0, so
+        // compare gelu itself against 1e-6 of |x| (erf error scaled by 0.5·|x|)
+        let tol = 1e-6 * x[i].abs() * 0.5 + 1e-37;
+        assert!((g - w).abs() <= tol, "gelu({}) = {g}, libm {w}", x[i]);
+    }
+    for len in SIZES {
+        let v = rand_vec(len, len as u64);
+        let mut a = v.iter().map(|t| t * 4.0).collect::<Vec<_>>();
+        let mut b = a.clone();
+        gelu(&mut a);
+        gelu_slice_scalar(&mut b);
+        assert!(rel_err(&a, &b) < 1e-6, "gelu len {len}");
+    }
+    let mut n = [f32::NAN, f32::INFINITY, f32::NEG_INFINITY];
+    gelu(&mut n);
+    assert!(n[0].is_nan() && n[1] == f32::INFINITY);
+}
+
+#[test]
+fn relu_matches_scalar() {
+    for len in SIZES {
+        let mut a = rand_vec(len, 9);
+        let mut b = a.clone();
+        relu(&mut a);
+        relu_scalar(&mut b);
+        assert_eq!(a, b);
+    }
+}
+
+#[test]
+fn softmax_matches_scalar() {
+    for n in SIZES {
+        for rows in [1usize, 3] {
+            let v: Vec<f32> = rand_vec(n * rows, n as u64).iter().map(|t| t * 30.0).collect();
+            let mut a = v.clone();
+            let mut b = v.clone();
+            softmax_rows(&mut a, n);
+            softmax_rows_scalar(&mut b, n);
+            assert!(rel_err(&a, &b) < 1e-6, "softmax n={n}: {:e}", rel_err(&a, &b));
+        }
+    }
+    // -inf entries (masked logits)
+    let mut a = vec![f32::NEG_INFINITY, 1.0, 2.0, f32::NEG_INFINITY, 0.5, 0.0, -1.0, 3.0, 1.0];
+    let mut b = a.clone();
+    softmax_rows(&mut a, 9);
+    softmax_rows_scalar(&mut b, 9);
+    assert!(rel_err(&a, &b) < 1e-6);
+}
+
+#[test]
+fn layer_norm_matches_scalar() {
+    for d in SIZES {
+        let x: Vec<f32> = rand_vec(d * 5, d as u64).iter().map(|t| t * 3.0 + 1.0).collect();
+        let g = rand_vec(d, 11);
+        let bt = rand_vec(d, 12);
+        let mut a = x.clone();
+        let mut b = x.clone();
+        layer_norm(&mut a, d, &g, &bt, 1e-5);
+        layer_norm_scalar(&mut b, d, &g, &bt, 1e-5);
+        assert!(rel_err(&a, &b) < 1e-5, "layer_norm d={d}: {:e}", rel_err(&a, &b));
+        let mut c = vec![f32::NAN; x.len()];
+        layer_norm_to(&x, &mut c, d, &g, &bt, 1e-5);
+        assert!(rel_err(&c, &b) < 1e-5);
+    }
+}

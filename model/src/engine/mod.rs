@@ -1,0 +1,21 @@
+//! The streaming engine: a loaded [`Model`] and a [`Tracker`] that takes one
+//! frame at a time and returns every started query's position and
+//! visibility.
+//!
+//! Per frame (TRACKON_V1.md §5): encode the frame (`f_t`), start the queries
+//! whose start frame it is (`q_init` sampled from `f_t`), spatial-memory
+//! read, feature decoder (`h_t`), query decoder with context memory,
+//! correlation + re-ranking, `projection2` + correlation + argmax, offset
+//! head, visibility head, memory write. Only started queries are computed:
+//! a query that has not started is masked everywhere in the reference, so
+//! leaving it out changes nothing for the others.
+
+mod dims;
+mod load;
+mod model;
+mod tracker;
+
+pub use dims::ModelDims;
+pub use load::{LoadedCheckpoint, load_checkpoint};
+pub use model::Model;
+pub use tracker::{EngineError, FrameInternals, FrameResult, TrackedPoint, Tracker, TrackerOptions};

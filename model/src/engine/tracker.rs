@@ -1,0 +1,421 @@
+//! The online tracker: queries, memories and the per-frame step.
+
+use super::model::Model;
+use crate::tracker::levels::Pyramid;
+use crate::tracker::correlation::CorrTarget;
+use crate::tracker::query_init::{model_to_raw, raw_to_model, support_grid};
+use std::fmt;
+use trackon_kernels::Par;
+use trackon_kernels::activation::sigmoid;
+use trackon_kernels::select::argmax;
+use trackon_memory::QueryRing;
+
+/// Run-time options of a [`Tracker`].
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct TrackerOptions {
+    /// Visibility threshold τ: output `visible = sigmoid(v) > τ`, memory
+    /// occlusion flag `sigmoid(v) < τ`. `None`: the model configuration's.
+    pub visibility_threshold: Option<f32>,
+    /// Side of the support grid of extra queries started at frame 0
+    /// (`Some(0)` turns it off; `None`: the configuration's, 20 officially).
+    /// The support queries take part in query self-attention, so changing
+    /// this changes the results (the official evaluation uses 20).
+    pub support_grid: Option<usize>,
+    /// Threads for the kernels.
+    pub par: Par,
+}
+
+impl Default for TrackerOptions {
+    fn default() -> Self {
+        Self { visibility_threshold: None, support_grid: None, par: Par::Seq }
+    }
+}
+
+/// A failure of [`Tracker::step`] or [`Tracker::add_query`].
+#[derive(Clone, Debug, PartialEq)]
+pub enum EngineError {
+    /// A frame's size differs from the first frame's.
+    FrameSize {
+        /// Index of the offending frame.
+        frame: usize,
+        /// `(width, height)` of the first frame.
+        expected: (usize, usize),
+        /// `(width, height)` received.
+        found: (usize, usize),
+    },
+    /// The pixel buffer does not hold `width·height·3` bytes.
+    FrameBuffer {
+        /// Index of the offending frame.
+        frame: usize,
+        /// Bytes needed.
+        expected: usize,
+        /// Bytes given.
+        found: usize,
+    },
+    /// A query was added with a start frame already processed.
+    QueryInPast {
+        /// Requested start frame.
+        t: usize,
+        /// The next frame the tracker will process.
+        next: usize,
+    },
+    /// A query coordinate is not finite.
+    QueryNotFinite,
+}
+
+impl fmt::Display for EngineError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            EngineError::FrameSize { frame, expected, found } => write!(
+                f,
+                "frame {frame} is {}x{}, but the first frame is {}x{}",
+                found.0, found.1, expected.0, expected.1
+            ),
+            EngineError::FrameBuffer { frame, expected, found } => {
+                write!(f, "frame {frame}: pixel buffer holds {found} bytes, expected {expected}")
+            }
+            EngineError::QueryInPast { t, next } => {
+                write!(f, "query starts at frame {t}, but frame {next} is next: queries cannot start in the past")
+            }
+            EngineError::QueryNotFinite => f.write_str("query coordinates must be finite"),
+        }
+    }
+}
+
+impl std::error::Error for EngineError {}
+
+/// One query's output in one frame.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct TrackedPoint {
+    /// Column in raw pixels.
+    pub x: f32,
+    /// Row in raw pixels.
+    pub y: f32,
+    /// `sigmoid(vis_logit) > τ`.
+    pub visible: bool,
+    /// The visibility logit `v`.
+    pub vis_logit: f32,
+}
+
+/// Result of one [`Tracker::step`].
+#[derive(Clone, Debug, PartialEq)]
+pub struct FrameResult {
+    /// Frame index (0-based).
+    pub frame: usize,
+    /// One entry per user query in the order added; `None` before its start.
+    pub points: Vec<Option<TrackedPoint>>,
+}
+
+/// Per-stage tensors of one frame for the started queries, in the
+/// reference's query order (user queries, then the support grid): for
+/// parity tests and debugging. `n` rows each; `golden_index[i]` is the
+/// reference's query index of row `i`.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct FrameInternals {
+    /// Reference index of each row (`user index`, or `N_user + grid index`).
+    pub golden_index: Vec<usize>,
+    /// `(P, D)` frame tokens.
+    pub f_t: Vec<f32>,
+    /// `(P, D)` feature-decoder output.
+    pub h_t: Vec<f32>,
+    /// `(n, D)` initial queries.
+    pub q_init: Vec<f32>,
+    /// `(n, D)` spatial-memory read.
+    pub q_init_t: Vec<f32>,
+    /// `(n, D)` query decoder output before projection1.
+    pub qdec_out: Vec<f32>,
+    /// `(n, D)` after projection1.
+    pub q_proj1: Vec<f32>,
+    /// `(n, P)` first correlation.
+    pub c1: Vec<f32>,
+    /// `(n, K)` top-k patch indices.
+    pub topk_idx: Vec<usize>,
+    /// `(n, D)` re-ranked queries.
+    pub q_rerank: Vec<f32>,
+    /// `(n, P)` second correlation.
+    pub c2: Vec<f32>,
+    /// `(n)` argmax of c2.
+    pub c2_argmax: Vec<usize>,
+    /// `(n, 2)` final points in model pixels.
+    pub p_head: Vec<f32>,
+    /// `(n)` visibility logits.
+    pub vis_logit: Vec<f32>,
+    /// `(n, D)` spatial-memory entries written.
+    pub q_aug: Vec<f32>,
+}
+
+/// Who a started query is.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord)]
+enum Owner {
+    User(usize),
+    Grid(usize),
+}
+
+/// A user query before and after it starts.
+#[derive(Clone, Copy, Debug)]
+struct UserQuery {
+    t: usize,
+    xy: [f32; 2],
+    row: Option<usize>,
+}
+
+/// Follows queries through a stream of frames, one [`step`](Self::step) per
+/// frame. Memory is fixed per started query: the rings hold
+/// `max(Kc, Ks)` slots of `D` floats.
+pub struct Tracker<'m> {
+    model: &'m Model,
+    par: Par,
+    threshold: f32,
+    grid: usize,
+    users: Vec<UserQuery>,
+    /// Owner of each ring row, in the order rows were added.
+    rows: Vec<Owner>,
+    /// Ring rows in the reference's order (users by index, then the grid).
+    order: Vec<usize>,
+    /// `(rows, D)` initial query features.
+    q_init: Vec<f32>,
+    /// `(rows, 2)` model-pixel start positions (only for the record).
+    spatial: QueryRing,
+    context: QueryRing,
+    next_frame: usize,
+    frame_wh: Option<(usize, usize)>,
+    record: bool,
+    last_internals: Option<FrameInternals>,
+}
+
+impl<'m> Tracker<'m> {
+    /// A tracker over `model` with no query yet.
+    pub fn new(model: &'m Model, opts: TrackerOptions) -> Self {
+        let (kc, ks) = model.memory_sizes();
+        let d = model.dims.dim();
+        Self {
+            model,
+            par: opts.par,
+            threshold: opts.visibility_threshold.unwrap_or(model.dims.visibility_threshold),
+            grid: opts.support_grid.unwrap_or(model.dims.support_grid),
+            users: Vec::new(),
+            rows: Vec::new(),
+            order: Vec::new(),
+            q_init: Vec::new(),
+            spatial: QueryRing::new(kc.max(ks), d),
+            context: QueryRing::new(kc.max(ks), d),
+            next_frame: 0,
+            frame_wh: None,
+            record: false,
+            last_internals: None,
+        }
+    }
+
+    /// Keeps the per-stage tensors of each frame for [`Self::internals`].
+    pub fn record_internals(&mut self, on: bool) {
+        self.record = on;
+    }
+
+    /// The stage tensors of the last frame, when recording.
+    pub fn internals(&self) -> Option<&FrameInternals> {
+        self.last_internals.as_ref()
+    }
+
+    /// Index of the next frame [`step`](Self::step) will process.
+    pub fn next_frame(&self) -> usize {
+        self.next_frame
+    }
+
+    /// Number of user queries added.
+    pub fn num_queries(&self) -> usize {
+        self.users.len()
+    }
+
+    /// Adds a query starting at frame `t` (≥ the next frame) at raw pixel
+    /// `(x, y)`; returns its index. Positions outside the frame are accepted
+    /// (sampling clamps to the border, as the reference does).
+    pub fn add_query(&mut self, t: usize, x: f32, y: f32) -> Result<usize, EngineError> {
+        if t < self.next_frame {
+            return Err(EngineError::QueryInPast { t, next: self.next_frame });
+        }
+        if !(x.is_finite() && y.is_finite()) {
+            return Err(EngineError::QueryNotFinite);
+        }
+        self.users.push(UserQuery { t, xy: [x, y], row: None });
+        Ok(self.users.len() - 1)
+    }
+
+    /// Adds queries that start at the next frame; returns their indices.
+    pub fn add_queries(&mut self, points: &[(f32, f32)]) -> Result<Vec<usize>, EngineError> {
+        let t = self.next_frame;
+        points.iter().map(|&(x, y)| self.add_query(t, x, y)).collect()
+    }
+
+    /// Processes one RGB frame `(height, width, 3)` and returns every user
+    /// query's point (`None` before its start frame).
+    pub fn step(&mut self, rgb: &[u8], width: usize, height: usize) -> Result<FrameResult, EngineError> {
+        let t = self.next_frame;
+        if rgb.len() != width * height * 3 {
+            return Err(EngineError::FrameBuffer { frame: t, expected: width * height * 3, found: rgb.len() });
+        }
+        match self.frame_wh {
+            Some(wh) if wh != (width, height) => {
+                return Err(EngineError::FrameSize { frame: t, expected: wh, found: (width, height) });
+            }
+            _ => self.frame_wh = Some((width, height)),
+        }
+        let starting_users: Vec<usize> =
+            (0..self.users.len()).filter(|&i| self.users[i].t == t && self.users[i].row.is_none()).collect();
+        let grid_starts = t == 0 && self.grid > 0;
+        self.next_frame += 1;
+        if self.rows.is_empty() && starting_users.is_empty() && !grid_starts {
+            // Nothing started: no compute at all.
+            self.last_internals = None;
+            return Ok(FrameResult { frame: t, points: vec![None; self.users.len()] });
+        }
+        let m = self.model;
+        let (d, par) = (m.dims.dim(), self.par);
+        let raw_hw = (height, width);
+        let input_hw = m.dims.input_hw();
+
+        // (P, D) frame tokens
+        let f_t = m.backbone.encode(rgb, height, width, par);
+        let p = f_t.len() / d;
+
+        // Start new queries: q_init sampled from f_t at their model position.
+        let mut new_pts: Vec<f32> = Vec::new();
+        let mut new_owners: Vec<Owner> = Vec::new();
+        for &i in &starting_users {
+            let xy = raw_to_model(self.users[i].xy, raw_hw, input_hw);
+            new_pts.extend_from_slice(&xy);
+            new_owners.push(Owner::User(i));
+        }
+        if grid_starts {
+            let g = support_grid(self.grid, input_hw);
+            for (j, xy) in g.chunks_exact(2).enumerate() {
+                new_pts.extend_from_slice(xy);
+                new_owners.push(Owner::Grid(j));
+            }
+        }
+        if !new_owners.is_empty() {
+            let q0 = m.query_init.sample(&f_t, &new_pts);
+            self.q_init.extend_from_slice(&q0);
+            for owner in new_owners.iter().copied() {
+                if let Owner::User(i) = owner {
+                    self.users[i].row = Some(self.rows.len());
+                }
+                self.rows.push(owner);
+            }
+            self.spatial.add_queries(new_owners.len());
+            self.context.add_queries(new_owners.len());
+            let mut order: Vec<usize> = (0..self.rows.len()).collect();
+            order.sort_by_key(|&r| self.rows[r]);
+            self.order = order;
+        }
+
+        let n = self.rows.len();
+        let (kc, ks) = m.memory_sizes();
+        // Gather in reference order: (n, D) q_init, (n, Ks, D) spatial
+        // memory + ignore flags, (n, Kc, D) context memory + mask.
+        let mut q_init = Vec::with_capacity(n * d);
+        let mut smem = vec![0.0f32; n * ks * d];
+        let mut ignore = vec![true; n * ks];
+        let mut cmem = vec![0.0f32; n * kc * d];
+        let mut cmask = vec![true; n * kc];
+        {
+            let sv = self.spatial.view(ks);
+            let cv = self.context.view(kc);
+            let mut occ_s = vec![false; ks];
+            let mut mask_s = vec![false; ks];
+            let mut occ_c = vec![false; kc];
+            for (a, &r) in self.order.iter().enumerate() {
+                q_init.extend_from_slice(&self.q_init[r * d..(r + 1) * d]);
+                sv.gather(r, &mut smem[a * ks * d..(a + 1) * ks * d], &mut mask_s, &mut occ_s);
+                for j in 0..ks {
+                    ignore[a * ks + j] = mask_s[j] || occ_s[j];
+                }
+                cv.gather(r, &mut cmem[a * kc * d..(a + 1) * kc * d], &mut cmask[a * kc..(a + 1) * kc], &mut occ_c);
+            }
+        }
+
+        // (n, D) spatial-memory read (q_init at t = 0 or with no usable slot)
+        let q_init_t = if t == 0 { q_init.clone() } else { m.spatial_read.forward(&q_init, n, &smem, &ignore, ks, par) };
+        // (P, D) feature decoder
+        let h_t = m.feature_decoder.forward(&f_t, p, par);
+        // Query decoder with the context memory, then projection1.
+        let qd = m.query_decoder.forward(&q_init_t, n, &f_t, p, &cmem, &cmask, kc, None, par);
+        // Correlation on h_t and re-ranking.
+        let heads = &m.dims.heads;
+        let target = CorrTarget::of_map(&h_t, heads);
+        let c1 = m.correlation.forward(&qd.projected, n, &target, par);
+        let h_pyr = Pyramid::of_map(&h_t, heads);
+        let rr = m.rerank.forward(&qd.projected, n, &c1, &h_pyr, par);
+        // (n, D) projection2, second correlation, argmax patch centre
+        let qc = m.projection2.apply(&rr.q, n, par);
+        let c2 = m.correlation.forward(&qc, n, &target, par);
+        let c2_argmax: Vec<usize> = c2.chunks_exact(p).map(argmax).collect();
+        let p_patch: Vec<f32> = c2_argmax.iter().flat_map(|&k| heads.patch_centre(k)).collect();
+        // Offset head → final points (n, 2) in model pixels.
+        let off = m.offset_head.forward(&qc, n, &h_pyr, &p_patch, par);
+        // Visibility from the re-ranked query at the final point.
+        let vis = m.visibility_head.forward(&rr.q, n, &h_pyr, &off.p, par);
+        // Memory write over f_t's pyramid.
+        let f_pyr = Pyramid::of_map(&f_t, heads);
+        let q_aug = m.memory_writer.forward(&rr.q, &q_init, n, &f_pyr, &off.p, par);
+
+        // Push in ring-row order.
+        let mut s_rows = vec![0.0f32; n * d];
+        let mut c_rows = vec![0.0f32; n * d];
+        let mut occ = vec![false; n];
+        for (a, &r) in self.order.iter().enumerate() {
+            s_rows[r * d..(r + 1) * d].copy_from_slice(&q_aug[a * d..(a + 1) * d]);
+            c_rows[r * d..(r + 1) * d].copy_from_slice(&rr.q[a * d..(a + 1) * d]);
+            occ[r] = sigmoid(vis.vis[a]) < self.threshold;
+        }
+        let started = vec![false; n];
+        self.spatial.push(&s_rows, &started, &occ);
+        self.context.push(&c_rows, &started, &occ);
+
+        // Outputs for user queries.
+        let mut pos_of_row = vec![0usize; n];
+        for (a, &r) in self.order.iter().enumerate() {
+            pos_of_row[r] = a;
+        }
+        let points = self
+            .users
+            .iter()
+            .map(|u| {
+                u.row.map(|r| {
+                    let a = pos_of_row[r];
+                    let [x, y] = model_to_raw([off.p[2 * a], off.p[2 * a + 1]], raw_hw, input_hw);
+                    let v = vis.vis[a];
+                    TrackedPoint { x, y, visible: sigmoid(v) > self.threshold, vis_logit: v }
+                })
+            })
+            .collect();
+
+        self.last_internals = self.record.then(|| {
+            let n_user = self.users.len();
+            FrameInternals {
+                golden_index: self
+                    .order
+                    .iter()
+                    .map(|&r| match self.rows[r] {
+                        Owner::User(i) => i,
+                        Owner::Grid(j) => n_user + j,
+                    })
+                    .collect(),
+                f_t,
+                h_t,
+                q_init,
+                q_init_t,
+                qdec_out: qd.decoded,
+                q_proj1: qd.projected,
+                c1,
+                topk_idx: rr.topk_idx,
+                q_rerank: rr.q,
+                c2,
+                c2_argmax,
+                p_head: off.p,
+                vis_logit: vis.vis,
+                q_aug,
+            }
+        });
+        Ok(FrameResult { frame: t, points })
+    }
+}

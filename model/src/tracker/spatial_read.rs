@@ -1,0 +1,142 @@
+//! The spatial-memory read (reference `Query_Updater.forward`): refines each
+//! query's initial feature `q_init` from its spatial memory into `q_init_t`.
+//!
+//! With `ignore = past_mask | past_occ` over the last `Ks` slots, a query
+//! whose every slot is ignored keeps `q_init` (at `t = 0` every slot is
+//! empty, hence ignored, so the result is `q_init`). For the others:
+//! `kvp = mem + γs[0..Ks]`; `mem' = memory_to_memory(q = kvp, k = kvp,
+//! v = mem, mask = ignore)` per block; `r = query_to_memory(q = q_init +
+//! γs[Ks], k = mem' + γs[0..Ks], v = mem', mask)` per block;
+//! `q_init_t = q_init + query_residual(r)`.
+
+use crate::layers::linear::Linear;
+use crate::layers::mha::MhaBlock;
+use crate::tracker::query_decoder::{DecoderDims, load_time_embedding};
+use crate::weights::{WeightError, Weights};
+use trackon_kernels::Par;
+
+/// `sm_query_updater.{memory_to_memory, query_to_memory, query_residual,
+/// time_embedding}`.
+#[derive(Clone, Debug)]
+pub struct SpatialRead {
+    /// `sm_query_updater.memory_to_memory.{i}`: self-attention over the memory.
+    memory_to_memory: Vec<MhaBlock>,
+    /// `sm_query_updater.query_to_memory.{i}`: the query attends to the memory.
+    query_to_memory: Vec<MhaBlock>,
+    /// `sm_query_updater.query_residual`: `D → D`.
+    query_residual: Linear,
+    /// `(Ks + 1, D)` extended `γs`: slot `j` pairs with row `j`, the query
+    /// with row `Ks`.
+    time_embedding: Vec<f32>,
+    /// Width `D`.
+    dim: usize,
+    /// Spatial slots `Ks`.
+    slots: usize,
+}
+
+impl SpatialRead {
+    /// Loads the blocks (`dims.spatial_self_layers` memory-to-memory,
+    /// `dims.spatial_cross_layers` query-to-memory), `query_residual` and
+    /// `sm_query_updater.time_embedding` extended from `dims.memory_train`
+    /// to `dims.spatial_memory` slots.
+    pub fn new(w: &Weights, dims: &DecoderDims) -> Result<Self, WeightError> {
+        dims.validate()?;
+        let (d, h) = (dims.dim, dims.heads);
+        let blocks = |name: &str, count: usize| {
+            (0..count)
+                .map(|i| MhaBlock::new(w, &format!("sm_query_updater.{name}.{i}"), d, h))
+                .collect::<Result<Vec<_>, _>>()
+        };
+        Ok(Self {
+            memory_to_memory: blocks("memory_to_memory", dims.spatial_self_layers)?,
+            query_to_memory: blocks("query_to_memory", dims.spatial_cross_layers)?,
+            query_residual: Linear::new(w, "sm_query_updater.query_residual", d, d)?,
+            time_embedding: load_time_embedding(
+                w,
+                "sm_query_updater.time_embedding",
+                dims,
+                dims.spatial_memory,
+            )?,
+            dim: d,
+            slots: dims.spatial_memory,
+        })
+    }
+
+    /// The extended spatial time embedding `γs (Ks + 1, D)`.
+    pub fn time_embedding(&self) -> &[f32] {
+        &self.time_embedding
+    }
+
+    /// `q_init (n, D)`, spatial memory `mem (n, m, D)` and
+    /// `ignore (n, m)` (`past_mask | past_occ`), oldest slot first with
+    /// `m ≥ Ks` (the last `Ks` slots are read) → `q_init_t (n, D)`.
+    pub fn forward(
+        &self,
+        q_init: &[f32],
+        n: usize,
+        mem: &[f32],
+        ignore: &[bool],
+        m: usize,
+        par: Par,
+    ) -> Vec<f32> {
+        let (d, ks) = (self.dim, self.slots);
+        assert!(m >= ks, "spatial read: {m} memory slots, need {ks}");
+        assert!(
+            q_init.len() >= n * d && mem.len() >= n * m * d && ignore.len() >= n * m,
+            "spatial read: input shape"
+        );
+        let mut out = q_init[..n * d].to_vec();
+        // Queries with at least one usable slot among the last Ks.
+        let active: Vec<usize> = (0..n)
+            .filter(|&i| ignore[i * m + m - ks..(i + 1) * m].iter().any(|&b| !b))
+            .collect();
+        let u = active.len();
+        if u == 0 {
+            return out;
+        }
+        // (u, Ks, D) memory, (u, Ks) mask, (u, D) queries + γs[Ks]
+        let mut kv = Vec::with_capacity(u * ks * d);
+        let mut mask = Vec::with_capacity(u * ks);
+        let mut q = Vec::with_capacity(u * d);
+        let now = &self.time_embedding[ks * d..];
+        for &i in &active {
+            kv.extend_from_slice(&mem[(i * m + m - ks) * d..(i + 1) * m * d]);
+            mask.extend_from_slice(&ignore[i * m + m - ks..(i + 1) * m]);
+            q.extend(
+                q_init[i * d..(i + 1) * d]
+                    .iter()
+                    .zip(now)
+                    .map(|(a, b)| a + b),
+            );
+        }
+        let with_time = |x: &[f32]| -> Vec<f32> {
+            let past = &self.time_embedding[..ks * d];
+            let mut y = x.to_vec();
+            for row in y.chunks_exact_mut(ks * d) {
+                for (a, b) in row.iter_mut().zip(past) {
+                    *a += b;
+                }
+            }
+            y
+        };
+        for block in &self.memory_to_memory {
+            let kvp = with_time(&kv);
+            kv = block.forward(&kvp, &kvp, &kv, u, ks, ks, Some(&mask), par);
+        }
+        let k = with_time(&kv);
+        for block in &self.query_to_memory {
+            q = block.forward(&q, &k, &kv, u, 1, ks, Some(&mask), par);
+        }
+        // (u, D) residual
+        let r = self.query_residual.apply(&q, u, par);
+        for (a, &i) in active.iter().enumerate() {
+            for (o, x) in out[i * d..(i + 1) * d]
+                .iter_mut()
+                .zip(&r[a * d..(a + 1) * d])
+            {
+                *o += x;
+            }
+        }
+        out
+    }
+}

@@ -1,0 +1,157 @@
+//! The whole online engine against the reference: every frame of the tiny
+//! case through `Tracker::step`, stage tensors for frames 0, 1 and 9 and the
+//! final points and visibility for all frames.
+
+mod common;
+
+use common::{G, assert_close, golden_dir, load};
+use std::collections::HashMap;
+use trackon_model::Weights;
+use trackon_model::engine::{FrameInternals, Model, ModelDims, Tracker, TrackerOptions};
+
+struct Run {
+    /// Internals of every frame.
+    frames: Vec<FrameInternals>,
+    /// User outputs per frame.
+    results: Vec<trackon_model::engine::FrameResult>,
+}
+
+fn run_tiny() -> Run {
+    let dir = golden_dir().join("tiny");
+    let w = Weights::from_safetensors_file(&dir.join("weights.safetensors")).expect("weights");
+    let cfg = std::fs::read_to_string(dir.join("config.json")).expect("config");
+    let dims = ModelDims::from_config_json(&cfg).expect("dims");
+    let model = Model::new(&w, dims).expect("model");
+    let inputs = load("tiny/inputs.safetensors");
+    let video = &inputs["video"];
+    let (t_len, h, wd) = (video.shape[0], video.shape[1], video.shape[2]);
+    let mut tracker = Tracker::new(&model, TrackerOptions::default());
+    tracker.record_internals(true);
+    for q in inputs["queries"].data.chunks_exact(3) {
+        tracker.add_query(q[0] as usize, q[1], q[2]).expect("query");
+    }
+    let frame_bytes = h * wd * 3;
+    let bytes: Vec<u8> = video.ints.iter().map(|&v| v as u8).collect();
+    let mut frames = Vec::new();
+    let mut results = Vec::new();
+    for t in 0..t_len {
+        let r = tracker.step(&bytes[t * frame_bytes..(t + 1) * frame_bytes], wd, h).expect("step");
+        frames.push(tracker.internals().expect("internals").clone());
+        results.push(r);
+    }
+    Run { frames, results }
+}
+
+/// Rows of golden `(N, ...)` tensor `g` picked in `idx` order.
+fn rows(g: &G, idx: &[usize]) -> Vec<f32> {
+    let w = g.data.len() / g.shape[0];
+    idx.iter().flat_map(|&i| g.data[i * w..(i + 1) * w].iter().copied()).collect()
+}
+
+fn margins() -> HashMap<String, G> {
+    load("tiny/internals.safetensors")
+}
+
+#[test]
+fn engine_matches_reference_stage_by_stage_and_end_to_end() {
+    let run = run_tiny();
+    let g = margins();
+    let out = load("tiny/outputs.safetensors");
+    let n_all = g["q_init"].shape[0];
+    let c2m = &g["margins.c2_top1_top2"];
+    let c1m = &g["margins.c1_top16_top17"];
+    let vism = &g["margins.vis_abs"];
+
+    for &t in &[0usize, 1, 9] {
+        let fi = &run.frames[t];
+        let idx = &fi.golden_index;
+        let pre = format!("f{t}.");
+        // Frame-level tensors.
+        assert_close(&format!("{pre}f_t"), &fi.f_t, &g[&format!("{pre}f_t")].data, 1e-4);
+        assert_close(&format!("{pre}h_t"), &fi.h_t, &g[&format!("{pre}h_t")].data, 1e-4);
+        // A query is "stable" at t if every decision up to t has margin.
+        let stable: Vec<bool> = idx
+            .iter()
+            .map(|&q| (0..=t).all(|s| c2m.data[s * n_all + q] > 1e-4 && vism.data[s * n_all + q] > 1e-4 && c1m.data[s * n_all + q] > 1e-6))
+            .collect();
+        let sel: Vec<usize> = (0..idx.len()).filter(|&a| stable[a]).collect();
+        let gsel: Vec<usize> = sel.iter().map(|&a| idx[a]).collect();
+        let pick = |v: &[f32], width: usize| -> Vec<f32> {
+            sel.iter().flat_map(|&a| v[a * width..(a + 1) * width].iter().copied()).collect()
+        };
+        let d = fi.q_init.len() / idx.len();
+        let p = fi.c1.len() / idx.len();
+        assert!(sel.len() * 10 >= idx.len() * 9, "frame {t}: only {} of {} queries stable", sel.len(), idx.len());
+        assert_close(&format!("{pre}q_init"), &pick(&fi.q_init, d), &rows(&g["q_init"], &gsel), 1e-4);
+        for (name, ours, width) in [
+            ("q_init_t", &fi.q_init_t, d),
+            ("qdec_out", &fi.qdec_out, d),
+            ("q_proj1", &fi.q_proj1, d),
+            ("c1", &fi.c1, p),
+            ("rerank.q_t", &fi.q_rerank, d),
+            ("c2", &fi.c2, p),
+            ("q_aug", &fi.q_aug, d),
+        ] {
+            let key = format!("{pre}{name}");
+            assert_close(&key, &pick(ours, width), &rows(&g[&key], &gsel), 1e-4);
+        }
+        // Points in model pixels: 1e-3 px typical per the golden README.
+        let pw = pick(&fi.p_head, 2);
+        let pg = rows(&g[&format!("{pre}p_head")], &gsel);
+        for (i, (a, b)) in pw.iter().zip(&pg).enumerate() {
+            assert!((a - b).abs() < 2e-3, "{pre}p_head[{i}]: {a} vs {b}");
+        }
+        let vl = pick(&fi.vis_logit, 1);
+        let vg = rows(&g[&format!("{pre}vis_logit")], &gsel);
+        for (a, b) in vl.iter().zip(&vg) {
+            assert!((a - b).abs() < 1e-3, "{pre}vis_logit: {a} vs {b}");
+        }
+        // Discrete decisions: argmax equal wherever the margin exceeds 1e-4.
+        let am = &g[&format!("{pre}c2_argmax")];
+        for (a, &q) in idx.iter().enumerate().map(|(a, q)| (a, q)) {
+            if c2m.data[t * n_all + q] > 1e-4 && stable[a] {
+                assert_eq!(fi.c2_argmax[a] as i64, am.ints[q], "{pre}c2_argmax of query {q}");
+            }
+        }
+        // Top-k as sets where the 16th/17th gap is stable.
+        let tk = &g[&format!("{pre}rerank.topk_idx")];
+        let k = tk.shape[1];
+        for (a, &q) in idx.iter().enumerate() {
+            if c1m.data[t * n_all + q] > 1e-4 && stable[a] {
+                let mut ours: Vec<i64> = fi.topk_idx[a * k..(a + 1) * k].iter().map(|&v| v as i64).collect();
+                let mut want = tk.ints[q * k..(q + 1) * k].to_vec();
+                ours.sort();
+                want.sort();
+                assert_eq!(ours, want, "{pre}topk set of query {q}");
+            }
+        }
+    }
+
+    // Final user outputs for all frames: points within 0.01 raw px and
+    // visibility equal for stable (frame, query) pairs; None before start.
+    let pts = &out["points"];
+    let vis = &out["visibility"];
+    let queries = load("tiny/inputs.safetensors");
+    let starts: Vec<usize> = queries["queries"].data.chunks_exact(3).map(|q| q[0] as usize).collect();
+    let nu = starts.len();
+    let mut compared = 0;
+    for (t, r) in run.results.iter().enumerate() {
+        assert_eq!(r.frame, t);
+        for (q, p) in r.points.iter().enumerate() {
+            if t < starts[q] {
+                assert!(p.is_none(), "query {q} reported before its start at frame {t}");
+                continue;
+            }
+            let p = p.expect("started query has a point");
+            let ok = (starts[q]..=t).all(|s| c2m.data[s * n_all + q] > 1e-4 && vism.data[s * n_all + q] > 1e-4);
+            if !ok {
+                continue;
+            }
+            let (gx, gy) = (pts.data[(t * nu + q) * 2], pts.data[(t * nu + q) * 2 + 1]);
+            assert!((p.x - gx).abs() < 0.01 && (p.y - gy).abs() < 0.01, "frame {t} query {q}: ({}, {}) vs ({gx}, {gy})", p.x, p.y);
+            assert_eq!(p.visible, vis.data[t * nu + q] != 0.0, "frame {t} query {q} visibility");
+            compared += 1;
+        }
+    }
+    assert!(compared >= 40, "only {compared} stable user (frame, query) pairs compared");
+}
