@@ -9,6 +9,14 @@ use std::collections::HashMap;
 use trackon_model::Weights;
 use trackon_model::engine::{FrameInternals, Model, ModelDims, Tracker, TrackerOptions};
 
+/// A (frame, query) decision counts as stable when every margin up to that
+/// frame exceeds these (golden README: "Decision margins").
+const STABLE_C2: f32 = 1e-6;
+/// Visibility margin |sigmoid(v) − τ| for stability.
+const STABLE_VIS: f32 = 1e-5;
+/// c1 16th–17th gap for stability (a top-k set flip).
+const STABLE_C1: f32 = 1e-7;
+
 struct Run {
     /// Internals of every frame.
     frames: Vec<FrameInternals>,
@@ -72,7 +80,7 @@ fn engine_matches_reference_stage_by_stage_and_end_to_end() {
         // A query is "stable" at t if every decision up to t has margin.
         let stable: Vec<bool> = idx
             .iter()
-            .map(|&q| (0..=t).all(|s| c2m.data[s * n_all + q] > 1e-4 && vism.data[s * n_all + q] > 1e-4 && c1m.data[s * n_all + q] > 1e-6))
+            .map(|&q| (0..=t).all(|s| c2m.data[s * n_all + q] > STABLE_C2 && vism.data[s * n_all + q] > STABLE_VIS && c1m.data[s * n_all + q] > STABLE_C1))
             .collect();
         let sel: Vec<usize> = (0..idx.len()).filter(|&a| stable[a]).collect();
         let gsel: Vec<usize> = sel.iter().map(|&a| idx[a]).collect();
@@ -81,7 +89,7 @@ fn engine_matches_reference_stage_by_stage_and_end_to_end() {
         };
         let d = fi.q_init.len() / idx.len();
         let p = fi.c1.len() / idx.len();
-        assert!(sel.len() * 10 >= idx.len() * 9, "frame {t}: only {} of {} queries stable", sel.len(), idx.len());
+        assert!(sel.len() * 20 >= idx.len() * 19, "frame {t}: only {} of {} queries stable", sel.len(), idx.len());
         assert_close(&format!("{pre}q_init"), &pick(&fi.q_init, d), &rows(&g["q_init"], &gsel), 1e-4);
         for (name, ours, width) in [
             ("q_init_t", &fi.q_init_t, d),
@@ -93,6 +101,17 @@ fn engine_matches_reference_stage_by_stage_and_end_to_end() {
             ("q_aug", &fi.q_aug, d),
         ] {
             let key = format!("{pre}{name}");
+            if std::env::var("TRACKON_DEBUG").is_ok() {
+                let want = rows(&g[&key], &gsel);
+                let got = pick(ours, width);
+                for (r, (a, b)) in got.chunks_exact(width).zip(want.chunks_exact(width)).enumerate() {
+                    let e = a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+                    if e > 1e-4 {
+                        let q = gsel[r];
+                        eprintln!("{key} golden row {q}: err {e:.2e} c1gap {:.2e} c2 {:.2e} vis {:.2e}", c1m.data[t * n_all + q], c2m.data[t * n_all + q], vism.data[t * n_all + q]);
+                    }
+                }
+            }
             assert_close(&key, &pick(ours, width), &rows(&g[&key], &gsel), 1e-4);
         }
         // Points in model pixels: 1e-3 px typical per the golden README.
@@ -143,7 +162,7 @@ fn engine_matches_reference_stage_by_stage_and_end_to_end() {
                 continue;
             }
             let p = p.expect("started query has a point");
-            let ok = (starts[q]..=t).all(|s| c2m.data[s * n_all + q] > 1e-4 && vism.data[s * n_all + q] > 1e-4);
+            let ok = (starts[q]..=t).all(|s| c2m.data[s * n_all + q] > STABLE_C2 && vism.data[s * n_all + q] > STABLE_VIS);
             if !ok {
                 continue;
             }
@@ -153,5 +172,30 @@ fn engine_matches_reference_stage_by_stage_and_end_to_end() {
             compared += 1;
         }
     }
-    assert!(compared >= 40, "only {compared} stable user (frame, query) pairs compared");
+    assert!(compared >= 45, "only {compared} stable user (frame, query) pairs compared");
+
+    // Every started query (support grid included) in every frame, model
+    // pixels, against the reference's `all.points_model` / `all.visibility`.
+    let all_p = &out["all.points_model"];
+    let all_v = &out["all.visibility"];
+    let am = &out["all.patch_index"];
+    let mut checked = 0;
+    for (t, fi) in run.frames.iter().enumerate() {
+        for (a, &q) in fi.golden_index.iter().enumerate() {
+            let ok = (0..=t).all(|s| c2m.data[s * n_all + q] > STABLE_C2 && vism.data[s * n_all + q] > STABLE_VIS);
+            if !ok {
+                continue;
+            }
+            let at = t * n_all + q;
+            assert_eq!(fi.c2_argmax[a] as i64, am.ints[at], "frame {t} query {q}: argmax patch");
+            for c in 0..2 {
+                let (ours, want) = (fi.p_head[2 * a + c], all_p.data[2 * at + c]);
+                assert!((ours - want).abs() < 2e-3, "frame {t} query {q}: point {ours} vs {want}");
+            }
+            let vis = trackon_kernels::activation::sigmoid(fi.vis_logit[a]) > 0.8;
+            assert_eq!(vis, all_v.data[at] != 0.0, "frame {t} query {q}: visibility");
+            checked += 1;
+        }
+    }
+    assert!(checked * 20 >= 406 * 10 * 19, "only {checked} (frame, query) pairs stable");
 }

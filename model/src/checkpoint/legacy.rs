@@ -16,6 +16,15 @@ fn fmt_err(m: impl Into<String>) -> CheckpointError {
     CheckpointError::Format(m.into())
 }
 
+/// True when `bytes` starts with the legacy format's magic-number pickle.
+pub fn is_legacy(bytes: &[u8]) -> bool {
+    let head = &bytes[..bytes.len().min(64)];
+    matches!(
+        pickle::load_prefix(head, &Limits::default()),
+        Ok(d) if d.value == Value::BigInt(MAGIC.to_vec())
+    )
+}
+
 /// A decoded legacy file.
 pub struct Legacy<'a> {
     /// The saved object.

@@ -51,6 +51,22 @@ pub fn load_pt_file(path: &std::path::Path) -> Result<Checkpoint, CheckpointErro
 pub fn load_pt_bytes(bytes: &[u8]) -> Result<Checkpoint, CheckpointError> {
     match detect_format(bytes) {
         Some(FileFormat::TorchZip) => load_zip(bytes),
+        Some(FileFormat::TorchLegacy) if !legacy::is_legacy(bytes) => {
+            // A bare pickle (not written by torch.save): decode it; tensors
+            // in it would have no storage data.
+            let d = pickle::load_prefix(bytes, &pickle::Limits::default())?;
+            from_value(
+                d.value,
+                d.globals,
+                |s| {
+                    Err(CheckpointError::Format(format!(
+                        "tensor storage `{}` has no data: a bare pickle, not a torch.save file",
+                        s.key
+                    )))
+                },
+                false,
+            )
+        }
         Some(FileFormat::TorchLegacy) => {
             let l = legacy::read(bytes)?;
             let storages = l.storages;

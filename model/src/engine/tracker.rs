@@ -2,6 +2,7 @@
 
 use super::model::Model;
 use crate::tracker::levels::Pyramid;
+use crate::tracker::rerank::rerank_pyramid;
 use crate::tracker::correlation::CorrTarget;
 use crate::tracker::query_init::{model_to_raw, raw_to_model, support_grid};
 use std::fmt;
@@ -343,8 +344,11 @@ impl<'m> Tracker<'m> {
         let heads = &m.dims.heads;
         let target = CorrTarget::of_map(&h_t, heads);
         let c1 = m.correlation.forward(&qd.projected, n, &target, par);
+        // The re-ranker's pyramid has the reference's quirky coarsest level.
+        let rr_pyr = rerank_pyramid(&h_t, heads);
+        let rr = m.rerank.forward(&qd.projected, n, &c1, &rr_pyr, par);
+        drop(rr_pyr);
         let h_pyr = Pyramid::of_map(&h_t, heads);
-        let rr = m.rerank.forward(&qd.projected, n, &c1, &h_pyr, par);
         // (n, D) projection2, second correlation, argmax patch centre
         let qc = m.projection2.apply(&rr.q, n, par);
         let c2 = m.correlation.forward(&qc, n, &target, par);

@@ -139,7 +139,7 @@ impl Machine<'_> {
                 [b @ Item::Bytes(_)] => Ok(b.clone()),
                 _ => self.inert_call(func, args, kwargs),
             },
-            ("builtins", "set") | ("builtins", "frozenset") => {
+            ("builtins" | "__builtin__", "set" | "frozenset") => {
                 let xs = match argv.first() {
                     None => Vec::new(),
                     Some(l) => match self.arena.seq(l) {
