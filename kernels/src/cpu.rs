@@ -56,6 +56,26 @@ pub fn forced_scalar() -> bool {
     }
 }
 
+static WIDE: AtomicU8 = AtomicU8::new(UNKNOWN);
+
+/// Whether the CPU has AVX-512F (run-time, `std` only; false when scalar is
+/// forced). Our kernels stay at AVX2, but faer's GEMM uses AVX-512 when it is
+/// there, so the GEMM dispatch hands large products to faer on such CPUs.
+pub fn has_avx512f() -> bool {
+    match WIDE.load(Ordering::Relaxed) {
+        SCALAR => false,
+        AVX2 => true,
+        _ => {
+            #[cfg(all(feature = "std", target_arch = "x86_64"))]
+            let v = isa() == Isa::Avx2Fma && std::is_x86_feature_detected!("avx512f");
+            #[cfg(not(all(feature = "std", target_arch = "x86_64")))]
+            let v = false;
+            WIDE.store(if v { AVX2 } else { SCALAR }, Ordering::Relaxed);
+            v
+        }
+    }
+}
+
 fn detect() -> Isa {
     if forced_scalar() {
         return Isa::Scalar;

@@ -79,6 +79,28 @@ pub fn gemm(alpha: f32, a: MatRef<'_>, b: MatRef<'_>, beta: f32, c: MatMut<'_>, 
     gemm_epilogue(alpha, &a, &b, beta, c, &Epilogue::NONE, par);
 }
 
+/// The same contract as [`gemm`], always on our blocked driver (AVX2+FMA
+/// tile or portable tile, never faer): for tests and benchmarks of the
+/// micro-kernel itself.
+pub fn gemm_blocked(alpha: f32, a: MatRef<'_>, b: MatRef<'_>, beta: f32, c: MatMut<'_>, par: Par) {
+    check_shapes(&a, &b, &c);
+    let (m, n, k) = (c.rows, c.cols, a.cols);
+    if m == 0 || n == 0 {
+        return;
+    }
+    let cp = CPtr { ptr: c.data.as_mut_ptr(), rs: c.rs, cs: c.cs };
+    let threads = if m * n * k.max(1) >= PAR_MIN_FLOPS && no_self_overlap(m, n, c.rs, c.cs) {
+        par.threads()
+    } else {
+        1
+    };
+    #[cfg(target_arch = "x86_64")]
+    if crate::cpu::avx2() {
+        return split_run(&avx2::Avx2Kernel, alpha, &a, &b, beta, cp, m, n, &Epilogue::NONE, threads);
+    }
+    split_run(&blocked::Portable, alpha, &a, &b, beta, cp, m, n, &Epilogue::NONE, threads);
+}
+
 fn check_shapes(a: &MatRef<'_>, b: &MatRef<'_>, c: &MatMut<'_>) {
     assert_eq!(a.rows, c.rows, "gemm: A rows != C rows");
     assert_eq!(a.cols, b.rows, "gemm: A cols != B rows");
@@ -129,11 +151,64 @@ fn gemm_epilogue(
     } else {
         1
     };
+    if prefer_faer(m, n, k) {
+        let rs = c.rs;
+        let cs = c.cs;
+        let data = c.data;
+        faer_matmul(alpha, a, b, beta, MatMut { data: &mut *data, rows: m, cols: n, rs, cs }, par);
+        apply_epilogue(data, m, n, rs, cs, epi);
+        return;
+    }
     #[cfg(target_arch = "x86_64")]
     if crate::cpu::avx2() {
         return split_run(&avx2::Avx2Kernel, alpha, a, b, beta, cp, m, n, epi, threads);
     }
     split_run(&blocked::Portable, alpha, a, b, beta, cp, m, n, epi, threads);
+}
+
+/// Whether faer's matmul beats ours at this size on this CPU: with AVX-512
+/// faer's kernels have twice our AVX2 tile's peak (measured: 150 vs 95
+/// GFLOP/s single-thread at 4032×384×384, see `benches/README.md`); small
+/// products stay with ours (no packing set-up cost, fused epilogue).
+fn prefer_faer(m: usize, n: usize, k: usize) -> bool {
+    m * n * k >= FAER_MIN_FLOPS && crate::cpu::has_avx512f()
+}
+
+/// Minimum `m·n·k` handed to faer on AVX-512 CPUs.
+const FAER_MIN_FLOPS: usize = 1 << 18;
+
+/// Bias and activation applied after a GEMM that had no fused epilogue.
+fn apply_epilogue(c: &mut [f32], m: usize, n: usize, rs: usize, cs: usize, epi: &Epilogue<'_>) {
+    if epi.bias.is_none() && epi.act == Act::None {
+        return;
+    }
+    for i in 0..m {
+        if cs == 1 {
+            let row = &mut c[i * rs..i * rs + n];
+            if let Some(b) = epi.bias {
+                for (v, bb) in row.iter_mut().zip(b) {
+                    *v += bb;
+                }
+            }
+            match epi.act {
+                Act::None => {}
+                Act::Relu => crate::activation::relu(row),
+                Act::Gelu => crate::activation::gelu(row),
+            }
+        } else {
+            for j in 0..n {
+                let v = &mut c[i * rs + j * cs];
+                if let Some(b) = epi.bias {
+                    *v += b[j];
+                }
+                *v = match epi.act {
+                    Act::None => *v,
+                    Act::Relu => v.max(0.0),
+                    Act::Gelu => crate::activation::gelu_scalar(*v),
+                };
+            }
+        }
+    }
 }
 
 /// Runs the blocked GEMM on `threads` bands of C (columns when C is at least
@@ -203,6 +278,11 @@ fn split_run<K: MicroKernel>(
 /// `faer::linalg::matmul::matmul` (with its own threading under `par`).
 pub fn gemm_faer(alpha: f32, a: MatRef<'_>, b: MatRef<'_>, beta: f32, c: MatMut<'_>, par: Par) {
     check_shapes(&a, &b, &c);
+    faer_matmul(alpha, &a, &b, beta, c, par);
+}
+
+/// faer's matmul on checked views.
+fn faer_matmul(alpha: f32, a: &MatRef<'_>, b: &MatRef<'_>, beta: f32, c: MatMut<'_>, par: Par) {
     let (m, n, k) = (c.rows, c.cols, a.cols);
     if m == 0 || n == 0 {
         return;

@@ -9,7 +9,7 @@ mod common;
 use common::rel_err;
 use trackon_kernels::Par;
 use trackon_kernels::activation::{gelu, gelu_slice_scalar, relu, relu_scalar, softmax_rows, softmax_rows_scalar};
-use trackon_kernels::gemm::{Act, MatMut, MatRef, gemm, gemm_faer, gemm_scalar, linear};
+use trackon_kernels::gemm::{Act, MatMut, MatRef, gemm, gemm_blocked, gemm_faer, gemm_scalar, linear};
 use trackon_kernels::norm::{layer_norm, layer_norm_scalar, layer_norm_to};
 
 /// Deterministic pseudo-random values in [-1, 1).
@@ -49,9 +49,14 @@ fn check_gemm(m: usize, n: usize, k: usize, trans_a: bool, trans_b: bool, beta: 
             got[i * ldc + n..(i + 1) * ldc].copy_from_slice(&c0[i * ldc + n..(i + 1) * ldc]);
         }
     }
+    let c_in = got.clone();
     gemm(1.5, av, bv, beta, MatMut { data: &mut got, rows: m, cols: n, rs: ldc, cs: 1 }, par);
     let e = rel_err(&got, &want);
     assert!(e < 1e-5, "gemm {m}x{n}x{k} ta={trans_a} tb={trans_b} beta={beta} {par:?}: rel err {e:e}");
+    let mut got = c_in;
+    gemm_blocked(1.5, av, bv, beta, MatMut { data: &mut got, rows: m, cols: n, rs: ldc, cs: 1 }, par);
+    let e = rel_err(&got, &want);
+    assert!(e < 1e-5, "gemm_blocked {m}x{n}x{k} ta={trans_a} tb={trans_b} beta={beta} {par:?}: rel err {e:e}");
 }
 
 #[test]

@@ -313,20 +313,34 @@ impl ModelConfig {
             }
         }
         if h == 0 || w == 0 || h % 32 != 0 || w % 32 != 0 {
-            e.push(format!("input_size {h}x{w} must be positive multiples of 32 (adapter strides)"));
+            e.push(format!(
+                "input_size {h}x{w} must be positive multiples of 32 (adapter strides)"
+            ));
         }
         if self.stride != 0 && (h % self.stride != 0 || w % self.stride != 0) {
-            e.push(format!("input_size {h}x{w} is not divisible by stride {}", self.stride));
+            e.push(format!(
+                "input_size {h}x{w} is not divisible by stride {}",
+                self.stride
+            ));
         }
-        if self.nhead != 0 && self.dim % self.nhead != 0 {
-            e.push(format!("dim {} is not divisible by nhead {}", self.dim, self.nhead));
+        if self.nhead != 0 && !self.dim.is_multiple_of(self.nhead) {
+            e.push(format!(
+                "dim {} is not divisible by nhead {}",
+                self.dim, self.nhead
+            ));
         }
         let ed = self.vit.embed_dim;
-        if self.vit.num_heads != 0 && ed % self.vit.num_heads != 0 {
-            e.push(format!("vit.embed_dim {ed} is not divisible by vit.num_heads {}", self.vit.num_heads));
+        if self.vit.num_heads != 0 && !ed.is_multiple_of(self.vit.num_heads) {
+            e.push(format!(
+                "vit.embed_dim {ed} is not divisible by vit.num_heads {}",
+                self.vit.num_heads
+            ));
         }
-        if self.adapter.deform_heads != 0 && ed % self.adapter.deform_heads != 0 {
-            e.push(format!("vit.embed_dim {ed} is not divisible by adapter.deform_heads {}", self.adapter.deform_heads));
+        if self.adapter.deform_heads != 0 && !ed.is_multiple_of(self.adapter.deform_heads) {
+            e.push(format!(
+                "vit.embed_dim {ed} is not divisible by adapter.deform_heads {}",
+                self.adapter.deform_heads
+            ));
         }
         let [vh, vw] = self.vit_grid();
         if vh == 0 || vw == 0 {
@@ -346,7 +360,10 @@ impl ModelConfig {
         if self.adapter.interaction_indexes.is_empty() {
             e.push("adapter.interaction_indexes is empty".into());
         } else if next != self.vit.depth {
-            e.push(format!("adapter.interaction_indexes cover {next} of {} ViT blocks", self.vit.depth));
+            e.push(format!(
+                "adapter.interaction_indexes cover {next} of {} ViT blocks",
+                self.vit.depth
+            ));
         }
         if self.linear_visibility {
             e.push("linear_visibility = true is not supported (official layout only)".into());
@@ -358,9 +375,16 @@ impl ModelConfig {
             e.push("adapter.add_vit_feature = true is not supported".into());
         }
         if !(self.visibility_threshold > 0.0 && self.visibility_threshold < 1.0) {
-            e.push(format!("visibility_threshold {} must lie in (0, 1)", self.visibility_threshold));
+            e.push(format!(
+                "visibility_threshold {} must lie in (0, 1)",
+                self.visibility_threshold
+            ));
         }
-        if e.is_empty() { Ok(()) } else { Err(ConfigError::Invalid(e)) }
+        if e.is_empty() {
+            Ok(())
+        } else {
+            Err(ConfigError::Invalid(e))
+        }
     }
 }
 
@@ -372,16 +396,21 @@ mod tests {
     fn official_defaults() {
         let c = ModelConfig::default();
         assert!(c.check().is_ok());
-        assert_eq!((c.h_prime(), c.w_prime(), c.num_patches()), (96, 128, 12288));
+        assert_eq!(
+            (c.h_prime(), c.w_prime(), c.num_patches()),
+            (96, 128, 12288)
+        );
         assert_eq!(c.vit_grid(), [27, 36]);
         assert_eq!(c.ffn_dim(), 1024);
     }
 
     #[test]
     fn check_reports_everything() {
-        let mut c = ModelConfig::default();
-        c.dim = 250;
-        c.input_size = [100, 512];
+        let mut c = ModelConfig {
+            dim: 250,
+            input_size: [100, 512],
+            ..ModelConfig::default()
+        };
         c.adapter.interaction_indexes = vec![[0, 2], [4, 11]];
         let ConfigError::Invalid(list) = c.check().unwrap_err() else {
             panic!()

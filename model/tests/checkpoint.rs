@@ -19,7 +19,8 @@ fn tiny_pt_and_safetensors_are_bit_identical() {
     for ((na, a), (nb, b)) in st.iter().zip(pt.iter()) {
         assert_eq!(na, nb);
         assert_eq!(a.shape, b.shape, "{na}");
-        let bits = |t: &trackon_model::Tensor| t.data.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        let bits =
+            |t: &trackon_model::Tensor| t.data.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
         assert_eq!(bits(a), bits(b), "{na}");
         assert_eq!(st.source_dtype(na), pt.source_dtype(nb), "{na}");
     }
@@ -53,7 +54,9 @@ fn tapvid_pickle_matches_contents() {
     let v = checkpoint::load_pickle_file(&golden("metrics/tapvid_davis_tiny.pkl")).unwrap();
     let bytes = std::fs::read(golden("metrics/tapvid_davis_tiny_contents.safetensors")).unwrap();
     let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
-    let Value::Dict(videos) = &v else { panic!("{}", v.kind()) };
+    let Value::Dict(videos) = &v else {
+        panic!("{}", v.kind())
+    };
     let mut n = 0;
     for (name, video) in videos {
         let name = name.as_str().unwrap();
@@ -92,20 +95,40 @@ fn plain_pickles_of_every_protocol() {
     }
     for p in [2, 4, 5] {
         let v = checkpoint::load_pickle_file(&fixture(&format!("extras_p{p}.pkl"))).unwrap();
-        assert_eq!(v.get("bytes"), Some(&Value::Bytes(vec![0, 1, 255])), "protocol {p}");
-        assert_eq!(v.get("bytearray"), Some(&Value::Bytes(b"ab".to_vec())), "protocol {p}");
+        assert_eq!(
+            v.get("bytes"),
+            Some(&Value::Bytes(vec![0, 1, 255])),
+            "protocol {p}"
+        );
+        assert_eq!(
+            v.get("bytearray"),
+            Some(&Value::Bytes(b"ab".to_vec())),
+            "protocol {p}"
+        );
         let mut big = vec![0u8; 9];
         big[8] = 0x40; // 2**70
         assert_eq!(v.get("big"), Some(&Value::BigInt(big)), "protocol {p}");
-        assert!(matches!(v.get("negbig"), Some(Value::BigInt(b)) if b.last() == Some(&0xfe)), "protocol {p}");
-        assert_eq!(v.get("set"), Some(&Value::Set(vec![Value::Int(5)])), "protocol {p}");
-        assert_eq!(v.get("frozenset"), Some(&Value::Set(vec![Value::Int(6)])), "protocol {p}");
+        assert!(
+            matches!(v.get("negbig"), Some(Value::BigInt(b)) if b.last() == Some(&0xfe)),
+            "protocol {p}"
+        );
+        assert_eq!(
+            v.get("set"),
+            Some(&Value::Set(vec![Value::Int(5)])),
+            "protocol {p}"
+        );
+        assert_eq!(
+            v.get("frozenset"),
+            Some(&Value::Set(vec![Value::Int(6)])),
+            "protocol {p}"
+        );
     }
 }
 
 fn check_fake_torch(ck: &checkpoint::Checkpoint) {
     let want: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(fixture("fake_torch.json")).unwrap()).unwrap();
+        serde_json::from_str(&std::fs::read_to_string(fixture("fake_torch.json")).unwrap())
+            .unwrap();
     let want = want.as_object().unwrap();
     assert_eq!(ck.weights.len(), want.len());
     for (name, spec) in want {
@@ -115,7 +138,11 @@ fn check_fake_torch(ck: &checkpoint::Checkpoint) {
         let vals: Vec<f32> = vals.iter().map(|&v| v as f32).collect();
         assert_eq!(t.shape, shape, "{name}");
         assert_eq!(t.data, vals, "{name}");
-        assert_eq!(ck.weights.source_dtype(name).name(), spec["dtype"], "{name}");
+        assert_eq!(
+            ck.weights.source_dtype(name).name(),
+            spec["dtype"],
+            "{name}"
+        );
     }
     assert_eq!(ck.epoch, Some(7));
     let args = ck.args.as_ref().unwrap();
@@ -129,11 +156,16 @@ fn check_fake_torch(ck: &checkpoint::Checkpoint) {
 fn fake_torch_zip_and_legacy_formats() {
     let zip = checkpoint::load_pt_file(&fixture("fake_torch.pt")).unwrap();
     check_fake_torch(&zip);
-    assert!(zip.globals.contains(&"torch._utils._rebuild_tensor_v3".to_string()));
+    assert!(
+        zip.globals
+            .contains(&"torch._utils._rebuild_tensor_v3".to_string())
+    );
     let legacy = checkpoint::load_pt_file(&fixture("fake_torch_legacy.pt")).unwrap();
     check_fake_torch(&legacy);
     assert_eq!(
-        Weights::from_file(&fixture("fake_torch_legacy.pt")).unwrap().len(),
+        Weights::from_file(&fixture("fake_torch_legacy.pt"))
+            .unwrap()
+            .len(),
         zip.weights.len()
     );
 }
@@ -152,7 +184,11 @@ fn malicious_fixture_pickles_stay_inert() {
     ] {
         let _ = std::fs::remove_file(marker(tag));
         let v = checkpoint::load_pickle_file(&fixture(file)).unwrap();
-        assert!(v.globals().contains(&global.to_string()), "{file}: {:?}", v.globals());
+        assert!(
+            v.globals().contains(&global.to_string()),
+            "{file}: {:?}",
+            v.globals()
+        );
         let Some(Value::Call { func, .. }) = v.get("x") else {
             panic!("{file}: not an inert call")
         };
@@ -227,8 +263,11 @@ fn tensor(p: P, class: &str, key: &str, numel: i64, shape: &[i64], stride: &[i64
         .op(b'R')
 }
 
+/// One state-dict entry: name, storage key, storage numel, shape, stride.
+type Entry<'a> = (&'a str, &'a str, i64, &'a [i64], &'a [i64]);
+
 /// `{"model": {name: tensor, ...}}` with float storages.
-fn state_pickle(entries: &[(&str, &str, i64, &[i64], &[i64])]) -> Vec<u8> {
+fn state_pickle(entries: &[Entry]) -> Vec<u8> {
     let mut p = P::new().op(b'}').s("model").op(b'}').op(b'(');
     for (name, key, numel, shape, stride) in entries {
         p = tensor(p.s(name), "FloatStorage", key, *numel, shape, stride);
@@ -291,11 +330,17 @@ fn pt_err(bytes: &[u8]) -> String {
 
 #[test]
 fn hand_built_zip_checkpoint_loads() {
-    let pkl = state_pickle(&[("module.a", "0", 6, &[2, 3], &[3, 1]), ("b", "0", 6, &[3], &[2])]);
+    let pkl = state_pickle(&[
+        ("module.a", "0", 6, &[2, 3], &[3, 1]),
+        ("b", "0", 6, &[3], &[2]),
+    ]);
     let data = f32_bytes(&[0., 1., 2., 3., 4., 5.]);
     let z = zip(&[("ck/data.pkl", &pkl, 0), ("ck/data/0", &data, 0)]);
     let ck = checkpoint::load_pt_bytes(&z).unwrap();
-    assert_eq!(ck.weights.get("a", &[2, 3]).unwrap(), &[0., 1., 2., 3., 4., 5.]);
+    assert_eq!(
+        ck.weights.get("a", &[2, 3]).unwrap(),
+        &[0., 1., 2., 3., 4., 5.]
+    );
     assert_eq!(ck.weights.get("b", &[3]).unwrap(), &[0., 2., 4.]);
 }
 
@@ -303,7 +348,19 @@ fn hand_built_zip_checkpoint_loads() {
 fn truncated_and_corrupt_zips_fail_cleanly() {
     let bytes = std::fs::read(golden("tiny/checkpoint.pt")).unwrap();
     let n = bytes.len();
-    for cut in [0, 1, 4, 100, 133_000, n / 3, n / 2, n - 30_000, n - 200, n - 23, n - 1] {
+    for cut in [
+        0,
+        1,
+        4,
+        100,
+        133_000,
+        n / 3,
+        n / 2,
+        n - 30_000,
+        n - 200,
+        n - 23,
+        n - 1,
+    ] {
         let e = pt_err(&bytes[..cut]);
         assert!(!e.is_empty(), "cut {cut}");
     }
@@ -314,7 +371,10 @@ fn truncated_and_corrupt_zips_fail_cleanly() {
     assert!(e.contains("corrupt") || e.contains("CRC"), "{e}");
     // Hand-built archive cut inside its central directory.
     let pkl = state_pickle(&[("a", "0", 1, &[1], &[1])]);
-    let z = zip(&[("ck/data.pkl", &pkl, 0), ("ck/data/0", &f32_bytes(&[1.0]), 0)]);
+    let z = zip(&[
+        ("ck/data.pkl", &pkl, 0),
+        ("ck/data/0", &f32_bytes(&[1.0]), 0),
+    ]);
     for cut in 0..z.len() {
         assert!(checkpoint::load_pt_bytes(&z[..cut]).is_err(), "cut {cut}");
     }
@@ -323,7 +383,10 @@ fn truncated_and_corrupt_zips_fail_cleanly() {
 #[test]
 fn compressed_entries_are_refused() {
     let pkl = state_pickle(&[("a", "0", 1, &[1], &[1])]);
-    let z = zip(&[("ck/data.pkl", &pkl, 8), ("ck/data/0", &f32_bytes(&[1.0]), 0)]);
+    let z = zip(&[
+        ("ck/data.pkl", &pkl, 8),
+        ("ck/data/0", &f32_bytes(&[1.0]), 0),
+    ]);
     let e = pt_err(&z);
     assert!(e.contains("compressed") && e.contains("deflate"), "{e}");
 }
@@ -332,7 +395,10 @@ fn compressed_entries_are_refused() {
 fn storage_larger_than_file_is_refused() {
     // Declares 10^12 floats; the entry holds 4 bytes. Nothing large is allocated.
     let pkl = state_pickle(&[("a", "0", 1_000_000_000_000, &[1_000_000_000_000], &[1])]);
-    let z = zip(&[("ck/data.pkl", &pkl, 0), ("ck/data/0", &f32_bytes(&[1.0]), 0)]);
+    let z = zip(&[
+        ("ck/data.pkl", &pkl, 0),
+        ("ck/data/0", &f32_bytes(&[1.0]), 0),
+    ]);
     let e = pt_err(&z);
     assert!(e.contains("declares 4000000000000 bytes"), "{e}");
     // A storage key with no entry at all.
@@ -363,28 +429,41 @@ fn duplicate_names_are_refused() {
     let pkl = state_pickle(&[("module.a", "0", 1, &[1], &[1]), ("a", "0", 1, &[1], &[1])]);
     let z = zip(&[("ck/data.pkl", &pkl, 0), ("ck/data/0", &data, 0)]);
     assert!(pt_err(&z).contains("duplicate tensor name `a`"));
-    let z = zip(&[("ck/data.pkl", &pkl, 0), ("ck/data/0", &data, 0), ("ck/data/0", &data, 0)]);
+    let z = zip(&[
+        ("ck/data.pkl", &pkl, 0),
+        ("ck/data/0", &data, 0),
+        ("ck/data/0", &data, 0),
+    ]);
     assert!(pt_err(&z).contains("duplicate entry name"));
     let j = r#"{"module.a":{"dtype":"F32","shape":[1],"data_offsets":[0,4]},"a":{"dtype":"F32","shape":[1],"data_offsets":[4,8]}}"#;
     let mut st = (j.len() as u64).to_le_bytes().to_vec();
     st.extend_from_slice(j.as_bytes());
     st.extend_from_slice(&[0; 8]);
-    let e = Weights::from_safetensors_bytes(&st).unwrap_err().to_string();
+    let e = Weights::from_safetensors_bytes(&st)
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("duplicate tensor name `a`"), "{e}");
 }
 
 #[test]
 fn wrong_dtypes_are_refused() {
     let mut p = P::new().op(b'}').s("model").op(b'}').s("a");
-    p = tensor(p, "ComplexFloatStorage", "0", 1, &[1], &[1]).op(b's').op(b's');
+    p = tensor(p, "ComplexFloatStorage", "0", 1, &[1], &[1])
+        .op(b's')
+        .op(b's');
     let z = zip(&[("ck/data.pkl", &p.stop(), 0), ("ck/data/0", &[0; 8], 0)]);
     let e = pt_err(&z);
-    assert!(e.contains("unsupported torch storage type torch.ComplexFloatStorage"), "{e}");
+    assert!(
+        e.contains("unsupported torch storage type torch.ComplexFloatStorage"),
+        "{e}"
+    );
     let j = r#"{"a":{"dtype":"F8_E4M3","shape":[1],"data_offsets":[0,1]}}"#;
     let mut st = (j.len() as u64).to_le_bytes().to_vec();
     st.extend_from_slice(j.as_bytes());
     st.push(0);
-    let e = Weights::from_safetensors_bytes(&st).unwrap_err().to_string();
+    let e = Weights::from_safetensors_bytes(&st)
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("unsupported dtype"), "{e}");
 }
 
@@ -398,16 +477,39 @@ fn reduce_of_dangerous_globals_never_runs() {
     let cases = [
         P::new().global("os", "system").s(&cmd).op(0x85).op(b'R'),
         P::new().global("builtins", "eval").s(&py).op(0x85).op(b'R'),
-        P::new().global("subprocess", "Popen").op(b']').s("touch").op(b'a').s(&m.display().to_string()).op(b'a').op(0x85).op(b'R'),
+        P::new()
+            .global("subprocess", "Popen")
+            .op(b']')
+            .s("touch")
+            .op(b'a')
+            .s(&m.display().to_string())
+            .op(b'a')
+            .op(0x85)
+            .op(b'R'),
         // NEWOBJ and BUILD (a `__setstate__` call in Python) on a dangerous class.
-        P::new().global("subprocess", "Popen").s(&cmd).op(0x85).op(0x81).op(b'}').op(b'b'),
+        P::new()
+            .global("subprocess", "Popen")
+            .s(&cmd)
+            .op(0x85)
+            .op(0x81)
+            .op(b'}')
+            .op(b'b'),
         // STACK_GLOBAL spelling.
-        P::new().s("os").s("system").op(0x93).s(&cmd).op(0x85).op(b'R'),
+        P::new()
+            .s("os")
+            .s("system")
+            .op(0x93)
+            .s(&cmd)
+            .op(0x85)
+            .op(b'R'),
     ];
     for (i, c) in cases.into_iter().enumerate() {
         let as_state = P::new().op(b'}').s("model").raw(&c.0[2..]).op(b's').stop();
         let v = checkpoint::pickle::load(&as_state).unwrap();
-        assert!(matches!(v.get("model"), Some(Value::Call { .. })), "case {i}: {v:?}");
+        assert!(
+            matches!(v.get("model"), Some(Value::Call { .. })),
+            "case {i}: {v:?}"
+        );
         let e = checkpoint::load_pt_bytes(&zip(&[("ck/data.pkl", &as_state, 0)]))
             .unwrap_err()
             .to_string();
@@ -443,23 +545,44 @@ fn official_manifest_validates_against_defaults() {
     let m = manifest("official/manifest.json");
     let found = manifest_shapes(&m, "state_dict");
     let cfg = ModelConfig::default();
-    config::validate_shapes(&cfg, found.iter().map(|(n, s, _)| (n.as_str(), s.as_slice()))).unwrap();
-    // Same names in the same (state-dict) order, same dtypes.
+    config::validate_shapes(
+        &cfg,
+        found.iter().map(|(n, s, _)| (n.as_str(), s.as_slice())),
+    )
+    .unwrap();
+    // Same names, shapes and dtypes, in the file's (state-dict) order.
     let specs = config::expected_tensors(&cfg);
     assert_eq!(specs.len(), m["n_tensors"].as_u64().unwrap() as usize);
-    for (spec, (n, s, dt)) in specs.iter().zip(&found) {
-        assert_eq!((&spec.name, &spec.shape), (n, s));
-        assert_eq!(spec.dtype.name(), dt, "{n}");
+    let raw = std::fs::read_to_string(golden("official/manifest.json")).unwrap();
+    let start = raw.find("\"state_dict\"").unwrap();
+    let mut last = start;
+    for spec in &specs {
+        let at = raw[start..]
+            .find(&format!("\"{}\": {{", spec.name))
+            .unwrap()
+            + start;
+        assert!(at > last, "{} out of order", spec.name);
+        last = at;
+        let (_, s, dt) = found.iter().find(|(n, _, _)| *n == spec.name).unwrap();
+        assert_eq!(&spec.shape, s);
+        assert_eq!(spec.dtype.name(), dt, "{}", spec.name);
     }
     // Parameter counts as the manifest states them.
     let sum = config::summary::summarize_shapes(found.iter().map(|(n, s, dt)| {
-        let d = if dt == "int64" { DType::I64 } else { DType::F32 };
+        let d = if dt == "int64" {
+            DType::I64
+        } else {
+            DType::F32
+        };
         (n.as_str(), s.as_slice(), d)
     }));
     assert_eq!(sum.parameters as u64, m["n_parameters"].as_u64().unwrap());
     assert_eq!(sum.elements as u64, m["n_state_elements"].as_u64().unwrap());
-    let per: serde_json::Map<String, serde_json::Value> =
-        sum.per_module.iter().map(|(k, v)| (k.clone(), (*v).into())).collect();
+    let per: serde_json::Map<String, serde_json::Value> = sum
+        .per_module
+        .iter()
+        .map(|(k, v)| (k.clone(), (*v).into()))
+        .collect();
     assert_eq!(serde_json::Value::Object(per), m["per_top_module"]);
     assert_eq!(sum.dtypes[&DType::I64].0, 10);
     // Shapes imply nothing new over the defaults.
@@ -482,7 +605,10 @@ fn tiny_config_and_weights_validate() {
     assert_eq!((cfg.dim, cfg.vit.embed_dim, cfg.vit.depth), (64, 96, 4));
     assert_eq!((cfg.memory_size, cfg.val_memory_size), (4, 6));
     assert_eq!(cfg.adapter.conv_inplane, 16);
-    assert_eq!(cfg.adapter.interaction_indexes, vec![[0, 0], [1, 1], [2, 2], [3, 3]]);
+    assert_eq!(
+        cfg.adapter.interaction_indexes,
+        vec![[0, 0], [1, 1], [2, 2], [3, 3]]
+    );
     assert_eq!(cfg.input_size, [96, 128]);
     let w = Weights::from_safetensors_file(&golden("tiny/weights.safetensors")).unwrap();
     config::validate(&cfg, &w).unwrap();
@@ -495,7 +621,10 @@ fn tiny_config_and_weights_validate() {
     let mut c = ModelConfig::default();
     c.apply_args(ck.args.as_ref().unwrap()).unwrap();
     let notes = c.infer_from_weights(&ck.weights);
-    assert!(notes.iter().any(|n| n.starts_with("vit.depth: 12 -> 4")), "{notes:?}");
+    assert!(
+        notes.iter().any(|n| n.starts_with("vit.depth: 12 -> 4")),
+        "{notes:?}"
+    );
     config::validate(&c, &ck.weights).unwrap();
     assert_eq!(c.val_memory_size, 6);
     // Summary of the tiny model.
@@ -503,7 +632,10 @@ fn tiny_config_and_weights_validate() {
     assert_eq!(s.tensors, 641);
     assert_eq!(s.dtypes[&DType::I64].0, 10);
     let text = s.to_string();
-    assert!(text.contains("backbone.vit_encoder") && text.contains("blocks"), "{text}");
+    assert!(
+        text.contains("backbone.vit_encoder") && text.contains("blocks"),
+        "{text}"
+    );
 }
 
 #[test]
@@ -515,20 +647,38 @@ fn validation_reports_missing_and_mis_shaped_together() {
         "query_decoder.time_embedding",
         trackon_model::Tensor::new(vec![1, 13, 64], vec![0.0; 13 * 64]),
     );
-    w.insert("extra.thing", trackon_model::Tensor::new(vec![2], vec![0.0; 2]));
+    w.insert(
+        "extra.thing",
+        trackon_model::Tensor::new(vec![2], vec![0.0; 2]),
+    );
     let e = config::validate(&cfg, &w).unwrap_err();
     assert_eq!(e.missing, vec![("projection2.bias".to_string(), vec![64])]);
     assert_eq!(
         e.mis_shaped,
-        vec![("query_decoder.time_embedding".to_string(), vec![1, 5, 64], vec![1, 13, 64])]
+        vec![(
+            "query_decoder.time_embedding".to_string(),
+            vec![1, 5, 64],
+            vec![1, 13, 64]
+        )]
     );
     assert_eq!(e.unexpected, vec![("extra.thing".to_string(), vec![2])]);
     let text = e.to_string();
-    assert!(text.contains("1 missing, 1 unexpected, 1 mis-shaped"), "{text}");
-    assert!(text.contains("projection2.bias") && text.contains("expected [1, 5, 64], found [1, 13, 64]"), "{text}");
+    assert!(
+        text.contains("1 missing, 1 unexpected, 1 mis-shaped"),
+        "{text}"
+    );
+    assert!(
+        text.contains("projection2.bias")
+            && text.contains("expected [1, 5, 64], found [1, 13, 64]"),
+        "{text}"
+    );
     // The official config against tiny weights: everything reported, nothing panics.
     let e = config::validate(&ModelConfig::default(), &w).unwrap_err();
-    assert!(e.mis_shaped.len() > 400 && !e.missing.is_empty(), "{}", e.mis_shaped.len());
+    assert!(
+        e.mis_shaped.len() > 400 && !e.missing.is_empty(),
+        "{}",
+        e.mis_shaped.len()
+    );
 }
 
 #[test]
@@ -545,7 +695,13 @@ fn convert_round_trips() {
     for (n, t) in w.iter() {
         let b = back.tensor(n).unwrap();
         assert_eq!(b.shape, t.shape, "{n}");
-        assert!(b.data.iter().zip(&t.data).all(|(x, y)| x.to_bits() == y.to_bits()), "{n}");
+        assert!(
+            b.data
+                .iter()
+                .zip(&t.data)
+                .all(|(x, y)| x.to_bits() == y.to_bits()),
+            "{n}"
+        );
         assert_eq!(back.source_dtype(n), w.source_dtype(n), "{n}");
     }
     // Byte-identical to the golden safetensors' tensors as well.
@@ -562,6 +718,9 @@ fn convert_round_trips() {
         }
     }
     assert_eq!(back.source_dtype("projection1.weight"), DType::F16);
-    assert_eq!(back.source_dtype("backbone.vit_encoder.norm1.num_batches_tracked"), DType::I64);
+    assert_eq!(
+        back.source_dtype("backbone.vit_encoder.norm1.num_batches_tracked"),
+        DType::I64
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }

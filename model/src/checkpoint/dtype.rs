@@ -185,7 +185,10 @@ mod tests {
         assert_eq!(DType::BF16.size(), 2);
         assert_eq!(DType::I64.size(), 8);
         assert_eq!(DType::I64.le_to_f32(&(-3i64).to_le_bytes()), -3.0);
-        assert_eq!(DType::F16.le_to_f32(&half::f16::from_f32(0.5).to_le_bytes()), 0.5);
+        assert_eq!(
+            DType::F16.le_to_f32(&half::f16::from_f32(0.5).to_le_bytes()),
+            0.5
+        );
         assert_eq!(DType::Bool.le_to_f32(&[2]), 1.0);
         assert_eq!(DType::from_torch_storage("LongStorage"), Some(DType::I64));
         assert_eq!(DType::from_numpy_code("u1"), Some(DType::U8));

@@ -5,9 +5,9 @@
 
 use std::collections::HashMap;
 
+use super::CheckpointError;
 use super::pickle::{self, Limits};
 use super::value::{StorageRef, Value};
-use super::CheckpointError;
 
 /// `0x1950a86a20f9469cfc6c`, little-endian, as `LONG1` stores it.
 const MAGIC: [u8; 10] = [0x6c, 0xfc, 0x9c, 0x46, 0xf9, 0x20, 0x6a, 0xa8, 0x50, 0x19];
@@ -55,7 +55,12 @@ pub fn read(bytes: &[u8]) -> Result<Legacy<'_>, CheckpointError> {
     }
     match next(&mut pos)? {
         Value::Int(1001) => {}
-        v => return Err(fmt_err(format!("unsupported legacy protocol version {:?}", v.as_int()))),
+        v => {
+            return Err(fmt_err(format!(
+                "unsupported legacy protocol version {:?}",
+                v.as_int()
+            )));
+        }
     }
     let sys_info = next(&mut pos)?;
     if let Some(Value::Bool(false)) = sys_info.get("little_endian") {
@@ -97,7 +102,6 @@ pub fn read(bytes: &[u8]) -> Result<Legacy<'_>, CheckpointError> {
         out.insert(key.to_string(), &bytes[pos..pos + n as usize]);
         pos += n as usize;
     }
-    drop(next);
     Ok(Legacy {
         value,
         storages: out,

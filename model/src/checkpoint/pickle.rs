@@ -309,10 +309,9 @@ impl<'a> Machine<'a> {
     }
 
     fn tuple(&mut self, items: Vec<Item>) -> Result<Item, PickleError> {
-        self.arena.budget.charge(
-            items.len() * std::mem::size_of::<Item>(),
-            self.op_at,
-        )?;
+        self.arena
+            .budget
+            .charge(items.len() * std::mem::size_of::<Item>(), self.op_at)?;
         self.arena.alloc(Obj::Tuple(items), self.op_at)
     }
 
@@ -326,10 +325,9 @@ impl<'a> Machine<'a> {
 
     fn append(&mut self, target: &Item, items: Vec<Item>) -> Result<(), PickleError> {
         let i = self.obj_index(target, "APPEND")?;
-        self.arena.budget.charge(
-            items.len() * std::mem::size_of::<Item>(),
-            self.op_at,
-        )?;
+        self.arena
+            .budget
+            .charge(items.len() * std::mem::size_of::<Item>(), self.op_at)?;
         match &mut self.arena.objs[i] {
             Obj::List(xs) => {
                 xs.extend(items);
@@ -343,14 +341,13 @@ impl<'a> Machine<'a> {
     }
 
     fn set_items(&mut self, target: &Item, items: Vec<Item>) -> Result<(), PickleError> {
-        if items.len() % 2 != 0 {
+        if !items.len().is_multiple_of(2) {
             return self.err("SETITEMS with an odd number of items");
         }
         let i = self.obj_index(target, "SETITEM")?;
-        self.arena.budget.charge(
-            items.len() * std::mem::size_of::<Item>() * 2,
-            self.op_at,
-        )?;
+        self.arena
+            .budget
+            .charge(items.len() * std::mem::size_of::<Item>() * 2, self.op_at)?;
         match &mut self.arena.objs[i] {
             Obj::Dict(d) => {
                 let mut it = items.into_iter();
@@ -367,7 +364,9 @@ impl<'a> Machine<'a> {
     }
 
     fn global(&mut self, module: &str, name: &str) -> Result<Item, PickleError> {
-        self.arena.budget.charge(module.len() + name.len(), self.op_at)?;
+        self.arena
+            .budget
+            .charge(module.len() + name.len(), self.op_at)?;
         let full = format!("{module}.{name}");
         if !self.globals.contains(&full) {
             if self.globals.len() >= 4096 {
@@ -400,7 +399,8 @@ impl<'a> Machine<'a> {
                 op::FRAME => {
                     let n = u64::from_le_bytes(self.arr("FRAME")?);
                     if n > (self.data.len() - self.pos) as u64 {
-                        return self.err(format!("truncated: FRAME of {n} bytes runs past the end"));
+                        return self
+                            .err(format!("truncated: FRAME of {n} bytes runs past the end"));
                     }
                 }
                 op::STOP => return self.pop(),
@@ -657,8 +657,13 @@ impl<'a> Machine<'a> {
                         code as char
                     ));
                 }
-                0x82..=0x84 => return self.err("extension-registry opcodes (EXT1/2/4) are not supported"),
-                0x97 | 0x98 => return self.err("out-of-band buffers (protocol 5 NEXT_BUFFER) are not supported"),
+                0x82..=0x84 => {
+                    return self.err("extension-registry opcodes (EXT1/2/4) are not supported");
+                }
+                0x97 | 0x98 => {
+                    return self
+                        .err("out-of-band buffers (protocol 5 NEXT_BUFFER) are not supported");
+                }
                 other => return self.err(format!("unknown opcode 0x{other:02x}")),
             }
         }

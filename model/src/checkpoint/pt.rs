@@ -75,7 +75,10 @@ pub fn load_pt_bytes(bytes: &[u8]) -> Result<Checkpoint, CheckpointError> {
                 l.globals,
                 |s| {
                     storages.get(&s.key).copied().ok_or_else(|| {
-                        CheckpointError::Format(format!("storage `{}` missing from the file", s.key))
+                        CheckpointError::Format(format!(
+                            "storage `{}` missing from the file",
+                            s.key
+                        ))
                     })
                 },
                 false,
@@ -97,7 +100,11 @@ fn load_zip(bytes: &[u8]) -> Result<Checkpoint, CheckpointError> {
         .collect();
     let pkl = match pkls.as_slice() {
         [one] => *one,
-        [] => return Err(CheckpointError::Format("zip has no `*/data.pkl` entry".into())),
+        [] => {
+            return Err(CheckpointError::Format(
+                "zip has no `*/data.pkl` entry".into(),
+            ));
+        }
         many => {
             return Err(CheckpointError::Format(format!(
                 "zip has several pickles: {many:?}"
@@ -151,7 +158,10 @@ fn from_value<'a>(
     };
     let top_level_keys: Vec<String> = top
         .iter()
-        .map(|(k, _)| k.as_str().map_or_else(|| k.kind().to_string(), str::to_string))
+        .map(|(k, _)| {
+            k.as_str()
+                .map_or_else(|| k.kind().to_string(), str::to_string)
+        })
         .collect();
     let mut ck = Checkpoint {
         top_level_keys,
@@ -246,7 +256,9 @@ pub fn decode_tensor(
         t.shape
             .iter()
             .zip(&t.stride)
-            .try_fold(t.offset, |a, (&d, &s)| a.checked_add((d - 1).checked_mul(s)?))
+            .try_fold(t.offset, |a, (&d, &s)| {
+                a.checked_add((d - 1).checked_mul(s)?)
+            })
             .and_then(|a| a.checked_add(1))
             .unwrap_or(usize::MAX)
     };
@@ -323,14 +335,23 @@ mod tests {
             vec![1., 3., 5., 2., 4., 6.]
         );
         let t = tref(vec![3], vec![1], 4, 28);
-        assert_eq!(decode_tensor("t", &t, &bytes, false).unwrap(), vec![4., 5., 6.]);
+        assert_eq!(
+            decode_tensor("t", &t, &bytes, false).unwrap(),
+            vec![4., 5., 6.]
+        );
     }
 
     #[test]
     fn big_endian_storage() {
-        let bytes: Vec<u8> = [1.5f32, -2.0].iter().flat_map(|x| x.to_be_bytes()).collect();
+        let bytes: Vec<u8> = [1.5f32, -2.0]
+            .iter()
+            .flat_map(|x| x.to_be_bytes())
+            .collect();
         let t = tref(vec![2], vec![1], 0, 8);
-        assert_eq!(decode_tensor("t", &t, &bytes, true).unwrap(), vec![1.5, -2.0]);
+        assert_eq!(
+            decode_tensor("t", &t, &bytes, true).unwrap(),
+            vec![1.5, -2.0]
+        );
     }
 
     #[test]
@@ -339,7 +360,9 @@ mod tests {
         let t = tref(vec![3], vec![1], 0, 8);
         assert!(decode_tensor("t", &t, &bytes, false).is_err());
         let t = tref(vec![2], vec![1], 0, 12);
-        let e = decode_tensor("t", &t, &bytes, false).unwrap_err().to_string();
+        let e = decode_tensor("t", &t, &bytes, false)
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("declares 12 bytes"), "{e}");
     }
 }

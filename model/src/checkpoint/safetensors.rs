@@ -143,12 +143,24 @@ fn encode(name: &str, t: &Tensor, src: DType, store: StoreDtype) -> Result<Out, 
     let shape = t.shape.clone();
     // Integer buffers (e.g. BatchNorm `num_batches_tracked`) stay int64, bools stay bool.
     if !src.is_float() && src != DType::Bool {
-        let data = t.data.iter().flat_map(|&v| (v as i64).to_le_bytes()).collect();
-        return Ok(Out { dtype: Dtype::I64, shape, data });
+        let data = t
+            .data
+            .iter()
+            .flat_map(|&v| (v as i64).to_le_bytes())
+            .collect();
+        return Ok(Out {
+            dtype: Dtype::I64,
+            shape,
+            data,
+        });
     }
     if src == DType::Bool {
         let data = t.data.iter().map(|&v| u8::from(v != 0.0)).collect();
-        return Ok(Out { dtype: Dtype::BOOL, shape, data });
+        return Ok(Out {
+            dtype: Dtype::BOOL,
+            shape,
+            data,
+        });
     }
     match store {
         StoreDtype::F32 => Ok(Out {
@@ -167,14 +179,23 @@ fn encode(name: &str, t: &Tensor, src: DType, store: StoreDtype) -> Result<Out, 
                 }
                 data.extend_from_slice(&h.to_le_bytes());
             }
-            Ok(Out { dtype: Dtype::F16, shape, data })
+            Ok(Out {
+                dtype: Dtype::F16,
+                shape,
+                data,
+            })
         }
     }
 }
 
 fn prepare(w: &Weights, store: StoreDtype) -> Result<Vec<(String, Out)>, CheckpointError> {
     w.iter()
-        .map(|(name, t)| Ok((name.to_string(), encode(name, t, w.source_dtype(name), store)?)))
+        .map(|(name, t)| {
+            Ok((
+                name.to_string(),
+                encode(name, t, w.source_dtype(name), store)?,
+            ))
+        })
         .collect()
 }
 
@@ -250,7 +271,13 @@ mod tests {
         let b = write_bytes(&w, StoreDtype::F16, None).unwrap();
         let r = load_bytes(&b).unwrap();
         assert_eq!(r.source_dtype("x"), DType::F16);
-        for (a, b) in r.tensor("x").unwrap().data.iter().zip(&w.tensor("x").unwrap().data) {
+        for (a, b) in r
+            .tensor("x")
+            .unwrap()
+            .data
+            .iter()
+            .zip(&w.tensor("x").unwrap().data)
+        {
             assert!((a - b).abs() <= b.abs() * 1e-3);
         }
         w.insert("big", Tensor::new(vec![1], vec![1e6]));

@@ -269,16 +269,16 @@ impl Value {
             Value::List(xs) | Value::Tuple(xs) | Value::Set(xs) => {
                 J::Array(xs.iter().map(Value::to_json).collect())
             }
-            Value::Dict(kv) => J::Object(
-                kv.iter()
-                    .map(|(k, v)| (key_text(k), v.to_json()))
-                    .collect(),
-            ),
+            Value::Dict(kv) => {
+                J::Object(kv.iter().map(|(k, v)| (key_text(k), v.to_json())).collect())
+            }
             Value::Namespace(kv) => {
                 J::Object(kv.iter().map(|(k, v)| (k.clone(), v.to_json())).collect())
             }
             Value::Tensor(t) => json!({ "tensor": { "dtype": t.dtype.name(), "shape": t.shape } }),
-            Value::Storage(s) => json!({ "storage": { "dtype": s.dtype.name(), "bytes": s.nbytes } }),
+            Value::Storage(s) => {
+                json!({ "storage": { "dtype": s.dtype.name(), "bytes": s.nbytes } })
+            }
             Value::Array(a) => json!({ "ndarray": { "dtype": a.dtype.name(), "shape": a.shape } }),
             Value::Global { module, name } => json!({ "global": format!("{module}.{name}") }),
             Value::Call { func, args, .. } => {

@@ -119,7 +119,11 @@ impl<'a> ZipArchive<'a> {
     /// The bytes of a stored entry, CRC-checked. Compressed entries are refused.
     pub fn read(&self, e: &Entry) -> Result<&'a [u8], ZipError> {
         if e.method != 0 {
-            let what = if e.method == 8 { "deflate" } else { "compression" };
+            let what = if e.method == 8 {
+                "deflate"
+            } else {
+                "compression"
+            };
             return err(format!(
                 "entry `{}` is compressed ({what}, method {}); only stored entries are supported \
                  (torch.save writes them uncompressed)",
@@ -154,7 +158,10 @@ impl<'a> ZipArchive<'a> {
 
 fn find_eocd(data: &[u8]) -> Result<usize, ZipError> {
     if data.len() < 22 {
-        return err(format!("{} bytes is too short for a zip archive", data.len()));
+        return err(format!(
+            "{} bytes is too short for a zip archive",
+            data.len()
+        ));
     }
     let last = data.len() - 22;
     let first = last.saturating_sub(0xffff);
@@ -194,7 +201,17 @@ fn parse_central_header(data: &[u8], cd: &[u8], p: &mut usize) -> Result<Entry, 
     if le32(cd, h) != Some(CDH_SIG) {
         return err("bad signature (truncated or corrupt central directory)");
     }
-    let (Some(flags), Some(method), Some(crc), Some(csize), Some(usize_), Some(nlen), Some(xlen), Some(clen), Some(loff)) = (
+    let (
+        Some(flags),
+        Some(method),
+        Some(crc),
+        Some(csize),
+        Some(usize_),
+        Some(nlen),
+        Some(xlen),
+        Some(clen),
+        Some(loff),
+    ) = (
         le16(cd, h + 8),
         le16(cd, h + 10),
         le32(cd, h + 16),
@@ -204,7 +221,8 @@ fn parse_central_header(data: &[u8], cd: &[u8], p: &mut usize) -> Result<Entry, 
         le16(cd, h + 30),
         le16(cd, h + 32),
         le32(cd, h + 42),
-    ) else {
+    )
+    else {
         return err("truncated header");
     };
     let name_end = h + 46 + nlen as usize;
@@ -244,7 +262,9 @@ fn parse_central_header(data: &[u8], cd: &[u8], p: &mut usize) -> Result<Entry, 
     *p = end;
     // The local header's own name / extra lengths decide where the data starts.
     let Some((l, _)) = range(offset, 30, data.len()) else {
-        return err(format!("entry `{name}`: local header beyond the end of the file (truncated?)"));
+        return err(format!(
+            "entry `{name}`: local header beyond the end of the file (truncated?)"
+        ));
     };
     if le32(data, l) != Some(LFH_SIG) {
         return err(format!("entry `{name}`: bad local header signature"));
@@ -295,7 +315,11 @@ const fn crc_tables() -> [[u32; 256]; 4] {
         let mut c = i as u32;
         let mut k = 0;
         while k < 8 {
-            c = if c & 1 != 0 { 0xedb8_8320 ^ (c >> 1) } else { c >> 1 };
+            c = if c & 1 != 0 {
+                0xedb8_8320 ^ (c >> 1)
+            } else {
+                c >> 1
+            };
             k += 1;
         }
         t[0][i] = c;
@@ -322,7 +346,10 @@ mod tests {
     fn crc_known_values() {
         assert_eq!(crc32(b""), 0);
         assert_eq!(crc32(b"123456789"), 0xcbf4_3926);
-        assert_eq!(crc32(b"The quick brown fox jumps over the lazy dog"), 0x414f_a339);
+        assert_eq!(
+            crc32(b"The quick brown fox jumps over the lazy dog"),
+            0x414f_a339
+        );
     }
 
     #[test]

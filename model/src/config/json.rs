@@ -61,7 +61,10 @@ impl Reader<'_> {
 
     fn pair(&mut self, key: &str, out: &mut [usize; 2]) {
         if let Some(v) = self.get(key) {
-            match v.as_array().map(|a| a.iter().map(Value::as_u64).collect::<Vec<_>>()) {
+            match v
+                .as_array()
+                .map(|a| a.iter().map(Value::as_u64).collect::<Vec<_>>())
+            {
                 Some(a) if a.len() == 2 && a.iter().all(Option::is_some) => {
                     *out = [a[0].unwrap_or(0) as usize, a[1].unwrap_or(0) as usize]
                 }
@@ -72,7 +75,10 @@ impl Reader<'_> {
 
     fn triple(&mut self, key: &str, out: &mut [f32; 3]) {
         if let Some(v) = self.get(key) {
-            match v.as_array().map(|a| a.iter().map(Value::as_f64).collect::<Vec<_>>()) {
+            match v
+                .as_array()
+                .map(|a| a.iter().map(Value::as_f64).collect::<Vec<_>>())
+            {
                 Some(a) if a.len() == 3 && a.iter().all(Option::is_some) => {
                     for (o, x) in out.iter_mut().zip(a) {
                         *o = x.unwrap_or(0.0) as f32;
@@ -112,8 +118,17 @@ impl ModelConfig {
         done(errors)
     }
 
-    fn read_args(&mut self, args: &Map<String, Value>, section: &'static str, errors: &mut Vec<String>) {
-        let mut r = Reader { map: args, section, errors };
+    fn read_args(
+        &mut self,
+        args: &Map<String, Value>,
+        section: &'static str,
+        errors: &mut Vec<String>,
+    ) {
+        let mut r = Reader {
+            map: args,
+            section,
+            errors,
+        };
         r.pair("input_size", &mut self.input_size);
         r.usize("stride", &mut self.stride);
         r.usize("transformer_embedding_dim", &mut self.dim);
@@ -123,10 +138,19 @@ impl ModelConfig {
         r.usize("num_layers", &mut self.num_layers);
         r.usize("num_layers_offset_head", &mut self.num_layers_offset_head);
         r.usize("num_layers_rerank", &mut self.num_layers_rerank);
-        r.usize("num_layers_rerank_fusion", &mut self.num_layers_rerank_fusion);
-        r.usize("num_layers_spatial_writer", &mut self.num_layers_spatial_writer);
+        r.usize(
+            "num_layers_rerank_fusion",
+            &mut self.num_layers_rerank_fusion,
+        );
+        r.usize(
+            "num_layers_spatial_writer",
+            &mut self.num_layers_spatial_writer,
+        );
         r.usize("num_layers_spatial_self", &mut self.num_layers_spatial_self);
-        r.usize("num_layers_spatial_cross", &mut self.num_layers_spatial_cross);
+        r.usize(
+            "num_layers_spatial_cross",
+            &mut self.num_layers_spatial_cross,
+        );
         r.f32("val_vis_delta", &mut self.visibility_threshold);
         r.bool("linear_visibility", &mut self.linear_visibility);
         r.bool("cnn_corr", &mut self.cnn_corr);
@@ -139,10 +163,16 @@ impl ModelConfig {
     /// type are all reported in one error.
     pub fn apply_json(&mut self, doc: &Value) -> Result<(), ConfigError> {
         let Some(top) = doc.as_object() else {
-            return Err(ConfigError::Invalid(vec!["config JSON is not an object".into()]));
+            return Err(ConfigError::Invalid(vec![
+                "config JSON is not an object".into(),
+            ]));
         };
         let mut errors = Vec::new();
-        let mut r = Reader { map: top, section: "config", errors: &mut errors };
+        let mut r = Reader {
+            map: top,
+            section: "config",
+            errors: &mut errors,
+        };
         let (args, backbone, tracker) = (
             r.section("args").cloned(),
             r.section("backbone").cloned(),
@@ -161,7 +191,11 @@ impl ModelConfig {
     }
 
     fn read_backbone(&mut self, b: &Map<String, Value>, errors: &mut Vec<String>) {
-        let mut r = Reader { map: b, section: "backbone", errors };
+        let mut r = Reader {
+            map: b,
+            section: "backbone",
+            errors,
+        };
         let (vit, adapter, norm) = (
             r.section("vit").cloned(),
             r.section("adapter").cloned(),
@@ -174,7 +208,11 @@ impl ModelConfig {
             encoder_dim = Some(d);
         }
         if let Some(v) = &vit {
-            let mut r = Reader { map: v, section: "backbone.vit", errors };
+            let mut r = Reader {
+                map: v,
+                section: "backbone.vit",
+                errors,
+            };
             let c = &mut self.vit;
             r.usize("embed_dim", &mut c.embed_dim);
             r.usize("depth", &mut c.depth);
@@ -185,16 +223,20 @@ impl ModelConfig {
             r.f32("layer_norm_eps", &mut c.ln_eps);
             r.pair("pos_embed_grid", &mut c.pos_grid);
         }
-        if let Some(d) = encoder_dim {
-            if d != self.vit.embed_dim {
-                errors.push(format!(
-                    "backbone.encoder_dim {d} differs from backbone.vit.embed_dim {}",
-                    self.vit.embed_dim
-                ));
-            }
+        if let Some(d) = encoder_dim
+            && d != self.vit.embed_dim
+        {
+            errors.push(format!(
+                "backbone.encoder_dim {d} differs from backbone.vit.embed_dim {}",
+                self.vit.embed_dim
+            ));
         }
         if let Some(a) = &adapter {
-            let mut r = Reader { map: a, section: "backbone.adapter", errors };
+            let mut r = Reader {
+                map: a,
+                section: "backbone.adapter",
+                errors,
+            };
             let c = &mut self.adapter;
             if let Some(v) = r.get("interaction_indexes") {
                 let parsed: Option<Vec<[usize; 2]>> = v.as_array().and_then(|xs| {
@@ -218,7 +260,11 @@ impl ModelConfig {
             r.bool("with_cffn", &mut c.with_cffn);
             let mut use_extra = c.extra_extractors > 0;
             r.bool("use_extra_extractor", &mut use_extra);
-            let mut n = if c.extra_extractors > 0 { c.extra_extractors } else { 2 };
+            let mut n = if c.extra_extractors > 0 {
+                c.extra_extractors
+            } else {
+                2
+            };
             r.usize("extra_extractors_on_last_block", &mut n);
             c.extra_extractors = if use_extra { n } else { 0 };
             r.bool("add_vit_feature", &mut c.add_vit_feature);
@@ -228,14 +274,22 @@ impl ModelConfig {
             r.f32("batch_norm_eps", &mut c.bn_eps);
         }
         if let Some(n) = &norm {
-            let mut r = Reader { map: n, section: "backbone.normalization", errors };
+            let mut r = Reader {
+                map: n,
+                section: "backbone.normalization",
+                errors,
+            };
             r.triple("mean", &mut self.mean);
             r.triple("std", &mut self.std);
         }
     }
 
     fn read_tracker(&mut self, t: &Map<String, Value>, errors: &mut Vec<String>) {
-        let mut r = Reader { map: t, section: "tracker", errors };
+        let mut r = Reader {
+            map: t,
+            section: "tracker",
+            errors,
+        };
         r.pair("input_size", &mut self.input_size);
         r.usize("stride", &mut self.stride);
         r.usize("embedding_dim", &mut self.dim);
@@ -247,11 +301,20 @@ impl ModelConfig {
         r.usize("num_layers", &mut self.num_layers);
         r.usize("num_layers_offset_head", &mut self.num_layers_offset_head);
         r.usize("num_layers_rerank", &mut self.num_layers_rerank);
-        r.usize("num_layers_rerank_fusion", &mut self.num_layers_rerank_fusion);
+        r.usize(
+            "num_layers_rerank_fusion",
+            &mut self.num_layers_rerank_fusion,
+        );
         r.usize("top_k_regions", &mut self.top_k);
-        r.usize("num_layers_spatial_writer", &mut self.num_layers_spatial_writer);
+        r.usize(
+            "num_layers_spatial_writer",
+            &mut self.num_layers_spatial_writer,
+        );
         r.usize("num_layers_spatial_self", &mut self.num_layers_spatial_self);
-        r.usize("num_layers_spatial_cross", &mut self.num_layers_spatial_cross);
+        r.usize(
+            "num_layers_spatial_cross",
+            &mut self.num_layers_spatial_cross,
+        );
         r.usize("memory_size_train", &mut self.memory_size);
         let (mut ctx, mut sp) = (self.val_memory_size, self.val_memory_size);
         r.usize("memory_size_context", &mut ctx);
@@ -277,7 +340,9 @@ impl ModelConfig {
             let mut got = want;
             r.usize(k, &mut got);
             if got != want {
-                r.errors.push(format!("tracker.{k} = {got} but input_size / stride give {want}"));
+                r.errors.push(format!(
+                    "tracker.{k} = {got} but input_size / stride give {want}"
+                ));
             }
         }
     }
@@ -375,12 +440,14 @@ mod tests {
 
     #[test]
     fn json_round_trip() {
-        let mut c = ModelConfig::default();
-        c.dim = 64;
+        let mut c = ModelConfig {
+            dim: 64,
+            input_size: [96, 128],
+            ..ModelConfig::default()
+        };
         c.vit.depth = 4;
         c.adapter.interaction_indexes = vec![[0, 0], [1, 1], [2, 2], [3, 3]];
         c.adapter.extra_extractors = 0;
-        c.input_size = [96, 128];
         let mut back = ModelConfig::default();
         back.apply_json(&c.to_json()).unwrap();
         // f32 eps survive as f64 JSON numbers and back.
@@ -394,7 +461,9 @@ mod tests {
             "tracker": { "nhead": -1, "H_prime": 7 },
         });
         let mut c = ModelConfig::default();
-        let ConfigError::Invalid(list) = c.apply_json(&doc).unwrap_err() else { panic!() };
+        let ConfigError::Invalid(list) = c.apply_json(&doc).unwrap_err() else {
+            panic!()
+        };
         assert_eq!(list.len(), 4, "{list:?}");
         assert!(list.iter().any(|m| m.contains("args.stride")));
         assert!(list.iter().any(|m| m.contains("tracker.H_prime")));

@@ -66,7 +66,15 @@ impl Specs {
     }
 
     /// mmcv / ViT-Adapter multi-scale deformable attention.
-    fn msda(&mut self, pre: &str, dim: usize, heads: usize, levels: usize, points: usize, vdim: usize) {
+    fn msda(
+        &mut self,
+        pre: &str,
+        dim: usize,
+        heads: usize,
+        levels: usize,
+        points: usize,
+        vdim: usize,
+    ) {
         let hlp = heads * levels * points;
         self.linear(&format!("{pre}.sampling_offsets"), hlp * 2, dim);
         self.linear(&format!("{pre}.attention_weights"), hlp, dim);
@@ -93,7 +101,14 @@ impl Specs {
     /// Deformable-attention block of the tracker.
     fn dmsmha_block(&mut self, pre: &str, c: &ModelConfig) {
         let d = c.dim;
-        self.msda(&format!("{pre}.mha"), d, c.nhead, c.msda_levels, c.msda_points, d);
+        self.msda(
+            &format!("{pre}.mha"),
+            d,
+            c.nhead,
+            c.msda_levels,
+            c.msda_points,
+            d,
+        );
         self.ffn_norms(pre, d, c.ffn_dim());
     }
 }
@@ -106,9 +121,15 @@ pub fn expected_tensors(c: &ModelConfig) -> Vec<TensorSpec> {
     let a = &c.adapter;
     let v = "backbone.vit_encoder";
 
-    s.p("backbone.frame_pos_embedding".into(), &[1, d, c.h_prime(), c.w_prime()]);
+    s.p(
+        "backbone.frame_pos_embedding".into(),
+        &[1, d, c.h_prime(), c.w_prime()],
+    );
     s.p(format!("{v}.cls_token"), &[1, 1, e]);
-    s.p(format!("{v}.pos_embed"), &[1, c.vit.pos_grid[0] * c.vit.pos_grid[1] + 1, e]);
+    s.p(
+        format!("{v}.pos_embed"),
+        &[1, c.vit.pos_grid[0] * c.vit.pos_grid[1] + 1, e],
+    );
     s.p(format!("{v}.level_embed"), &[a.injector_levels, e]);
     let p = c.vit.patch_size;
     s.wb(&format!("{v}.patch_embed.proj"), &[e, 3, p, p], &[e]);
@@ -135,11 +156,20 @@ pub fn expected_tensors(c: &ModelConfig) -> Vec<TensorSpec> {
     s.batchnorm(&format!("{spm}.stem.4"), ci);
     s.p(format!("{spm}.stem.6.weight"), &[ci, ci, 3, 3]);
     s.batchnorm(&format!("{spm}.stem.7"), ci);
-    for (name, out, inp) in [("conv2", 2 * ci, ci), ("conv3", 4 * ci, 2 * ci), ("conv4", 4 * ci, 4 * ci)] {
+    for (name, out, inp) in [
+        ("conv2", 2 * ci, ci),
+        ("conv3", 4 * ci, 2 * ci),
+        ("conv4", 4 * ci, 4 * ci),
+    ] {
         s.p(format!("{spm}.{name}.0.weight"), &[out, inp, 3, 3]);
         s.batchnorm(&format!("{spm}.{name}.1"), out);
     }
-    for (name, inp) in [("fc1", ci), ("fc2", 2 * ci), ("fc3", 4 * ci), ("fc4", 4 * ci)] {
+    for (name, inp) in [
+        ("fc1", ci),
+        ("fc2", 2 * ci),
+        ("fc3", 4 * ci),
+        ("fc4", 4 * ci),
+    ] {
         s.wb(&format!("{spm}.{name}"), &[e, inp, 1, 1], &[e]);
     }
 
@@ -149,10 +179,21 @@ pub fn expected_tensors(c: &ModelConfig) -> Vec<TensorSpec> {
     let extractor = |s: &mut Specs, pre: &str| {
         s.norm(&format!("{pre}.query_norm"), e);
         s.norm(&format!("{pre}.feat_norm"), e);
-        s.msda(&format!("{pre}.attn"), e, a.deform_heads, a.extractor_levels, a.n_points, vdim);
+        s.msda(
+            &format!("{pre}.attn"),
+            e,
+            a.deform_heads,
+            a.extractor_levels,
+            a.n_points,
+            vdim,
+        );
         if a.with_cffn {
             s.linear(&format!("{pre}.ffn.fc1"), chid, e);
-            s.wb(&format!("{pre}.ffn.dwconv.dwconv"), &[chid, 1, 3, 3], &[chid]);
+            s.wb(
+                &format!("{pre}.ffn.dwconv.dwconv"),
+                &[chid, 1, 3, 3],
+                &[chid],
+            );
             s.linear(&format!("{pre}.ffn.fc2"), e, chid);
             s.norm(&format!("{pre}.ffn_norm"), e);
         }
@@ -163,7 +204,14 @@ pub fn expected_tensors(c: &ModelConfig) -> Vec<TensorSpec> {
         s.p(format!("{pre}.injector.gamma"), &[e]);
         s.norm(&format!("{pre}.injector.query_norm"), e);
         s.norm(&format!("{pre}.injector.feat_norm"), e);
-        s.msda(&format!("{pre}.injector.attn"), e, a.deform_heads, a.injector_levels, a.n_points, vdim);
+        s.msda(
+            &format!("{pre}.injector.attn"),
+            e,
+            a.deform_heads,
+            a.injector_levels,
+            a.n_points,
+            vdim,
+        );
         extractor(&mut s, &format!("{pre}.extractor"));
         if i + 1 == n_inter {
             for j in 0..a.extra_extractors {
@@ -285,7 +333,10 @@ pub fn validate_shapes<'a>(
             Some(_) => {}
         }
     }
-    err.unexpected = have.into_iter().map(|(n, s)| (n.to_string(), s.to_vec())).collect();
+    err.unexpected = have
+        .into_iter()
+        .map(|(n, s)| (n.to_string(), s.to_vec()))
+        .collect();
     if err.is_empty() { Ok(()) } else { Err(err) }
 }
 

@@ -44,7 +44,10 @@ pub fn module_of(name: &str) -> &str {
 pub fn submodule_of(name: &str) -> &str {
     let top = module_of(name);
     let rest = &name[top.len()..];
-    match rest.strip_prefix('.').and_then(|r| r.find('.').map(|i| top.len() + 1 + i)) {
+    match rest
+        .strip_prefix('.')
+        .and_then(|r| r.find('.').map(|i| top.len() + 1 + i))
+    {
         Some(end) => &name[..end],
         None => name,
     }
@@ -58,7 +61,9 @@ fn bump(list: &mut Vec<(String, usize)>, key: &str, n: usize) {
 }
 
 /// Summarises `(name, shape, source dtype)` triples.
-pub fn summarize_shapes<'a>(items: impl IntoIterator<Item = (&'a str, &'a [usize], DType)>) -> ParamSummary {
+pub fn summarize_shapes<'a>(
+    items: impl IntoIterator<Item = (&'a str, &'a [usize], DType)>,
+) -> ParamSummary {
     let mut s = ParamSummary::default();
     for (name, shape, dt) in items {
         let n: usize = shape.iter().product();
@@ -78,7 +83,10 @@ pub fn summarize_shapes<'a>(items: impl IntoIterator<Item = (&'a str, &'a [usize
 
 /// Summarises loaded weights (dtypes as stored in the source file).
 pub fn summarize(w: &Weights) -> ParamSummary {
-    summarize_shapes(w.iter().map(|(n, t)| (n, t.shape.as_slice(), w.source_dtype(n))))
+    summarize_shapes(
+        w.iter()
+            .map(|(n, t)| (n, t.shape.as_slice(), w.source_dtype(n))),
+    )
 }
 
 impl ParamSummary {
@@ -113,7 +121,11 @@ impl fmt::Display for ParamSummary {
         }
         for (m, n) in &self.per_module {
             writeln!(f, "  {m:<40} {n:>12}")?;
-            for (sm, k) in self.per_submodule.iter().filter(|(sm, _)| module_of(sm) == m && sm != m) {
+            for (sm, k) in self
+                .per_submodule
+                .iter()
+                .filter(|(sm, _)| module_of(sm) == m && sm != m)
+            {
                 writeln!(f, "    {:<38} {k:>12}", &sm[m.len() + 1..])?;
             }
         }
@@ -127,11 +139,20 @@ mod tests {
 
     #[test]
     fn grouping() {
-        assert_eq!(module_of("backbone.vit_encoder.blocks.0.norm1.weight"), "backbone.vit_encoder");
+        assert_eq!(
+            module_of("backbone.vit_encoder.blocks.0.norm1.weight"),
+            "backbone.vit_encoder"
+        );
         assert_eq!(module_of("backbone.token_projection.bias"), "backbone");
-        assert_eq!(submodule_of("backbone.vit_encoder.blocks.0.norm1.weight"), "backbone.vit_encoder.blocks");
+        assert_eq!(
+            submodule_of("backbone.vit_encoder.blocks.0.norm1.weight"),
+            "backbone.vit_encoder.blocks"
+        );
         assert_eq!(submodule_of("projection1.weight"), "projection1.weight");
-        assert_eq!(submodule_of("query_decoder.time_embedding"), "query_decoder.time_embedding");
+        assert_eq!(
+            submodule_of("query_decoder.time_embedding"),
+            "query_decoder.time_embedding"
+        );
         assert!(is_buffer("x.num_batches_tracked"));
         let s = summarize_shapes([
             ("a.w", &[2usize, 3][..], DType::F32),
@@ -139,7 +160,10 @@ mod tests {
             ("b.n", &[][..], DType::I64),
         ]);
         assert_eq!((s.tensors, s.parameters, s.elements), (3, 7, 10));
-        assert_eq!(s.per_module, vec![("a".to_string(), 9), ("b".to_string(), 1)]);
+        assert_eq!(
+            s.per_module,
+            vec![("a".to_string(), 9), ("b".to_string(), 1)]
+        );
         assert_eq!(s.dtypes[&DType::I64], (1, 1));
     }
 }

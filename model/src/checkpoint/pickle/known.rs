@@ -57,17 +57,19 @@ impl Machine<'_> {
             ("collections", "OrderedDict") | ("collections", "defaultdict") => {
                 let d = self.arena.alloc(Obj::Dict(Dict::default()), at)?;
                 // OrderedDict([(k, v), ...]); defaultdict's argument is its factory.
-                if &*name == "OrderedDict" {
-                    if let Some(pairs) = argv.first().and_then(|p| self.arena.seq(p)) {
-                        let mut flat = Vec::new();
-                        for p in pairs.to_vec() {
-                            match self.arena.seq(&p) {
-                                Some([k, v]) => flat.extend([k.clone(), v.clone()]),
-                                _ => return self.err("OrderedDict item is not a (key, value) pair"),
+                if &*name == "OrderedDict"
+                    && let Some(pairs) = argv.first().and_then(|p| self.arena.seq(p))
+                {
+                    let mut flat = Vec::new();
+                    for p in pairs {
+                        match self.arena.seq(p) {
+                            Some([k, v]) => flat.extend([k.clone(), v.clone()]),
+                            _ => {
+                                return self.err("OrderedDict item is not a (key, value) pair");
                             }
                         }
-                        self.set_items(&d, flat)?;
                     }
+                    self.set_items(&d, flat)?;
                 }
                 Ok(d)
             }
@@ -95,9 +97,7 @@ impl Machine<'_> {
                 _ => self.err("torch.Size without a tuple"),
             },
             ("numpy.core.multiarray", "_reconstruct")
-            | ("numpy._core.multiarray", "_reconstruct") => {
-                self.arena.alloc(Obj::PendingArray, at)
-            }
+            | ("numpy._core.multiarray", "_reconstruct") => self.arena.alloc(Obj::PendingArray, at),
             ("numpy", "dtype") => match argv.first() {
                 Some(Item::Str(code)) => {
                     let code = code.clone();
@@ -207,7 +207,10 @@ impl Machine<'_> {
         }
         if let Obj::Namespace(attrs) = &mut self.arena.objs[i] {
             for (k, v) in items {
-                match attrs.iter_mut().find(|(a, _)| matches!((a, &k), (Item::Str(a), Item::Str(b)) if a == b)) {
+                match attrs
+                    .iter_mut()
+                    .find(|(a, _)| matches!((a, &k), (Item::Str(a), Item::Str(b)) if a == b))
+                {
                     Some(slot) => slot.1 = v,
                     None => attrs.push((k, v)),
                 }
@@ -232,7 +235,10 @@ impl Machine<'_> {
             return self.err(format!("{what} is not a tuple"));
         };
         if xs.len() > MAX_DIMS {
-            return self.err(format!("{what} has {} dimensions (max {MAX_DIMS})", xs.len()));
+            return self.err(format!(
+                "{what} has {} dimensions (max {MAX_DIMS})",
+                xs.len()
+            ));
         }
         xs.iter().map(|x| self.uint(x, what)).collect()
     }
@@ -257,7 +263,9 @@ impl Machine<'_> {
         let numel = shape
             .iter()
             .try_fold(1usize, |a, &n| a.checked_mul(n))
-            .ok_or_else(|| PickleError::new(self.op_at, format!("tensor shape {shape:?} overflows")))?;
+            .ok_or_else(|| {
+                PickleError::new(self.op_at, format!("tensor shape {shape:?} overflows"))
+            })?;
         // Elements spanned: offset + sum((n-1)*s) + 1, all checked.
         let span = if numel == 0 {
             0
@@ -284,7 +292,9 @@ impl Machine<'_> {
                 storage.key
             ));
         }
-        self.arena.budget.charge(16 * shape.len() + storage.key.len(), self.op_at)?;
+        self.arena
+            .budget
+            .charge(16 * shape.len() + storage.key.len(), self.op_at)?;
         self.arena.alloc(
             Obj::Tensor(TensorRef {
                 storage,
@@ -315,7 +325,9 @@ impl Machine<'_> {
                 Some(d) => d,
                 None => return self.err(format!("unsupported torch storage type {m}.{n}")),
             },
-            Some((m, n)) => return self.err(format!("storage type {m}.{n} is not a torch storage")),
+            Some((m, n)) => {
+                return self.err(format!("storage type {m}.{n} is not a torch storage"));
+            }
             None => return self.err("storage type is not a global"),
         };
         let key = match &parts[2] {
@@ -331,7 +343,9 @@ impl Machine<'_> {
         let nbytes = numel
             .checked_mul(dtype.size() as u64)
             .ok_or_else(|| PickleError::new(self.op_at, "storage size overflows"))?;
-        self.arena.budget.charge(key.len() + location.len(), self.op_at)?;
+        self.arena
+            .budget
+            .charge(key.len() + location.len(), self.op_at)?;
         self.arena.alloc(
             Obj::Storage(StorageRef {
                 key,
@@ -386,7 +400,9 @@ impl Machine<'_> {
                 }
                 Rc::new(out)
             }
-            _ => return self.err("ndarray data is not raw bytes (object arrays are not supported)"),
+            _ => {
+                return self.err("ndarray data is not raw bytes (object arrays are not supported)");
+            }
         };
         let numel = shape
             .iter()

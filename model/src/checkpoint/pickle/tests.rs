@@ -75,7 +75,10 @@ fn scalars_and_containers() {
     let v = load(&b).unwrap();
     assert_eq!(v.get("a"), Some(&Value::Int(-7)));
     assert_eq!(v.get("f"), Some(&Value::Float(1.5)));
-    assert_eq!(v.get("t"), Some(&Value::Tuple(vec![Value::Int(1), Value::Int(2)])));
+    assert_eq!(
+        v.get("t"),
+        Some(&Value::Tuple(vec![Value::Int(1), Value::Int(2)]))
+    );
     assert_eq!(v.get("n"), Some(&Value::None));
     assert_eq!(v.get("yes"), Some(&Value::Bool(true)));
     assert!(matches!(v.get("big"), Some(Value::BigInt(b)) if b.len() == 9));
@@ -129,7 +132,12 @@ fn dict_repeated_key_keeps_last_value_first_position() {
 
 #[test]
 fn dangerous_globals_stay_inert() {
-    for (m, n) in [("os", "system"), ("builtins", "eval"), ("subprocess", "Popen"), ("posix", "system")] {
+    for (m, n) in [
+        ("os", "system"),
+        ("builtins", "eval"),
+        ("subprocess", "Popen"),
+        ("posix", "system"),
+    ] {
         let b = P::new()
             .global(m, n)
             .s("touch /nonexistent/marker")
@@ -147,7 +155,10 @@ fn dangerous_globals_stay_inert() {
                 name: n.into()
             }
         );
-        assert_eq!(**args, Value::Tuple(vec![Value::Str("touch /nonexistent/marker".into())]));
+        assert_eq!(
+            **args,
+            Value::Tuple(vec![Value::Str("touch /nonexistent/marker".into())])
+        );
         assert_eq!(v.globals(), vec![format!("{m}.{n}")]);
     }
 }
@@ -161,7 +172,12 @@ fn errors_are_clear() {
     assert!(err_of(&[0x80, 2, b'h', 3, b'.']).contains("memo key 3"));
     assert!(err_of(&[0x80, 2, b'I', b'1', b'\n', b'.']).contains("protocol 0/1"));
     assert!(err_of(&[0x80, 2, b'X', 0xff, 0xff, 0xff, 0x7f]).contains("truncated"));
-    assert!(err_of(&[0x80, 2, 0x8d, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff]).contains("truncated"));
+    assert!(
+        err_of(&[
+            0x80, 2, 0x8d, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff
+        ])
+        .contains("truncated")
+    );
     assert!(err_of(&[0x80, 2, b'K', 1, b'a', b'.']).contains("underflow"));
     assert!(err_of(&[0x80, 2, b'K', 1, b'K', 2, b'a', b'.']).contains("APPEND"));
     assert!(err_of(&[]).contains("truncated"));
@@ -234,9 +250,15 @@ fn storage(p: P, class: &str, numel: i32) -> P {
 }
 
 fn rebuild(shape: &[i32], stride: &[i32], numel: i32) -> Vec<u8> {
-    let mut p = storage(P::new().global("torch._utils", "_rebuild_tensor_v2").op(b'('), "FloatStorage", numel)
-        .i(0)
-        .op(b'(');
+    let mut p = storage(
+        P::new()
+            .global("torch._utils", "_rebuild_tensor_v2")
+            .op(b'('),
+        "FloatStorage",
+        numel,
+    )
+    .i(0)
+    .op(b'(');
     for &d in shape {
         p = p.i(d);
     }
@@ -258,7 +280,10 @@ fn rebuild(shape: &[i32], stride: &[i32], numel: i32) -> Vec<u8> {
 fn torch_tensor_references() {
     let v = load(&rebuild(&[2, 3], &[3, 1], 6)).unwrap();
     let Value::Tensor(t) = v else { panic!("{v:?}") };
-    assert_eq!((t.dtype, t.shape.clone(), t.stride.clone()), (DType::F32, vec![2, 3], vec![3, 1]));
+    assert_eq!(
+        (t.dtype, t.shape.clone(), t.stride.clone()),
+        (DType::F32, vec![2, 3], vec![3, 1])
+    );
     assert_eq!(t.storage.nbytes, 24);
     let e = err_of(&rebuild(&[2, 3], &[3, 1], 5));
     assert!(e.contains("needs 6 elements"), "{e}");
@@ -323,18 +348,33 @@ fn ndarray(shape: &[i32], code: &str, order: &str, fortran: bool, data: &[u8]) -
 
 #[test]
 fn numpy_arrays() {
-    let le: Vec<u8> = [1.0f32, 2.0, 3.0, 4.0, 5.0, 6.0].iter().flat_map(|x| x.to_le_bytes()).collect();
+    let le: Vec<u8> = [1.0f32, 2.0, 3.0, 4.0, 5.0, 6.0]
+        .iter()
+        .flat_map(|x| x.to_le_bytes())
+        .collect();
     let a = load(&ndarray(&[2, 3], "f4", "<", false, &le)).unwrap();
     let a = a.as_array().unwrap();
     assert_eq!((a.dtype, a.shape.clone()), (DType::F32, vec![2, 3]));
     assert_eq!(a.to_f32(), vec![1.0, 2.0, 3.0, 4.0, 5.0, 6.0]);
     // Big-endian, Fortran order: column-major 1,4,2,5,3,6.
-    let be: Vec<u8> = [1.0f32, 4.0, 2.0, 5.0, 3.0, 6.0].iter().flat_map(|x| x.to_be_bytes()).collect();
+    let be: Vec<u8> = [1.0f32, 4.0, 2.0, 5.0, 3.0, 6.0]
+        .iter()
+        .flat_map(|x| x.to_be_bytes())
+        .collect();
     let b = load(&ndarray(&[2, 3], "f4", ">", true, &be)).unwrap();
-    assert_eq!(b.as_array().unwrap().to_f32(), vec![1.0, 2.0, 3.0, 4.0, 5.0, 6.0]);
+    assert_eq!(
+        b.as_array().unwrap().to_f32(),
+        vec![1.0, 2.0, 3.0, 4.0, 5.0, 6.0]
+    );
     let e = err_of(&ndarray(&[2, 4], "f4", "<", false, &le));
     assert!(e.contains("needs 32 bytes"), "{e}");
-    let e = err_of(&ndarray(&[1 << 30, 1 << 30, 1 << 30], "f8", "<", false, &le));
+    let e = err_of(&ndarray(
+        &[1 << 30, 1 << 30, 1 << 30],
+        "f8",
+        "<",
+        false,
+        &le,
+    ));
     assert!(e.contains("overflows"), "{e}");
     let e = err_of(&ndarray(&[2], "O8", "|", false, &le));
     assert!(e.contains("unsupported numpy dtype"), "{e}");
