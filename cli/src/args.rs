@@ -17,7 +17,7 @@ pub struct Cli {
 #[derive(Debug, Subcommand)]
 pub enum Command {
     /// Track query points through frames from a directory or stdin.
-    Track(TrackArgs),
+    Track(Box<TrackArgs>),
     /// Print a checkpoint's configuration, parameter count, dtypes and modules.
     Inspect(InspectArgs),
     /// Convert a checkpoint (.pt or .safetensors) to safetensors.
@@ -34,7 +34,12 @@ pub struct TrackArgs {
     #[arg(long, value_name = "FILE.json")]
     pub config: Option<PathBuf>,
     /// Read frames (PNG/JPEG/PPM, natural order) from this directory.
-    #[arg(long, value_name = "DIR", conflicts_with = "stdin", required_unless_present = "stdin")]
+    #[arg(
+        long,
+        value_name = "DIR",
+        conflicts_with = "stdin",
+        required_unless_present = "stdin"
+    )]
     pub frames: Option<PathBuf>,
     /// Read frames from stdin: raw rgb24 with --size, else a PPM (P6) stream.
     #[arg(long)]
@@ -120,7 +125,9 @@ pub struct ConvertArgs {
 
 /// Parses `WxH`.
 pub fn parse_size(s: &str) -> Result<(usize, usize), String> {
-    let (w, h) = s.split_once(['x', 'X']).ok_or_else(|| format!("`{s}` is not WxH"))?;
+    let (w, h) = s
+        .split_once(['x', 'X'])
+        .ok_or_else(|| format!("`{s}` is not WxH"))?;
     let w: usize = w.trim().parse().map_err(|_| format!("`{s}`: bad width"))?;
     let h: usize = h.trim().parse().map_err(|_| format!("`{s}`: bad height"))?;
     if w == 0 || h == 0 {

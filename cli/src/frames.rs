@@ -341,7 +341,7 @@ mod tests {
 
     #[test]
     fn natural_order() {
-        let mut v = vec!["10.png", "2.png", "1.png", "frame_010.png", "frame_9.png"];
+        let mut v = ["10.png", "2.png", "1.png", "frame_010.png", "frame_9.png"];
         v.sort_by(|a, b| natural_cmp(a, b));
         assert_eq!(v, ["1.png", "2.png", "10.png", "frame_9.png", "frame_010.png"]);
     }

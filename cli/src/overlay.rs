@@ -40,7 +40,12 @@ fn line(img: &mut Frame, a: (f32, f32), b: (f32, f32), c: [u8; 3]) {
     let steps = ((b.0 - a.0).abs().max((b.1 - a.1).abs()).ceil() as usize).clamp(1, 4096);
     for s in 0..=steps {
         let t = s as f32 / steps as f32;
-        put(img, (a.0 + (b.0 - a.0) * t).round() as i64, (a.1 + (b.1 - a.1) * t).round() as i64, c);
+        put(
+            img,
+            (a.0 + (b.0 - a.0) * t).round() as i64,
+            (a.1 + (b.1 - a.1) * t).round() as i64,
+            c,
+        );
     }
 }
 
@@ -62,16 +67,26 @@ impl Overlay {
     /// Writes overlays into `dir` (created if missing).
     pub fn new(dir: &Path, n_queries: usize) -> std::io::Result<Self> {
         std::fs::create_dir_all(dir)?;
-        Ok(Self { dir: dir.to_path_buf(), trails: vec![VecDeque::new(); n_queries] })
+        Ok(Self {
+            dir: dir.to_path_buf(),
+            trails: vec![VecDeque::new(); n_queries],
+        })
     }
 
     /// Draws frame `t`'s points (query order, `None` before a start) and
     /// writes `DIR/NNNNNN.png`.
-    pub fn write(&mut self, t: usize, frame: &Frame, points: &[Option<PointOut>]) -> Result<(), String> {
+    pub fn write(
+        &mut self,
+        t: usize,
+        frame: &Frame,
+        points: &[Option<PointOut>],
+    ) -> Result<(), String> {
         let mut img = frame.clone();
         let r = (img.width.min(img.height) as f32 / 120.0).max(2.0);
         for (i, p) in points.iter().enumerate() {
-            let Some(p) = p.filter(|p| p.is_finite()) else { continue };
+            let Some(p) = p.filter(|p| p.is_finite()) else {
+                continue;
+            };
             let trail = &mut self.trails[i];
             trail.push_back((p.x, p.y));
             if trail.len() > TRAIL {
@@ -99,13 +114,36 @@ mod tests {
     fn visible_marks_are_filled_and_occluded_are_hollow() {
         let dir = std::env::temp_dir().join(format!("trackon-overlay-{}", std::process::id()));
         let mut o = Overlay::new(&dir, 2).unwrap();
-        let f = Frame { width: 40, height: 40, rgb: vec![0; 40 * 40 * 3] };
-        let pts = [Some(PointOut { x: 10.0, y: 10.0, visible: true }), Some(PointOut { x: 30.0, y: 30.0, visible: false })];
+        let f = Frame {
+            width: 40,
+            height: 40,
+            rgb: vec![0; 40 * 40 * 3],
+        };
+        let pts = [
+            Some(PointOut {
+                x: 10.0,
+                y: 10.0,
+                visible: true,
+            }),
+            Some(PointOut {
+                x: 30.0,
+                y: 30.0,
+                visible: false,
+            }),
+        ];
         o.write(0, &f, &pts).unwrap();
         let img = image::open(dir.join("000000.png")).unwrap().to_rgb8();
         assert_eq!(img.get_pixel(10, 10).0, colour(0));
-        assert_eq!(img.get_pixel(30, 30).0, [0, 0, 0], "occluded mark is hollow");
-        assert_ne!(img.get_pixel(32, 30).0, [0, 0, 0], "ring drawn at the radius");
+        assert_eq!(
+            img.get_pixel(30, 30).0,
+            [0, 0, 0],
+            "occluded mark is hollow"
+        );
+        assert_ne!(
+            img.get_pixel(32, 30).0,
+            [0, 0, 0],
+            "ring drawn at the radius"
+        );
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }

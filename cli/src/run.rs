@@ -36,7 +36,7 @@ fn io_fail(e: std::io::Error, what: &str) -> Failure {
 /// Runs a parsed command line.
 pub fn run(cli: Cli) -> Result<(), Failure> {
     match cli.command {
-        Command::Track(a) => track(a),
+        Command::Track(a) => track(*a),
         Command::Inspect(a) => inspect(a),
         Command::Convert(a) => convert(a),
     }
@@ -69,27 +69,43 @@ fn track(a: TrackArgs) -> Result<(), Failure> {
     // Queries first: a malformed query file fails before any heavy work.
     let mut queries: Vec<QuerySpec> = Vec::new();
     if let Some(path) = &a.queries {
-        let text = std::fs::read_to_string(path).map_err(|e| Failure::Input(format!("query file {}: {e}", path.display())))?;
-        queries.extend(parse_queries(&text, &path.display().to_string()).map_err(|e| Failure::Input(e.to_string()))?);
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| Failure::Input(format!("query file {}: {e}", path.display())))?;
+        queries.extend(
+            parse_queries(&text, &path.display().to_string())
+                .map_err(|e| Failure::Input(e.to_string()))?,
+        );
     }
     for (i, q) in a.query.iter().enumerate() {
-        queries.push(parse_triple(q, &format!("--query #{}", i + 1)).map_err(|e| Failure::Usage(e.to_string()))?);
+        queries.push(
+            parse_triple(q, &format!("--query #{}", i + 1))
+                .map_err(|e| Failure::Usage(e.to_string()))?,
+        );
     }
     if queries.is_empty() && a.grid.is_none() {
-        return Err(Failure::Usage("no queries: give --queries FILE, --query t,x,y or --grid N".into()));
+        return Err(Failure::Usage(
+            "no queries: give --queries FILE, --query t,x,y or --grid N".into(),
+        ));
     }
     if a.grid == Some(0) {
         return Err(Failure::Usage("--grid needs N ≥ 1".into()));
     }
-    let threads = a.threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    let threads = a
+        .threads
+        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
     if threads == 0 {
         return Err(Failure::Usage("--threads needs N ≥ 1".into()));
     }
-    let _ = rayon::ThreadPoolBuilder::new().num_threads(threads).build_global();
+    let _ = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build_global();
 
     // Configuration and model.
     let cfg_text = match &a.config {
-        Some(p) => Some(std::fs::read_to_string(p).map_err(|e| Failure::Input(format!("config {}: {e}", p.display())))?),
+        Some(p) => Some(
+            std::fs::read_to_string(p)
+                .map_err(|e| Failure::Input(format!("config {}: {e}", p.display())))?,
+        ),
         None => None,
     };
     let dims = match &cfg_text {
@@ -103,7 +119,9 @@ fn track(a: TrackArgs) -> Result<(), Failure> {
         None => dims,
     };
     let support_grid = a.support_grid.unwrap_or(dims.support_grid);
-    let total_queries = queries.len() as u64 + a.grid.map_or(0, |g| (g * g) as u64) + (support_grid * support_grid) as u64;
+    let total_queries = queries.len() as u64
+        + a.grid.map_or(0, |g| (g * g) as u64)
+        + (support_grid * support_grid) as u64;
     let need = total_queries.saturating_mul(bytes_per_query(&dims));
     let have = mem_available();
     if need > have / 2 {
@@ -114,32 +132,40 @@ fn track(a: TrackArgs) -> Result<(), Failure> {
             have >> 20
         )));
     }
-    let ckpt = load_checkpoint(&a.checkpoint).map_err(|e| Failure::Input(format!("checkpoint {}: {e}", a.checkpoint.display())))?;
-    let model = Model::new(&ckpt.weights, dims).map_err(|e| Failure::Input(format!("checkpoint {}: {e}", a.checkpoint.display())))?;
+    let ckpt = load_checkpoint(&a.checkpoint)
+        .map_err(|e| Failure::Input(format!("checkpoint {}: {e}", a.checkpoint.display())))?;
+    let model = Model::new(&ckpt.weights, dims)
+        .map_err(|e| Failure::Input(format!("checkpoint {}: {e}", a.checkpoint.display())))?;
 
     // Frames.
     let mut source: Box<dyn FrameSource> = match (&a.frames, a.stdin, a.size) {
         (Some(dir), _, _) => Box::new(DirSource::new(dir).map_err(Failure::Input)?),
-        (None, true, Some((w, h))) => Box::new(RawSource::new(std::io::stdin().lock(), w, h).map_err(Failure::Usage)?),
+        (None, true, Some((w, h))) => {
+            Box::new(RawSource::new(std::io::stdin().lock(), w, h).map_err(Failure::Usage)?)
+        }
         (None, true, None) => Box::new(PpmSource::new(std::io::stdin().lock())),
         _ => return Err(Failure::Usage("give --frames DIR or --stdin".into())),
     };
-    if let Some(n) = source.len_hint() {
-        if let Some(q) = queries.iter().position(|q| q.t >= n) {
-            return Err(Failure::Input(format!(
-                "query {q} starts at frame {}, but {} holds only {n} frames",
-                queries[q].t,
-                a.frames.as_ref().unwrap().display()
-            )));
-        }
+    if let Some((n, q)) = source
+        .len_hint()
+        .and_then(|n| Some((n, queries.iter().position(|q| q.t >= n)?)))
+    {
+        return Err(Failure::Input(format!(
+            "query {q} starts at frame {}, but the frames directory holds only {n} frames",
+            queries[q].t
+        )));
     }
 
     // Output.
     let sink: Box<dyn Write> = match &a.output {
-        Some(p) => Box::new(std::fs::File::create(p).map_err(|e| Failure::Input(format!("output {}: {e}", p.display())))?),
+        Some(p) => Box::new(
+            std::fs::File::create(p)
+                .map_err(|e| Failure::Input(format!("output {}: {e}", p.display())))?,
+        ),
         None => Box::new(std::io::stdout().lock()),
     };
-    let mut writer = TrackWriter::new(a.format, BufWriter::new(sink)).map_err(|e| io_fail(e, "writing output"))?;
+    let mut writer = TrackWriter::new(a.format, BufWriter::new(sink))
+        .map_err(|e| io_fail(e, "writing output"))?;
     let progress = !a.no_progress && (a.progress || std::io::stderr().is_terminal());
 
     let opts = TrackerOptions {
@@ -181,13 +207,21 @@ fn track(a: TrackArgs) -> Result<(), Failure> {
                     q.x, q.y, frame.width, frame.height
                 )));
             }
-            if let Some(e) = queries.iter().find_map(|q| tracker.add_query(q.t, q.x, q.y).err()) {
+            if let Some(e) = queries
+                .iter()
+                .find_map(|q| tracker.add_query(q.t, q.x, q.y).err())
+            {
                 break Err(Failure::Input(e.to_string()));
             }
             if let Some(dir) = &a.overlay {
                 match Overlay::new(dir, queries.len()) {
                     Ok(o) => overlay = Some(o),
-                    Err(e) => break Err(Failure::Input(format!("overlay directory {}: {e}", dir.display()))),
+                    Err(e) => {
+                        break Err(Failure::Input(format!(
+                            "overlay directory {}: {e}",
+                            dir.display()
+                        )));
+                    }
                 }
             }
         }
@@ -198,20 +232,27 @@ fn track(a: TrackArgs) -> Result<(), Failure> {
         let pts: Vec<Option<PointOut>> = r
             .points
             .iter()
-            .map(|p| p.map(|p| PointOut { x: p.x, y: p.y, visible: p.visible }))
+            .map(|p| {
+                p.map(|p| PointOut {
+                    x: p.x,
+                    y: p.y,
+                    visible: p.visible,
+                })
+            })
             .collect();
         if let Err(e) = writer.write_frame(t, &pts) {
             break Err(io_fail(e, "writing output"));
         }
-        if let Some(o) = overlay.as_mut() {
-            if let Err(e) = o.write(t, &frame, &pts) {
-                break Err(Failure::Input(e));
-            }
+        if let Some(Err(e)) = overlay.as_mut().map(|o| o.write(t, &frame, &pts)) {
+            break Err(Failure::Input(e));
         }
         t += 1;
         if progress {
             let fps = t as f64 / start.elapsed().as_secs_f64().max(1e-9);
-            let total = source.len_hint().map(|n| format!("/{n}")).unwrap_or_default();
+            let total = source
+                .len_hint()
+                .map(|n| format!("/{n}"))
+                .unwrap_or_default();
             eprint!("\rframe {t}{total}  {fps:.2} frames/s ");
         }
     };
@@ -220,7 +261,9 @@ fn track(a: TrackArgs) -> Result<(), Failure> {
     }
     // Whatever happened, keep what was produced.
     if !matches!(result, Err(Failure::BrokenPipe)) {
-        writer.finish(&queries).map_err(|e| io_fail(e, "writing output"))?;
+        writer
+            .finish(&queries)
+            .map_err(|e| io_fail(e, "writing output"))?;
     }
     result?;
     if let Some(q) = queries.iter().position(|q| q.t >= t) {
@@ -240,7 +283,8 @@ fn track(a: TrackArgs) -> Result<(), Failure> {
 }
 
 fn inspect(a: InspectArgs) -> Result<(), Failure> {
-    let ckpt = load_checkpoint(&a.file).map_err(|e| Failure::Input(format!("{}: {e}", a.file.display())))?;
+    let ckpt = load_checkpoint(&a.file)
+        .map_err(|e| Failure::Input(format!("{}: {e}", a.file.display())))?;
     let total: usize = ckpt.weights.iter().map(|(_, t)| t.len()).sum();
     println!("file: {}", a.file.display());
     println!("tensors: {}  parameters: {total}", ckpt.weights.len());

@@ -30,7 +30,11 @@ fn query_file(dir: &Path) -> PathBuf {
     let bytes = std::fs::read(tiny("inputs.safetensors")).unwrap();
     let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
     let q = st.tensor("queries").unwrap();
-    let v: Vec<f32> = q.data().chunks_exact(4).map(|b| f32::from_le_bytes(b.try_into().unwrap())).collect();
+    let v: Vec<f32> = q
+        .data()
+        .chunks_exact(4)
+        .map(|b| f32::from_le_bytes(b.try_into().unwrap()))
+        .collect();
     let mut s = String::from("t,x,y\n");
     for r in v.chunks_exact(3) {
         s.push_str(&format!("{},{},{}\n", r[0], r[1], r[2]));
@@ -50,7 +54,12 @@ fn video() -> (Vec<u8>, usize, usize, usize) {
 }
 
 fn run_with_stdin(mut cmd: Command, input: &[u8]) -> Output {
-    let mut child = cmd.stdin(Stdio::piped()).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
+    let mut child = cmd
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
     let mut stdin = child.stdin.take().unwrap();
     let data = input.to_vec();
     let writer = std::thread::spawn(move || {
@@ -62,11 +71,22 @@ fn run_with_stdin(mut cmd: Command, input: &[u8]) -> Output {
 }
 
 fn track_args(cmd: &mut Command, ckpt: &Path, queries: &Path) {
-    cmd.args(["track", "--checkpoint"]).arg(ckpt).arg("--config").arg(tiny("config.json")).arg("--queries").arg(queries).arg("--no-progress");
+    cmd.args(["track", "--checkpoint"])
+        .arg(ckpt)
+        .arg("--config")
+        .arg(tiny("config.json"))
+        .arg("--queries")
+        .arg(queries)
+        .arg("--no-progress");
 }
 
 fn ok(out: &Output) -> String {
-    assert!(out.status.success(), "exit {:?}\nstderr: {}", out.status, String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "exit {:?}\nstderr: {}",
+        out.status,
+        String::from_utf8_lossy(&out.stderr)
+    );
     String::from_utf8(out.stdout.clone()).unwrap()
 }
 
@@ -82,13 +102,21 @@ fn dir_raw_and_ppm_inputs_and_both_checkpoint_formats_agree_with_the_reference()
     let mut c = bin();
     track_args(&mut c, &tiny("weights.safetensors"), &q);
     c.arg("--frames").arg(tiny("frames"));
-    assert_eq!(ok(&c.output().unwrap()), from_dir, ".pt and .safetensors differ");
+    assert_eq!(
+        ok(&c.output().unwrap()),
+        from_dir,
+        ".pt and .safetensors differ"
+    );
 
     let (raw, t, h, w) = video();
     let mut c = bin();
     track_args(&mut c, &tiny("checkpoint.pt"), &q);
     c.args(["--stdin", "--size", &format!("{w}x{h}")]);
-    assert_eq!(ok(&run_with_stdin(c, &raw)), from_dir, "raw rgb24 differs from the frames directory");
+    assert_eq!(
+        ok(&run_with_stdin(c, &raw)),
+        from_dir,
+        "raw rgb24 differs from the frames directory"
+    );
 
     let mut ppm = Vec::new();
     for f in raw.chunks_exact(h * w * 3) {
@@ -98,24 +126,47 @@ fn dir_raw_and_ppm_inputs_and_both_checkpoint_formats_agree_with_the_reference()
     let mut c = bin();
     track_args(&mut c, &tiny("checkpoint.pt"), &q);
     c.arg("--stdin");
-    assert_eq!(ok(&run_with_stdin(c, &ppm)), from_dir, "PPM stream differs from the frames directory");
+    assert_eq!(
+        ok(&run_with_stdin(c, &ppm)),
+        from_dir,
+        "PPM stream differs from the frames directory"
+    );
 
     // Against the reference's outputs, where its margins are stable.
     let ob = std::fs::read(tiny("outputs.safetensors")).unwrap();
     let o = safetensors::SafeTensors::deserialize(&ob).unwrap();
     let f32s = |n: &str| -> Vec<f32> {
-        o.tensor(n).unwrap().data().chunks_exact(4).map(|b| f32::from_le_bytes(b.try_into().unwrap())).collect()
+        o.tensor(n)
+            .unwrap()
+            .data()
+            .chunks_exact(4)
+            .map(|b| f32::from_le_bytes(b.try_into().unwrap()))
+            .collect()
     };
     let pts = f32s("points");
-    let vis: Vec<bool> = o.tensor("visibility").unwrap().data().iter().map(|&b| b != 0).collect();
+    let vis: Vec<bool> = o
+        .tensor("visibility")
+        .unwrap()
+        .data()
+        .iter()
+        .map(|&b| b != 0)
+        .collect();
     let ib = std::fs::read(tiny("internals.safetensors")).unwrap();
     let i = safetensors::SafeTensors::deserialize(&ib).unwrap();
     let m = |n: &str| -> Vec<f32> {
-        i.tensor(n).unwrap().data().chunks_exact(4).map(|b| f32::from_le_bytes(b.try_into().unwrap())).collect()
+        i.tensor(n)
+            .unwrap()
+            .data()
+            .chunks_exact(4)
+            .map(|b| f32::from_le_bytes(b.try_into().unwrap()))
+            .collect()
     };
     let (c2m, vism) = (m("margins.c2_top1_top2"), m("margins.vis_abs"));
     let n_all = c2m.len() / t;
-    let lines: Vec<serde_json::Value> = from_dir.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    let lines: Vec<serde_json::Value> = from_dir
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
     assert_eq!(lines.len(), t);
     let nu = vis.len() / t;
     let starts = [0usize, 0, 0, 2, 3, 5];
@@ -132,8 +183,15 @@ fn dir_raw_and_ppm_inputs_and_both_checkpoint_formats_agree_with_the_reference()
             if !(starts[q]..=f).all(|s| c2m[s * n_all + q] > 1e-4 && vism[s * n_all + q] > 1e-4) {
                 continue;
             }
-            let (x, y) = (p[q][0].as_f64().unwrap() as f32, p[q][1].as_f64().unwrap() as f32);
-            assert!((x - pts[(f * nu + q) * 2]).abs() < 0.01 && (y - pts[(f * nu + q) * 2 + 1]).abs() < 0.01, "frame {f} query {q}");
+            let (x, y) = (
+                p[q][0].as_f64().unwrap() as f32,
+                p[q][1].as_f64().unwrap() as f32,
+            );
+            assert!(
+                (x - pts[(f * nu + q) * 2]).abs() < 0.01
+                    && (y - pts[(f * nu + q) * 2 + 1]).abs() < 0.01,
+                "frame {f} query {q}"
+            );
             assert_eq!(p[q][2].as_bool().unwrap(), vis[f * nu + q]);
             compared += 1;
         }

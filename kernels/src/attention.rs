@@ -1,4 +1,13 @@
 //! Multi-head scaled dot-product attention on projected q, k, v.
+//!
+//! Paths: AVX2+FMA tiled online softmax ([`flash`]: K tiles transposed once,
+//! running max and sum, `O(nq·dh + KB·dh)` memory) used for every shape, from
+//! 405 queries × 12288 keys to thousands of 49-token sequences; work is split
+//! over (batch, head, query block) jobs under [`Par::Rayon`]. The scalar
+//! twin [`attention_scalar`] is the portable path.
+
+#[cfg(target_arch = "x86_64")]
+mod flash;
 
 use crate::Par;
 
@@ -47,8 +56,78 @@ pub fn attention(
     out: &mut [f32],
     par: Par,
 ) {
+    #[cfg(target_arch = "x86_64")]
+    if crate::cpu::avx2() {
+        return attention_avx2(q, k, v, key_mask, s, out, par);
+    }
     let _ = par;
     attention_scalar(q, k, v, key_mask, s, out);
+}
+
+/// Checks that every row `s` addresses lies inside the slices.
+fn check_bounds(q: &[f32], k: &[f32], v: &[f32], key_mask: Option<&[bool]>, s: &AttnShape, out: &[f32]) {
+    let w = s.heads * s.dh;
+    let need = |rows: usize, ld: usize| if rows == 0 { 0 } else { (rows - 1) * ld + w };
+    assert!(q.len() >= need(s.batch * s.nq, s.ldq), "attention: q too short");
+    assert!(k.len() >= need(s.batch * s.nk, s.ldk), "attention: k too short");
+    assert!(v.len() >= need(s.batch * s.nk, s.ldv), "attention: v too short");
+    assert!(out.len() >= need(s.batch * s.nq, s.ldo), "attention: out too short");
+    if let Some(m) = key_mask {
+        assert!(m.len() >= s.batch * s.nk, "attention: key_mask too short");
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+fn attention_avx2(
+    q: &[f32],
+    k: &[f32],
+    v: &[f32],
+    key_mask: Option<&[bool]>,
+    s: &AttnShape,
+    out: &mut [f32],
+    par: Par,
+) {
+    check_bounds(q, k, v, key_mask, s, out);
+    if s.batch == 0 || s.nq == 0 || s.heads == 0 || s.dh == 0 {
+        return;
+    }
+    // Output rows of distinct queries must not overlap for parallel writes.
+    let threads = if s.ldo >= s.heads * s.dh { par.threads() } else { 1 };
+    let units = s.batch * s.heads;
+    // query blocks: whole sequences when there are many (batch, head) units
+    let qb = if units >= 4 * threads { s.nq } else { s.nq.div_ceil(4 * threads / units.max(1)).max(1) };
+    let nblk = s.nq.div_ceil(qb);
+    let jobs = units * nblk;
+    let optr = flash::OutPtr(out.as_mut_ptr());
+    let job = |idx: usize| {
+        let (u, blk) = (idx / nblk, idx % nblk);
+        let (b, h) = (u / s.heads, u % s.heads);
+        let i0 = blk * qb;
+        let i1 = (i0 + qb).min(s.nq);
+        // SAFETY: AVX2+FMA were detected; bounds were checked above; job idx
+        // alone writes rows [i0, i1) of batch b, columns of head h.
+        unsafe { flash::head_block(q, k, v, key_mask, s, b, h, i0, i1, optr) };
+    };
+    run_jobs(jobs, threads, &job);
+}
+
+/// Runs `job(0..jobs)` on up to `threads` threads (contiguous ranges).
+#[cfg(target_arch = "x86_64")]
+fn run_jobs(jobs: usize, threads: usize, job: &(dyn Fn(usize) + Sync)) {
+    let t = threads.min(jobs).max(1);
+    if t == 1 {
+        (0..jobs).for_each(job);
+        return;
+    }
+    #[cfg(feature = "rayon")]
+    rayon::scope(|sc| {
+        for w in 1..t {
+            sc.spawn(move |_| (jobs * w / t..jobs * (w + 1) / t).for_each(job));
+        }
+        (0..jobs / t).for_each(job);
+    });
+    #[cfg(not(feature = "rayon"))]
+    (0..jobs).for_each(job);
 }
 
 /// Portable reference attention (same contract as [`attention`]).

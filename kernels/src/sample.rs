@@ -1,6 +1,13 @@
 //! Bilinear sampling with PyTorch `grid_sample` semantics
 //! (`align_corners=False`) and the sampling core of multi-scale deformable
 //! attention (MSDA).
+//!
+//! Paths: [`msda_sample`] runs an AVX2+FMA body ([`msda_avx2`]) when
+//! available, [`msda_sample_scalar`] otherwise; the per-tap channel loops of
+//! [`grid_sample_hwc`] use the dispatched vector `axpy`.
+
+#[cfg(target_arch = "x86_64")]
+mod msda_avx2;
 
 /// Out-of-range policy of [`grid_sample_hwc`].
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -24,6 +31,33 @@ pub fn grid_sample_hwc(
     padding: Padding,
     out: &mut [f32],
 ) {
+    grid_sample_impl(input, h, w, c, grid, padding, out, true);
+}
+
+/// Scalar twin of [`grid_sample_hwc`].
+pub fn grid_sample_hwc_scalar(
+    input: &[f32],
+    h: usize,
+    w: usize,
+    c: usize,
+    grid: &[f32],
+    padding: Padding,
+    out: &mut [f32],
+) {
+    grid_sample_impl(input, h, w, c, grid, padding, out, false);
+}
+
+#[allow(clippy::too_many_arguments)]
+fn grid_sample_impl(
+    input: &[f32],
+    h: usize,
+    w: usize,
+    c: usize,
+    grid: &[f32],
+    padding: Padding,
+    out: &mut [f32],
+    simd: bool,
+) {
     let n = grid.len() / 2;
     for p in 0..n {
         let gx = grid[2 * p];
@@ -36,7 +70,7 @@ pub fn grid_sample_hwc(
         }
         let o = &mut out[p * c..(p + 1) * c];
         o.fill(0.0);
-        accumulate_bilinear(input, h, w, c, c, 0, ix, iy, 1.0, o);
+        accumulate_bilinear(input, h, w, c, c, 0, ix, iy, 1.0, o, simd);
     }
 }
 
@@ -56,6 +90,7 @@ fn accumulate_bilinear(
     iy: f32,
     weight: f32,
     o: &mut [f32],
+    simd: bool,
 ) {
     if !(ix.is_finite() && iy.is_finite()) {
         return;
@@ -76,9 +111,13 @@ fn accumulate_bilinear(
         }
         let row = (ty as usize * w + tx as usize) * ld + c0;
         let src = &input[row..row + o.len()];
-        let f = tw * weight;
-        for (d, s) in o.iter_mut().zip(src) {
-            *d += f * s;
+        if simd {
+            crate::simd::axpy(tw * weight, src, o);
+        } else {
+            let f = tw * weight;
+            for (d, s) in o.iter_mut().zip(src) {
+                *d += f * s;
+            }
         }
     }
 }
@@ -116,6 +155,27 @@ pub fn msda_sample(
     attn: &[f32],
     out: &mut [f32],
 ) {
+    #[cfg(target_arch = "x86_64")]
+    if crate::cpu::avx2() {
+        // SAFETY: AVX2+FMA were detected.
+        return unsafe { msda_avx2::msda_sample(value, levels, heads, dh, points, nq, loc, attn, out) };
+    }
+    msda_sample_scalar(value, levels, heads, dh, points, nq, loc, attn, out);
+}
+
+/// Scalar twin of [`msda_sample`] (same arguments and contract).
+#[allow(clippy::too_many_arguments)]
+pub fn msda_sample_scalar(
+    value: &[f32],
+    levels: &[Level],
+    heads: usize,
+    dh: usize,
+    points: usize,
+    nq: usize,
+    loc: &[f32],
+    attn: &[f32],
+    out: &mut [f32],
+) {
     let nl = levels.len();
     let ld = heads * dh;
     for q in 0..nq {
@@ -130,7 +190,7 @@ pub fn msda_sample(
                     let gy = 2.0 * loc[2 * i + 1] - 1.0;
                     let ix = ((gx + 1.0) * lv.w as f32 - 1.0) / 2.0;
                     let iy = ((gy + 1.0) * lv.h as f32 - 1.0) / 2.0;
-                    accumulate_bilinear(lvl_val, lv.h, lv.w, ld, ld, hd * dh, ix, iy, attn[i], o);
+                    accumulate_bilinear(lvl_val, lv.h, lv.w, ld, ld, hd * dh, ix, iy, attn[i], o, false);
                 }
             }
         }

@@ -27,7 +27,10 @@ impl QueryRing {
     /// # Panics
     /// If `capacity` or `dim` is zero.
     pub fn new(capacity: usize, dim: usize) -> Self {
-        assert!(capacity > 0 && dim > 0, "QueryRing: capacity and dim must be positive");
+        assert!(
+            capacity > 0 && dim > 0,
+            "QueryRing: capacity and dim must be positive"
+        );
         Self {
             capacity,
             dim,
@@ -81,7 +84,11 @@ impl QueryRing {
     /// # Panics
     /// If the slices do not hold `len()` rows.
     pub fn push(&mut self, features: &[f32], mask: &[bool], occ: &[bool]) {
-        assert_eq!(features.len(), self.n * self.dim, "QueryRing::push: features");
+        assert_eq!(
+            features.len(),
+            self.n * self.dim,
+            "QueryRing::push: features"
+        );
         assert_eq!(mask.len(), self.n, "QueryRing::push: mask");
         assert_eq!(occ.len(), self.n, "QueryRing::push: occ");
         let (c, d, h) = (self.capacity, self.dim, self.head);
@@ -100,8 +107,16 @@ impl QueryRing {
     /// # Panics
     /// If `k` is zero or exceeds the capacity.
     pub fn view(&self, k: usize) -> RingView<'_> {
-        assert!(k > 0 && k <= self.capacity, "QueryRing::view: k = {k} outside 1..={}", self.capacity);
-        RingView { ring: self, k, first: (self.head + self.capacity - k) % self.capacity }
+        assert!(
+            k > 0 && k <= self.capacity,
+            "QueryRing::view: k = {k} outside 1..={}",
+            self.capacity
+        );
+        RingView {
+            ring: self,
+            k,
+            first: (self.head + self.capacity - k) % self.capacity,
+        }
     }
 }
 
@@ -127,7 +142,11 @@ impl<'a> RingView<'a> {
 
     #[inline]
     fn phys(&self, j: usize) -> usize {
-        assert!(j < self.k, "RingView: slot {j} outside window of {}", self.k);
+        assert!(
+            j < self.k,
+            "RingView: slot {j} outside window of {}",
+            self.k
+        );
         (self.first + j) % self.ring.capacity
     }
 

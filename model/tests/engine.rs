@@ -43,7 +43,9 @@ fn run_tiny() -> Run {
     let mut frames = Vec::new();
     let mut results = Vec::new();
     for t in 0..t_len {
-        let r = tracker.step(&bytes[t * frame_bytes..(t + 1) * frame_bytes], wd, h).expect("step");
+        let r = tracker
+            .step(&bytes[t * frame_bytes..(t + 1) * frame_bytes], wd, h)
+            .expect("step");
         frames.push(tracker.internals().expect("internals").clone());
         results.push(r);
     }
@@ -53,7 +55,9 @@ fn run_tiny() -> Run {
 /// Rows of golden `(N, ...)` tensor `g` picked in `idx` order.
 fn rows(g: &G, idx: &[usize]) -> Vec<f32> {
     let w = g.data.len() / g.shape[0];
-    idx.iter().flat_map(|&i| g.data[i * w..(i + 1) * w].iter().copied()).collect()
+    idx.iter()
+        .flat_map(|&i| g.data[i * w..(i + 1) * w].iter().copied())
+        .collect()
 }
 
 fn margins() -> HashMap<String, G> {
@@ -75,22 +79,50 @@ fn engine_matches_reference_stage_by_stage_and_end_to_end() {
         let idx = &fi.golden_index;
         let pre = format!("f{t}.");
         // Frame-level tensors.
-        assert_close(&format!("{pre}f_t"), &fi.f_t, &g[&format!("{pre}f_t")].data, 1e-4);
-        assert_close(&format!("{pre}h_t"), &fi.h_t, &g[&format!("{pre}h_t")].data, 1e-4);
+        assert_close(
+            &format!("{pre}f_t"),
+            &fi.f_t,
+            &g[&format!("{pre}f_t")].data,
+            1e-4,
+        );
+        assert_close(
+            &format!("{pre}h_t"),
+            &fi.h_t,
+            &g[&format!("{pre}h_t")].data,
+            1e-4,
+        );
         // A query is "stable" at t if every decision up to t has margin.
         let stable: Vec<bool> = idx
             .iter()
-            .map(|&q| (0..=t).all(|s| c2m.data[s * n_all + q] > STABLE_C2 && vism.data[s * n_all + q] > STABLE_VIS && c1m.data[s * n_all + q] > STABLE_C1))
+            .map(|&q| {
+                (0..=t).all(|s| {
+                    c2m.data[s * n_all + q] > STABLE_C2
+                        && vism.data[s * n_all + q] > STABLE_VIS
+                        && c1m.data[s * n_all + q] > STABLE_C1
+                })
+            })
             .collect();
         let sel: Vec<usize> = (0..idx.len()).filter(|&a| stable[a]).collect();
         let gsel: Vec<usize> = sel.iter().map(|&a| idx[a]).collect();
         let pick = |v: &[f32], width: usize| -> Vec<f32> {
-            sel.iter().flat_map(|&a| v[a * width..(a + 1) * width].iter().copied()).collect()
+            sel.iter()
+                .flat_map(|&a| v[a * width..(a + 1) * width].iter().copied())
+                .collect()
         };
         let d = fi.q_init.len() / idx.len();
         let p = fi.c1.len() / idx.len();
-        assert!(sel.len() * 20 >= idx.len() * 19, "frame {t}: only {} of {} queries stable", sel.len(), idx.len());
-        assert_close(&format!("{pre}q_init"), &pick(&fi.q_init, d), &rows(&g["q_init"], &gsel), 1e-4);
+        assert!(
+            sel.len() * 20 >= idx.len() * 19,
+            "frame {t}: only {} of {} queries stable",
+            sel.len(),
+            idx.len()
+        );
+        assert_close(
+            &format!("{pre}q_init"),
+            &pick(&fi.q_init, d),
+            &rows(&g["q_init"], &gsel),
+            1e-4,
+        );
         for (name, ours, width) in [
             ("q_init_t", &fi.q_init_t, d),
             ("qdec_out", &fi.qdec_out, d),
@@ -104,11 +136,24 @@ fn engine_matches_reference_stage_by_stage_and_end_to_end() {
             if std::env::var("TRACKON_DEBUG").is_ok() {
                 let want = rows(&g[&key], &gsel);
                 let got = pick(ours, width);
-                for (r, (a, b)) in got.chunks_exact(width).zip(want.chunks_exact(width)).enumerate() {
-                    let e = a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+                for (r, (a, b)) in got
+                    .chunks_exact(width)
+                    .zip(want.chunks_exact(width))
+                    .enumerate()
+                {
+                    let e = a
+                        .iter()
+                        .zip(b)
+                        .map(|(x, y)| (x - y).abs())
+                        .fold(0.0f32, f32::max);
                     if e > 1e-4 {
                         let q = gsel[r];
-                        eprintln!("{key} golden row {q}: err {e:.2e} c1gap {:.2e} c2 {:.2e} vis {:.2e}", c1m.data[t * n_all + q], c2m.data[t * n_all + q], vism.data[t * n_all + q]);
+                        eprintln!(
+                            "{key} golden row {q}: err {e:.2e} c1gap {:.2e} c2 {:.2e} vis {:.2e}",
+                            c1m.data[t * n_all + q],
+                            c2m.data[t * n_all + q],
+                            vism.data[t * n_all + q]
+                        );
                     }
                 }
             }
@@ -127,9 +172,12 @@ fn engine_matches_reference_stage_by_stage_and_end_to_end() {
         }
         // Discrete decisions: argmax equal wherever the margin exceeds 1e-4.
         let am = &g[&format!("{pre}c2_argmax")];
-        for (a, &q) in idx.iter().enumerate().map(|(a, q)| (a, q)) {
+        for (a, &q) in idx.iter().enumerate() {
             if c2m.data[t * n_all + q] > 1e-4 && stable[a] {
-                assert_eq!(fi.c2_argmax[a] as i64, am.ints[q], "{pre}c2_argmax of query {q}");
+                assert_eq!(
+                    fi.c2_argmax[a] as i64, am.ints[q],
+                    "{pre}c2_argmax of query {q}"
+                );
             }
         }
         // Top-k as sets where the 16th/17th gap is stable.
@@ -137,11 +185,81 @@ fn engine_matches_reference_stage_by_stage_and_end_to_end() {
         let k = tk.shape[1];
         for (a, &q) in idx.iter().enumerate() {
             if c1m.data[t * n_all + q] > 1e-4 && stable[a] {
-                let mut ours: Vec<i64> = fi.topk_idx[a * k..(a + 1) * k].iter().map(|&v| v as i64).collect();
+                let mut ours: Vec<i64> = fi.topk_idx[a * k..(a + 1) * k]
+                    .iter()
+                    .map(|&v| v as i64)
+                    .collect();
                 let mut want = tk.ints[q * k..(q + 1) * k].to_vec();
                 ours.sort();
                 want.sort();
                 assert_eq!(ours, want, "{pre}topk set of query {q}");
+            }
+        }
+    }
+
+    // Memory contents after frames 0, 1 and 9 (newest slot last): each
+    // unmasked slot holds what that frame wrote; flags follow start frames
+    // and the visibility decisions.
+    let m_slots = g["f0.mem.spatial"].shape[1];
+    for &t in &[0usize, 1, 9] {
+        let (ms, mc) = (
+            &g[&format!("f{t}.mem.spatial")],
+            &g[&format!("f{t}.mem.context")],
+        );
+        let (pm, po) = (
+            &g[&format!("f{t}.mem.past_mask")],
+            &g[&format!("f{t}.mem.past_occ")],
+        );
+        let d = ms.shape[2];
+        for &q in &run.frames[t].golden_index {
+            for j in 0..m_slots {
+                let Some(s) = (t + 1 + j).checked_sub(m_slots) else {
+                    assert_eq!(
+                        pm.ints[q * m_slots + j],
+                        1,
+                        "f{t} query {q} slot {j}: empty slot not masked"
+                    );
+                    continue;
+                };
+                let fs = &run.frames[s];
+                let Some(b) = fs.golden_index.iter().position(|&x| x == q) else {
+                    assert_eq!(
+                        pm.ints[q * m_slots + j],
+                        1,
+                        "f{t} query {q} slot {j}: before start but not masked"
+                    );
+                    continue;
+                };
+                assert_eq!(
+                    pm.ints[q * m_slots + j],
+                    0,
+                    "f{t} query {q} slot {j}: started but masked"
+                );
+                let stable = (0..=s).all(|r| {
+                    vism.data[r * n_all + q] > STABLE_VIS && c2m.data[r * n_all + q] > STABLE_C2
+                });
+                if !stable {
+                    continue;
+                }
+                let occ = trackon_kernels::activation::sigmoid(fs.vis_logit[b]) < 0.8;
+                assert_eq!(
+                    occ,
+                    po.ints[q * m_slots + j] != 0,
+                    "f{t} query {q} slot {j}: occlusion flag"
+                );
+                let at = (q * m_slots + j) * d;
+                assert_close(
+                    &format!("f{t}.mem.spatial[{q},{j}]"),
+                    &fs.q_aug[b * d..(b + 1) * d],
+                    &ms.data[at..at + d],
+                    1e-4,
+                );
+                assert_close(
+                    &format!("f{t}.mem.context[{q},{j}]"),
+                    &fs.q_rerank[b * d..(b + 1) * d],
+                    &mc.data[at..at + d],
+                    1e-4,
+                );
             }
         }
     }
@@ -151,28 +269,49 @@ fn engine_matches_reference_stage_by_stage_and_end_to_end() {
     let pts = &out["points"];
     let vis = &out["visibility"];
     let queries = load("tiny/inputs.safetensors");
-    let starts: Vec<usize> = queries["queries"].data.chunks_exact(3).map(|q| q[0] as usize).collect();
+    let starts: Vec<usize> = queries["queries"]
+        .data
+        .chunks_exact(3)
+        .map(|q| q[0] as usize)
+        .collect();
     let nu = starts.len();
     let mut compared = 0;
     for (t, r) in run.results.iter().enumerate() {
         assert_eq!(r.frame, t);
         for (q, p) in r.points.iter().enumerate() {
             if t < starts[q] {
-                assert!(p.is_none(), "query {q} reported before its start at frame {t}");
+                assert!(
+                    p.is_none(),
+                    "query {q} reported before its start at frame {t}"
+                );
                 continue;
             }
             let p = p.expect("started query has a point");
-            let ok = (starts[q]..=t).all(|s| c2m.data[s * n_all + q] > STABLE_C2 && vism.data[s * n_all + q] > STABLE_VIS);
+            let ok = (starts[q]..=t).all(|s| {
+                c2m.data[s * n_all + q] > STABLE_C2 && vism.data[s * n_all + q] > STABLE_VIS
+            });
             if !ok {
                 continue;
             }
             let (gx, gy) = (pts.data[(t * nu + q) * 2], pts.data[(t * nu + q) * 2 + 1]);
-            assert!((p.x - gx).abs() < 0.01 && (p.y - gy).abs() < 0.01, "frame {t} query {q}: ({}, {}) vs ({gx}, {gy})", p.x, p.y);
-            assert_eq!(p.visible, vis.data[t * nu + q] != 0.0, "frame {t} query {q} visibility");
+            assert!(
+                (p.x - gx).abs() < 0.01 && (p.y - gy).abs() < 0.01,
+                "frame {t} query {q}: ({}, {}) vs ({gx}, {gy})",
+                p.x,
+                p.y
+            );
+            assert_eq!(
+                p.visible,
+                vis.data[t * nu + q] != 0.0,
+                "frame {t} query {q} visibility"
+            );
             compared += 1;
         }
     }
-    assert!(compared >= 45, "only {compared} stable user (frame, query) pairs compared");
+    assert!(
+        compared >= 45,
+        "only {compared} stable user (frame, query) pairs compared"
+    );
 
     // Every started query (support grid included) in every frame, model
     // pixels, against the reference's `all.points_model` / `all.visibility`.
@@ -182,20 +321,35 @@ fn engine_matches_reference_stage_by_stage_and_end_to_end() {
     let mut checked = 0;
     for (t, fi) in run.frames.iter().enumerate() {
         for (a, &q) in fi.golden_index.iter().enumerate() {
-            let ok = (0..=t).all(|s| c2m.data[s * n_all + q] > STABLE_C2 && vism.data[s * n_all + q] > STABLE_VIS);
+            let ok = (0..=t).all(|s| {
+                c2m.data[s * n_all + q] > STABLE_C2 && vism.data[s * n_all + q] > STABLE_VIS
+            });
             if !ok {
                 continue;
             }
             let at = t * n_all + q;
-            assert_eq!(fi.c2_argmax[a] as i64, am.ints[at], "frame {t} query {q}: argmax patch");
+            assert_eq!(
+                fi.c2_argmax[a] as i64, am.ints[at],
+                "frame {t} query {q}: argmax patch"
+            );
             for c in 0..2 {
                 let (ours, want) = (fi.p_head[2 * a + c], all_p.data[2 * at + c]);
-                assert!((ours - want).abs() < 2e-3, "frame {t} query {q}: point {ours} vs {want}");
+                assert!(
+                    (ours - want).abs() < 2e-3,
+                    "frame {t} query {q}: point {ours} vs {want}"
+                );
             }
             let vis = trackon_kernels::activation::sigmoid(fi.vis_logit[a]) > 0.8;
-            assert_eq!(vis, all_v.data[at] != 0.0, "frame {t} query {q}: visibility");
+            assert_eq!(
+                vis,
+                all_v.data[at] != 0.0,
+                "frame {t} query {q}: visibility"
+            );
             checked += 1;
         }
     }
-    assert!(checked * 20 >= 406 * 10 * 19, "only {checked} (frame, query) pairs stable");
+    assert!(
+        checked * 20 >= 406 * 10 * 19,
+        "only {checked} (frame, query) pairs stable"
+    );
 }

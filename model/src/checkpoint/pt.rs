@@ -248,20 +248,26 @@ pub fn decode_tensor(
     }
     let es = t.dtype.size();
     let n = t.numel();
+    if n == 0 {
+        return Ok(Vec::new());
+    }
+    if n.checked_mul(es).is_none_or(|b| b > bytes.len()) {
+        return Err(CheckpointError::Format(format!(
+            "tensor `{name}` of shape {:?} has more elements than its storage",
+            t.shape
+        )));
+    }
     // The pickle reader checked offset + extent <= storage elements; re-check
     // here so a hand-built TensorRef cannot index out of bounds.
-    let span = if n == 0 {
-        0
-    } else {
-        t.shape
-            .iter()
-            .zip(&t.stride)
-            .try_fold(t.offset, |a, (&d, &s)| {
-                a.checked_add((d - 1).checked_mul(s)?)
-            })
-            .and_then(|a| a.checked_add(1))
-            .unwrap_or(usize::MAX)
-    };
+    let span = t
+        .shape
+        .iter()
+        .zip(&t.stride)
+        .try_fold(t.offset, |a, (&d, &s)| {
+            a.checked_add((d - 1).checked_mul(s)?)
+        })
+        .and_then(|a| a.checked_add(1))
+        .unwrap_or(usize::MAX);
     if span.checked_mul(es).is_none_or(|b| b > bytes.len()) || t.shape.len() != t.stride.len() {
         return Err(CheckpointError::Format(format!(
             "tensor `{name}` of shape {:?} does not fit its storage",
@@ -352,6 +358,19 @@ mod tests {
             decode_tensor("t", &t, &bytes, true).unwrap(),
             vec![1.5, -2.0]
         );
+    }
+
+    #[test]
+    fn empty_and_broadcast_views() {
+        let bytes = f32s(&[1.0]);
+        // Empty with a wild offset: nothing to read, no out-of-bounds slice.
+        let t = tref(vec![0, 5], vec![5, 1], usize::MAX / 2, 4);
+        assert!(decode_tensor("t", &t, &bytes, false).unwrap().is_empty());
+        // A stride-0 view with a billion elements over one stored float.
+        let t = tref(vec![1 << 30], vec![0], 0, 4);
+        assert!(decode_tensor("t", &t, &bytes, false).is_err());
+        let t = tref(vec![usize::MAX, 2], vec![0, 0], 0, 4);
+        assert!(decode_tensor("t", &t, &bytes, false).is_err());
     }
 
     #[test]

@@ -39,9 +39,13 @@ pub struct TensorRef {
 }
 
 impl TensorRef {
-    /// Number of elements (`shape` product; checked when the reference was made).
+    /// Number of elements (`shape` product; `usize::MAX` if it overflows,
+    /// which the pickle reader never lets through).
     pub fn numel(&self) -> usize {
-        self.shape.iter().product()
+        self.shape
+            .iter()
+            .try_fold(1usize, |a, &n| a.checked_mul(n))
+            .unwrap_or(usize::MAX)
     }
 
     /// True when the elements are laid out contiguously in C order.

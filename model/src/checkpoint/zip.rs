@@ -5,7 +5,7 @@
 //! length before use; entry counts never drive an allocation beyond what the
 //! central directory's size allows.
 
-use std::collections::HashSet;
+use std::collections::HashMap;
 use std::fmt;
 
 /// Why a zip archive could not be read.
@@ -46,6 +46,7 @@ pub struct Entry {
 pub struct ZipArchive<'a> {
     data: &'a [u8],
     entries: Vec<Entry>,
+    index: HashMap<String, usize>,
 }
 
 const EOCD_SIG: u32 = 0x0605_4b50;
@@ -93,17 +94,21 @@ impl<'a> ZipArchive<'a> {
         let cd = &data[cd_start..cd_end];
         // Each header takes at least 46 bytes: never trust `count` for allocation.
         let mut entries = Vec::with_capacity(count.min(cd.len() as u64 / 46) as usize);
-        let mut names = HashSet::new();
+        let mut index = HashMap::new();
         let mut p = 0usize;
         for i in 0..count {
             let e = parse_central_header(data, cd, &mut p)
                 .map_err(|ZipError(m)| ZipError(format!("central directory entry {i}: {m}")))?;
-            if !names.insert(e.name.clone()) {
+            if index.insert(e.name.clone(), entries.len()).is_some() {
                 return err(format!("duplicate entry name `{}`", e.name));
             }
             entries.push(e);
         }
-        Ok(Self { data, entries })
+        Ok(Self {
+            data,
+            entries,
+            index,
+        })
     }
 
     /// All entries in central-directory order.
@@ -113,7 +118,7 @@ impl<'a> ZipArchive<'a> {
 
     /// The entry called `name`.
     pub fn find(&self, name: &str) -> Option<&Entry> {
-        self.entries.iter().find(|e| e.name == name)
+        self.index.get(name).map(|&i| &self.entries[i])
     }
 
     /// The bytes of a stored entry, CRC-checked. Compressed entries are refused.

@@ -24,7 +24,10 @@ pub fn load_checkpoint(path: &Path) -> Result<LoadedCheckpoint, CheckpointError>
         }),
         Some(FileFormat::TorchZip | FileFormat::TorchLegacy) => {
             let c = checkpoint::pt::load_pt_file(path)?;
-            Ok(LoadedCheckpoint { weights: c.weights, args: c.args })
+            Ok(LoadedCheckpoint {
+                weights: c.weights,
+                args: c.args,
+            })
         }
         None => Err(CheckpointError::Format(format!(
             "{}: not a PyTorch checkpoint (zip or pickle) nor a safetensors file",

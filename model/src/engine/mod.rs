@@ -18,4 +18,6 @@ mod tracker;
 pub use dims::ModelDims;
 pub use load::{LoadedCheckpoint, load_checkpoint};
 pub use model::Model;
-pub use tracker::{EngineError, FrameInternals, FrameResult, TrackedPoint, Tracker, TrackerOptions};
+pub use tracker::{
+    EngineError, FrameInternals, FrameResult, TrackedPoint, Tracker, TrackerOptions,
+};

@@ -56,6 +56,9 @@ impl Model {
 
     /// Context memory slots `Kc` and spatial slots `Ks` this model runs with.
     pub fn memory_sizes(&self) -> (usize, usize) {
-        (self.dims.decoder.context_memory, self.dims.decoder.spatial_memory)
+        (
+            self.dims.decoder.context_memory,
+            self.dims.decoder.spatial_memory,
+        )
     }
 }

@@ -29,7 +29,12 @@ impl Linear {
     }
 
     /// Loads `{prefix}.weight` only (no bias).
-    pub fn new_no_bias(w: &Weights, prefix: &str, d_in: usize, d_out: usize) -> Result<Self, WeightError> {
+    pub fn new_no_bias(
+        w: &Weights,
+        prefix: &str,
+        d_in: usize,
+        d_out: usize,
+    ) -> Result<Self, WeightError> {
         Ok(Self {
             weight: w.get(&format!("{prefix}.weight"), &[d_out, d_in])?.to_vec(),
             bias: None,
@@ -40,9 +45,16 @@ impl Linear {
 
     /// Loads a 1x1 convolution `{prefix}.weight (d_out, d_in, 1, 1)` + bias
     /// as a linear layer over channel-last tokens.
-    pub fn new_conv1x1(w: &Weights, prefix: &str, d_in: usize, d_out: usize) -> Result<Self, WeightError> {
+    pub fn new_conv1x1(
+        w: &Weights,
+        prefix: &str,
+        d_in: usize,
+        d_out: usize,
+    ) -> Result<Self, WeightError> {
         Ok(Self {
-            weight: w.get(&format!("{prefix}.weight"), &[d_out, d_in, 1, 1])?.to_vec(),
+            weight: w
+                .get(&format!("{prefix}.weight"), &[d_out, d_in, 1, 1])?
+                .to_vec(),
             bias: Some(w.get(&format!("{prefix}.bias"), &[d_out])?.to_vec()),
             d_in,
             d_out,
@@ -51,7 +63,17 @@ impl Linear {
 
     /// `y (m, d_out) = act(x (m, d_in)·Wᵀ + b)`.
     pub fn forward_act(&self, x: &[f32], m: usize, act: Act, y: &mut [f32], par: Par) {
-        linear(x, m, self.d_in, &self.weight, self.d_out, self.bias.as_deref(), act, y, par);
+        linear(
+            x,
+            m,
+            self.d_in,
+            &self.weight,
+            self.d_out,
+            self.bias.as_deref(),
+            act,
+            y,
+            par,
+        );
     }
 
     /// `y (m, d_out) = x (m, d_in)·Wᵀ + b`.

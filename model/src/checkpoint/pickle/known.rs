@@ -3,6 +3,7 @@
 //! scalars, `OrderedDict`, `defaultdict`, `argparse.Namespace`, `set`,
 //! `bytearray`, `_codecs.encode`. Anything else becomes an inert call.
 
+use std::collections::HashMap;
 use std::rc::Rc;
 
 use super::super::DType;
@@ -19,6 +20,19 @@ impl Machine<'_> {
             Obj::Global { module, name } => Some((module.clone(), name.clone())),
             _ => None,
         }
+    }
+
+    /// A copy of a tuple's / list's items, charged to the budget (so that
+    /// re-using one huge tuple many times cannot cost unbounded work).
+    fn copy_seq(&mut self, it: &Item) -> Result<Option<Vec<Item>>, PickleError> {
+        let Some(xs) = self.arena.seq(it) else {
+            return Ok(None);
+        };
+        let xs = xs.to_vec();
+        self.arena
+            .budget
+            .charge(xs.len() * std::mem::size_of::<Item>(), self.op_at)?;
+        Ok(Some(xs))
     }
 
     fn inert_call(
@@ -49,7 +63,7 @@ impl Machine<'_> {
         let Some((module, name)) = self.global_name(&func) else {
             return self.inert_call(func, args, kwargs);
         };
-        let Some(argv) = self.arena.seq(&args).map(<[Item]>::to_vec) else {
+        let Some(argv) = self.copy_seq(&args)? else {
             return self.inert_call(func, args, kwargs);
         };
         let at = self.op_at;
@@ -142,8 +156,8 @@ impl Machine<'_> {
             ("builtins" | "__builtin__", "set" | "frozenset") => {
                 let xs = match argv.first() {
                     None => Vec::new(),
-                    Some(l) => match self.arena.seq(l) {
-                        Some(xs) => xs.to_vec(),
+                    Some(l) => match self.copy_seq(l)? {
+                        Some(xs) => xs,
                         None => return self.inert_call(func, args, kwargs),
                     },
                 };
@@ -202,17 +216,27 @@ impl Machine<'_> {
             Some(Obj::Dict(d)) => d.items.clone(),
             Some(_) | None => return self.err("Namespace state is not a dict"),
         };
+        self.arena
+            .budget
+            .charge(items.len() * 2 * std::mem::size_of::<Item>(), self.op_at)?;
         if items.iter().any(|(k, _)| !matches!(k, Item::Str(_))) {
             return self.err("Namespace attribute name is not a string");
         }
         if let Obj::Namespace(attrs) = &mut self.arena.objs[i] {
+            let mut at: HashMap<Rc<str>, usize> = HashMap::new();
+            for (j, (a, _)) in attrs.iter().enumerate() {
+                if let Item::Str(a) = a {
+                    at.insert(a.clone(), j);
+                }
+            }
             for (k, v) in items {
-                match attrs
-                    .iter_mut()
-                    .find(|(a, _)| matches!((a, &k), (Item::Str(a), Item::Str(b)) if a == b))
-                {
-                    Some(slot) => slot.1 = v,
-                    None => attrs.push((k, v)),
+                let Item::Str(name) = &k else { continue };
+                match at.get(name) {
+                    Some(&j) => attrs[j].1 = v,
+                    None => {
+                        at.insert(name.clone(), attrs.len());
+                        attrs.push((k, v));
+                    }
                 }
             }
         }
@@ -309,8 +333,7 @@ impl Machine<'_> {
 
     /// `BINPERSID`: torch storages are `('storage', StorageClass, key, location, numel, ...)`.
     pub(super) fn persistent_load(&mut self, pid: Item) -> Result<Item, PickleError> {
-        let parts = self.arena.seq(&pid).map(<[Item]>::to_vec);
-        let Some(parts) = parts else {
+        let Some(parts) = self.copy_seq(&pid)? else {
             return self.arena.alloc(Obj::PersId(pid), self.op_at);
         };
         let is_storage = matches!(parts.first(), Some(Item::Str(s)) if &**s == "storage");
@@ -376,7 +399,7 @@ impl Machine<'_> {
     /// The `BUILD` state of an ndarray: `(version, shape, dtype, is_fortran, rawdata)`
     /// (or the same without `version`).
     fn numpy_array(&mut self, state: &Item) -> Result<Obj, PickleError> {
-        let Some(st) = self.arena.seq(state).map(<[Item]>::to_vec) else {
+        let Some(st) = self.copy_seq(state)? else {
             return self.err("ndarray state is not a tuple");
         };
         let st = match st.len() {
