@@ -1,11 +1,13 @@
 //! GEMM (as `linear`: `y = x·Wᵀ`) at the model's shapes `m × k × n`, ours
-//! vs plain faer, 1 and 2 threads; throughput in FLOPs (2·m·n·k).
+//! our blocked AVX2 kernel (`gemm_blocked`), the dispatched `linear` (which
+//! hands large products to faer on AVX-512 CPUs) and plain faer, 1 and 2
+//! threads; throughput in FLOPs (2·m·n·k).
 
 use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
 use std::time::Duration;
 use trackon_benches::rand_vec;
 use trackon_kernels::Par;
-use trackon_kernels::gemm::{Act, MatMut, MatRef, gemm_faer, linear};
+use trackon_kernels::gemm::{Act, MatMut, MatRef, gemm_blocked, gemm_faer, linear};
 
 /// (m, k, n): token projection, ViT qkv, ViT fc2, adapter tokens,
 /// rerank FFN, query decoder projection.
@@ -19,9 +21,6 @@ const SHAPES: [(usize, usize, usize); 6] = [
 ];
 
 fn bench(c: &mut Criterion) {
-    for threads in [1usize, 2] {
-        println!("fma peak, {threads} thread(s): {:.1} GFLOP/s", trackon_benches::peak::fma_peak_gflops(threads, 200_000_000).unwrap_or(0.0));
-    }
     let mut g = c.benchmark_group("gemm");
     g.sample_size(10).warm_up_time(Duration::from_millis(500)).measurement_time(Duration::from_secs(2));
     for (m, k, n) in SHAPES {
@@ -32,6 +31,18 @@ fn bench(c: &mut Criterion) {
         let name = format!("{m}x{k}x{n}");
         for (tag, par) in [("t1", Par::Seq), ("t2", Par::Rayon(2))] {
             g.bench_function(BenchmarkId::new(format!("ours/{tag}"), &name), |bch| {
+                bch.iter(|| {
+                    gemm_blocked(
+                        1.0,
+                        MatRef::row_major(&x, m, k),
+                        MatRef::row_major(&w, n, k).t(),
+                        0.0,
+                        MatMut::row_major(&mut y, m, n),
+                        par,
+                    )
+                })
+            });
+            g.bench_function(BenchmarkId::new(format!("dispatched/{tag}"), &name), |bch| {
                 bch.iter(|| linear(&x, m, k, &w, n, None, Act::None, &mut y, par))
             });
             g.bench_function(BenchmarkId::new(format!("faer/{tag}"), &name), |bch| {

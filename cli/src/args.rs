@@ -100,6 +100,9 @@ pub struct InspectArgs {
     /// Configuration JSON applied on top of the checkpoint's.
     #[arg(long, value_name = "FILE.json")]
     pub config: Option<PathBuf>,
+    /// Print one JSON document instead of text.
+    #[arg(long)]
+    pub json: bool,
 }
 
 /// Stored dtype of `convert`.

@@ -20,6 +20,10 @@ pub struct Frame {
 /// any allocation.
 pub const MAX_SIDE: usize = 16_384;
 
+/// Largest frame area we accept (pixels, 8192 × 8192: 192 MiB of rgb24);
+/// bigger headers are refused before any allocation.
+pub const MAX_PIXELS: usize = 1 << 26;
+
 /// Why a frame could not be read.
 #[derive(Debug)]
 pub enum FrameError {
@@ -33,6 +37,8 @@ pub enum FrameError {
         expected: usize,
         /// Bytes that arrived.
         found: usize,
+        /// What the shortfall usually means, when the source can tell.
+        hint: Option<String>,
     },
     /// A malformed frame (bad header, undecodable image, wrong size...).
     Bad {
@@ -47,10 +53,21 @@ impl fmt::Display for FrameError {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match self {
             FrameError::Io(m) => write!(f, "reading frames: {m}"),
-            FrameError::Truncated { frame, expected, found } => write!(
-                f,
-                "frame {frame} is truncated: expected {expected} bytes, found {found}"
-            ),
+            FrameError::Truncated {
+                frame,
+                expected,
+                found,
+                hint,
+            } => {
+                write!(
+                    f,
+                    "frame {frame} is truncated: expected {expected} bytes, found {found}"
+                )?;
+                match hint {
+                    Some(h) => write!(f, " ({h})"),
+                    None => Ok(()),
+                }
+            }
             FrameError::Bad { frame, why } => write!(f, "frame {frame}: {why}"),
         }
     }
@@ -95,7 +112,12 @@ impl<R: Read> RawSource<R> {
     /// Frames of `width × height` read from `reader`.
     pub fn new(reader: R, width: usize, height: usize) -> Result<Self, String> {
         check_size(width, height)?;
-        Ok(Self { reader, width, height, index: 0 })
+        Ok(Self {
+            reader,
+            width,
+            height,
+            index: 0,
+        })
     }
 }
 
@@ -104,7 +126,15 @@ fn check_size(width: usize, height: usize) -> Result<(), String> {
         return Err(format!("frame size {width}x{height} is empty"));
     }
     if width > MAX_SIDE || height > MAX_SIDE {
-        return Err(format!("frame size {width}x{height} exceeds the {MAX_SIDE}-pixel limit per side"));
+        return Err(format!(
+            "frame size {width}x{height} exceeds the {MAX_SIDE}-pixel limit per side"
+        ));
+    }
+    if width * height > MAX_PIXELS {
+        return Err(format!(
+            "frame size {width}x{height} exceeds the limit of {MAX_PIXELS} pixels per frame ({} MiB of rgb24)",
+            MAX_PIXELS * 3 >> 20
+        ));
     }
     Ok(())
 }
@@ -113,15 +143,29 @@ impl<R: Read> FrameSource for RawSource<R> {
     fn next_frame(&mut self) -> Result<Option<Frame>, FrameError> {
         let need = self.width * self.height * 3;
         let mut rgb = vec![0u8; need];
-        let got = read_full(&mut self.reader, &mut rgb).map_err(|e| FrameError::Io(e.to_string()))?;
+        let got =
+            read_full(&mut self.reader, &mut rgb).map_err(|e| FrameError::Io(e.to_string()))?;
         if got == 0 {
             return Ok(None);
         }
         if got < need {
-            return Err(FrameError::Truncated { frame: self.index, expected: need, found: got });
+            let (w, h) = (self.width, self.height);
+            return Err(FrameError::Truncated {
+                frame: self.index,
+                expected: need,
+                found: got,
+                hint: Some(format!(
+                    "raw rgb24 frames of {w}x{h} are {need} bytes each and the stream ended inside one: \
+                     it was cut short, or --size does not match it"
+                )),
+            });
         }
         self.index += 1;
-        Ok(Some(Frame { width: self.width, height: self.height, rgb }))
+        Ok(Some(Frame {
+            width: self.width,
+            height: self.height,
+            rgb,
+        }))
     }
 }
 
@@ -136,7 +180,11 @@ pub struct PpmSource<R: Read> {
 impl<R: Read> PpmSource<R> {
     /// PPM images read from `reader`.
     pub fn new(reader: R) -> Self {
-        Self { reader, index: 0, peeked: None }
+        Self {
+            reader,
+            index: 0,
+            peeked: None,
+        }
     }
 
     fn byte(&mut self) -> Result<Option<u8>, FrameError> {
@@ -152,7 +200,10 @@ impl<R: Read> PpmSource<R> {
     }
 
     fn bad(&self, why: impl Into<String>) -> FrameError {
-        FrameError::Bad { frame: self.index, why: why.into() }
+        FrameError::Bad {
+            frame: self.index,
+            why: why.into(),
+        }
     }
 
     /// One header number after whitespace and `#` comments.
@@ -160,16 +211,16 @@ impl<R: Read> PpmSource<R> {
         let mut c = loop {
             match self.byte()? {
                 None => return Err(self.bad(format!("PPM header ends before the {what}"))),
-                Some(b'#') => {
-                    while !matches!(self.byte()?, None | Some(b'\n')) {}
-                }
+                Some(b'#') => while !matches!(self.byte()?, None | Some(b'\n')) {},
                 Some(b) if b.is_ascii_whitespace() => {}
                 Some(b) => break b,
             }
         };
         let mut v: usize = 0;
         if !c.is_ascii_digit() {
-            return Err(self.bad(format!("PPM header: expected the {what}, found byte 0x{c:02x}")));
+            return Err(self.bad(format!(
+                "PPM header: expected the {what}, found byte 0x{c:02x}"
+            )));
         }
         loop {
             v = v
@@ -184,7 +235,11 @@ impl<R: Read> PpmSource<R> {
                     self.peeked = Some(b'#');
                     return Ok(v);
                 }
-                Some(b) => return Err(self.bad(format!("PPM header: unexpected byte 0x{b:02x} in the {what}"))),
+                Some(b) => {
+                    return Err(self.bad(format!(
+                        "PPM header: unexpected byte 0x{b:02x} in the {what}"
+                    )));
+                }
                 None => return Err(self.bad(format!("PPM header ends inside the {what}"))),
             }
         }
@@ -212,11 +267,22 @@ impl<R: Read> FrameSource for PpmSource<R> {
         if maxval == 0 || maxval > 255 {
             return Err(self.bad(format!("PPM maxval {maxval} is not supported (1..=255)")));
         }
+        if self.peeked.is_some() {
+            // `#` right after the maxval: the pixel data must follow a single
+            // whitespace byte, a comment is not allowed there.
+            return Err(self.bad("PPM header: expected one whitespace byte after the maxval"));
+        }
         let need = width * height * 3;
         let mut rgb = vec![0u8; need];
-        let got = read_full(&mut self.reader, &mut rgb).map_err(|e| FrameError::Io(e.to_string()))?;
+        let got =
+            read_full(&mut self.reader, &mut rgb).map_err(|e| FrameError::Io(e.to_string()))?;
         if got < need {
-            return Err(FrameError::Truncated { frame: self.index, expected: need, found: got });
+            return Err(FrameError::Truncated {
+                frame: self.index,
+                expected: need,
+                found: got,
+                hint: None,
+            });
         }
         if maxval != 255 {
             for v in &mut rgb {
@@ -242,7 +308,8 @@ impl DirSource {
     /// Lists `dir`. Hidden files (`.name`) are ignored; any other file that is
     /// not a PNG/JPEG/PPM by extension is an error, as is an empty directory.
     pub fn new(dir: &Path) -> Result<Self, String> {
-        let rd = std::fs::read_dir(dir).map_err(|e| format!("frames directory {}: {e}", dir.display()))?;
+        let rd = std::fs::read_dir(dir)
+            .map_err(|e| format!("frames directory {}: {e}", dir.display()))?;
         let mut files = Vec::new();
         for entry in rd {
             let entry = entry.map_err(|e| format!("frames directory {}: {e}", dir.display()))?;
@@ -251,7 +318,10 @@ impl DirSource {
             if name.starts_with('.') || path.is_dir() {
                 continue;
             }
-            let ext = path.extension().map(|e| e.to_string_lossy().to_ascii_lowercase()).unwrap_or_default();
+            let ext = path
+                .extension()
+                .map(|e| e.to_string_lossy().to_ascii_lowercase())
+                .unwrap_or_default();
             if !IMAGE_EXTENSIONS.contains(&ext.as_str()) {
                 return Err(format!(
                     "frames directory {} holds `{name}`, which is not a frame image (expected .png, .jpg, .jpeg or .ppm)",
@@ -261,10 +331,22 @@ impl DirSource {
             files.push(path);
         }
         if files.is_empty() {
-            return Err(format!("frames directory {} holds no images", dir.display()));
+            return Err(format!(
+                "frames directory {} holds no images",
+                dir.display()
+            ));
         }
-        files.sort_by(|a, b| natural_cmp(&a.file_name().unwrap().to_string_lossy(), &b.file_name().unwrap().to_string_lossy()));
-        Ok(Self { files, index: 0, size: None })
+        files.sort_by(|a, b| {
+            natural_cmp(
+                &a.file_name().unwrap().to_string_lossy(),
+                &b.file_name().unwrap().to_string_lossy(),
+            )
+        });
+        Ok(Self {
+            files,
+            index: 0,
+            size: None,
+        })
     }
 
     /// The files in reading order.
@@ -279,22 +361,40 @@ impl FrameSource for DirSource {
             return Ok(None);
         };
         let frame = self.index;
-        let img = image::open(path)
-            .map_err(|e| FrameError::Bad { frame, why: format!("{}: {e}", path.display()) })?
-            .to_rgb8();
+        let bad = |e: &dyn fmt::Display| FrameError::Bad {
+            frame,
+            why: format!("{}: {e}", path.display()),
+        };
+        let mut reader = image::ImageReader::open(path).map_err(|e| bad(&e))?;
+        // Refuse absurd dimensions from the header, before the pixels are
+        // allocated (the area limit is checked again on the decoded size).
+        let mut limits = image::Limits::default();
+        limits.max_image_width = Some(MAX_SIDE as u32);
+        limits.max_image_height = Some(MAX_SIDE as u32);
+        limits.max_alloc = Some((MAX_PIXELS * 4) as u64);
+        reader.limits(limits);
+        let img = reader.decode().map_err(|e| bad(&e))?.to_rgb8();
         let (w, h) = (img.width() as usize, img.height() as usize);
+        check_size(w, h).map_err(|e| bad(&e))?;
         match self.size {
             None => self.size = Some((w, h)),
             Some((w0, h0)) if (w0, h0) != (w, h) => {
                 return Err(FrameError::Bad {
                     frame,
-                    why: format!("{} is {w}x{h}, but the first frame is {w0}x{h0}", path.display()),
+                    why: format!(
+                        "{} is {w}x{h}, but the first frame is {w0}x{h0}",
+                        path.display()
+                    ),
                 });
             }
             _ => {}
         }
         self.index += 1;
-        Ok(Some(Frame { width: w, height: h, rgb: img.into_raw() }))
+        Ok(Some(Frame {
+            width: w,
+            height: h,
+            rgb: img.into_raw(),
+        }))
     }
 
     fn len_hint(&self) -> Option<usize> {
@@ -343,7 +443,10 @@ mod tests {
     fn natural_order() {
         let mut v = ["10.png", "2.png", "1.png", "frame_010.png", "frame_9.png"];
         v.sort_by(|a, b| natural_cmp(a, b));
-        assert_eq!(v, ["1.png", "2.png", "10.png", "frame_9.png", "frame_010.png"]);
+        assert_eq!(
+            v,
+            ["1.png", "2.png", "10.png", "frame_9.png", "frame_010.png"]
+        );
     }
 
     #[test]
@@ -353,7 +456,12 @@ mod tests {
         assert_eq!(s.next_frame().unwrap().unwrap().rgb.len(), 18);
         assert!(s.next_frame().unwrap().is_some());
         match s.next_frame() {
-            Err(FrameError::Truncated { frame: 2, expected: 18, found: 5 }) => {}
+            Err(FrameError::Truncated {
+                frame: 2,
+                expected: 18,
+                found: 5,
+                hint: Some(h),
+            }) => assert!(h.contains("--size"), "{h}"),
             other => panic!("{other:?}"),
         }
         let mut empty = RawSource::new(&[][..], 3, 2).unwrap();
@@ -369,7 +477,10 @@ mod tests {
         data.extend_from_slice(&[9, 9, 9]);
         let mut s = PpmSource::new(&data[..]);
         let f = s.next_frame().unwrap().unwrap();
-        assert_eq!((f.width, f.height, f.rgb.clone()), (2, 1, vec![1, 2, 3, 4, 5, 6]));
+        assert_eq!(
+            (f.width, f.height, f.rgb.clone()),
+            (2, 1, vec![1, 2, 3, 4, 5, 6])
+        );
         assert_eq!(s.next_frame().unwrap().unwrap().rgb, vec![9, 9, 9]);
         assert!(s.next_frame().unwrap().is_none());
     }
@@ -384,6 +495,8 @@ mod tests {
             (&b"P6 1 1 65535 "[..], "maxval"),
             (&b"P6 2 2 255 abc"[..], "truncated"),
             (&b"P6 2"[..], "ends"),
+            (&b"P6 16000 16000 255 "[..], "pixels per frame"),
+            (&b"P6 1 1 255#c\nabc"[..], "after the maxval"),
         ] {
             let e = PpmSource::new(bytes).next_frame().unwrap_err().to_string();
             assert!(e.contains(needle), "{e}");

@@ -61,7 +61,11 @@ impl<W: Write> TrackWriter<W> {
         if format == Format::Csv {
             writeln!(out, "frame,query,x,y,visible")?;
         }
-        Ok(Self { format, out, frames: Vec::new() })
+        Ok(Self {
+            format,
+            out,
+            frames: Vec::new(),
+        })
     }
 
     /// Writes one frame: an entry per query in query order, `None` for a
@@ -77,7 +81,11 @@ impl<W: Write> TrackWriter<W> {
                     .map(|(i, _)| i.to_string())
                     .collect();
                 if bad.is_empty() {
-                    writeln!(self.out, "{{\"frame\": {frame}, \"points\": [{}]}}", body.join(", "))?;
+                    writeln!(
+                        self.out,
+                        "{{\"frame\": {frame}, \"points\": [{}]}}",
+                        body.join(", ")
+                    )?;
                 } else {
                     writeln!(
                         self.out,
@@ -93,7 +101,13 @@ impl<W: Write> TrackWriter<W> {
                     match p {
                         None => {}
                         Some(p) if !p.is_finite() => writeln!(self.out, "{frame},{q},,,0")?,
-                        Some(p) => writeln!(self.out, "{frame},{q},{},{},{}", num(p.x), num(p.y), p.visible as u8)?,
+                        Some(p) => writeln!(
+                            self.out,
+                            "{frame},{q},{},{},{}",
+                            num(p.x),
+                            num(p.y),
+                            p.visible as u8
+                        )?,
                     }
                 }
                 self.out.flush()
@@ -108,7 +122,10 @@ impl<W: Write> TrackWriter<W> {
     /// Ends the output: the `json` format writes its document now.
     pub fn finish(&mut self, queries: &[QuerySpec]) -> io::Result<()> {
         if self.format == Format::Json {
-            let qs: Vec<String> = queries.iter().map(|q| format!("[{}, {}, {}]", q.t, num(q.x), num(q.y))).collect();
+            let qs: Vec<String> = queries
+                .iter()
+                .map(|q| format!("[{}, {}, {}]", q.t, num(q.x), num(q.y)))
+                .collect();
             let pts: Vec<String> = self
                 .frames
                 .iter()
@@ -155,9 +172,17 @@ mod tests {
 
     fn pts() -> Vec<Option<PointOut>> {
         vec![
-            Some(PointOut { x: 1.5, y: 2.0, visible: true }),
+            Some(PointOut {
+                x: 1.5,
+                y: 2.0,
+                visible: true,
+            }),
             None,
-            Some(PointOut { x: f32::NAN, y: 0.0, visible: true }),
+            Some(PointOut {
+                x: f32::NAN,
+                y: 0.0,
+                visible: true,
+            }),
         ]
     }
 
@@ -166,7 +191,10 @@ mod tests {
         let mut w = TrackWriter::new(Format::Jsonl, Vec::new()).unwrap();
         w.write_frame(3, &pts()).unwrap();
         let s = String::from_utf8(w.out.clone()).unwrap();
-        assert_eq!(s, "{\"frame\": 3, \"points\": [[1.5, 2, true], null, [null, null, false]], \"nonfinite\": [2]}\n");
+        assert_eq!(
+            s,
+            "{\"frame\": 3, \"points\": [[1.5, 2, true], null, [null, null, false]], \"nonfinite\": [2]}\n"
+        );
         let v: serde_json::Value = serde_json::from_str(s.trim()).unwrap();
         assert_eq!(v["points"][0][0], 1.5);
     }
@@ -175,7 +203,10 @@ mod tests {
     fn csv_rows() {
         let mut w = TrackWriter::new(Format::Csv, Vec::new()).unwrap();
         w.write_frame(0, &pts()).unwrap();
-        assert_eq!(String::from_utf8(w.out).unwrap(), "frame,query,x,y,visible\n0,0,1.5,2,1\n0,2,,,0\n");
+        assert_eq!(
+            String::from_utf8(w.out).unwrap(),
+            "frame,query,x,y,visible\n0,0,1.5,2,1\n0,2,,,0\n"
+        );
     }
 
     #[test]
@@ -183,7 +214,12 @@ mod tests {
         let mut w = TrackWriter::new(Format::Json, Vec::new()).unwrap();
         w.write_frame(0, &pts()).unwrap();
         w.write_frame(1, &pts()).unwrap();
-        w.finish(&[QuerySpec { t: 0, x: 1.0, y: 2.0 }]).unwrap();
+        w.finish(&[QuerySpec {
+            t: 0,
+            x: 1.0,
+            y: 2.0,
+        }])
+        .unwrap();
         let v: serde_json::Value = serde_json::from_slice(&w.out).unwrap();
         assert_eq!(v["points"].as_array().unwrap().len(), 2);
         assert_eq!(v["visibility"][1][0], true);

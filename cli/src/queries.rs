@@ -31,23 +31,39 @@ const MAX_T: f64 = 1e9;
 
 fn make(t: f64, x: f64, y: f64, at: &str) -> Result<QuerySpec, QueryError> {
     if !(t.is_finite() && x.is_finite() && y.is_finite()) {
-        return Err(QueryError(format!("{at}: coordinates must be finite numbers (got t={t}, x={x}, y={y})")));
+        return Err(QueryError(format!(
+            "{at}: coordinates must be finite numbers (got t={t}, x={x}, y={y})"
+        )));
     }
     if t < 0.0 || t.fract() != 0.0 || t > MAX_T {
-        return Err(QueryError(format!("{at}: start frame t={t} must be a non-negative whole number")));
+        return Err(QueryError(format!(
+            "{at}: start frame t={t} must be a non-negative whole number"
+        )));
     }
-    Ok(QuerySpec { t: t as usize, x: x as f32, y: y as f32 })
+    Ok(QuerySpec {
+        t: t as usize,
+        x: x as f32,
+        y: y as f32,
+    })
 }
 
 /// Parses one `t,x,y` triple (commas and/or whitespace separate).
 pub fn parse_triple(s: &str, at: &str) -> Result<QuerySpec, QueryError> {
-    let parts: Vec<&str> = s.split(|c: char| c == ',' || c.is_whitespace()).filter(|p| !p.is_empty()).collect();
+    let parts: Vec<&str> = s
+        .split(|c: char| c == ',' || c.is_whitespace())
+        .filter(|p| !p.is_empty())
+        .collect();
     if parts.len() != 3 {
-        return Err(QueryError(format!("{at}: expected `t,x,y`, found `{}`", s.trim())));
+        return Err(QueryError(format!(
+            "{at}: expected `t,x,y`, found `{}`",
+            s.trim()
+        )));
     }
     let mut v = [0f64; 3];
     for (slot, p) in v.iter_mut().zip(&parts) {
-        *slot = p.parse::<f64>().map_err(|_| QueryError(format!("{at}: `{p}` is not a number")))?;
+        *slot = p
+            .parse::<f64>()
+            .map_err(|_| QueryError(format!("{at}: `{p}` is not a number")))?;
     }
     make(v[0], v[1], v[2], at)
 }
@@ -68,8 +84,14 @@ pub fn parse_queries(text: &str, source: &str) -> Result<Vec<QuerySpec>, QueryEr
                 continue;
             }
             let at = format!("{source}:{}", i + 1);
-            let first = line.split(|c: char| c == ',' || c.is_whitespace()).next().unwrap_or("");
-            if !seen_data && first.parse::<f64>().is_err() && line.chars().any(|c| c.is_ascii_alphabetic()) {
+            let first = line
+                .split(|c: char| c == ',' || c.is_whitespace())
+                .next()
+                .unwrap_or("");
+            if !seen_data
+                && first.parse::<f64>().is_err()
+                && line.chars().any(|c| c.is_ascii_alphabetic())
+            {
                 // A header such as `t,x,y`.
                 seen_data = true;
                 continue;
@@ -86,15 +108,23 @@ pub fn parse_queries(text: &str, source: &str) -> Result<Vec<QuerySpec>, QueryEr
 }
 
 fn parse_json(text: &str, source: &str) -> Result<Vec<QuerySpec>, QueryError> {
-    let v: serde_json::Value =
-        serde_json::from_str(text).map_err(|e| QueryError(format!("{source}: invalid JSON: {e}")))?;
-    let arr = v.as_array().ok_or_else(|| QueryError(format!("{source}: expected a JSON array of [t, x, y]")))?;
+    let v: serde_json::Value = serde_json::from_str(text)
+        .map_err(|e| QueryError(format!("{source}: invalid JSON: {e}")))?;
+    let arr = v
+        .as_array()
+        .ok_or_else(|| QueryError(format!("{source}: expected a JSON array of [t, x, y]")))?;
     arr.iter()
         .enumerate()
         .map(|(i, e)| {
             let at = format!("{source}: query {i}");
-            let t = e.as_array().filter(|a| a.len() == 3).ok_or_else(|| QueryError(format!("{at}: expected [t, x, y]")))?;
-            let num = |j: usize| t[j].as_f64().ok_or_else(|| QueryError(format!("{at}: element {j} is not a number")));
+            let t = e
+                .as_array()
+                .filter(|a| a.len() == 3)
+                .ok_or_else(|| QueryError(format!("{at}: expected [t, x, y]")))?;
+            let num = |j: usize| {
+                t[j].as_f64()
+                    .ok_or_else(|| QueryError(format!("{at}: element {j} is not a number")))
+            };
             make(num(0)?, num(1)?, num(2)?, &at)
         })
         .collect()
@@ -123,13 +153,34 @@ mod tests {
     #[test]
     fn csv_with_header_and_comments() {
         let q = parse_queries("t,x,y\n# c\n0, 1.5, 2\n\n3 4 5 # tail\n", "q.csv").unwrap();
-        assert_eq!(q, vec![QuerySpec { t: 0, x: 1.5, y: 2.0 }, QuerySpec { t: 3, x: 4.0, y: 5.0 }]);
+        assert_eq!(
+            q,
+            vec![
+                QuerySpec {
+                    t: 0,
+                    x: 1.5,
+                    y: 2.0
+                },
+                QuerySpec {
+                    t: 3,
+                    x: 4.0,
+                    y: 5.0
+                }
+            ]
+        );
     }
 
     #[test]
     fn json_array() {
         let q = parse_queries(" [[0, 1, 2], [2.0, 3.5, 4]]", "q.json").unwrap();
-        assert_eq!(q[1], QuerySpec { t: 2, x: 3.5, y: 4.0 });
+        assert_eq!(
+            q[1],
+            QuerySpec {
+                t: 2,
+                x: 3.5,
+                y: 4.0
+            }
+        );
     }
 
     #[test]

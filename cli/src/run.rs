@@ -8,11 +8,12 @@ use crate::queries::{QuerySpec, grid_queries, parse_queries, parse_triple};
 use std::io::{BufWriter, IsTerminal, Write};
 use std::time::Instant;
 use trackon_kernels::Par;
-use trackon_model::engine::{Model, ModelDims, Tracker, TrackerOptions, load_checkpoint};
-
-/// Memory slots used when neither `--memory-size` nor a configuration
-/// file sets them (the paper's DAVIS setting).
-pub const DEFAULT_MEMORY_SIZE: usize = 48;
+use trackon_model::checkpoint::safetensors::{StoreDtype as SafeStore, write_file};
+use trackon_model::config::summary::summarize;
+use trackon_model::config::{ModelConfig, layout};
+use trackon_model::engine::{
+    Model, ModelDims, Tracker, TrackerOptions, load_checkpoint, resolve_checkpoint,
+};
 
 /// How a command failed.
 #[derive(Debug)]
@@ -100,19 +101,13 @@ fn track(a: TrackArgs) -> Result<(), Failure> {
         .num_threads(threads)
         .build_global();
 
-    // Configuration and model.
-    let cfg_text = match &a.config {
-        Some(p) => Some(
-            std::fs::read_to_string(p)
-                .map_err(|e| Failure::Input(format!("config {}: {e}", p.display())))?,
-        ),
-        None => None,
-    };
-    let dims = match &cfg_text {
-        Some(t) => ModelDims::from_config_json(t).map_err(|e| Failure::Input(e.to_string()))?,
-        None => ModelDims::official(DEFAULT_MEMORY_SIZE),
-    };
-    // Precedence: the flag, then the configuration file, then the default.
+    // Configuration (defaults ← checkpoint args ← shapes ← --config) and
+    // validation of every tensor, before any compute.
+    let resolved =
+        resolve_checkpoint(&a.checkpoint, a.config.as_deref()).map_err(Failure::Input)?;
+    let dims =
+        ModelDims::from_config(&resolved.config).map_err(|e| Failure::Input(e.to_string()))?;
+    // Precedence: the flag, then the configuration, then the default (48).
     let dims = match a.memory_size {
         Some(0) => return Err(Failure::Usage("--memory-size needs K ≥ 1".into())),
         Some(k) => dims.with_memory_size(k),
@@ -132,10 +127,9 @@ fn track(a: TrackArgs) -> Result<(), Failure> {
             have >> 20
         )));
     }
-    let ckpt = load_checkpoint(&a.checkpoint)
+    let model = Model::new(&resolved.checkpoint.weights, dims)
         .map_err(|e| Failure::Input(format!("checkpoint {}: {e}", a.checkpoint.display())))?;
-    let model = Model::new(&ckpt.weights, dims)
-        .map_err(|e| Failure::Input(format!("checkpoint {}: {e}", a.checkpoint.display())))?;
+    drop(resolved);
 
     // Frames.
     let mut source: Box<dyn FrameSource> = match (&a.frames, a.stdin, a.size) {
@@ -266,6 +260,11 @@ fn track(a: TrackArgs) -> Result<(), Failure> {
             .map_err(|e| io_fail(e, "writing output"))?;
     }
     result?;
+    if t == 0 {
+        return Err(Failure::Input(
+            "no frames: the input stream was empty".into(),
+        ));
+    }
     if let Some(q) = queries.iter().position(|q| q.t >= t) {
         return Err(Failure::Input(format!(
             "query {q} starts at frame {}, but the stream ended after {t} frames",
@@ -283,19 +282,89 @@ fn track(a: TrackArgs) -> Result<(), Failure> {
 }
 
 fn inspect(a: InspectArgs) -> Result<(), Failure> {
+    let json = match &a.config {
+        Some(p) => {
+            let text = std::fs::read_to_string(p)
+                .map_err(|e| Failure::Input(format!("config {}: {e}", p.display())))?;
+            Some(
+                serde_json::from_str::<serde_json::Value>(&text)
+                    .map_err(|e| Failure::Input(format!("config {}: {e}", p.display())))?,
+            )
+        }
+        None => None,
+    };
     let ckpt = load_checkpoint(&a.file)
         .map_err(|e| Failure::Input(format!("{}: {e}", a.file.display())))?;
-    let total: usize = ckpt.weights.iter().map(|(_, t)| t.len()).sum();
-    println!("file: {}", a.file.display());
-    println!("tensors: {}  parameters: {total}", ckpt.weights.len());
-    if let Some(args) = &ckpt.args {
-        println!("args: {}", serde_json::Value::Object(args.clone()));
+    let config = ModelConfig::resolve(ckpt.args.as_ref(), Some(&ckpt.weights), json.as_ref())
+        .map_err(|e| Failure::Input(format!("{}: {e}", a.file.display())))?;
+    let summary = summarize(&ckpt.weights);
+    let validation = layout::validate(&config, &ckpt.weights);
+    let mut out = std::io::stdout().lock();
+    let w =
+        |out: &mut dyn Write, s: String| writeln!(out, "{s}").map_err(|e| io_fail(e, "writing"));
+    if a.json {
+        let v = serde_json::json!({
+            "file": a.file.display().to_string(),
+            "config": config.to_json(),
+            "args": ckpt.args.clone().map(serde_json::Value::Object),
+            "summary": summary.to_json(),
+            "valid": validation.is_ok(),
+            "problems": validation.as_ref().err().map(|e| e.to_string()),
+        });
+        w(
+            &mut out,
+            serde_json::to_string_pretty(&v).unwrap_or_default(),
+        )?;
+    } else {
+        w(&mut out, format!("file: {}", a.file.display()))?;
+        w(
+            &mut out,
+            format!(
+                "configuration:\n{}",
+                serde_json::to_string_pretty(&config.to_json()).unwrap_or_default()
+            ),
+        )?;
+        w(&mut out, format!("parameters: {summary}"))?;
+        match &validation {
+            Ok(()) => w(
+                &mut out,
+                "layout: every tensor present with the expected shape".to_string(),
+            )?,
+            Err(e) => w(&mut out, format!("layout: {e}"))?,
+        }
     }
-    let _ = a.config;
-    Ok(())
+    validation.map_err(|e| {
+        Failure::Input(format!(
+            "{}: {} missing, {} unexpected, {} mis-shaped tensors",
+            a.file.display(),
+            e.missing.len(),
+            e.unexpected.len(),
+            e.mis_shaped.len()
+        ))
+    })
 }
 
 fn convert(a: ConvertArgs) -> Result<(), Failure> {
-    let _ = a;
-    Err(Failure::Input("convert is not available yet".into()))
+    let ckpt = load_checkpoint(&a.input)
+        .map_err(|e| Failure::Input(format!("{}: {e}", a.input.display())))?;
+    let store = match a.dtype {
+        crate::args::StoreDtype::F32 => SafeStore::F32,
+        crate::args::StoreDtype::F16 => SafeStore::F16,
+    };
+    let mut meta = std::collections::HashMap::new();
+    meta.insert("format".to_string(), "trackon".to_string());
+    if let Some(args) = &ckpt.args {
+        meta.insert(
+            "trackon.args".to_string(),
+            serde_json::Value::Object(args.clone()).to_string(),
+        );
+    }
+    write_file(&ckpt.weights, &a.output, store, Some(meta))
+        .map_err(|e| Failure::Input(format!("writing {}: {e}", a.output.display())))?;
+    eprintln!(
+        "trackon: wrote {} tensors to {}",
+        ckpt.weights.len(),
+        a.output.display()
+    );
+    Ok(())
 }

@@ -1,7 +1,15 @@
 //! Convolutions and pooling on channel-major `(C, H, W)` maps, plus
 //! average pooling of channel-last token maps.
+//!
+//! Paths: dense convolutions (`groups == 1`) run as GEMM, `1x1` stride 1
+//! directly on the map and others through im2col in bands of output rows
+//! (bounded scratch); depthwise stride-1 convolutions as vector `axpy` over
+//! rows; the transposed 2x2/s2 convolution as one GEMM and a scatter.
+//! [`conv2d_scalar`] is the naive twin and the path for other group counts.
 
 use crate::Par;
+use crate::gemm::{MatMut, MatRef, gemm};
+use alloc::vec;
 
 /// Geometry of a 2-D convolution.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -45,7 +53,133 @@ pub fn conv2d(
     out: &mut [f32],
     par: Par,
 ) {
-    let _ = par;
+    let (ho, wo) = cv.out_size(h, w);
+    assert!(x.len() >= cv.cin * h * w, "conv2d: input too short");
+    assert!(out.len() >= cv.cout * ho * wo, "conv2d: output too short");
+    assert!(weight.len() >= cv.cout * (cv.cin / cv.groups) * cv.kh * cv.kw, "conv2d: weight too short");
+    if cv.groups == 1 {
+        return conv2d_gemm(x, h, w, cv, weight, bias, out, par);
+    }
+    if cv.groups == cv.cin && cv.cout == cv.cin && cv.stride == 1 {
+        return conv2d_depthwise_s1(x, h, w, cv, weight, bias, out);
+    }
+    conv2d_scalar(x, h, w, cv, weight, bias, out);
+}
+
+/// Bytes of im2col scratch one band may use.
+const IM2COL_BYTES: usize = 4 << 20;
+
+/// Dense convolution as `out (cout, pixels) = W (cout, cin·kh·kw) · col`.
+#[allow(clippy::too_many_arguments)]
+fn conv2d_gemm(
+    x: &[f32],
+    h: usize,
+    w: usize,
+    cv: &Conv2d,
+    weight: &[f32],
+    bias: Option<&[f32]>,
+    out: &mut [f32],
+    par: Par,
+) {
+    let (ho, wo) = cv.out_size(h, w);
+    let kk = cv.cin * cv.kh * cv.kw;
+    let plane = ho * wo;
+    // bias first, then accumulate (beta = 1)
+    for o in 0..cv.cout {
+        out[o * plane..(o + 1) * plane].fill(bias.map_or(0.0, |b| b[o]));
+    }
+    let wmat = MatRef::row_major(&weight[..cv.cout * kk], cv.cout, kk);
+    if cv.kh == 1 && cv.kw == 1 && cv.stride == 1 && cv.pad == 0 {
+        // (cin, h·w) is already the column matrix
+        let xm = MatRef::row_major(&x[..cv.cin * plane], cv.cin, plane);
+        gemm(1.0, wmat, xm, 1.0, MatMut::row_major(&mut out[..cv.cout * plane], cv.cout, plane), par);
+        return;
+    }
+    let band = (IM2COL_BYTES / 4 / (kk * wo).max(1)).clamp(1, ho);
+    let mut col = vec![0.0f32; kk * band * wo];
+    for y0 in (0..ho).step_by(band) {
+        let rows = (ho - y0).min(band);
+        let ncol = rows * wo;
+        // col (kk, rows·wo): row (c, ky, kx), column (y − y0)·wo + xo
+        for c in 0..cv.cin {
+            for ky in 0..cv.kh {
+                for kx in 0..cv.kw {
+                    let r = (c * cv.kh + ky) * cv.kw + kx;
+                    let dst = &mut col[r * ncol..(r + 1) * ncol];
+                    for yy in 0..rows {
+                        let yi = ((y0 + yy) * cv.stride + ky) as isize - cv.pad as isize;
+                        let d = &mut dst[yy * wo..(yy + 1) * wo];
+                        if yi < 0 || yi >= h as isize {
+                            d.fill(0.0);
+                            continue;
+                        }
+                        let src = &x[(c * h + yi as usize) * w..][..w];
+                        for (xo, dv) in d.iter_mut().enumerate() {
+                            let xi = (xo * cv.stride + kx) as isize - cv.pad as isize;
+                            *dv = if xi < 0 || xi >= w as isize { 0.0 } else { src[xi as usize] };
+                        }
+                    }
+                }
+            }
+        }
+        let cm = MatRef::row_major(&col[..kk * ncol], kk, ncol);
+        let dst = MatMut { data: &mut out[y0 * wo..], rows: cv.cout, cols: ncol, rs: plane, cs: 1 };
+        gemm(1.0, wmat, cm, 1.0, dst, par);
+    }
+}
+
+/// Depthwise (`groups == cin == cout`) stride-1 convolution: per channel and
+/// tap, a vector `axpy` of the valid span of each input row.
+#[allow(clippy::too_many_arguments)]
+fn conv2d_depthwise_s1(
+    x: &[f32],
+    h: usize,
+    w: usize,
+    cv: &Conv2d,
+    weight: &[f32],
+    bias: Option<&[f32]>,
+    out: &mut [f32],
+) {
+    let (ho, wo) = cv.out_size(h, w);
+    let pad = cv.pad as isize;
+    for c in 0..cv.cin {
+        let o = &mut out[c * ho * wo..(c + 1) * ho * wo];
+        o.fill(bias.map_or(0.0, |b| b[c]));
+        let m = &x[c * h * w..(c + 1) * h * w];
+        for ky in 0..cv.kh {
+            for kx in 0..cv.kw {
+                let wt = weight[(c * cv.kh + ky) * cv.kw + kx];
+                // output x range whose input column xo + kx − pad is inside
+                let xs = (pad - kx as isize).max(0) as usize;
+                let xe = ((w as isize + pad - kx as isize).min(wo as isize)).max(0) as usize;
+                if xs >= xe {
+                    continue;
+                }
+                for yo in 0..ho {
+                    let yi = (yo + ky) as isize - pad;
+                    if yi < 0 || yi >= h as isize {
+                        continue;
+                    }
+                    let xi0 = (xs as isize + kx as isize - pad) as usize;
+                    let src = &m[yi as usize * w + xi0..][..xe - xs];
+                    crate::simd::axpy(wt, src, &mut o[yo * wo + xs..yo * wo + xe]);
+                }
+            }
+        }
+    }
+}
+
+/// Scalar twin of [`conv2d`] (naive loops; any groups).
+#[allow(clippy::too_many_arguments)]
+pub fn conv2d_scalar(
+    x: &[f32],
+    h: usize,
+    w: usize,
+    cv: &Conv2d,
+    weight: &[f32],
+    bias: Option<&[f32]>,
+    out: &mut [f32],
+) {
     let (ho, wo) = cv.out_size(h, w);
     let cig = cv.cin / cv.groups;
     let cog = cv.cout / cv.groups;
@@ -93,18 +227,21 @@ pub fn conv_transpose2x2_s2(
     out: &mut [f32],
 ) {
     let (ho, wo) = (2 * h, 2 * w);
+    let hw = h * w;
+    assert!(x.len() >= cin * hw && weight.len() >= cin * cout * 4 && out.len() >= cout * ho * wo);
+    // y (cout·4, h·w) = Wᵀ (cout·4, cin) · x (cin, h·w), row o·4 + 2a + b
+    let mut y = vec![0.0f32; cout * 4 * hw];
+    let wt = MatRef { data: &weight[..cin * cout * 4], rows: cout * 4, cols: cin, rs: 1, cs: cout * 4 };
+    gemm(1.0, wt, MatRef::row_major(&x[..cin * hw], cin, hw), 0.0, MatMut::row_major(&mut y, cout * 4, hw), Par::Seq);
     for o in 0..cout {
-        let b = bias.map_or(0.0, |b| b[o]);
-        for i in 0..h {
-            for j in 0..w {
-                for a in 0..2 {
-                    for bb in 0..2 {
-                        let mut s = 0.0;
-                        for c in 0..cin {
-                            s += x[(c * h + i) * w + j] * weight[((c * cout + o) * 2 + a) * 2 + bb];
-                        }
-                        out[(o * ho + 2 * i + a) * wo + 2 * j + bb] = s + b;
-                    }
+        let bo = bias.map_or(0.0, |b| b[o]);
+        for ab in 0..4 {
+            let (a, bb) = (ab / 2, ab % 2);
+            let src = &y[(o * 4 + ab) * hw..(o * 4 + ab + 1) * hw];
+            for i in 0..h {
+                let orow = &mut out[(o * ho + 2 * i + a) * wo..][..wo];
+                for j in 0..w {
+                    orow[2 * j + bb] = src[i * w + j] + bo;
                 }
             }
         }
@@ -172,9 +309,7 @@ pub fn avg_pool_hwc(x: &[f32], h: usize, w: usize, c: usize, k: usize, out: &mut
             for ky in 0..k {
                 for kx in 0..k {
                     let s = &x[((yo * k + ky) * w + xo * k + kx) * c..][..c];
-                    for (a, b) in o.iter_mut().zip(s) {
-                        *a += b;
-                    }
+                    crate::simd::axpy(1.0, s, o);
                 }
             }
             for a in o.iter_mut() {

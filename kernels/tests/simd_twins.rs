@@ -228,3 +228,162 @@ fn layer_norm_matches_scalar() {
         assert!(rel_err(&c, &b) < 1e-5);
     }
 }
+
+use trackon_kernels::attention::{AttnShape, attention, attention_scalar};
+use trackon_kernels::conv::{Conv2d, avg_pool_hwc, conv_transpose2x2_s2, conv2d, conv2d_scalar};
+use trackon_kernels::sample::{Level, Padding, grid_sample_hwc, grid_sample_hwc_scalar, msda_sample, msda_sample_scalar};
+
+#[allow(clippy::too_many_arguments)]
+fn check_attention(batch: usize, nq: usize, nk: usize, heads: usize, dh: usize, packed: bool, masked: bool, par: Par) {
+    let d = heads * dh;
+    // packed: q, k, v are column blocks of one (rows, 3d) buffer
+    let (ld, q, k, v);
+    if packed {
+        ld = 3 * d;
+        let rows = batch * nq.max(nk);
+        let buf = rand_vec(rows * ld, (nq * 7 + nk) as u64);
+        q = buf.clone();
+        k = buf[d..].to_vec();
+        v = buf[2 * d..].to_vec();
+    } else {
+        ld = d + 5;
+        q = rand_vec(batch * nq * ld, 1);
+        k = rand_vec(batch * nk * ld, 2);
+        v = rand_vec(batch * nk * ld, 3);
+    }
+    let q: Vec<f32> = q.iter().map(|x| x * 3.0).collect();
+    let mask: Vec<bool> = (0..batch * nk).map(|i| masked && (i % 3 == 1 || i / nk == batch - 1)).collect();
+    let s = AttnShape { batch, nq, nk, heads, dh, ldq: ld, ldk: ld, ldv: ld, ldo: d, scale: 1.0 / (dh as f32).sqrt() };
+    let mut want = vec![f32::NAN; batch * nq * d];
+    attention_scalar(&q, &k, &v, masked.then_some(&mask[..]), &s, &mut want);
+    let mut got = vec![f32::NAN; batch * nq * d];
+    attention(&q, &k, &v, masked.then_some(&mask[..]), &s, &mut got, par);
+    let e = rel_err(&got, &want);
+    assert!(e < 1e-5, "attention b{batch} nq{nq} nk{nk} h{heads} dh{dh} packed={packed} masked={masked}: {e:e}");
+    if masked {
+        // the last batch is fully masked → zeros
+        assert!(got[(batch - 1) * nq * d..].iter().all(|&x| x == 0.0));
+    }
+}
+
+#[test]
+fn attention_matches_scalar() {
+    for (batch, nq, nk) in [(1, 1, 1), (2, 3, 7), (3, 5, 63), (1, 7, 64), (2, 65, 65), (1, 33, 1023), (40, 49, 49), (5, 1, 7)] {
+        for (heads, dh) in [(1, 8), (8, 32), (4, 8), (2, 7), (3, 40)] {
+            for masked in [false, true] {
+                check_attention(batch, nq, nk, heads, dh, false, masked, Par::Seq);
+            }
+        }
+        check_attention(batch, nq, nk, 8, 32, true, true, Par::Rayon(2));
+    }
+    check_attention(1, 405, 3000, 8, 32, false, false, Par::Rayon(2));
+}
+
+#[test]
+fn msda_matches_scalar() {
+    let levels = [Level { h: 24, w: 32, start: 0 }, Level { h: 12, w: 16, start: 768 }, Level { h: 6, w: 8, start: 960 }, Level { h: 3, w: 4, start: 1008 }];
+    let nv = 1020;
+    for (heads, dh) in [(8, 32), (6, 16), (8, 8), (2, 7), (1, 65), (4, 64)] {
+        for (nl, points, nq) in [(4, 4, 37), (1, 4, 5), (3, 1, 1)] {
+            let ld = heads * dh;
+            let value = rand_vec(nv * ld, 5);
+            let n = nq * heads * nl * points;
+            // locations spread over [-0.2, 1.2] so some taps fall outside
+            let loc: Vec<f32> = rand_vec(2 * n, 6).iter().map(|x| 0.5 + 0.7 * x).collect();
+            let attn: Vec<f32> = rand_vec(n, 7).iter().map(|x| x.abs()).collect();
+            let mut want = vec![f32::NAN; nq * ld];
+            msda_sample_scalar(&value, &levels[..nl], heads, dh, points, nq, &loc, &attn, &mut want);
+            let mut got = vec![f32::NAN; nq * ld];
+            msda_sample(&value, &levels[..nl], heads, dh, points, nq, &loc, &attn, &mut got);
+            let e = rel_err(&got, &want);
+            assert!(e < 1e-6, "msda heads {heads} dh {dh} L{nl} P{points}: {e:e}");
+        }
+    }
+}
+
+#[test]
+fn grid_sample_matches_scalar() {
+    for c in [1usize, 3, 7, 64, 65] {
+        let (h, w) = (9, 13);
+        let map = rand_vec(h * w * c, 8);
+        let grid: Vec<f32> = rand_vec(2 * 101, 9).iter().map(|x| x * 1.3).collect();
+        for pad in [Padding::Zeros, Padding::Border] {
+            let mut a = vec![f32::NAN; 101 * c];
+            let mut b = vec![f32::NAN; 101 * c];
+            grid_sample_hwc(&map, h, w, c, &grid, pad, &mut a);
+            grid_sample_hwc_scalar(&map, h, w, c, &grid, pad, &mut b);
+            assert!(rel_err(&a, &b) < 1e-6);
+        }
+    }
+}
+
+#[test]
+fn conv2d_matches_scalar() {
+    let cases = [
+        (3, 8, 3, 2, 1, 1, 17, 23),
+        (16, 16, 3, 1, 1, 1, 13, 9),
+        (5, 7, 1, 1, 0, 1, 7, 65),
+        (3, 16, 14, 14, 0, 1, 28, 42),
+        (6, 6, 3, 1, 1, 6, 7, 9),
+        (65, 65, 3, 1, 1, 65, 3, 64),
+        (8, 4, 3, 2, 1, 2, 11, 11),
+        (64, 64, 3, 1, 1, 1, 24, 32),
+    ];
+    for (cin, cout, kk, stride, pad, groups, h, w) in cases {
+        let cv = Conv2d { cin, cout, kh: kk, kw: kk, stride, pad, groups };
+        let (ho, wo) = cv.out_size(h, w);
+        let x = rand_vec(cin * h * w, 10);
+        let wt = rand_vec(cout * cin / groups * kk * kk, 11);
+        let b = rand_vec(cout, 12);
+        let mut want = vec![f32::NAN; cout * ho * wo];
+        conv2d_scalar(&x, h, w, &cv, &wt, Some(&b), &mut want);
+        for par in [Par::Seq, Par::Rayon(2)] {
+            let mut got = vec![f32::NAN; cout * ho * wo];
+            conv2d(&x, h, w, &cv, &wt, Some(&b), &mut got, par);
+            let e = rel_err(&got, &want);
+            assert!(e < 1e-5, "conv {cv:?} {h}x{w}: {e:e}");
+        }
+    }
+}
+
+#[test]
+fn conv_transpose_and_avg_pool_match_naive() {
+    let (cin, cout, h, w) = (7, 5, 3, 9);
+    let x = rand_vec(cin * h * w, 13);
+    let wt = rand_vec(cin * cout * 4, 14);
+    let b = rand_vec(cout, 15);
+    let mut got = vec![f32::NAN; cout * 4 * h * w];
+    conv_transpose2x2_s2(&x, cin, h, w, &wt, cout, Some(&b), &mut got);
+    for o in 0..cout {
+        for i in 0..2 * h {
+            for j in 0..2 * w {
+                let mut s = b[o];
+                for c in 0..cin {
+                    s += x[(c * h + i / 2) * w + j / 2] * wt[((c * cout + o) * 2 + i % 2) * 2 + j % 2];
+                }
+                let g = got[(o * 2 * h + i) * 2 * w + j];
+                assert!((g - s).abs() < 1e-5, "convT ({o},{i},{j}): {g} vs {s}");
+            }
+        }
+    }
+    for c in [1usize, 7, 64, 65] {
+        let (h, w, k) = (13, 18, 4);
+        let x = rand_vec(h * w * c, 16);
+        let mut got = vec![f32::NAN; (h / k) * (w / k) * c];
+        avg_pool_hwc(&x, h, w, c, k, &mut got);
+        for yo in 0..h / k {
+            for xo in 0..w / k {
+                for ch in 0..c {
+                    let mut s = 0.0;
+                    for ky in 0..k {
+                        for kx in 0..k {
+                            s += x[((yo * k + ky) * w + xo * k + kx) * c + ch];
+                        }
+                    }
+                    let g = got[(yo * (w / k) + xo) * c + ch];
+                    assert!((g - s / 16.0).abs() < 1e-6);
+                }
+            }
+        }
+    }
+}

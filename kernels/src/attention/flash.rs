@@ -76,27 +76,16 @@ pub(crate) unsafe fn head_block(
             let mut tmax = f32::NEG_INFINITY;
             let mut jv = 0;
             while jv < nv {
-                let w = (nv - jv).min(4);
-                let mut a = [_mm256_setzero_ps(); 4];
-                for (d, &qd) in qr.iter().enumerate() {
-                    let qb = _mm256_set1_ps(qd);
-                    let row = &kt[d * KB + jv * 8..];
-                    for (x, av) in a.iter_mut().enumerate().take(w) {
-                        // SAFETY: (jv + x)·8 + 8 ≤ KB, inside row d of kt.
-                        *av = _mm256_fmadd_ps(qb, unsafe { _mm256_loadu_ps(row.as_ptr().add(8 * x)) }, *av);
+                let w = if nv - jv >= 4 { 4 } else { 1 };
+                // SAFETY: (jv + w)·8 ≤ KB for kt rows, bias and p.
+                let m = unsafe {
+                    if w == 4 {
+                        score_group::<4>(qr, &kt, jv * 8, vscale, &bias, &mut p)
+                    } else {
+                        score_group::<1>(qr, &kt, jv * 8, vscale, &bias, &mut p)
                     }
-                }
-                let mut vm = _mm256_set1_ps(f32::NEG_INFINITY);
-                for (x, av) in a.iter().enumerate().take(w) {
-                    let o = (jv + x) * 8;
-                    // SAFETY: o + 8 ≤ KB for bias and p.
-                    unsafe {
-                        let sc = _mm256_fmadd_ps(*av, vscale, _mm256_loadu_ps(bias.as_ptr().add(o)));
-                        vm = _mm256_max_ps(vm, sc);
-                        _mm256_storeu_ps(p.as_mut_ptr().add(o), sc);
-                    }
-                }
-                tmax = tmax.max(hmax(vm));
+                };
+                tmax = tmax.max(m);
                 jv += w;
             }
             if tmax == f32::NEG_INFINITY {
@@ -120,27 +109,17 @@ pub(crate) unsafe fn head_block(
             let ar = &mut acc[qi * dh..(qi + 1) * dh];
             let vcorr = _mm256_set1_ps(corr);
             let mut d0 = 0;
+            let vbase = (b * s.nk + t0) * s.ldv + c0;
             while d0 + 8 <= dh {
-                let w = ((dh - d0) / 8).min(4);
-                let mut o = [_mm256_setzero_ps(); 4];
-                for (x, ov) in o.iter_mut().enumerate().take(w) {
-                    // SAFETY: d0 + 8x + 8 ≤ dh = ar.len().
-                    *ov = _mm256_mul_ps(vcorr, unsafe { _mm256_loadu_ps(ar.as_ptr().add(d0 + 8 * x)) });
-                }
-                for (j, &pj) in p.iter().enumerate().take(kb) {
-                    if pj == 0.0 {
-                        continue;
+                let w = if dh - d0 >= 32 { 4 } else { 1 };
+                // SAFETY: d0 + 8w ≤ dh; rows t0..t0+kb of v hold dh columns
+                // from c0 (v is a checked slice, indexed below).
+                unsafe {
+                    if w == 4 {
+                        pv_group::<4>(&p[..kb], v, vbase + d0, s.ldv, vcorr, &mut ar[d0..d0 + 32]);
+                    } else {
+                        pv_group::<1>(&p[..kb], v, vbase + d0, s.ldv, vcorr, &mut ar[d0..d0 + 8]);
                     }
-                    let vr = &v[(b * s.nk + t0 + j) * s.ldv + c0 + d0..][..8 * w];
-                    let pb = _mm256_set1_ps(pj);
-                    for (x, ov) in o.iter_mut().enumerate().take(w) {
-                        // SAFETY: 8x + 8 ≤ 8w = vr.len().
-                        *ov = _mm256_fmadd_ps(pb, unsafe { _mm256_loadu_ps(vr.as_ptr().add(8 * x)) }, *ov);
-                    }
-                }
-                for (x, ov) in o.iter().enumerate().take(w) {
-                    // SAFETY: d0 + 8x + 8 ≤ dh.
-                    unsafe { _mm256_storeu_ps(ar.as_mut_ptr().add(d0 + 8 * x), *ov) };
                 }
                 d0 += 8 * w;
             }
@@ -161,5 +140,71 @@ pub(crate) unsafe fn head_block(
             // of row (b, i0 + qi) exclusively.
             unsafe { *out.0.add(base + d) = acc[qi * dh + d] * inv };
         }
+    }
+}
+
+/// Scores of `8·W` keys starting at tile column `j0`: `p = scale·q·kᵀ + bias`;
+/// returns their max.
+///
+/// # Safety
+/// AVX2+FMA; `j0 + 8·W ≤ KB`, `kt` holds `q.len()` rows of `KB`.
+#[inline]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn score_group<const W: usize>(
+    q: &[f32],
+    kt: &[f32],
+    j0: usize,
+    vscale: __m256,
+    bias: &[f32; KB],
+    p: &mut [f32; KB],
+) -> f32 {
+    let mut a = [_mm256_setzero_ps(); W];
+    for (d, &qd) in q.iter().enumerate() {
+        let qb = _mm256_set1_ps(qd);
+        let row = kt[d * KB + j0..d * KB + j0 + 8 * W].as_ptr();
+        for (x, av) in a.iter_mut().enumerate() {
+            // SAFETY: 8x + 8 ≤ 8W, inside the sliced row.
+            *av = _mm256_fmadd_ps(qb, unsafe { _mm256_loadu_ps(row.add(8 * x)) }, *av);
+        }
+    }
+    let mut vm = _mm256_set1_ps(f32::NEG_INFINITY);
+    for (x, av) in a.iter().enumerate() {
+        let o = j0 + 8 * x;
+        // SAFETY: o + 8 ≤ KB.
+        unsafe {
+            let sc = _mm256_fmadd_ps(*av, vscale, _mm256_loadu_ps(bias.as_ptr().add(o)));
+            vm = _mm256_max_ps(vm, sc);
+            _mm256_storeu_ps(p.as_mut_ptr().add(o), sc);
+        }
+    }
+    hmax(vm)
+}
+
+/// `acc = acc·corr + Σ_j p_j · v[base + j·ldv ..][..8·W]` over the tile.
+///
+/// # Safety
+/// AVX2+FMA; `acc.len() == 8·W`. `v` is indexed through checked slices.
+#[inline]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn pv_group<const W: usize>(p: &[f32], v: &[f32], base: usize, ldv: usize, vcorr: __m256, acc: &mut [f32]) {
+    let mut o = [_mm256_setzero_ps(); W];
+    for (x, ov) in o.iter_mut().enumerate() {
+        // SAFETY: 8x + 8 ≤ 8W = acc.len().
+        *ov = _mm256_mul_ps(vcorr, unsafe { _mm256_loadu_ps(acc.as_ptr().add(8 * x)) });
+    }
+    for (j, &pj) in p.iter().enumerate() {
+        if pj == 0.0 {
+            continue;
+        }
+        let vr = v[base + j * ldv..base + j * ldv + 8 * W].as_ptr();
+        let pb = _mm256_set1_ps(pj);
+        for (x, ov) in o.iter_mut().enumerate() {
+            // SAFETY: 8x + 8 ≤ 8W, inside the sliced row.
+            *ov = _mm256_fmadd_ps(pb, unsafe { _mm256_loadu_ps(vr.add(8 * x)) }, *ov);
+        }
+    }
+    for (x, ov) in o.iter().enumerate() {
+        // SAFETY: 8x + 8 ≤ acc.len().
+        unsafe { _mm256_storeu_ps(acc.as_mut_ptr().add(8 * x), *ov) };
     }
 }

@@ -197,9 +197,10 @@ pub(crate) unsafe fn gemm_seq<K: MicroKernel>(
         }
         return;
     }
-    let kc_max = k.min(KC);
-    let nc_max = n.min(NC).div_ceil(nr) * nr;
-    let mc_max = m.min(MC).div_ceil(mr) * mr;
+    // balanced blocks: k = 384 runs as 2 × 192 rather than 256 + 128
+    let kc_max = k.div_ceil(k.div_ceil(KC));
+    let nc_max = n.div_ceil(n.div_ceil(NC)).div_ceil(nr) * nr;
+    let mc_max = m.div_ceil(m.div_ceil(MC)).div_ceil(mr) * mr;
     let mut bpack: Vec<F8> = vec![F8::default(); (kc_max * nc_max).div_ceil(8)];
     let mut apack: Vec<f32> = vec![0.0; kc_max * mc_max];
     let mut tmp = [0.0f32; 128];
@@ -207,10 +208,10 @@ pub(crate) unsafe fn gemm_seq<K: MicroKernel>(
     let gelu = epi.act == Act::Gelu;
     let relu = epi.act == Act::Relu;
 
-    for jc in (0..n).step_by(NC) {
-        let nc = (n - jc).min(NC);
-        for pc in (0..k).step_by(KC) {
-            let kc = (k - pc).min(KC);
+    for jc in (0..n).step_by(nc_max) {
+        let nc = (n - jc).min(nc_max);
+        for pc in (0..k).step_by(kc_max) {
+            let kc = (k - pc).min(kc_max);
             let first = pc == 0;
             let last = pc + kc == k;
             let beta_eff = if first { beta } else { 1.0 };
@@ -223,8 +224,8 @@ pub(crate) unsafe fn gemm_seq<K: MicroKernel>(
                 pack_b(b, pc, kc, jc, nc, nr, bflat);
             }
             let bptr = bpack.as_ptr().cast::<f32>();
-            for ic in (0..m).step_by(MC) {
-                let mc = (m - ic).min(MC);
+            for ic in (0..m).step_by(mc_max) {
+                let mc = (m - ic).min(mc_max);
                 pack_a(a, ic, mc, pc, kc, mr, &mut apack);
                 for jr in (0..nc).step_by(nr) {
                     let cols = (nc - jr).min(nr);

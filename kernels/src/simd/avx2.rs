@@ -203,35 +203,6 @@ pub(crate) fn load_partial(x: &[f32], fill: f32) -> __m256 {
     unsafe { _mm256_loadu_ps(buf.as_ptr()) }
 }
 
-/// Σ a·b.
-#[inline]
-#[target_feature(enable = "avx2,fma")]
-pub(crate) fn dot(a: &[f32], b: &[f32]) -> f32 {
-    let n = a.len().min(b.len());
-    let (mut s0, mut s1) = (_mm256_setzero_ps(), _mm256_setzero_ps());
-    let mut i = 0;
-    while i + 16 <= n {
-        // SAFETY: i + 16 ≤ n ≤ both lengths.
-        unsafe {
-            s0 = _mm256_fmadd_ps(_mm256_loadu_ps(a.as_ptr().add(i)), _mm256_loadu_ps(b.as_ptr().add(i)), s0);
-            s1 = _mm256_fmadd_ps(_mm256_loadu_ps(a.as_ptr().add(i + 8)), _mm256_loadu_ps(b.as_ptr().add(i + 8)), s1);
-        }
-        i += 16;
-    }
-    if i + 8 <= n {
-        // SAFETY: i + 8 ≤ n ≤ both lengths.
-        unsafe {
-            s0 = _mm256_fmadd_ps(_mm256_loadu_ps(a.as_ptr().add(i)), _mm256_loadu_ps(b.as_ptr().add(i)), s0);
-        }
-        i += 8;
-    }
-    let mut s = hsum(_mm256_add_ps(s0, s1));
-    for j in i..n {
-        s += a[j] * b[j];
-    }
-    s
-}
-
 /// `y += alpha · x`.
 #[inline]
 #[target_feature(enable = "avx2,fma")]

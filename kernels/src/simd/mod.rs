@@ -27,14 +27,3 @@ pub(crate) fn axpy(alpha: f32, x: &[f32], y: &mut [f32]) {
         *d += alpha * s;
     }
 }
-
-/// `Σ a·b` (dispatched).
-#[inline]
-pub(crate) fn dot(a: &[f32], b: &[f32]) -> f32 {
-    #[cfg(target_arch = "x86_64")]
-    if crate::cpu::avx2() {
-        // SAFETY: AVX2+FMA were detected.
-        return unsafe { avx2::dot(a, b) };
-    }
-    a.iter().zip(b).map(|(x, y)| x * y).sum()
-}

@@ -200,8 +200,11 @@ pub fn conv1x1_tokens(fc: &Linear, x: &[f32], hw: usize, par: Par) -> Vec<f32> {
         rs: 1,
         cs: hw,
     };
-    let b = MatRef::row_major(&fc.weight, fc.d_out, fc.d_in).t();
-    gemm(1.0, a, b, 0.0, MatMut::row_major(&mut y, hw, fc.d_out), par);
+    crate::layers::flops::gemm(hw, fc.d_out, fc.d_in);
+    fc.with_weight(|w| {
+        let b = MatRef::row_major(w, fc.d_out, fc.d_in).t();
+        gemm(1.0, a, b, 0.0, MatMut::row_major(&mut y, hw, fc.d_out), par);
+    });
     if let Some(bias) = &fc.bias {
         for row in y.chunks_exact_mut(fc.d_out) {
             for (v, b) in row.iter_mut().zip(bias) {
@@ -215,9 +218,12 @@ pub fn conv1x1_tokens(fc: &Linear, x: &[f32], hw: usize, par: Par) -> Vec<f32> {
 /// 1x1 convolution of a channel-major map `x (cin, hw)` to `(cout, hw)`.
 pub fn conv1x1_chw(fc: &Linear, x: &[f32], hw: usize, par: Par) -> Vec<f32> {
     let mut y = vec![0.0; fc.d_out * hw];
-    let a = MatRef::row_major(&fc.weight, fc.d_out, fc.d_in);
-    let b = MatRef::row_major(x, fc.d_in, hw);
-    gemm(1.0, a, b, 0.0, MatMut::row_major(&mut y, fc.d_out, hw), par);
+    crate::layers::flops::gemm(fc.d_out, hw, fc.d_in);
+    fc.with_weight(|w| {
+        let a = MatRef::row_major(w, fc.d_out, fc.d_in);
+        let b = MatRef::row_major(x, fc.d_in, hw);
+        gemm(1.0, a, b, 0.0, MatMut::row_major(&mut y, fc.d_out, hw), par);
+    });
     if let Some(bias) = &fc.bias {
         for (plane, b) in y.chunks_exact_mut(hw).zip(bias) {
             for v in plane {

@@ -32,12 +32,7 @@ impl PatchEmbed {
             .to_vec();
         let bias = w.get(&format!("{prefix}.proj.bias"), &[c])?.to_vec();
         Ok(Self {
-            proj: Linear {
-                weight,
-                bias: Some(bias),
-                d_in: 3 * p * p,
-                d_out: c,
-            },
+            proj: Linear::from_parts(weight, Some(bias), 3 * p * p, c),
             patch: p,
             grid: dims.vit_grid(),
             input_hw: dims.input_hw,
@@ -146,6 +141,7 @@ impl VitBlock {
             // `head_dim ** -0.5` is a Python double, cast to f32 in the product
             scale: (dh as f64).powf(-0.5) as f32,
         };
+        crate::layers::flops::attention(1, n, n, c);
         attention(&qkv, &qkv[c..], &qkv[2 * c..], None, &shape, &mut att, par);
         let o = self.proj.apply(&att, n, par);
         add_scaled(x, &o, &self.ls1);

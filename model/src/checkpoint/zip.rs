@@ -357,6 +357,91 @@ mod tests {
         );
     }
 
+    /// One stored entry written with every size in zip64 records.
+    fn zip64_archive(name: &str, data: &[u8]) -> Vec<u8> {
+        let mut z = Vec::new();
+        let put16 = |z: &mut Vec<u8>, v: u16| z.extend_from_slice(&v.to_le_bytes());
+        let put32 = |z: &mut Vec<u8>, v: u32| z.extend_from_slice(&v.to_le_bytes());
+        let put64 = |z: &mut Vec<u8>, v: u64| z.extend_from_slice(&v.to_le_bytes());
+        let crc = crc32(data);
+        put32(&mut z, LFH_SIG);
+        for v in [45u16, 0, 0, 0, 0] {
+            put16(&mut z, v);
+        }
+        put32(&mut z, crc);
+        put32(&mut z, u32::MAX);
+        put32(&mut z, u32::MAX);
+        put16(&mut z, name.len() as u16);
+        put16(&mut z, 20);
+        z.extend_from_slice(name.as_bytes());
+        put16(&mut z, 1);
+        put16(&mut z, 16);
+        put64(&mut z, data.len() as u64);
+        put64(&mut z, data.len() as u64);
+        z.extend_from_slice(data);
+        let cd_off = z.len() as u64;
+        put32(&mut z, CDH_SIG);
+        for v in [45u16, 45, 0, 0, 0, 0] {
+            put16(&mut z, v);
+        }
+        put32(&mut z, crc);
+        put32(&mut z, u32::MAX);
+        put32(&mut z, u32::MAX);
+        put16(&mut z, name.len() as u16);
+        put16(&mut z, 28);
+        for v in [0u16, 0, 0] {
+            put16(&mut z, v);
+        }
+        put32(&mut z, 0);
+        put32(&mut z, u32::MAX);
+        z.extend_from_slice(name.as_bytes());
+        put16(&mut z, 1);
+        put16(&mut z, 24);
+        put64(&mut z, data.len() as u64);
+        put64(&mut z, data.len() as u64);
+        put64(&mut z, 0);
+        let cd_size = z.len() as u64 - cd_off;
+        let rec = z.len() as u64;
+        put32(&mut z, EOCD64_SIG);
+        put64(&mut z, 44);
+        put16(&mut z, 45);
+        put16(&mut z, 45);
+        put32(&mut z, 0);
+        put32(&mut z, 0);
+        put64(&mut z, 1);
+        put64(&mut z, 1);
+        put64(&mut z, cd_size);
+        put64(&mut z, cd_off);
+        put32(&mut z, EOCD64_LOC_SIG);
+        put32(&mut z, 0);
+        put64(&mut z, rec);
+        put32(&mut z, 1);
+        put32(&mut z, EOCD_SIG);
+        for v in [0u16, 0, 0xffff, 0xffff] {
+            put16(&mut z, v);
+        }
+        put32(&mut z, u32::MAX);
+        put32(&mut z, u32::MAX);
+        put16(&mut z, 0);
+        z
+    }
+
+    #[test]
+    fn zip64_records() {
+        let z = zip64_archive("a/data.pkl", b"hello zip64");
+        let a = ZipArchive::new(&z).unwrap();
+        assert_eq!(a.entries().len(), 1);
+        assert_eq!(a.read_name("a/data.pkl").unwrap(), b"hello zip64");
+        assert!(a.read_name("missing").is_err());
+        for cut in 0..z.len() {
+            assert!(ZipArchive::new(&z[..cut]).is_err(), "cut at {cut}");
+        }
+        let mut bad = z.clone();
+        bad[60] ^= 1; // a data byte: CRC mismatch on read
+        let e = ZipArchive::new(&bad).unwrap().read_name("a/data.pkl").unwrap_err();
+        assert!(e.0.contains("corrupt"), "{e}");
+    }
+
     #[test]
     fn garbage_is_an_error() {
         assert!(ZipArchive::new(b"").is_err());

@@ -1,6 +1,7 @@
 //! Every size of the network, per component.
 
 use crate::backbone::BackboneDims;
+use crate::config::ModelConfig;
 use crate::tracker::HeadDims;
 use crate::tracker::query_decoder::DecoderDims;
 use crate::weights::WeightError;
@@ -58,6 +59,78 @@ impl ModelDims {
             heads: HeadDims::from_config_json(text)?,
             visibility_threshold: thr,
             support_grid: grid,
+        })
+    }
+
+    /// The sizes of a resolved [`ModelConfig`] (defaults ← checkpoint
+    /// `args` ← tensor shapes ← JSON), run with its `val_memory_size` slots.
+    pub fn from_config(c: &ModelConfig) -> Result<Self, WeightError> {
+        let (h, w) = (c.input_size[0], c.input_size[1]);
+        let backbone = BackboneDims {
+            input_hw: (h, w),
+            embed_dim: c.vit.embed_dim,
+            depth: c.vit.depth,
+            num_heads: c.vit.num_heads,
+            mlp_ratio: c.vit.mlp_ratio,
+            patch: c.vit.patch_size,
+            pos_grid: c.vit.pos_grid[0],
+            conv_inplane: c.adapter.conv_inplane,
+            deform_heads: c.adapter.deform_heads,
+            n_points: c.adapter.n_points,
+            cffn_ratio: c.adapter.cffn_ratio as f32,
+            deform_ratio: c.adapter.deform_ratio as f32,
+            interaction_indexes: c.adapter.interaction_indexes.clone(),
+            extra_extractors: c.adapter.extra_extractors,
+            vit_ln_eps: c.vit.ln_eps,
+            adapter_ln_eps: c.adapter.ln_eps,
+            bn_eps: c.adapter.bn_eps,
+            mean: c.mean,
+            std: c.std,
+            d: c.dim,
+            stride: c.stride,
+        };
+        if c.vit.pos_grid[0] != c.vit.pos_grid[1] {
+            return Err(WeightError::Other(format!(
+                "non-square position grid {:?} is not supported",
+                c.vit.pos_grid
+            )));
+        }
+        let decoder = DecoderDims {
+            dim: c.dim,
+            heads: c.nhead,
+            stride: c.stride,
+            input_hw: (h, w),
+            layers: c.num_layers,
+            memory_train: c.memory_size,
+            context_memory: c.val_memory_size,
+            spatial_memory: c.val_memory_size,
+            spatial_self_layers: c.num_layers_spatial_self,
+            spatial_cross_layers: c.num_layers_spatial_cross,
+        };
+        let heads = HeadDims {
+            dim: c.dim,
+            stride: c.stride,
+            input_hw: (h, w),
+            heads: c.nhead,
+            levels: c.msda_levels,
+            points: c.msda_points,
+            ffn_mult: c.ffn_mult,
+            ln_eps: c.ln_eps,
+            top_k: c.top_k,
+            rerank_layers: c.num_layers_rerank,
+            rerank_fusion_layers: c.num_layers_rerank_fusion,
+            offset_layers: c.num_layers_offset_head,
+            writer_layers: c.num_layers_spatial_writer,
+        };
+        backbone.validate()?;
+        decoder.validate()?;
+        heads.validate()?;
+        Ok(Self {
+            backbone,
+            decoder,
+            heads,
+            visibility_threshold: c.visibility_threshold,
+            support_grid: if c.extend_queries { c.support_grid } else { 0 },
         })
     }
 

@@ -1,6 +1,8 @@
 //! Opening a checkpoint file of either format.
 
+use super::{Model, ModelDims};
 use crate::checkpoint::{self, CheckpointError, FileFormat};
+use crate::config::{ModelConfig, layout};
 use crate::weights::Weights;
 use std::path::Path;
 
@@ -33,5 +35,66 @@ pub fn load_checkpoint(path: &Path) -> Result<LoadedCheckpoint, CheckpointError>
             "{}: not a PyTorch checkpoint (zip or pickle) nor a safetensors file",
             path.display()
         ))),
+    }
+}
+
+/// A checkpoint opened, configured and validated: what [`Model::load`]
+/// builds the network from.
+#[derive(Debug)]
+pub struct ResolvedCheckpoint {
+    /// The tensors.
+    pub checkpoint: LoadedCheckpoint,
+    /// Defaults ← checkpoint `args` ← tensor shapes ← JSON file.
+    pub config: ModelConfig,
+}
+
+/// Opens `path`, resolves the configuration (with the optional JSON file in
+/// the golden `config.json` layout) and validates every tensor against it;
+/// the error names every missing, unexpected and mis-shaped tensor.
+pub fn resolve_checkpoint(
+    path: &Path,
+    config_json: Option<&Path>,
+) -> Result<ResolvedCheckpoint, String> {
+    let json = match config_json {
+        Some(p) => {
+            let text =
+                std::fs::read_to_string(p).map_err(|e| format!("config {}: {e}", p.display()))?;
+            Some(
+                serde_json::from_str::<serde_json::Value>(&text)
+                    .map_err(|e| format!("config {}: {e}", p.display()))?,
+            )
+        }
+        None => None,
+    };
+    let checkpoint =
+        load_checkpoint(path).map_err(|e| format!("checkpoint {}: {e}", path.display()))?;
+    let config = ModelConfig::resolve(
+        checkpoint.args.as_ref(),
+        Some(&checkpoint.weights),
+        json.as_ref(),
+    )
+    .map_err(|e| format!("checkpoint {}: {e}", path.display()))?;
+    layout::validate(&config, &checkpoint.weights)
+        .map_err(|e| format!("checkpoint {}: {e}", path.display()))?;
+    Ok(ResolvedCheckpoint { checkpoint, config })
+}
+
+impl Model {
+    /// Opens, configures, validates and builds a model from a checkpoint
+    /// file (`.pt` or safetensors) and an optional configuration JSON, run
+    /// with `memory_size` slots (`None`: the configuration's
+    /// `val_memory_size`).
+    pub fn load(
+        path: &Path,
+        config_json: Option<&Path>,
+        memory_size: Option<usize>,
+    ) -> Result<Self, String> {
+        let r = resolve_checkpoint(path, config_json)?;
+        let mut dims = ModelDims::from_config(&r.config).map_err(|e| e.to_string())?;
+        if let Some(k) = memory_size {
+            dims = dims.with_memory_size(k);
+        }
+        Model::new(&r.checkpoint.weights, dims)
+            .map_err(|e| format!("checkpoint {}: {e}", path.display()))
     }
 }

@@ -16,7 +16,7 @@ mod model;
 mod tracker;
 
 pub use dims::ModelDims;
-pub use load::{LoadedCheckpoint, load_checkpoint};
+pub use load::{LoadedCheckpoint, ResolvedCheckpoint, load_checkpoint, resolve_checkpoint};
 pub use model::Model;
 pub use tracker::{
     EngineError, FrameInternals, FrameResult, TrackedPoint, Tracker, TrackerOptions,

@@ -1,14 +1,125 @@
-//! `nn.Linear` (and 1x1 convolutions viewed as one).
+//! `nn.Linear` (and 1x1 convolutions viewed as one), with f32 or f16
+//! weight storage.
+//!
+//! Storage precision is chosen when the layer is loaded: inside
+//! [`with_weight_precision`]`(Precision::F16, ..)` every `Linear` (and every
+//! attention in-projection, which is one) keeps its weight matrix as IEEE
+//! half and converts it to f32 per use, into a per-thread scratch buffer
+//! that is reused (its size is that of the largest matrix). Compute stays
+//! f32; biases stay f32.
 
+use crate::layers::flops;
 use crate::weights::{WeightError, Weights};
+use half::f16;
+use half::slice::HalfFloatSliceExt;
+use std::cell::{Cell, RefCell};
 use trackon_kernels::Par;
 use trackon_kernels::gemm::{Act, linear};
+
+/// Storage precision of the weight matrices of linear layers.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Precision {
+    /// Keep f32 (the parity reference).
+    #[default]
+    F32,
+    /// Keep IEEE half, converted to f32 per use (half the model memory).
+    F16,
+}
+
+thread_local! {
+    static LOAD_PRECISION: Cell<Precision> = const { Cell::new(Precision::F32) };
+    static SCRATCH: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
+}
+
+/// Runs `f` (typically `Model::new`) with linear layers loaded in
+/// precision `p`; the previous setting is restored afterwards.
+pub fn with_weight_precision<R>(p: Precision, f: impl FnOnce() -> R) -> R {
+    let old = LOAD_PRECISION.with(|c| c.replace(p));
+    struct Restore(Precision);
+    impl Drop for Restore {
+        fn drop(&mut self) {
+            LOAD_PRECISION.with(|c| c.set(self.0));
+        }
+    }
+    let _r = Restore(old);
+    f()
+}
+
+/// The precision layers loaded now get.
+pub fn load_precision() -> Precision {
+    LOAD_PRECISION.with(|c| c.get())
+}
+
+/// A weight matrix in its storage precision.
+#[derive(Clone, Debug)]
+pub enum WeightStore {
+    /// f32, used in place.
+    F32(Vec<f32>),
+    /// f16, converted per use.
+    F16(Vec<f16>),
+}
+
+impl WeightStore {
+    /// Stores `w` in the current load precision.
+    pub fn new(w: Vec<f32>) -> Self {
+        match load_precision() {
+            Precision::F32 => WeightStore::F32(w),
+            Precision::F16 => WeightStore::F16(w.iter().map(|&x| f16::from_f32(x)).collect()),
+        }
+    }
+
+    /// Number of elements.
+    pub fn len(&self) -> usize {
+        match self {
+            WeightStore::F32(v) => v.len(),
+            WeightStore::F16(v) => v.len(),
+        }
+    }
+
+    /// True when empty.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Bytes held.
+    pub fn bytes(&self) -> usize {
+        match self {
+            WeightStore::F32(v) => 4 * v.len(),
+            WeightStore::F16(v) => 2 * v.len(),
+        }
+    }
+
+    /// Calls `f` with elements `[a, b)` as f32 (converted into a reused
+    /// per-thread scratch when stored as f16).
+    pub fn with_f32<R>(&self, a: usize, b: usize, f: impl FnOnce(&[f32]) -> R) -> R {
+        match self {
+            WeightStore::F32(v) => f(&v[a..b]),
+            WeightStore::F16(v) => {
+                // Take the buffer out so that a nested use (rayon work
+                // stealing on this thread) gets its own instead of panicking.
+                let mut buf = SCRATCH.with(|s| std::mem::take(&mut *s.borrow_mut()));
+                if buf.len() < b - a {
+                    buf.resize(b - a, 0.0);
+                }
+                v[a..b].convert_to_f32_slice(&mut buf[..b - a]);
+                let r = f(&buf[..b - a]);
+                SCRATCH.with(|s| {
+                    let mut s = s.borrow_mut();
+                    if s.capacity() < buf.capacity() {
+                        *s = buf;
+                    }
+                });
+                r
+            }
+        }
+    }
+}
 
 /// A linear layer `y = x·Wᵀ + b` with `W (out, in)` as PyTorch stores it.
 #[derive(Clone, Debug)]
 pub struct Linear {
-    /// `(out, in)` row-major.
-    pub weight: Vec<f32>,
+    /// `(out, in)` row-major, f32 or f16.
+    pub weight: WeightStore,
     /// `(out)`, if the layer has a bias.
     pub bias: Option<Vec<f32>>,
     /// Input width.
@@ -18,62 +129,58 @@ pub struct Linear {
 }
 
 impl Linear {
+    /// A layer from an f32 `(d_out, d_in)` matrix, stored in the current
+    /// load precision.
+    pub fn from_parts(weight: Vec<f32>, bias: Option<Vec<f32>>, d_in: usize, d_out: usize) -> Self {
+        assert_eq!(weight.len(), d_in * d_out, "linear: weight shape");
+        Self { weight: WeightStore::new(weight), bias, d_in, d_out }
+    }
+
     /// Loads `{prefix}.weight (d_out, d_in)` and `{prefix}.bias (d_out)`.
     pub fn new(w: &Weights, prefix: &str, d_in: usize, d_out: usize) -> Result<Self, WeightError> {
-        Ok(Self {
-            weight: w.get(&format!("{prefix}.weight"), &[d_out, d_in])?.to_vec(),
-            bias: Some(w.get(&format!("{prefix}.bias"), &[d_out])?.to_vec()),
+        Ok(Self::from_parts(
+            w.get(&format!("{prefix}.weight"), &[d_out, d_in])?.to_vec(),
+            Some(w.get(&format!("{prefix}.bias"), &[d_out])?.to_vec()),
             d_in,
             d_out,
-        })
+        ))
     }
 
     /// Loads `{prefix}.weight` only (no bias).
-    pub fn new_no_bias(
-        w: &Weights,
-        prefix: &str,
-        d_in: usize,
-        d_out: usize,
-    ) -> Result<Self, WeightError> {
-        Ok(Self {
-            weight: w.get(&format!("{prefix}.weight"), &[d_out, d_in])?.to_vec(),
-            bias: None,
-            d_in,
-            d_out,
-        })
+    pub fn new_no_bias(w: &Weights, prefix: &str, d_in: usize, d_out: usize) -> Result<Self, WeightError> {
+        Ok(Self::from_parts(w.get(&format!("{prefix}.weight"), &[d_out, d_in])?.to_vec(), None, d_in, d_out))
     }
 
     /// Loads a 1x1 convolution `{prefix}.weight (d_out, d_in, 1, 1)` + bias
     /// as a linear layer over channel-last tokens.
-    pub fn new_conv1x1(
-        w: &Weights,
-        prefix: &str,
-        d_in: usize,
-        d_out: usize,
-    ) -> Result<Self, WeightError> {
-        Ok(Self {
-            weight: w
-                .get(&format!("{prefix}.weight"), &[d_out, d_in, 1, 1])?
-                .to_vec(),
-            bias: Some(w.get(&format!("{prefix}.bias"), &[d_out])?.to_vec()),
+    pub fn new_conv1x1(w: &Weights, prefix: &str, d_in: usize, d_out: usize) -> Result<Self, WeightError> {
+        Ok(Self::from_parts(
+            w.get(&format!("{prefix}.weight"), &[d_out, d_in, 1, 1])?.to_vec(),
+            Some(w.get(&format!("{prefix}.bias"), &[d_out])?.to_vec()),
             d_in,
             d_out,
-        })
+        ))
+    }
+
+    /// Calls `f` with the whole `(d_out, d_in)` weight as f32.
+    pub fn with_weight<R>(&self, f: impl FnOnce(&[f32]) -> R) -> R {
+        self.weight.with_f32(0, self.d_in * self.d_out, f)
+    }
+
+    /// `y (m, r1 − r0) = act(x (m, d_in)·W[r0..r1]ᵀ + b[r0..r1])`: output
+    /// features `[r0, r1)` only.
+    #[allow(clippy::too_many_arguments)]
+    pub fn forward_rows(&self, x: &[f32], m: usize, r0: usize, r1: usize, act: Act, y: &mut [f32], par: Par) {
+        let k = self.d_in;
+        let n = r1 - r0;
+        flops::gemm(m, n, k);
+        let bias = self.bias.as_deref().map(|b| &b[r0..r1]);
+        self.weight.with_f32(r0 * k, r1 * k, |w| linear(x, m, k, w, n, bias, act, y, par));
     }
 
     /// `y (m, d_out) = act(x (m, d_in)·Wᵀ + b)`.
     pub fn forward_act(&self, x: &[f32], m: usize, act: Act, y: &mut [f32], par: Par) {
-        linear(
-            x,
-            m,
-            self.d_in,
-            &self.weight,
-            self.d_out,
-            self.bias.as_deref(),
-            act,
-            y,
-            par,
-        );
+        self.forward_rows(x, m, 0, self.d_out, act, y, par);
     }
 
     /// `y (m, d_out) = x (m, d_in)·Wᵀ + b`.

@@ -6,3 +6,6 @@ pub mod norm;
 pub mod msda;
 pub mod deform_block;
 pub mod mha;
+pub mod flops;
+
+pub use linear::{Precision, with_weight_precision};
