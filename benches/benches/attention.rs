@@ -11,22 +11,40 @@ use trackon_kernels::attention::{AttnShape, attention, attention_scalar};
 
 fn bench(c: &mut Criterion) {
     let mut g = c.benchmark_group("attention");
-    g.sample_size(10).warm_up_time(Duration::from_millis(500)).measurement_time(Duration::from_secs(3));
+    g.sample_size(10)
+        .warm_up_time(Duration::from_millis(500))
+        .measurement_time(Duration::from_secs(3));
     let (heads, dh) = (8, 32);
     let d = heads * dh;
-    for (name, batch, nq, nk) in [("405x12288", 1usize, 405usize, 12288usize), ("405x(49x49)", 405, 49, 49)] {
+    for (name, batch, nq, nk) in [
+        ("405x12288", 1usize, 405usize, 12288usize),
+        ("405x(49x49)", 405, 49, 49),
+    ] {
         let q = rand_vec(batch * nq * d, 1);
         let k = rand_vec(batch * nk * d, 2);
         let v = rand_vec(batch * nk * d, 3);
         let mut out = vec![0.0f32; batch * nq * d];
-        let s = AttnShape { batch, nq, nk, heads, dh, ldq: d, ldk: d, ldv: d, ldo: d, scale: 1.0 / (dh as f32).sqrt() };
+        let s = AttnShape {
+            batch,
+            nq,
+            nk,
+            heads,
+            dh,
+            ldq: d,
+            ldk: d,
+            ldv: d,
+            ldo: d,
+            scale: 1.0 / (dh as f32).sqrt(),
+        };
         g.throughput(Throughput::Elements((4 * batch * nq * nk * d) as u64));
         for (tag, par) in [("t1", Par::Seq), ("t2", Par::Rayon(2))] {
             g.bench_function(BenchmarkId::new(format!("ours/{tag}"), name), |b| {
                 b.iter(|| attention(&q, &k, &v, None, &s, &mut out, par))
             });
         }
-        g.bench_function(BenchmarkId::new("scalar/t1", name), |b| b.iter(|| attention_scalar(&q, &k, &v, None, &s, &mut out)));
+        g.bench_function(BenchmarkId::new("scalar/t1", name), |b| {
+            b.iter(|| attention_scalar(&q, &k, &v, None, &s, &mut out))
+        });
     }
     g.finish();
 }

@@ -22,7 +22,9 @@ const SHAPES: [(usize, usize, usize); 6] = [
 
 fn bench(c: &mut Criterion) {
     let mut g = c.benchmark_group("gemm");
-    g.sample_size(10).warm_up_time(Duration::from_millis(500)).measurement_time(Duration::from_secs(2));
+    g.sample_size(10)
+        .warm_up_time(Duration::from_millis(500))
+        .measurement_time(Duration::from_secs(2));
     for (m, k, n) in SHAPES {
         let x = rand_vec(m * k, 1);
         let w = rand_vec(n * k, 2);
@@ -42,9 +44,10 @@ fn bench(c: &mut Criterion) {
                     )
                 })
             });
-            g.bench_function(BenchmarkId::new(format!("dispatched/{tag}"), &name), |bch| {
-                bch.iter(|| linear(&x, m, k, &w, n, None, Act::None, &mut y, par))
-            });
+            g.bench_function(
+                BenchmarkId::new(format!("dispatched/{tag}"), &name),
+                |bch| bch.iter(|| linear(&x, m, k, &w, n, None, Act::None, &mut y, par)),
+            );
             g.bench_function(BenchmarkId::new(format!("faer/{tag}"), &name), |bch| {
                 bch.iter(|| {
                     gemm_faer(

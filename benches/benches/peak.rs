@@ -5,7 +5,9 @@ use std::time::Duration;
 
 fn bench(c: &mut Criterion) {
     let mut g = c.benchmark_group("fma_peak");
-    g.sample_size(10).warm_up_time(Duration::from_millis(300)).measurement_time(Duration::from_secs(2));
+    g.sample_size(10)
+        .warm_up_time(Duration::from_millis(300))
+        .measurement_time(Duration::from_secs(2));
     let iters = 2_000_000u64;
     for t in [1usize, 2] {
         g.throughput(Throughput::Elements(t as u64 * iters * 12 * 8 * 2));

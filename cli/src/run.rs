@@ -103,6 +103,12 @@ fn track(a: TrackArgs) -> Result<(), Failure> {
 
     // Configuration (defaults ← checkpoint args ← shapes ← --config) and
     // validation of every tensor, before any compute.
+    if std::fs::metadata(&a.checkpoint).is_ok_and(|m| m.is_file() && m.len() == 0) {
+        return Err(Failure::Input(format!(
+            "checkpoint {}: the file is empty (0 bytes)",
+            a.checkpoint.display()
+        )));
+    }
     let resolved =
         resolve_checkpoint(&a.checkpoint, a.config.as_deref()).map_err(Failure::Input)?;
     let dims =
@@ -114,9 +120,11 @@ fn track(a: TrackArgs) -> Result<(), Failure> {
         None => dims,
     };
     let support_grid = a.support_grid.unwrap_or(dims.support_grid);
-    let total_queries = queries.len() as u64
-        + a.grid.map_or(0, |g| (g * g) as u64)
-        + (support_grid * support_grid) as u64;
+    // Saturating: `--grid 5000000000` must be refused, not overflow.
+    let squared = |n: usize| (n as u64).saturating_mul(n as u64);
+    let total_queries = (queries.len() as u64)
+        .saturating_add(a.grid.map_or(0, squared))
+        .saturating_add(squared(support_grid));
     let need = total_queries.saturating_mul(bytes_per_query(&dims));
     let have = mem_available();
     if need > have / 2 {

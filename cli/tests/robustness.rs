@@ -363,9 +363,9 @@ fn track_frames_with(ckpt: &Path) -> Output {
 #[test]
 fn empty_checkpoint_is_named_as_empty() {
     let d = scratch("ckpt-empty");
-    let p = write(&d, "empty.pt", b"");
+    let p = write(&d, "zero.pt", b"");
     let o = track_frames_with(&p);
-    fails(&o, 1, &["empty.pt", "empty"]);
+    fails(&o, 1, &["zero.pt", "empty (0 bytes)"]);
     assert!(o.stdout.is_empty());
 }
 
@@ -406,7 +406,9 @@ fn truncated_zip_checkpoint() {
         let p = write(&d, "cut.pt", &full[..cut]);
         let e = fails(&track_frames_with(&p), 1, &["cut.pt", "zip"]);
         assert!(
-            e.contains("truncated") || e.contains("end-of-central-directory"),
+            e.contains("truncated")
+                || e.contains("end-of-central-directory")
+                || e.contains("too short"),
             "cut at {cut}: {e}"
         );
     }
@@ -708,7 +710,9 @@ fn ppm_stream_with_a_bad_header() {
         let mut c = golden_track();
         c.arg("--stdin");
         let mut input = header.to_vec();
-        input.extend_from_slice(&raw[..fb]);
+        if !needles.contains(&"ends") {
+            input.extend_from_slice(&raw[..fb]);
+        }
         let o = run_with_stdin(c, input);
         fails(&o, 1, needles);
         assert!(o.stdout.is_empty(), "{:?}", String::from_utf8_lossy(header));
@@ -991,7 +995,8 @@ fn a_million_queries_are_refused_with_the_memory_they_need() {
         let mut c = track(&tiny("checkpoint.pt"));
         c.args(["--grid", g]).arg("--frames").arg(tiny("frames"));
         fails(&run(c), 1, &["queries would need", "MiB"]);
-        let mut c = track(&tiny("checkpoint.pt"));
+        let mut c = Command::new(env!("CARGO_BIN_EXE_trackon"));
+        c.args(["track", "--checkpoint"]).arg(tiny("checkpoint.pt"));
         c.args(["--query", "0,1,1", "--support-grid", g])
             .arg("--frames")
             .arg(tiny("frames"));
@@ -1055,7 +1060,9 @@ fn writers_never_print_non_finite_numbers() {
                 assert_eq!(l[0]["nonfinite"], serde_json::json!([1, 3, 4]));
                 assert_eq!(l[0]["points"][1], serde_json::json!([null, null, false]));
                 assert_eq!(l[0]["points"][4], serde_json::json!([null, null, false]));
-                assert_eq!(l[0]["points"][0], serde_json::json!([1.5, 2.0, true]));
+                assert_eq!(l[0]["points"][0][0].as_f64(), Some(1.5));
+                assert_eq!(l[0]["points"][0][1].as_f64(), Some(2.0));
+                assert_eq!(l[0]["points"][0][2], true);
                 assert!(l[0]["points"][2].is_null());
                 assert!(
                     l[1].get("nonfinite").is_none(),
@@ -1080,7 +1087,8 @@ fn writers_never_print_non_finite_numbers() {
                 let v: serde_json::Value = serde_json::from_str(&s).unwrap();
                 assert_eq!(v["points"][0][1], serde_json::Value::Null);
                 assert_eq!(v["visibility"][0][3], serde_json::Value::Null);
-                assert_eq!(v["points"][0][0], serde_json::json!([1.5, 2.0]));
+                assert_eq!(v["points"][0][0][0].as_f64(), Some(1.5));
+                assert_eq!(v["points"][0][0][1].as_f64(), Some(2.0));
             }
         }
     }

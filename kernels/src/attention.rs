@@ -65,13 +65,32 @@ pub fn attention(
 }
 
 /// Checks that every row `s` addresses lies inside the slices.
-fn check_bounds(q: &[f32], k: &[f32], v: &[f32], key_mask: Option<&[bool]>, s: &AttnShape, out: &[f32]) {
+fn check_bounds(
+    q: &[f32],
+    k: &[f32],
+    v: &[f32],
+    key_mask: Option<&[bool]>,
+    s: &AttnShape,
+    out: &[f32],
+) {
     let w = s.heads * s.dh;
     let need = |rows: usize, ld: usize| if rows == 0 { 0 } else { (rows - 1) * ld + w };
-    assert!(q.len() >= need(s.batch * s.nq, s.ldq), "attention: q too short");
-    assert!(k.len() >= need(s.batch * s.nk, s.ldk), "attention: k too short");
-    assert!(v.len() >= need(s.batch * s.nk, s.ldv), "attention: v too short");
-    assert!(out.len() >= need(s.batch * s.nq, s.ldo), "attention: out too short");
+    assert!(
+        q.len() >= need(s.batch * s.nq, s.ldq),
+        "attention: q too short"
+    );
+    assert!(
+        k.len() >= need(s.batch * s.nk, s.ldk),
+        "attention: k too short"
+    );
+    assert!(
+        v.len() >= need(s.batch * s.nk, s.ldv),
+        "attention: v too short"
+    );
+    assert!(
+        out.len() >= need(s.batch * s.nq, s.ldo),
+        "attention: out too short"
+    );
     if let Some(m) = key_mask {
         assert!(m.len() >= s.batch * s.nk, "attention: key_mask too short");
     }
@@ -92,10 +111,18 @@ fn attention_avx2(
         return;
     }
     // Output rows of distinct queries must not overlap for parallel writes.
-    let threads = if s.ldo >= s.heads * s.dh { par.threads() } else { 1 };
+    let threads = if s.ldo >= s.heads * s.dh {
+        par.threads()
+    } else {
+        1
+    };
     let units = s.batch * s.heads;
     // query blocks: whole sequences when there are many (batch, head) units
-    let qb = if units >= 4 * threads { s.nq } else { s.nq.div_ceil(4 * threads / units.max(1)).max(1) };
+    let qb = if units >= 4 * threads {
+        s.nq
+    } else {
+        s.nq.div_ceil(4 * threads / units.max(1)).max(1)
+    };
     let nblk = s.nq.div_ceil(qb);
     let jobs = units * nblk;
     let optr = flash::OutPtr(out.as_mut_ptr());

@@ -56,7 +56,10 @@ pub fn conv2d(
     let (ho, wo) = cv.out_size(h, w);
     assert!(x.len() >= cv.cin * h * w, "conv2d: input too short");
     assert!(out.len() >= cv.cout * ho * wo, "conv2d: output too short");
-    assert!(weight.len() >= cv.cout * (cv.cin / cv.groups) * cv.kh * cv.kw, "conv2d: weight too short");
+    assert!(
+        weight.len() >= cv.cout * (cv.cin / cv.groups) * cv.kh * cv.kw,
+        "conv2d: weight too short"
+    );
     if cv.groups == 1 {
         return conv2d_gemm(x, h, w, cv, weight, bias, out, par);
     }
@@ -92,7 +95,14 @@ fn conv2d_gemm(
     if cv.kh == 1 && cv.kw == 1 && cv.stride == 1 && cv.pad == 0 {
         // (cin, h·w) is already the column matrix
         let xm = MatRef::row_major(&x[..cv.cin * plane], cv.cin, plane);
-        gemm(1.0, wmat, xm, 1.0, MatMut::row_major(&mut out[..cv.cout * plane], cv.cout, plane), par);
+        gemm(
+            1.0,
+            wmat,
+            xm,
+            1.0,
+            MatMut::row_major(&mut out[..cv.cout * plane], cv.cout, plane),
+            par,
+        );
         return;
     }
     let band = (IM2COL_BYTES / 4 / (kk * wo).max(1)).clamp(1, ho);
@@ -114,16 +124,41 @@ fn conv2d_gemm(
                             continue;
                         }
                         let src = &x[(c * h + yi as usize) * w..][..w];
-                        for (xo, dv) in d.iter_mut().enumerate() {
-                            let xi = (xo * cv.stride + kx) as isize - cv.pad as isize;
-                            *dv = if xi < 0 || xi >= w as isize { 0.0 } else { src[xi as usize] };
+                        // valid outputs: 0 ≤ xo·stride + kx − pad < w
+                        let (st, off) = (cv.stride, kx as isize - cv.pad as isize);
+                        let xs = if off >= 0 {
+                            0
+                        } else {
+                            ((-off) as usize).div_ceil(st).min(wo)
+                        };
+                        let xe = if (w as isize) <= off {
+                            0
+                        } else {
+                            ((w as isize - off) as usize).div_ceil(st).min(wo)
+                        };
+                        let xe = xe.max(xs);
+                        d[..xs].fill(0.0);
+                        d[xe..].fill(0.0);
+                        let i0 = (xs as isize * st as isize + off) as usize;
+                        if st == 1 {
+                            d[xs..xe].copy_from_slice(&src[i0..i0 + (xe - xs)]);
+                        } else {
+                            for (t, dv) in d[xs..xe].iter_mut().enumerate() {
+                                *dv = src[i0 + t * st];
+                            }
                         }
                     }
                 }
             }
         }
         let cm = MatRef::row_major(&col[..kk * ncol], kk, ncol);
-        let dst = MatMut { data: &mut out[y0 * wo..], rows: cv.cout, cols: ncol, rs: plane, cs: 1 };
+        let dst = MatMut {
+            data: &mut out[y0 * wo..],
+            rows: cv.cout,
+            cols: ncol,
+            rs: plane,
+            cs: 1,
+        };
         gemm(1.0, wmat, cm, 1.0, dst, par);
     }
 }
@@ -231,8 +266,21 @@ pub fn conv_transpose2x2_s2(
     assert!(x.len() >= cin * hw && weight.len() >= cin * cout * 4 && out.len() >= cout * ho * wo);
     // y (cout·4, h·w) = Wᵀ (cout·4, cin) · x (cin, h·w), row o·4 + 2a + b
     let mut y = vec![0.0f32; cout * 4 * hw];
-    let wt = MatRef { data: &weight[..cin * cout * 4], rows: cout * 4, cols: cin, rs: 1, cs: cout * 4 };
-    gemm(1.0, wt, MatRef::row_major(&x[..cin * hw], cin, hw), 0.0, MatMut::row_major(&mut y, cout * 4, hw), Par::Seq);
+    let wt = MatRef {
+        data: &weight[..cin * cout * 4],
+        rows: cout * 4,
+        cols: cin,
+        rs: 1,
+        cs: cout * 4,
+    };
+    gemm(
+        1.0,
+        wt,
+        MatRef::row_major(&x[..cin * hw], cin, hw),
+        0.0,
+        MatMut::row_major(&mut y, cout * 4, hw),
+        Par::Seq,
+    );
     for o in 0..cout {
         let bo = bias.map_or(0.0, |b| b[o]);
         for ab in 0..4 {

@@ -32,7 +32,10 @@ pub fn isa() -> Isa {
         AVX2 => Isa::Avx2Fma,
         _ => {
             let v = detect();
-            ISA.store(if v == Isa::Avx2Fma { AVX2 } else { SCALAR }, Ordering::Relaxed);
+            ISA.store(
+                if v == Isa::Avx2Fma { AVX2 } else { SCALAR },
+                Ordering::Relaxed,
+            );
             v
         }
     }
@@ -89,7 +92,11 @@ fn detect() -> Isa {
     }
     #[cfg(not(all(feature = "std", target_arch = "x86_64")))]
     {
-        if cfg!(all(target_arch = "x86_64", target_feature = "avx2", target_feature = "fma")) {
+        if cfg!(all(
+            target_arch = "x86_64",
+            target_feature = "avx2",
+            target_feature = "fma"
+        )) {
             Isa::Avx2Fma
         } else {
             Isa::Scalar

@@ -34,11 +34,23 @@ pub struct MatRef<'a> {
 impl<'a> MatRef<'a> {
     /// A contiguous row-major `(rows, cols)` view.
     pub fn row_major(data: &'a [f32], rows: usize, cols: usize) -> Self {
-        Self { data, rows, cols, rs: cols, cs: 1 }
+        Self {
+            data,
+            rows,
+            cols,
+            rs: cols,
+            cs: 1,
+        }
     }
     /// The transpose of this view (no copy).
     pub fn t(self) -> Self {
-        Self { data: self.data, rows: self.cols, cols: self.rows, rs: self.cs, cs: self.rs }
+        Self {
+            data: self.data,
+            rows: self.cols,
+            cols: self.rows,
+            rs: self.cs,
+            cs: self.rs,
+        }
     }
     #[inline]
     fn at(&self, i: usize, j: usize) -> f32 {
@@ -64,7 +76,13 @@ pub struct MatMut<'a> {
 impl<'a> MatMut<'a> {
     /// A contiguous row-major `(rows, cols)` view.
     pub fn row_major(data: &'a mut [f32], rows: usize, cols: usize) -> Self {
-        Self { data, rows, cols, rs: cols, cs: 1 }
+        Self {
+            data,
+            rows,
+            cols,
+            rs: cols,
+            cs: 1,
+        }
     }
 }
 
@@ -88,7 +106,11 @@ pub fn gemm_blocked(alpha: f32, a: MatRef<'_>, b: MatRef<'_>, beta: f32, c: MatM
     if m == 0 || n == 0 {
         return;
     }
-    let cp = CPtr { ptr: c.data.as_mut_ptr(), rs: c.rs, cs: c.cs };
+    let cp = CPtr {
+        ptr: c.data.as_mut_ptr(),
+        rs: c.rs,
+        cs: c.cs,
+    };
     let threads = if m * n * k.max(1) >= PAR_MIN_FLOPS && no_self_overlap(m, n, c.rs, c.cs) {
         par.threads()
     } else {
@@ -96,18 +118,49 @@ pub fn gemm_blocked(alpha: f32, a: MatRef<'_>, b: MatRef<'_>, beta: f32, c: MatM
     };
     #[cfg(target_arch = "x86_64")]
     if crate::cpu::avx2() {
-        return split_run(&avx2::Avx2Kernel, alpha, &a, &b, beta, cp, m, n, &Epilogue::NONE, threads);
+        return split_run(
+            &avx2::Avx2Kernel,
+            alpha,
+            &a,
+            &b,
+            beta,
+            cp,
+            m,
+            n,
+            &Epilogue::NONE,
+            threads,
+        );
     }
-    split_run(&blocked::Portable, alpha, &a, &b, beta, cp, m, n, &Epilogue::NONE, threads);
+    split_run(
+        &blocked::Portable,
+        alpha,
+        &a,
+        &b,
+        beta,
+        cp,
+        m,
+        n,
+        &Epilogue::NONE,
+        threads,
+    );
 }
 
 fn check_shapes(a: &MatRef<'_>, b: &MatRef<'_>, c: &MatMut<'_>) {
     assert_eq!(a.rows, c.rows, "gemm: A rows != C rows");
     assert_eq!(a.cols, b.rows, "gemm: A cols != B rows");
     assert_eq!(b.cols, c.cols, "gemm: B cols != C cols");
-    assert!(fits(a.data.len(), a.rows, a.cols, a.rs, a.cs), "gemm: A view outside its data");
-    assert!(fits(b.data.len(), b.rows, b.cols, b.rs, b.cs), "gemm: B view outside its data");
-    assert!(fits(c.data.len(), c.rows, c.cols, c.rs, c.cs), "gemm: C view outside its data");
+    assert!(
+        fits(a.data.len(), a.rows, a.cols, a.rs, a.cs),
+        "gemm: A view outside its data"
+    );
+    assert!(
+        fits(b.data.len(), b.rows, b.cols, b.rs, b.cs),
+        "gemm: B view outside its data"
+    );
+    assert!(
+        fits(c.data.len(), c.rows, c.cols, c.rs, c.cs),
+        "gemm: C view outside its data"
+    );
 }
 
 /// Whether every element of a `rows × cols` view with strides `(rs, cs)`
@@ -145,7 +198,11 @@ fn gemm_epilogue(
     if let Some(bias) = epi.bias {
         assert!(bias.len() >= n, "gemm: bias shorter than n");
     }
-    let cp = CPtr { ptr: c.data.as_mut_ptr(), rs: c.rs, cs: c.cs };
+    let cp = CPtr {
+        ptr: c.data.as_mut_ptr(),
+        rs: c.rs,
+        cs: c.cs,
+    };
     let threads = if m * n * k.max(1) >= PAR_MIN_FLOPS && no_self_overlap(m, n, c.rs, c.cs) {
         par.threads()
     } else {
@@ -155,7 +212,20 @@ fn gemm_epilogue(
         let rs = c.rs;
         let cs = c.cs;
         let data = c.data;
-        faer_matmul(alpha, a, b, beta, MatMut { data: &mut *data, rows: m, cols: n, rs, cs }, par);
+        faer_matmul(
+            alpha,
+            a,
+            b,
+            beta,
+            MatMut {
+                data: &mut *data,
+                rows: m,
+                cols: n,
+                rs,
+                cs,
+            },
+            par,
+        );
         apply_epilogue(data, m, n, rs, cs, epi);
         return;
     }
@@ -163,7 +233,18 @@ fn gemm_epilogue(
     if crate::cpu::avx2() {
         return split_run(&avx2::Avx2Kernel, alpha, a, b, beta, cp, m, n, epi, threads);
     }
-    split_run(&blocked::Portable, alpha, a, b, beta, cp, m, n, epi, threads);
+    split_run(
+        &blocked::Portable,
+        alpha,
+        a,
+        b,
+        beta,
+        cp,
+        m,
+        n,
+        epi,
+        threads,
+    );
 }
 
 /// Whether faer's matmul beats ours at this size on this CPU: with AVX-512
@@ -247,14 +328,29 @@ fn split_run<K: MicroKernel>(
             return;
         }
         if by_cols {
-            let bs = MatRef { data: &b.data[lo * b.cs..], rows: b.rows, cols: hi - lo, rs: b.rs, cs: b.cs };
+            let bs = MatRef {
+                data: &b.data[lo * b.cs..],
+                rows: b.rows,
+                cols: hi - lo,
+                rs: b.rs,
+                cs: b.cs,
+            };
             let cs = c.offset(lo * c.cs);
-            let e = Epilogue { bias: epi.bias.map(|x| &x[lo..]), act: epi.act };
+            let e = Epilogue {
+                bias: epi.bias.map(|x| &x[lo..]),
+                act: epi.act,
+            };
             // SAFETY: columns [lo, hi) of C; bands are disjoint and C does not
             // overlap itself (checked), so no other job touches them.
             unsafe { blocked::gemm_seq(kern, alpha, a, &bs, beta, cs, m, hi - lo, &e) };
         } else {
-            let asub = MatRef { data: &a.data[lo * a.rs..], rows: hi - lo, cols: a.cols, rs: a.rs, cs: a.cs };
+            let asub = MatRef {
+                data: &a.data[lo * a.rs..],
+                rows: hi - lo,
+                cols: a.cols,
+                rs: a.rs,
+                cs: a.cs,
+            };
             let cs = c.offset(lo * c.rs);
             // SAFETY: rows [lo, hi) of C; disjoint as above.
             unsafe { blocked::gemm_seq(kern, alpha, &asub, b, beta, cs, hi - lo, n, epi) };
@@ -301,16 +397,36 @@ fn faer_matmul(alpha: f32, a: &MatRef<'_>, b: &MatRef<'_>, beta: f32, c: MatMut<
     };
     let fpar = match par.threads() {
         #[cfg(feature = "rayon")]
-        t if t > 1 => faer::Par::Rayon(core::num::NonZeroUsize::new(t).unwrap_or(core::num::NonZeroUsize::MIN)),
+        t if t > 1 => faer::Par::Rayon(
+            core::num::NonZeroUsize::new(t).unwrap_or(core::num::NonZeroUsize::MIN),
+        ),
         _ => faer::Par::Seq,
     };
     // SAFETY: check_shapes verified that every element of each view lies in
     // its slice; `c` is borrowed exclusively and A, B only read; strides fit
     // isize because the slices do.
     unsafe {
-        let fa = faer::MatRef::<f32>::from_raw_parts(a.data.as_ptr(), m, k, a.rs as isize, a.cs as isize);
-        let fb = faer::MatRef::<f32>::from_raw_parts(b.data.as_ptr(), k, n, b.rs as isize, b.cs as isize);
-        let fc = faer::MatMut::<f32>::from_raw_parts_mut(c.data.as_mut_ptr(), m, n, c.rs as isize, c.cs as isize);
+        let fa = faer::MatRef::<f32>::from_raw_parts(
+            a.data.as_ptr(),
+            m,
+            k,
+            a.rs as isize,
+            a.cs as isize,
+        );
+        let fb = faer::MatRef::<f32>::from_raw_parts(
+            b.data.as_ptr(),
+            k,
+            n,
+            b.rs as isize,
+            b.cs as isize,
+        );
+        let fc = faer::MatMut::<f32>::from_raw_parts_mut(
+            c.data.as_mut_ptr(),
+            m,
+            n,
+            c.rs as isize,
+            c.cs as isize,
+        );
         faer::linalg::matmul::matmul(fc, accum, fa, fb, alpha, fpar);
     }
 }
@@ -324,7 +440,11 @@ pub fn gemm_scalar(alpha: f32, a: MatRef<'_>, b: MatRef<'_>, beta: f32, c: MatMu
                 s += a.at(i, p) * b.at(p, j);
             }
             let dst = &mut c.data[i * c.rs + j * c.cs];
-            *dst = if beta == 0.0 { alpha * s } else { alpha * s + beta * *dst };
+            *dst = if beta == 0.0 {
+                alpha * s
+            } else {
+                alpha * s + beta * *dst
+            };
         }
     }
 }
@@ -357,7 +477,10 @@ pub fn linear(
     y: &mut [f32],
     par: Par,
 ) {
-    assert!(x.len() >= m * k && w.len() >= n * k && y.len() >= m * n, "linear: slice too short");
+    assert!(
+        x.len() >= m * k && w.len() >= n * k && y.len() >= m * n,
+        "linear: slice too short"
+    );
     let a = MatRef::row_major(x, m, k);
     let b = MatRef::row_major(w, n, k).t();
     let c = MatMut::row_major(&mut y[..m * n], m, n);

@@ -27,7 +27,11 @@ pub fn layer_norm_scalar(x: &mut [f32], d: usize, gamma: &[f32], beta: &[f32], e
 pub fn layer_norm_to(x: &[f32], out: &mut [f32], d: usize, gamma: &[f32], beta: &[f32], eps: f32) {
     #[cfg(target_arch = "x86_64")]
     if crate::cpu::avx2() {
-        assert_eq!(x.len(), out.len(), "layer_norm_to: x and out differ in length");
+        assert_eq!(
+            x.len(),
+            out.len(),
+            "layer_norm_to: x and out differ in length"
+        );
         // SAFETY: AVX2+FMA were detected.
         return unsafe { crate::simd::avx2::layer_norm_to(x, out, d, gamma, beta, eps) };
     }

@@ -24,7 +24,11 @@ pub fn resize_bilinear(
 ) {
     let axis = |inp: usize, outp: usize, d: usize| -> (usize, usize, f32) {
         let s = if align_corners {
-            let scale = if outp > 1 { (inp - 1) as f32 / (outp - 1) as f32 } else { 0.0 };
+            let scale = if outp > 1 {
+                (inp - 1) as f32 / (outp - 1) as f32
+            } else {
+                0.0
+            };
             scale * d as f32
         } else {
             src_index(inp as f32 / outp as f32, d, false)
@@ -58,7 +62,15 @@ fn cubic_weights(t: f32) -> [f32; 4] {
 /// Bicubic resize (A = −0.75, `align_corners=False`, taps clamped to the
 /// border) of `x (c, h, w)` to `out (c, ho, wo)`, as PyTorch.
 #[allow(clippy::too_many_arguments)]
-pub fn resize_bicubic(x: &[f32], c: usize, h: usize, w: usize, ho: usize, wo: usize, out: &mut [f32]) {
+pub fn resize_bicubic(
+    x: &[f32],
+    c: usize,
+    h: usize,
+    w: usize,
+    ho: usize,
+    wo: usize,
+    out: &mut [f32],
+) {
     let sy = h as f32 / ho as f32;
     let sx = w as f32 / wo as f32;
     for yo in 0..ho {

@@ -158,7 +158,9 @@ pub fn msda_sample(
     #[cfg(target_arch = "x86_64")]
     if crate::cpu::avx2() {
         // SAFETY: AVX2+FMA were detected.
-        return unsafe { msda_avx2::msda_sample(value, levels, heads, dh, points, nq, loc, attn, out) };
+        return unsafe {
+            msda_avx2::msda_sample(value, levels, heads, dh, points, nq, loc, attn, out)
+        };
     }
     msda_sample_scalar(value, levels, heads, dh, points, nq, loc, attn, out);
 }
@@ -190,7 +192,19 @@ pub fn msda_sample_scalar(
                     let gy = 2.0 * loc[2 * i + 1] - 1.0;
                     let ix = ((gx + 1.0) * lv.w as f32 - 1.0) / 2.0;
                     let iy = ((gy + 1.0) * lv.h as f32 - 1.0) / 2.0;
-                    accumulate_bilinear(lvl_val, lv.h, lv.w, ld, ld, hd * dh, ix, iy, attn[i], o, false);
+                    accumulate_bilinear(
+                        lvl_val,
+                        lv.h,
+                        lv.w,
+                        ld,
+                        ld,
+                        hd * dh,
+                        ix,
+                        iy,
+                        attn[i],
+                        o,
+                        false,
+                    );
                 }
             }
         }

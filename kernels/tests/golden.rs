@@ -15,7 +15,9 @@ use trackon_kernels::conv::{
     Conv2d, avg_pool_chw, avg_pool_hwc, conv_transpose2x2_s2, conv2d, max_pool3x3_s2_p1,
 };
 use trackon_kernels::gemm::{Act, linear};
-use trackon_kernels::norm::{BatchNorm, batch_norm_chw, l2_normalize_rows, layer_norm, layer_norm_to};
+use trackon_kernels::norm::{
+    BatchNorm, batch_norm_chw, l2_normalize_rows, layer_norm, layer_norm_to,
+};
 use trackon_kernels::resize::{interp_linear_1d_ac, resize_bicubic, resize_bilinear};
 use trackon_kernels::sample::{Level, Padding, grid_sample_hwc, msda_sample};
 use trackon_kernels::select::{argmax, topk_desc};
@@ -30,12 +32,16 @@ fn golden() -> &'static HashMap<String, G> {
 
 fn t(case: &str, name: &str) -> &'static G {
     let key = format!("kern.{case}.{name}");
-    golden().get(&key).unwrap_or_else(|| panic!("missing golden tensor {key}"))
+    golden()
+        .get(&key)
+        .unwrap_or_else(|| panic!("missing golden tensor {key}"))
 }
 
 fn grid_sample_case(case: &str, padding: Padding) {
     let (input, grid, want) = (t(case, "input"), t(case, "grid"), t(case, "output"));
-    let [n, c, h, w] = input.shape[..] else { panic!() };
+    let [n, c, h, w] = input.shape[..] else {
+        panic!()
+    };
     let (ho, wo) = (grid.shape[1], grid.shape[2]);
     let mut got = Vec::new();
     for b in 0..n {
@@ -61,7 +67,9 @@ fn grid_sample_bilinear_border() {
 
 fn bilinear_case(case: &str) {
     let (input, want) = (t(case, "input"), t(case, "output"));
-    let [_, c, h, w] = input.shape[..] else { panic!() };
+    let [_, c, h, w] = input.shape[..] else {
+        panic!()
+    };
     let (ho, wo) = (want.shape[2], want.shape[3]);
     let mut got = vec![f32::NAN; c * ho * wo];
     resize_bilinear(&input.data, c, h, w, ho, wo, false, &mut got);
@@ -70,9 +78,12 @@ fn bilinear_case(case: &str) {
 
 #[test]
 fn interp_bilinear() {
-    for case in
-        ["interp_bilinear_up", "interp_bilinear_down", "interp_bilinear_video", "interp_bilinear_vit14"]
-    {
+    for case in [
+        "interp_bilinear_up",
+        "interp_bilinear_down",
+        "interp_bilinear_video",
+        "interp_bilinear_vit14",
+    ] {
         bilinear_case(case);
     }
 }
@@ -81,7 +92,9 @@ fn interp_bilinear() {
 fn interp_bicubic() {
     for case in ["interp_bicubic_posembed", "interp_bicubic_up"] {
         let (input, want) = (t(case, "input"), t(case, "output"));
-        let [_, c, h, w] = input.shape[..] else { panic!() };
+        let [_, c, h, w] = input.shape[..] else {
+            panic!()
+        };
         let (ho, wo) = (want.shape[2], want.shape[3]);
         let mut got = vec![f32::NAN; c * ho * wo];
         resize_bicubic(&input.data, c, h, w, ho, wo, &mut got);
@@ -107,11 +120,16 @@ fn interp_linear1d_align_corners() {
 
 #[test]
 fn avg_pool2d() {
-    for (case, k) in
-        [("avg_pool2d_k2", 2), ("avg_pool2d_k4", 4), ("avg_pool2d_k8", 8), ("avg_pool2d_k4_ragged", 4)]
-    {
+    for (case, k) in [
+        ("avg_pool2d_k2", 2),
+        ("avg_pool2d_k4", 4),
+        ("avg_pool2d_k8", 8),
+        ("avg_pool2d_k4_ragged", 4),
+    ] {
         let (input, want) = (t(case, "input"), t(case, "output"));
-        let [_, c, h, w] = input.shape[..] else { panic!() };
+        let [_, c, h, w] = input.shape[..] else {
+            panic!()
+        };
         let (ho, wo) = (h / k, w / k);
         let mut got = vec![f32::NAN; c * ho * wo];
         avg_pool_chw(&input.data, c, h, w, k, &mut got);
@@ -120,7 +138,12 @@ fn avg_pool2d() {
         let hwc = chw_to_hwc(&input.data, c, h, w);
         let mut o = vec![f32::NAN; ho * wo * c];
         avg_pool_hwc(&hwc, h, w, c, k, &mut o);
-        assert_close(&format!("{case} (hwc)"), &hwc_to_chw(&o, ho * wo, c), &want.data, REL);
+        assert_close(
+            &format!("{case} (hwc)"),
+            &hwc_to_chw(&o, ho * wo, c),
+            &want.data,
+            REL,
+        );
     }
 }
 
@@ -128,7 +151,9 @@ fn avg_pool2d() {
 fn max_pool2d_3x3_s2_p1() {
     let case = "max_pool2d_3x3_s2_p1";
     let (input, want) = (t(case, "input"), t(case, "output"));
-    let [_, c, h, w] = input.shape[..] else { panic!() };
+    let [_, c, h, w] = input.shape[..] else {
+        panic!()
+    };
     let mut got = vec![f32::NAN; want.data.len()];
     max_pool3x3_s2_p1(&input.data, c, h, w, &mut got);
     assert_close(case, &got, &want.data, 0.0);
@@ -136,9 +161,21 @@ fn max_pool2d_3x3_s2_p1() {
 
 fn conv_case(case: &str, stride: usize, pad: usize, groups: usize, bias: bool) {
     let (input, weight, want) = (t(case, "input"), t(case, "weight"), t(case, "output"));
-    let [_, cin, h, w] = input.shape[..] else { panic!() };
-    let [cout, _, kh, kw] = weight.shape[..] else { panic!() };
-    let cv = Conv2d { cin, cout, kh, kw, stride, pad, groups };
+    let [_, cin, h, w] = input.shape[..] else {
+        panic!()
+    };
+    let [cout, _, kh, kw] = weight.shape[..] else {
+        panic!()
+    };
+    let cv = Conv2d {
+        cin,
+        cout,
+        kh,
+        kw,
+        stride,
+        pad,
+        groups,
+    };
     let (ho, wo) = cv.out_size(h, w);
     assert_eq!([ho, wo], [want.shape[2], want.shape[3]], "{case}: out size");
     let b = bias.then(|| t(case, "bias").data.as_slice());
@@ -161,12 +198,27 @@ fn conv2d_cases() {
 #[test]
 fn convtranspose2x2_s2() {
     let case = "convtranspose2x2_s2";
-    let (input, weight, bias, want) =
-        (t(case, "input"), t(case, "weight"), t(case, "bias"), t(case, "output"));
-    let [_, cin, h, w] = input.shape[..] else { panic!() };
+    let (input, weight, bias, want) = (
+        t(case, "input"),
+        t(case, "weight"),
+        t(case, "bias"),
+        t(case, "output"),
+    );
+    let [_, cin, h, w] = input.shape[..] else {
+        panic!()
+    };
     let cout = weight.shape[1];
     let mut got = vec![f32::NAN; cout * 4 * h * w];
-    conv_transpose2x2_s2(&input.data, cin, h, w, &weight.data, cout, Some(&bias.data), &mut got);
+    conv_transpose2x2_s2(
+        &input.data,
+        cin,
+        h,
+        w,
+        &weight.data,
+        cout,
+        Some(&bias.data),
+        &mut got,
+    );
     assert_close(case, &got, &want.data, REL);
 }
 
@@ -192,7 +244,11 @@ fn layernorm() {
     for (case, eps) in [("layernorm_eps1e-5", 1e-5), ("layernorm_eps1e-6", 1e-6)] {
         let input = t(case, "input");
         let d = input.shape[1];
-        let (g, b, want) = (&t(case, "weight").data, &t(case, "bias").data, &t(case, "output").data);
+        let (g, b, want) = (
+            &t(case, "weight").data,
+            &t(case, "bias").data,
+            &t(case, "output").data,
+        );
         let mut got = input.data.clone();
         layer_norm(&mut got, d, g, b, eps);
         assert_close(case, &got, want, REL);
@@ -231,7 +287,17 @@ fn mha(
     assert_eq!(d * 3, bias.len());
     let proj = |x: &[f32], n: usize, part: usize| {
         let mut y = vec![f32::NAN; n * d];
-        linear(x, n, d, &w[part * d * d..][..d * d], d, Some(&bias[part * d..][..d]), Act::None, &mut y, par);
+        linear(
+            x,
+            n,
+            d,
+            &w[part * d * d..][..d * d],
+            d,
+            Some(&bias[part * d..][..d]),
+            Act::None,
+            &mut y,
+            par,
+        );
         y
     };
     let (qp, kp, vp) = (proj(q, b * nq, 0), proj(k, b * nk, 1), proj(v, b * nk, 2));
@@ -251,7 +317,10 @@ fn mha(
     let mut att = vec![f32::NAN; b * nq * d];
     attention(&qp, &kp, &vp, mask, &shape, &mut att, par);
     let mut out = vec![f32::NAN; b * nq * d];
-    let (ow, ob) = (&t(case, "out_proj_weight").data, &t(case, "out_proj_bias").data);
+    let (ow, ob) = (
+        &t(case, "out_proj_weight").data,
+        &t(case, "out_proj_bias").data,
+    );
     linear(&att, b * nq, d, ow, d, Some(ob), Act::None, &mut out, par);
     out
 }
@@ -268,7 +337,18 @@ fn mha_cross() {
     let [b, nq, _] = q.shape[..] else { panic!() };
     let nk = k.shape[1];
     for par in [Par::Seq, Par::Rayon(2)] {
-        let got = mha(case, &q.data, &k.data, &v.data, Some(&mask), b, nq, nk, 4, par);
+        let got = mha(
+            case,
+            &q.data,
+            &k.data,
+            &v.data,
+            Some(&mask),
+            b,
+            nq,
+            nk,
+            4,
+            par,
+        );
         assert_close(case, &got, &t(case, "output").data, REL);
     }
 }
@@ -284,7 +364,17 @@ fn mha_self_fastpath() {
     let w = "mha_cross";
     let (wi, bi) = (&t(w, "in_proj_weight").data, &t(w, "in_proj_bias").data);
     let mut qkv = vec![f32::NAN; b * n * 3 * d]; // (b·n, 3d)
-    linear(&x.data, b * n, d, wi, 3 * d, Some(bi), Act::None, &mut qkv, Par::Seq);
+    linear(
+        &x.data,
+        b * n,
+        d,
+        wi,
+        3 * d,
+        Some(bi),
+        Act::None,
+        &mut qkv,
+        Par::Seq,
+    );
     let heads = 4;
     let dh = d / heads;
     let shape = AttnShape {
@@ -300,12 +390,41 @@ fn mha_self_fastpath() {
         scale: 1.0 / (dh as f32).sqrt(),
     };
     let mut att = vec![f32::NAN; b * n * d];
-    attention(&qkv, &qkv[d..], &qkv[2 * d..], Some(&mask), &shape, &mut att, Par::Seq);
+    attention(
+        &qkv,
+        &qkv[d..],
+        &qkv[2 * d..],
+        Some(&mask),
+        &shape,
+        &mut att,
+        Par::Seq,
+    );
     let mut out = vec![f32::NAN; b * n * d];
-    linear(&att, b * n, d, &t(w, "out_proj_weight").data, d, Some(&t(w, "out_proj_bias").data), Act::None, &mut out, Par::Seq);
+    linear(
+        &att,
+        b * n,
+        d,
+        &t(w, "out_proj_weight").data,
+        d,
+        Some(&t(w, "out_proj_bias").data),
+        Act::None,
+        &mut out,
+        Par::Seq,
+    );
     assert_close(case, &out, &t(case, "output").data, REL);
     // and the composite path gives the same within tolerance
-    let composite = mha(w, &x.data, &x.data, &x.data, Some(&mask), b, n, n, heads, Par::Seq);
+    let composite = mha(
+        w,
+        &x.data,
+        &x.data,
+        &x.data,
+        Some(&mask),
+        b,
+        n,
+        n,
+        heads,
+        Par::Seq,
+    );
     assert_close(case, &composite, &t(case, "output").data, REL);
 }
 
@@ -322,7 +441,11 @@ fn msda_case(case: &str, heads: usize, points: usize, kpm: bool) {
     let nl = starts.len();
     let ref_levels = refp.shape[2]; // 1 (broadcast) or nl
     let levels: Vec<Level> = (0..nl)
-        .map(|l| Level { h: shapes[2 * l] as usize, w: shapes[2 * l + 1] as usize, start: starts[l] as usize })
+        .map(|l| Level {
+            h: shapes[2 * l] as usize,
+            w: shapes[2 * l + 1] as usize,
+            start: starts[l] as usize,
+        })
         .collect();
     let lin = |x: &[f32], m: usize, wname: &str, n: usize| {
         let mut y = vec![f32::NAN; m * n];
@@ -361,7 +484,17 @@ fn msda_case(case: &str, heads: usize, points: usize, kpm: bool) {
         }
     }
     let mut s = vec![f32::NAN; nq * d];
-    msda_sample(&v, &levels, heads, d / heads, points, nq, &loc, &attn, &mut s);
+    msda_sample(
+        &v,
+        &levels,
+        heads,
+        d / heads,
+        points,
+        nq,
+        &loc,
+        &attn,
+        &mut s,
+    );
     let mut out = lin(&s, nq, "output_proj", d);
     for (o, qv) in out.iter_mut().zip(&query.data) {
         *o += qv;
@@ -409,7 +542,17 @@ fn correlation4() {
         }
         l2_normalize_rows(&mut fl, c, 1e-12);
         let mut dots = vec![f32::NAN; n * hl * wl]; // (N, hl, wl)
-        linear(&qn, n, c, &fl, hl * wl, None, Act::None, &mut dots, Par::Seq);
+        linear(
+            &qn,
+            n,
+            c,
+            &fl,
+            hl * wl,
+            None,
+            Act::None,
+            &mut dots,
+            Par::Seq,
+        );
         let mut up = vec![f32::NAN; n * h * w]; // (N, H, W)
         resize_bilinear(&dots, n, hl, wl, h, w, false, &mut up);
         for (g, u) in got.iter_mut().zip(&up) {
@@ -454,5 +597,9 @@ fn topk_ties() {
     ws.sort_unstable();
     assert_eq!(gs, ws, "topk_ties index set");
     assert_eq!(got, vec![1, 3, 4, 7], "topk_ties: ties lower index first");
-    assert_eq!(argmax(row), t(case, "argmax").ints[0] as usize, "argmax = first maximum");
+    assert_eq!(
+        argmax(row),
+        t(case, "argmax").ints[0] as usize,
+        "argmax = first maximum"
+    );
 }

@@ -8,8 +8,12 @@ mod common;
 
 use common::rel_err;
 use trackon_kernels::Par;
-use trackon_kernels::activation::{gelu, gelu_slice_scalar, relu, relu_scalar, softmax_rows, softmax_rows_scalar};
-use trackon_kernels::gemm::{Act, MatMut, MatRef, gemm, gemm_blocked, gemm_faer, gemm_scalar, linear};
+use trackon_kernels::activation::{
+    gelu, gelu_slice_scalar, relu, relu_scalar, softmax_rows, softmax_rows_scalar,
+};
+use trackon_kernels::gemm::{
+    Act, MatMut, MatRef, gemm, gemm_blocked, gemm_faer, gemm_scalar, linear,
+};
 use trackon_kernels::norm::{layer_norm, layer_norm_scalar, layer_norm_to};
 
 /// Deterministic pseudo-random values in [-1, 1).
@@ -29,20 +33,48 @@ const SIZES: [usize; 9] = [1, 3, 7, 16, 63, 64, 65, 97, 1023];
 
 #[test]
 fn reports_isa() {
-    eprintln!("kernel ISA: {:?} (forced scalar: {})", trackon_kernels::cpu::isa(), trackon_kernels::cpu::forced_scalar());
+    eprintln!(
+        "kernel ISA: {:?} (forced scalar: {})",
+        trackon_kernels::cpu::isa(),
+        trackon_kernels::cpu::forced_scalar()
+    );
 }
 
 fn check_gemm(m: usize, n: usize, k: usize, trans_a: bool, trans_b: bool, beta: f32, par: Par) {
     let a = rand_vec(m * k, (m * 31 + k) as u64);
     let b = rand_vec(k * n, (k * 17 + n) as u64);
-    let av = if trans_a { MatRef::row_major(&a, k, m).t() } else { MatRef::row_major(&a, m, k) };
-    let bv = if trans_b { MatRef::row_major(&b, n, k).t() } else { MatRef::row_major(&b, k, n) };
+    let av = if trans_a {
+        MatRef::row_major(&a, k, m).t()
+    } else {
+        MatRef::row_major(&a, m, k)
+    };
+    let bv = if trans_b {
+        MatRef::row_major(&b, n, k).t()
+    } else {
+        MatRef::row_major(&b, k, n)
+    };
     // C with a padded row stride (a strided view)
     let ldc = n + 3;
     let c0 = rand_vec(m * ldc, 7);
     let mut want = c0.clone();
-    gemm_scalar(1.5, av, bv, beta, MatMut { data: &mut want, rows: m, cols: n, rs: ldc, cs: 1 });
-    let mut got = if beta == 0.0 { vec![f32::NAN; m * ldc] } else { c0.clone() };
+    gemm_scalar(
+        1.5,
+        av,
+        bv,
+        beta,
+        MatMut {
+            data: &mut want,
+            rows: m,
+            cols: n,
+            rs: ldc,
+            cs: 1,
+        },
+    );
+    let mut got = if beta == 0.0 {
+        vec![f32::NAN; m * ldc]
+    } else {
+        c0.clone()
+    };
     if beta == 0.0 {
         // padding must stay untouched even though C is not read
         for i in 0..m {
@@ -50,13 +82,45 @@ fn check_gemm(m: usize, n: usize, k: usize, trans_a: bool, trans_b: bool, beta: 
         }
     }
     let c_in = got.clone();
-    gemm(1.5, av, bv, beta, MatMut { data: &mut got, rows: m, cols: n, rs: ldc, cs: 1 }, par);
+    gemm(
+        1.5,
+        av,
+        bv,
+        beta,
+        MatMut {
+            data: &mut got,
+            rows: m,
+            cols: n,
+            rs: ldc,
+            cs: 1,
+        },
+        par,
+    );
     let e = rel_err(&got, &want);
-    assert!(e < 1e-5, "gemm {m}x{n}x{k} ta={trans_a} tb={trans_b} beta={beta} {par:?}: rel err {e:e}");
+    assert!(
+        e < 1e-5,
+        "gemm {m}x{n}x{k} ta={trans_a} tb={trans_b} beta={beta} {par:?}: rel err {e:e}"
+    );
     let mut got = c_in;
-    gemm_blocked(1.5, av, bv, beta, MatMut { data: &mut got, rows: m, cols: n, rs: ldc, cs: 1 }, par);
+    gemm_blocked(
+        1.5,
+        av,
+        bv,
+        beta,
+        MatMut {
+            data: &mut got,
+            rows: m,
+            cols: n,
+            rs: ldc,
+            cs: 1,
+        },
+        par,
+    );
     let e = rel_err(&got, &want);
-    assert!(e < 1e-5, "gemm_blocked {m}x{n}x{k} ta={trans_a} tb={trans_b} beta={beta} {par:?}: rel err {e:e}");
+    assert!(
+        e < 1e-5,
+        "gemm_blocked {m}x{n}x{k} ta={trans_a} tb={trans_b} beta={beta} {par:?}: rel err {e:e}"
+    );
 }
 
 #[test]
@@ -75,7 +139,12 @@ fn gemm_matches_scalar_awkward_shapes() {
 
 #[test]
 fn gemm_threads_match_scalar() {
-    for (m, n, k) in [(300, 200, 70), (97, 1023, 65), (1023, 64, 128), (6, 4000, 100)] {
+    for (m, n, k) in [
+        (300, 200, 70),
+        (97, 1023, 65),
+        (1023, 64, 128),
+        (6, 4000, 100),
+    ] {
         for beta in [0.0, 1.0, -0.5] {
             check_gemm(m, n, k, false, true, beta, Par::Rayon(2));
             check_gemm(m, n, k, true, false, beta, Par::Rayon(3));
@@ -92,13 +161,51 @@ fn gemm_column_major_c_and_faer() {
     let av = MatRef::row_major(&a, m, k);
     let bv = MatRef::row_major(&b, k, n);
     let mut want = vec![0.0; m * n];
-    gemm_scalar(1.0, av, bv, 0.0, MatMut { data: &mut want, rows: m, cols: n, rs: 1, cs: m });
+    gemm_scalar(
+        1.0,
+        av,
+        bv,
+        0.0,
+        MatMut {
+            data: &mut want,
+            rows: m,
+            cols: n,
+            rs: 1,
+            cs: m,
+        },
+    );
     for par in [Par::Seq, Par::Rayon(2)] {
         let mut got = vec![f32::NAN; m * n];
-        gemm(1.0, av, bv, 0.0, MatMut { data: &mut got, rows: m, cols: n, rs: 1, cs: m }, par);
+        gemm(
+            1.0,
+            av,
+            bv,
+            0.0,
+            MatMut {
+                data: &mut got,
+                rows: m,
+                cols: n,
+                rs: 1,
+                cs: m,
+            },
+            par,
+        );
         assert!(rel_err(&got, &want) < 1e-5);
         let mut gf = vec![f32::NAN; m * n];
-        gemm_faer(1.0, av, bv, 0.0, MatMut { data: &mut gf, rows: m, cols: n, rs: 1, cs: m }, par);
+        gemm_faer(
+            1.0,
+            av,
+            bv,
+            0.0,
+            MatMut {
+                data: &mut gf,
+                rows: m,
+                cols: n,
+                rs: 1,
+                cs: m,
+            },
+            par,
+        );
         assert!(rel_err(&gf, &want) < 1e-5);
     }
 }
@@ -106,16 +213,44 @@ fn gemm_column_major_c_and_faer() {
 #[test]
 fn gemm_k_zero_scales_c() {
     let mut c = vec![2.0f32; 12];
-    gemm(1.0, MatRef::row_major(&[], 3, 0), MatRef::row_major(&[], 0, 4), 0.5, MatMut::row_major(&mut c, 3, 4), Par::Seq);
+    gemm(
+        1.0,
+        MatRef::row_major(&[], 3, 0),
+        MatRef::row_major(&[], 0, 4),
+        0.5,
+        MatMut::row_major(&mut c, 3, 4),
+        Par::Seq,
+    );
     assert!(c.iter().all(|&v| v == 1.0));
     let mut c = vec![f32::NAN; 12];
-    gemm(1.0, MatRef::row_major(&[], 3, 0), MatRef::row_major(&[], 0, 4), 0.0, MatMut::row_major(&mut c, 3, 4), Par::Seq);
+    gemm(
+        1.0,
+        MatRef::row_major(&[], 3, 0),
+        MatRef::row_major(&[], 0, 4),
+        0.0,
+        MatMut::row_major(&mut c, 3, 4),
+        Par::Seq,
+    );
     assert!(c.iter().all(|&v| v == 0.0));
 }
 
-fn linear_ref(x: &[f32], m: usize, k: usize, w: &[f32], n: usize, bias: Option<&[f32]>, act: Act) -> Vec<f32> {
+fn linear_ref(
+    x: &[f32],
+    m: usize,
+    k: usize,
+    w: &[f32],
+    n: usize,
+    bias: Option<&[f32]>,
+    act: Act,
+) -> Vec<f32> {
     let mut y = vec![0.0; m * n];
-    gemm_scalar(1.0, MatRef::row_major(x, m, k), MatRef::row_major(w, n, k).t(), 0.0, MatMut::row_major(&mut y, m, n));
+    gemm_scalar(
+        1.0,
+        MatRef::row_major(x, m, k),
+        MatRef::row_major(w, n, k).t(),
+        0.0,
+        MatMut::row_major(&mut y, m, n),
+    );
     for row in y.chunks_exact_mut(n) {
         for (j, v) in row.iter_mut().enumerate() {
             if let Some(b) = bias {
@@ -133,7 +268,14 @@ fn linear_ref(x: &[f32], m: usize, k: usize, w: &[f32], n: usize, bias: Option<&
 
 #[test]
 fn linear_fused_epilogue_matches_scalar() {
-    for (m, k, n) in [(1, 64, 64), (7, 33, 17), (65, 64, 256), (405, 256, 1024), (13, 300, 16), (64, 1023, 3)] {
+    for (m, k, n) in [
+        (1, 64, 64),
+        (7, 33, 17),
+        (65, 64, 256),
+        (405, 256, 1024),
+        (13, 300, 16),
+        (64, 1023, 3),
+    ] {
         let x = rand_vec(m * k, 3);
         let w = rand_vec(n * k, 4);
         let b = rand_vec(n, 5);
@@ -144,7 +286,11 @@ fn linear_fused_epilogue_matches_scalar() {
                     let mut y = vec![f32::NAN; m * n];
                     linear(&x, m, k, &w, n, bias, act, &mut y, par);
                     let e = rel_err(&y, &want);
-                    assert!(e < 1e-5, "linear {m}x{k}->{n} {act:?} bias={} {par:?}: {e:e}", bias.is_some());
+                    assert!(
+                        e < 1e-5,
+                        "linear {m}x{k}->{n} {act:?} bias={} {par:?}: {e:e}",
+                        bias.is_some()
+                    );
                 }
             }
         }
@@ -157,7 +303,9 @@ fn gelu_matches_libm_erf() {
     // |gelu_simd − gelu_libm| ≤ 1e-6·|0.5x|·max(|1 + erf|, …) is implied by
     // erf within 1e-6 relative, checked directly below.
     let mut x: Vec<f32> = (-200_000..=200_000).map(|i| i as f32 * 5e-5).collect();
-    x.extend([0.0, -0.0, 1e-30, -1e-30, 5.9999, 6.0, 6.0001, 30.0, -30.0, 1e-8, 0.84375, 1.25, 2.857_143]);
+    x.extend([
+        0.0, -0.0, 1e-30, -1e-30, 5.9999, 6.0, 6.0001, 30.0, -30.0, 1e-8, 0.84375, 1.25, 2.857_143,
+    ]);
     let mut got = x.clone();
     gelu(&mut got);
     let mut want = x.clone();
@@ -196,16 +344,33 @@ fn relu_matches_scalar() {
 fn softmax_matches_scalar() {
     for n in SIZES {
         for rows in [1usize, 3] {
-            let v: Vec<f32> = rand_vec(n * rows, n as u64).iter().map(|t| t * 30.0).collect();
+            let v: Vec<f32> = rand_vec(n * rows, n as u64)
+                .iter()
+                .map(|t| t * 30.0)
+                .collect();
             let mut a = v.clone();
             let mut b = v.clone();
             softmax_rows(&mut a, n);
             softmax_rows_scalar(&mut b, n);
-            assert!(rel_err(&a, &b) < 1e-6, "softmax n={n}: {:e}", rel_err(&a, &b));
+            assert!(
+                rel_err(&a, &b) < 1e-6,
+                "softmax n={n}: {:e}",
+                rel_err(&a, &b)
+            );
         }
     }
     // -inf entries (masked logits)
-    let mut a = vec![f32::NEG_INFINITY, 1.0, 2.0, f32::NEG_INFINITY, 0.5, 0.0, -1.0, 3.0, 1.0];
+    let mut a = vec![
+        f32::NEG_INFINITY,
+        1.0,
+        2.0,
+        f32::NEG_INFINITY,
+        0.5,
+        0.0,
+        -1.0,
+        3.0,
+        1.0,
+    ];
     let mut b = a.clone();
     softmax_rows(&mut a, 9);
     softmax_rows_scalar(&mut b, 9);
@@ -215,14 +380,21 @@ fn softmax_matches_scalar() {
 #[test]
 fn layer_norm_matches_scalar() {
     for d in SIZES {
-        let x: Vec<f32> = rand_vec(d * 5, d as u64).iter().map(|t| t * 3.0 + 1.0).collect();
+        let x: Vec<f32> = rand_vec(d * 5, d as u64)
+            .iter()
+            .map(|t| t * 3.0 + 1.0)
+            .collect();
         let g = rand_vec(d, 11);
         let bt = rand_vec(d, 12);
         let mut a = x.clone();
         let mut b = x.clone();
         layer_norm(&mut a, d, &g, &bt, 1e-5);
         layer_norm_scalar(&mut b, d, &g, &bt, 1e-5);
-        assert!(rel_err(&a, &b) < 1e-5, "layer_norm d={d}: {:e}", rel_err(&a, &b));
+        assert!(
+            rel_err(&a, &b) < 1e-5,
+            "layer_norm d={d}: {:e}",
+            rel_err(&a, &b)
+        );
         let mut c = vec![f32::NAN; x.len()];
         layer_norm_to(&x, &mut c, d, &g, &bt, 1e-5);
         assert!(rel_err(&c, &b) < 1e-5);
@@ -231,10 +403,21 @@ fn layer_norm_matches_scalar() {
 
 use trackon_kernels::attention::{AttnShape, attention, attention_scalar};
 use trackon_kernels::conv::{Conv2d, avg_pool_hwc, conv_transpose2x2_s2, conv2d, conv2d_scalar};
-use trackon_kernels::sample::{Level, Padding, grid_sample_hwc, grid_sample_hwc_scalar, msda_sample, msda_sample_scalar};
+use trackon_kernels::sample::{
+    Level, Padding, grid_sample_hwc, grid_sample_hwc_scalar, msda_sample, msda_sample_scalar,
+};
 
 #[allow(clippy::too_many_arguments)]
-fn check_attention(batch: usize, nq: usize, nk: usize, heads: usize, dh: usize, packed: bool, masked: bool, par: Par) {
+fn check_attention(
+    batch: usize,
+    nq: usize,
+    nk: usize,
+    heads: usize,
+    dh: usize,
+    packed: bool,
+    masked: bool,
+    par: Par,
+) {
     let d = heads * dh;
     // packed: q, k, v are column blocks of one (rows, 3d) buffer
     let (ld, q, k, v);
@@ -252,14 +435,30 @@ fn check_attention(batch: usize, nq: usize, nk: usize, heads: usize, dh: usize, 
         v = rand_vec(batch * nk * ld, 3);
     }
     let q: Vec<f32> = q.iter().map(|x| x * 3.0).collect();
-    let mask: Vec<bool> = (0..batch * nk).map(|i| masked && (i % 3 == 1 || i / nk == batch - 1)).collect();
-    let s = AttnShape { batch, nq, nk, heads, dh, ldq: ld, ldk: ld, ldv: ld, ldo: d, scale: 1.0 / (dh as f32).sqrt() };
+    let mask: Vec<bool> = (0..batch * nk)
+        .map(|i| masked && (i % 3 == 1 || i / nk == batch - 1))
+        .collect();
+    let s = AttnShape {
+        batch,
+        nq,
+        nk,
+        heads,
+        dh,
+        ldq: ld,
+        ldk: ld,
+        ldv: ld,
+        ldo: d,
+        scale: 1.0 / (dh as f32).sqrt(),
+    };
     let mut want = vec![f32::NAN; batch * nq * d];
     attention_scalar(&q, &k, &v, masked.then_some(&mask[..]), &s, &mut want);
     let mut got = vec![f32::NAN; batch * nq * d];
     attention(&q, &k, &v, masked.then_some(&mask[..]), &s, &mut got, par);
     let e = rel_err(&got, &want);
-    assert!(e < 1e-5, "attention b{batch} nq{nq} nk{nk} h{heads} dh{dh} packed={packed} masked={masked}: {e:e}");
+    assert!(
+        e < 1e-5,
+        "attention b{batch} nq{nq} nk{nk} h{heads} dh{dh} packed={packed} masked={masked}: {e:e}"
+    );
     if masked {
         // the last batch is fully masked → zeros
         assert!(got[(batch - 1) * nq * d..].iter().all(|&x| x == 0.0));
@@ -268,7 +467,16 @@ fn check_attention(batch: usize, nq: usize, nk: usize, heads: usize, dh: usize, 
 
 #[test]
 fn attention_matches_scalar() {
-    for (batch, nq, nk) in [(1, 1, 1), (2, 3, 7), (3, 5, 63), (1, 7, 64), (2, 65, 65), (1, 33, 1023), (40, 49, 49), (5, 1, 7)] {
+    for (batch, nq, nk) in [
+        (1, 1, 1),
+        (2, 3, 7),
+        (3, 5, 63),
+        (1, 7, 64),
+        (2, 65, 65),
+        (1, 33, 1023),
+        (40, 49, 49),
+        (5, 1, 7),
+    ] {
         for (heads, dh) in [(1, 8), (8, 32), (4, 8), (2, 7), (3, 40)] {
             for masked in [false, true] {
                 check_attention(batch, nq, nk, heads, dh, false, masked, Par::Seq);
@@ -281,7 +489,28 @@ fn attention_matches_scalar() {
 
 #[test]
 fn msda_matches_scalar() {
-    let levels = [Level { h: 24, w: 32, start: 0 }, Level { h: 12, w: 16, start: 768 }, Level { h: 6, w: 8, start: 960 }, Level { h: 3, w: 4, start: 1008 }];
+    let levels = [
+        Level {
+            h: 24,
+            w: 32,
+            start: 0,
+        },
+        Level {
+            h: 12,
+            w: 16,
+            start: 768,
+        },
+        Level {
+            h: 6,
+            w: 8,
+            start: 960,
+        },
+        Level {
+            h: 3,
+            w: 4,
+            start: 1008,
+        },
+    ];
     let nv = 1020;
     for (heads, dh) in [(8, 32), (6, 16), (8, 8), (2, 7), (1, 65), (4, 64)] {
         for (nl, points, nq) in [(4, 4, 37), (1, 4, 5), (3, 1, 1)] {
@@ -292,11 +521,34 @@ fn msda_matches_scalar() {
             let loc: Vec<f32> = rand_vec(2 * n, 6).iter().map(|x| 0.5 + 0.7 * x).collect();
             let attn: Vec<f32> = rand_vec(n, 7).iter().map(|x| x.abs()).collect();
             let mut want = vec![f32::NAN; nq * ld];
-            msda_sample_scalar(&value, &levels[..nl], heads, dh, points, nq, &loc, &attn, &mut want);
+            msda_sample_scalar(
+                &value,
+                &levels[..nl],
+                heads,
+                dh,
+                points,
+                nq,
+                &loc,
+                &attn,
+                &mut want,
+            );
             let mut got = vec![f32::NAN; nq * ld];
-            msda_sample(&value, &levels[..nl], heads, dh, points, nq, &loc, &attn, &mut got);
+            msda_sample(
+                &value,
+                &levels[..nl],
+                heads,
+                dh,
+                points,
+                nq,
+                &loc,
+                &attn,
+                &mut got,
+            );
             let e = rel_err(&got, &want);
-            assert!(e < 1e-6, "msda heads {heads} dh {dh} L{nl} P{points}: {e:e}");
+            assert!(
+                e < 1e-6,
+                "msda heads {heads} dh {dh} L{nl} P{points}: {e:e}"
+            );
         }
     }
 }
@@ -330,7 +582,15 @@ fn conv2d_matches_scalar() {
         (64, 64, 3, 1, 1, 1, 24, 32),
     ];
     for (cin, cout, kk, stride, pad, groups, h, w) in cases {
-        let cv = Conv2d { cin, cout, kh: kk, kw: kk, stride, pad, groups };
+        let cv = Conv2d {
+            cin,
+            cout,
+            kh: kk,
+            kw: kk,
+            stride,
+            pad,
+            groups,
+        };
         let (ho, wo) = cv.out_size(h, w);
         let x = rand_vec(cin * h * w, 10);
         let wt = rand_vec(cout * cin / groups * kk * kk, 11);
@@ -359,7 +619,8 @@ fn conv_transpose_and_avg_pool_match_naive() {
             for j in 0..2 * w {
                 let mut s = b[o];
                 for c in 0..cin {
-                    s += x[(c * h + i / 2) * w + j / 2] * wt[((c * cout + o) * 2 + i % 2) * 2 + j % 2];
+                    s += x[(c * h + i / 2) * w + j / 2]
+                        * wt[((c * cout + o) * 2 + i % 2) * 2 + j % 2];
                 }
                 let g = got[(o * 2 * h + i) * 2 * w + j];
                 assert!((g - s).abs() < 1e-5, "convT ({o},{i},{j}): {g} vs {s}");

@@ -3,6 +3,7 @@
 pub mod backbone;
 pub mod checkpoint;
 pub mod engine;
+pub mod eval;
 pub mod config;
 pub mod layers;
 pub mod tracker;

@@ -50,7 +50,7 @@ pub(crate) unsafe fn head_block(
     let mut acc = vec![0.0f32; nqb * dh]; // (nqb, dh) running numerators
     let mut kt = vec![0.0f32; dh * KB]; // (dh, KB) transposed K tile
     let mut bias = [0.0f32; KB]; // 0 or −inf per key of the tile
-    let mut p = [0.0f32; KB];
+    let mut p2 = [[0.0f32; KB]; 2]; // probabilities of the query pair
     let vscale = _mm256_set1_ps(s.scale);
     for t0 in (0..s.nk).step_by(KB) {
         let kb = (s.nk - t0).min(KB);
@@ -70,66 +70,50 @@ pub(crate) unsafe fn head_block(
             }
         }
         let nv = kb.div_ceil(8); // score vectors in this tile
-        for qi in 0..nqb {
-            let qr = &q[(b * s.nq + i0 + qi) * s.ldq + c0..][..dh];
-            // scores, 4 vectors (32 keys) at a time
-            let mut tmax = f32::NEG_INFINITY;
-            let mut jv = 0;
-            while jv < nv {
-                let w = if nv - jv >= 4 { 4 } else { 1 };
-                // SAFETY: (jv + w)·8 ≤ KB for kt rows, bias and p.
-                let m = unsafe {
-                    if w == 4 {
-                        score_group::<4>(qr, &kt, jv * 8, vscale, &bias, &mut p)
-                    } else {
-                        score_group::<1>(qr, &kt, jv * 8, vscale, &bias, &mut p)
-                    }
-                };
-                tmax = tmax.max(m);
-                jv += w;
-            }
-            if tmax == f32::NEG_INFINITY {
-                continue;
-            }
-            let m_new = mx[qi].max(tmax);
-            let corr = if mx[qi] == f32::NEG_INFINITY { 0.0 } else { libm::expf(mx[qi] - m_new) };
-            mx[qi] = m_new;
-            let vmn = _mm256_set1_ps(m_new);
-            let mut vs = _mm256_setzero_ps();
-            for x in 0..nv {
-                // SAFETY: x·8 + 8 ≤ KB.
-                unsafe {
-                    let e = exp_ps(_mm256_sub_ps(_mm256_loadu_ps(p.as_ptr().add(8 * x)), vmn));
-                    vs = _mm256_add_ps(vs, e);
-                    _mm256_storeu_ps(p.as_mut_ptr().add(8 * x), e);
-                }
-            }
-            sum[qi] = sum[qi] * corr + hsum(vs);
-            // numerators: acc = acc·corr + Σ_j p_j v_j, 32 columns at a time
-            let ar = &mut acc[qi * dh..(qi + 1) * dh];
-            let vcorr = _mm256_set1_ps(corr);
-            let mut d0 = 0;
-            let vbase = (b * s.nk + t0) * s.ldv + c0;
-            while d0 + 8 <= dh {
-                let w = if dh - d0 >= 32 { 4 } else { 1 };
-                // SAFETY: d0 + 8w ≤ dh; rows t0..t0+kb of v hold dh columns
-                // from c0 (v is a checked slice, indexed below).
-                unsafe {
-                    if w == 4 {
-                        pv_group::<4>(&p[..kb], v, vbase + d0, s.ldv, vcorr, &mut ar[d0..d0 + 32]);
-                    } else {
-                        pv_group::<1>(&p[..kb], v, vbase + d0, s.ldv, vcorr, &mut ar[d0..d0 + 8]);
-                    }
-                }
-                d0 += 8 * w;
-            }
-            for d in d0..dh {
-                let mut t = ar[d] * corr;
-                for (j, &pj) in p.iter().enumerate().take(kb) {
-                    t += pj * v[(b * s.nk + t0 + j) * s.ldv + c0 + d];
-                }
-                ar[d] = t;
-            }
+        let vbase = (b * s.nk + t0) * s.ldv + c0;
+        let qrow = |qi: usize| (b * s.nq + i0 + qi) * s.ldq + c0;
+        let t = Tile {
+            kt: &kt,
+            kb,
+            nv,
+            vscale,
+            bias: &bias,
+            v,
+            vbase,
+            ldv: s.ldv,
+            dh,
+        };
+        let mut qi = 0;
+        // two queries at a time share every K and V load (8 accumulators)
+        while qi + 2 <= nqb {
+            let qs = [&q[qrow(qi)..][..dh], &q[qrow(qi + 1)..][..dh]];
+            // SAFETY: AVX2+FMA (this function's contract); slices sized above.
+            unsafe {
+                tile_step::<2>(
+                    &t,
+                    qs,
+                    &mut p2,
+                    &mut mx[qi..qi + 2],
+                    &mut sum[qi..qi + 2],
+                    &mut acc[qi * dh..(qi + 2) * dh],
+                )
+            };
+            qi += 2;
+        }
+        if qi < nqb {
+            let qs = [&q[qrow(qi)..][..dh]];
+            let p1: &mut [[f32; KB]; 1] = (&mut p2[..1]).try_into().expect("one row");
+            // SAFETY: as above.
+            unsafe {
+                tile_step::<1>(
+                    &t,
+                    qs,
+                    p1,
+                    &mut mx[qi..qi + 1],
+                    &mut sum[qi..qi + 1],
+                    &mut acc[qi * dh..(qi + 1) * dh],
+                )
+            };
         }
     }
     for qi in 0..nqb {
@@ -143,68 +127,199 @@ pub(crate) unsafe fn head_block(
     }
 }
 
-/// Scores of `8·W` keys starting at tile column `j0`: `p = scale·q·kᵀ + bias`;
-/// returns their max.
-///
-/// # Safety
-/// AVX2+FMA; `j0 + 8·W ≤ KB`, `kt` holds `q.len()` rows of `KB`.
-#[inline]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn score_group<const W: usize>(
-    q: &[f32],
-    kt: &[f32],
-    j0: usize,
+/// One key tile: the transposed K tile and where the V rows are.
+struct Tile<'a> {
+    kt: &'a [f32],
+    kb: usize,
+    nv: usize,
     vscale: __m256,
-    bias: &[f32; KB],
-    p: &mut [f32; KB],
-) -> f32 {
-    let mut a = [_mm256_setzero_ps(); W];
-    for (d, &qd) in q.iter().enumerate() {
-        let qb = _mm256_set1_ps(qd);
-        let row = kt[d * KB + j0..d * KB + j0 + 8 * W].as_ptr();
-        for (x, av) in a.iter_mut().enumerate() {
-            // SAFETY: 8x + 8 ≤ 8W, inside the sliced row.
-            *av = _mm256_fmadd_ps(qb, unsafe { _mm256_loadu_ps(row.add(8 * x)) }, *av);
-        }
-    }
-    let mut vm = _mm256_set1_ps(f32::NEG_INFINITY);
-    for (x, av) in a.iter().enumerate() {
-        let o = j0 + 8 * x;
-        // SAFETY: o + 8 ≤ KB.
-        unsafe {
-            let sc = _mm256_fmadd_ps(*av, vscale, _mm256_loadu_ps(bias.as_ptr().add(o)));
-            vm = _mm256_max_ps(vm, sc);
-            _mm256_storeu_ps(p.as_mut_ptr().add(o), sc);
-        }
-    }
-    hmax(vm)
+    bias: &'a [f32; KB],
+    v: &'a [f32],
+    vbase: usize,
+    ldv: usize,
+    dh: usize,
 }
 
-/// `acc = acc·corr + Σ_j p_j · v[base + j·ldv ..][..8·W]` over the tile.
+/// Online-softmax update of `Q` consecutive queries with one key tile:
+/// scores, running max / sum (`mx`, `sum`, length `Q`) and the numerators
+/// `acc` (`Q × dh`).
 ///
 /// # Safety
-/// AVX2+FMA; `acc.len() == 8·W`. `v` is indexed through checked slices.
+/// AVX2+FMA must be available; `q[i].len() == dh`, `acc.len() == Q·dh`.
 #[inline]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn pv_group<const W: usize>(p: &[f32], v: &[f32], base: usize, ldv: usize, vcorr: __m256, acc: &mut [f32]) {
-    let mut o = [_mm256_setzero_ps(); W];
-    for (x, ov) in o.iter_mut().enumerate() {
-        // SAFETY: 8x + 8 ≤ 8W = acc.len().
-        *ov = _mm256_mul_ps(vcorr, unsafe { _mm256_loadu_ps(acc.as_ptr().add(8 * x)) });
+unsafe fn tile_step<const Q: usize>(
+    t: &Tile<'_>,
+    q: [&[f32]; Q],
+    p: &mut [[f32; KB]; Q],
+    mx: &mut [f32],
+    sum: &mut [f32],
+    acc: &mut [f32],
+) {
+    let dh = t.dh;
+    let mut tmax = [f32::NEG_INFINITY; Q];
+    let mut jv = 0;
+    while jv < t.nv {
+        let w = if t.nv - jv >= 4 { 4 } else { 1 };
+        // SAFETY: (jv + w)·8 ≤ KB for kt rows, bias and p.
+        let m = unsafe {
+            if w == 4 {
+                score_group::<Q, 4>(&q, t, jv * 8, p)
+            } else {
+                score_group::<Q, 1>(&q, t, jv * 8, p)
+            }
+        };
+        for (a, b) in tmax.iter_mut().zip(m) {
+            *a = a.max(b);
+        }
+        jv += w;
     }
-    for (j, &pj) in p.iter().enumerate() {
-        if pj == 0.0 {
+    let mut corr = [1.0f32; Q];
+    for x in 0..Q {
+        if tmax[x] == f32::NEG_INFINITY {
+            // every key of the tile masked for this query: no change
+            p[x][..t.kb].fill(0.0);
             continue;
         }
-        let vr = v[base + j * ldv..base + j * ldv + 8 * W].as_ptr();
-        let pb = _mm256_set1_ps(pj);
-        for (x, ov) in o.iter_mut().enumerate() {
-            // SAFETY: 8x + 8 ≤ 8W, inside the sliced row.
-            *ov = _mm256_fmadd_ps(pb, unsafe { _mm256_loadu_ps(vr.add(8 * x)) }, *ov);
+        let m_new = mx[x].max(tmax[x]);
+        corr[x] = if mx[x] == f32::NEG_INFINITY {
+            0.0
+        } else {
+            libm::expf(mx[x] - m_new)
+        };
+        mx[x] = m_new;
+        let vmn = _mm256_set1_ps(m_new);
+        let mut vs = _mm256_setzero_ps();
+        for y in 0..t.nv {
+            // SAFETY: y·8 + 8 ≤ KB.
+            unsafe {
+                let e = exp_ps(_mm256_sub_ps(
+                    _mm256_loadu_ps(p[x].as_ptr().add(8 * y)),
+                    vmn,
+                ));
+                vs = _mm256_add_ps(vs, e);
+                _mm256_storeu_ps(p[x].as_mut_ptr().add(8 * y), e);
+            }
+        }
+        sum[x] = sum[x] * corr[x] + hsum(vs);
+    }
+    let vcorr = corr.map(|c| _mm256_set1_ps(c));
+    let mut d0 = 0;
+    while d0 + 8 <= dh {
+        let w = if dh - d0 >= 32 { 4 } else { 1 };
+        // SAFETY: d0 + 8w ≤ dh; v rows are read through checked slices.
+        unsafe {
+            if w == 4 {
+                pv_group::<Q, 4>(p, t, d0, &vcorr, acc);
+            } else {
+                pv_group::<Q, 1>(p, t, d0, &vcorr, acc);
+            }
+        }
+        d0 += 8 * w;
+    }
+    for x in 0..Q {
+        for d in d0..dh {
+            let mut a = acc[x * dh + d] * corr[x];
+            for (j, &pj) in p[x].iter().enumerate().take(t.kb) {
+                a += pj * t.v[t.vbase + j * t.ldv + d];
+            }
+            acc[x * dh + d] = a;
         }
     }
-    for (x, ov) in o.iter().enumerate() {
-        // SAFETY: 8x + 8 ≤ acc.len().
-        unsafe { _mm256_storeu_ps(acc.as_mut_ptr().add(8 * x), *ov) };
+}
+
+/// Scores of `8·W` keys from tile column `j0` for `Q` queries:
+/// `p = scale·q·kᵀ + bias`; returns each query's max over them.
+///
+/// # Safety
+/// AVX2+FMA; `j0 + 8·W ≤ KB`, `t.kt` holds `dh` rows of `KB`.
+#[inline]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn score_group<const Q: usize, const W: usize>(
+    q: &[&[f32]; Q],
+    t: &Tile<'_>,
+    j0: usize,
+    p: &mut [[f32; KB]; Q],
+) -> [f32; Q] {
+    let mut a = [[_mm256_setzero_ps(); W]; Q];
+    for d in 0..t.dh {
+        let row = t.kt[d * KB + j0..d * KB + j0 + 8 * W].as_ptr();
+        let mut kv = [_mm256_setzero_ps(); W];
+        for (x, k) in kv.iter_mut().enumerate() {
+            // SAFETY: 8x + 8 ≤ 8W, inside the sliced row.
+            *k = unsafe { _mm256_loadu_ps(row.add(8 * x)) };
+        }
+        for (qa, qr) in a.iter_mut().zip(q) {
+            let qb = _mm256_set1_ps(qr[d]);
+            for (av, k) in qa.iter_mut().zip(&kv) {
+                *av = _mm256_fmadd_ps(qb, *k, *av);
+            }
+        }
+    }
+    let mut out = [f32::NEG_INFINITY; Q];
+    for ((qa, pr), o) in a.iter().zip(p.iter_mut()).zip(out.iter_mut()) {
+        let mut vm = _mm256_set1_ps(f32::NEG_INFINITY);
+        for (x, av) in qa.iter().enumerate() {
+            let off = j0 + 8 * x;
+            // SAFETY: off + 8 ≤ KB.
+            unsafe {
+                let sc = _mm256_fmadd_ps(*av, t.vscale, _mm256_loadu_ps(t.bias.as_ptr().add(off)));
+                vm = _mm256_max_ps(vm, sc);
+                _mm256_storeu_ps(pr.as_mut_ptr().add(off), sc);
+            }
+        }
+        *o = hmax(vm);
+    }
+    out
+}
+
+/// `acc[x] = acc[x]·corr[x] + Σ_j p[x][j] · v_j[d0 ..][..8·W]` for `Q`
+/// queries over the tile (keys whose probability is 0 for every query are
+/// skipped, as masked keys are in the scalar path).
+///
+/// # Safety
+/// AVX2+FMA; `d0 + 8·W ≤ dh`, `acc.len() == Q·dh`.
+#[inline]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn pv_group<const Q: usize, const W: usize>(
+    p: &[[f32; KB]; Q],
+    t: &Tile<'_>,
+    d0: usize,
+    vcorr: &[__m256; Q],
+    acc: &mut [f32],
+) {
+    let dh = t.dh;
+    let mut o = [[_mm256_setzero_ps(); W]; Q];
+    for (x, qo) in o.iter_mut().enumerate() {
+        let ar = &acc[x * dh + d0..x * dh + d0 + 8 * W];
+        for (y, ov) in qo.iter_mut().enumerate() {
+            // SAFETY: 8y + 8 ≤ 8W = ar.len().
+            *ov = _mm256_mul_ps(vcorr[x], unsafe { _mm256_loadu_ps(ar.as_ptr().add(8 * y)) });
+        }
+    }
+    for j in 0..t.kb {
+        if p.iter().all(|r| r[j] == 0.0) {
+            continue;
+        }
+        let base = t.vbase + j * t.ldv + d0;
+        let vr = t.v[base..base + 8 * W].as_ptr();
+        let mut vv = [_mm256_setzero_ps(); W];
+        for (y, vy) in vv.iter_mut().enumerate() {
+            // SAFETY: 8y + 8 ≤ 8W, inside the sliced row.
+            *vy = unsafe { _mm256_loadu_ps(vr.add(8 * y)) };
+        }
+        for (qo, pr) in o.iter_mut().zip(p) {
+            let pb = _mm256_set1_ps(pr[j]);
+            for (ov, vy) in qo.iter_mut().zip(&vv) {
+                *ov = _mm256_fmadd_ps(pb, *vy, *ov);
+            }
+        }
+    }
+    for (x, qo) in o.iter().enumerate() {
+        let ar = &mut acc[x * dh + d0..x * dh + d0 + 8 * W];
+        for (y, ov) in qo.iter().enumerate() {
+            // SAFETY: 8y + 8 ≤ ar.len().
+            unsafe { _mm256_storeu_ps(ar.as_mut_ptr().add(8 * y), *ov) };
+        }
     }
 }

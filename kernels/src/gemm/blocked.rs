@@ -32,7 +32,10 @@ pub(crate) struct Epilogue<'a> {
 
 impl Epilogue<'_> {
     /// No bias, no activation.
-    pub const NONE: Epilogue<'static> = Epilogue { bias: None, act: Act::None };
+    pub const NONE: Epilogue<'static> = Epilogue {
+        bias: None,
+        act: Act::None,
+    };
 }
 
 /// A register-tile kernel: `tile = Σ_p a[p·MR + i] · b[p·NR + j]` over `kc`
@@ -90,7 +93,10 @@ impl CPtr {
     /// The same view starting `n` elements further.
     #[inline]
     pub fn offset(self, n: usize) -> CPtr {
-        CPtr { ptr: self.ptr.wrapping_add(n), ..self }
+        CPtr {
+            ptr: self.ptr.wrapping_add(n),
+            ..self
+        }
     }
     #[inline]
     fn at(self, i: usize, j: usize) -> *mut f32 {
@@ -101,6 +107,63 @@ impl CPtr {
 /// Packs `a[i0.., p0..]` (`mc × kc`) into MR-row panels `[panel][p][i]`,
 /// zero-padding the last panel.
 fn pack_a(a: &MatRef<'_>, i0: usize, mc: usize, p0: usize, kc: usize, mr: usize, dst: &mut [f32]) {
+    match mr {
+        6 => pack_a_fixed::<6>(a, i0, mc, p0, kc, dst),
+        4 => pack_a_fixed::<4>(a, i0, mc, p0, kc, dst),
+        _ => pack_a_any(a, i0, mc, p0, kc, mr, dst),
+    }
+}
+
+/// [`pack_a`] for a compile-time panel height: full panels of a row-major
+/// A read `MR` rows side by side and write the panel contiguously.
+fn pack_a_fixed<const MR: usize>(
+    a: &MatRef<'_>,
+    i0: usize,
+    mc: usize,
+    p0: usize,
+    kc: usize,
+    dst: &mut [f32],
+) {
+    let full = mc / MR;
+    if a.cs != 1 {
+        return pack_a_any(a, i0, mc, p0, kc, MR, dst);
+    }
+    for pi in 0..full {
+        let rows: [&[f32]; MR] = core::array::from_fn(|i| {
+            let base = (i0 + pi * MR + i) * a.rs + p0;
+            &a.data[base..base + kc]
+        });
+        let d = &mut dst[pi * MR * kc..(pi + 1) * MR * kc];
+        for (p, col) in d.chunks_exact_mut(MR).enumerate() {
+            for (c, r) in col.iter_mut().zip(&rows) {
+                *c = r[p];
+            }
+        }
+    }
+    if full * MR < mc {
+        let off = full * MR * kc;
+        pack_a_any(
+            a,
+            i0 + full * MR,
+            mc - full * MR,
+            p0,
+            kc,
+            MR,
+            &mut dst[off..],
+        );
+    }
+}
+
+/// [`pack_a`] for any panel height and strides.
+fn pack_a_any(
+    a: &MatRef<'_>,
+    i0: usize,
+    mc: usize,
+    p0: usize,
+    kc: usize,
+    mr: usize,
+    dst: &mut [f32],
+) {
     let panels = mc.div_ceil(mr);
     for pi in 0..panels {
         let rows = (mc - pi * mr).min(mr);
@@ -219,7 +282,10 @@ pub(crate) unsafe fn gemm_seq<K: MicroKernel>(
                 // SAFETY: F8 is 8 plain f32s with no padding, so the buffer is
                 // a valid, exclusively borrowed f32 slice of 8× its length.
                 let bflat: &mut [f32] = unsafe {
-                    core::slice::from_raw_parts_mut(bpack.as_mut_ptr().cast::<f32>(), bpack.len() * 8)
+                    core::slice::from_raw_parts_mut(
+                        bpack.as_mut_ptr().cast::<f32>(),
+                        bpack.len() * 8,
+                    )
                 };
                 pack_b(b, pc, kc, jc, nc, nr, bflat);
             }
@@ -244,20 +310,42 @@ pub(crate) unsafe fn gemm_seq<K: MicroKernel>(
                             // SAFETY: full tile inside the caller's block, unit
                             // column stride; packed panels sized as required.
                             unsafe {
-                                kern.run(kc, ap, bp, c.at(i, j), c.rs, alpha, beta_eff, bias_ptr, last && relu);
+                                kern.run(
+                                    kc,
+                                    ap,
+                                    bp,
+                                    c.at(i, j),
+                                    c.rs,
+                                    alpha,
+                                    beta_eff,
+                                    bias_ptr,
+                                    last && relu,
+                                );
                             }
                             if last && gelu {
                                 for r in 0..mr {
                                     // SAFETY: row r of the tile, nr contiguous
                                     // elements we exclusively own.
-                                    let row = unsafe { core::slice::from_raw_parts_mut(c.at(i + r, j), nr) };
+                                    let row = unsafe {
+                                        core::slice::from_raw_parts_mut(c.at(i + r, j), nr)
+                                    };
                                     kern.gelu(row);
                                 }
                             }
                         } else {
                             // SAFETY: tmp holds mr·nr ≥ tile floats, row stride nr.
                             unsafe {
-                                kern.run(kc, ap, bp, tmp.as_mut_ptr(), nr, 1.0, 0.0, core::ptr::null(), false);
+                                kern.run(
+                                    kc,
+                                    ap,
+                                    bp,
+                                    tmp.as_mut_ptr(),
+                                    nr,
+                                    1.0,
+                                    0.0,
+                                    core::ptr::null(),
+                                    false,
+                                );
                             }
                             for r in 0..rows {
                                 for cc in 0..cols {
@@ -266,7 +354,11 @@ pub(crate) unsafe fn gemm_seq<K: MicroKernel>(
                                     unsafe {
                                         let old = if beta_eff == 0.0 { 0.0 } else { beta_eff * *p };
                                         let v = alpha * tmp[r * nr + cc] + old;
-                                        *p = if last { finish_no_gelu(v, j + cc, epi) } else { v };
+                                        *p = if last {
+                                            finish_no_gelu(v, j + cc, epi)
+                                        } else {
+                                            v
+                                        };
                                     }
                                 }
                                 if last && gelu {
@@ -299,7 +391,11 @@ fn finish_no_gelu(v: f32, j: usize, epi: &Epilogue<'_>) -> f32 {
 #[inline]
 fn finish(v: f32, j: usize, epi: &Epilogue<'_>) -> f32 {
     let v = finish_no_gelu(v, j, epi);
-    if epi.act == Act::Gelu { crate::activation::gelu_scalar(v) } else { v }
+    if epi.act == Act::Gelu {
+        crate::activation::gelu_scalar(v)
+    } else {
+        v
+    }
 }
 
 /// Portable 4×8 register tile (the scalar path; plain Rust the compiler may
@@ -323,7 +419,10 @@ impl MicroKernel for Portable {
     ) {
         // SAFETY: the caller guarantees kc·MR and kc·NR readable floats.
         let (a, b) = unsafe {
-            (core::slice::from_raw_parts(a, kc * Self::MR), core::slice::from_raw_parts(b, kc * Self::NR))
+            (
+                core::slice::from_raw_parts(a, kc * Self::MR),
+                core::slice::from_raw_parts(b, kc * Self::NR),
+            )
         };
         let mut acc = [[0.0f32; 8]; 4];
         for (ap, bp) in a.chunks_exact(4).zip(b.chunks_exact(8)) {

@@ -26,52 +26,97 @@ pub(crate) unsafe fn msda_sample(
 ) {
     let nl = levels.len();
     let ld = heads * dh;
-    // (offset of the tap's head block in `value`, weight)
-    let mut taps: Vec<(usize, f32)> = Vec::with_capacity(nl * points * 4);
-    for q in 0..nq {
-        for hd in 0..heads {
-            taps.clear();
-            for (l, lv) in levels.iter().enumerate() {
-                for p in 0..points {
-                    let i = ((q * heads + hd) * nl + l) * points + p;
-                    let gx = 2.0 * loc[2 * i] - 1.0;
-                    let gy = 2.0 * loc[2 * i + 1] - 1.0;
-                    let ix = ((gx + 1.0) * lv.w as f32 - 1.0) / 2.0;
-                    let iy = ((gy + 1.0) * lv.h as f32 - 1.0) / 2.0;
-                    if !(ix.is_finite() && iy.is_finite()) {
+    // Taps of one query, all heads: (offset of the tap's head block in
+    // `value`, weight), head `hd` owning `taps[ends[hd-1]..ends[hd]]`. Two
+    // buffers: the next query's taps are formed (and their rows prefetched)
+    // before the current query is accumulated, hiding the gather latency.
+    let mut taps: [Vec<(usize, f32)>; 2] =
+        [Vec::with_capacity(heads * nl * points * 4), Vec::new()];
+    taps[1].reserve(heads * nl * points * 4);
+    let mut ends = [alloc::vec![0usize; heads], alloc::vec![0usize; heads]];
+    // per item (level, point) of one head: level width, height, start row
+    let per_head = nl * points;
+    let item_lv: Vec<Level> = (0..per_head).map(|k| levels[k / points]).collect();
+    let form = |q: usize, taps: &mut Vec<(usize, f32)>, ends: &mut [usize]| {
+        taps.clear();
+        for (hd, end) in ends.iter_mut().enumerate() {
+            let base = (q * heads + hd) * per_head;
+            let mut k = 0;
+            while k + 8 <= per_head {
+                // SAFETY: items base + k .. base + k + 8 exist in loc / attn
+                // (bounds checked on the slices inside).
+                unsafe {
+                    form8(
+                        value,
+                        ld,
+                        hd * dh,
+                        dh,
+                        &item_lv[k..k + 8],
+                        &loc[2 * (base + k)..2 * (base + k + 8)],
+                        &attn[base + k..base + k + 8],
+                        taps,
+                    )
+                };
+                k += 8;
+            }
+            for kk in k..per_head {
+                let i = base + kk;
+                let lv = item_lv[kk];
+                let gx = 2.0 * loc[2 * i] - 1.0;
+                let gy = 2.0 * loc[2 * i + 1] - 1.0;
+                let ix = ((gx + 1.0) * lv.w as f32 - 1.0) / 2.0;
+                let iy = ((gy + 1.0) * lv.h as f32 - 1.0) / 2.0;
+                if !(ix.is_finite() && iy.is_finite()) {
+                    continue;
+                }
+                let x0 = libm::floorf(ix);
+                let y0 = libm::floorf(iy);
+                let fx = ix - x0;
+                let fy = iy - y0;
+                let a = attn[i];
+                for (tx, ty, tw) in [
+                    (x0, y0, (1.0 - fx) * (1.0 - fy)),
+                    (x0 + 1.0, y0, fx * (1.0 - fy)),
+                    (x0, y0 + 1.0, (1.0 - fx) * fy),
+                    (x0 + 1.0, y0 + 1.0, fx * fy),
+                ] {
+                    if tx < 0.0 || ty < 0.0 || tx >= lv.w as f32 || ty >= lv.h as f32 {
                         continue;
                     }
-                    let x0 = libm::floorf(ix);
-                    let y0 = libm::floorf(iy);
-                    let fx = ix - x0;
-                    let fy = iy - y0;
-                    let a = attn[i];
-                    for (tx, ty, tw) in [
-                        (x0, y0, (1.0 - fx) * (1.0 - fy)),
-                        (x0 + 1.0, y0, fx * (1.0 - fy)),
-                        (x0, y0 + 1.0, (1.0 - fx) * fy),
-                        (x0 + 1.0, y0 + 1.0, fx * fy),
-                    ] {
-                        if tx < 0.0 || ty < 0.0 || tx >= lv.w as f32 || ty >= lv.h as f32 {
-                            continue;
-                        }
-                        let row = lv.start + ty as usize * lv.w + tx as usize;
-                        let off = row * ld + hd * dh;
-                        assert!(off + dh <= value.len(), "msda_sample: tap outside value");
-                        taps.push((off, tw * a));
-                    }
+                    let row = lv.start + ty as usize * lv.w + tx as usize;
+                    push_tap(value, row * ld + hd * dh, dh, tw * a, taps);
                 }
             }
+            *end = taps.len();
+        }
+    };
+    if nq > 0 {
+        let (t0, e0) = (&mut taps[0], &mut ends[0]);
+        form(0, t0, e0);
+    }
+    for q in 0..nq {
+        let cur = q % 2;
+        if q + 1 < nq {
+            let (t, e) = (&mut taps[1 - cur], &mut ends[1 - cur]);
+            form(q + 1, t, e);
+        }
+        for hd in 0..heads {
+            let lo = if hd == 0 { 0 } else { ends[cur][hd - 1] };
+            let taps = &taps[cur][lo..ends[cur][hd]];
             let o = &mut out[q * ld + hd * dh..q * ld + (hd + 1) * dh];
             let mut d0 = 0;
             while d0 + 32 <= dh {
                 let mut acc = [_mm256_setzero_ps(); 4];
-                for &(off, w) in &taps {
+                for &(off, w) in taps {
                     let wv = _mm256_set1_ps(w);
                     for (x, a) in acc.iter_mut().enumerate() {
                         // SAFETY: off + dh ≤ value.len() (asserted) and
                         // d0 + 8x + 8 ≤ dh.
-                        *a = _mm256_fmadd_ps(wv, unsafe { _mm256_loadu_ps(value.as_ptr().add(off + d0 + 8 * x)) }, *a);
+                        *a = _mm256_fmadd_ps(
+                            wv,
+                            unsafe { _mm256_loadu_ps(value.as_ptr().add(off + d0 + 8 * x)) },
+                            *a,
+                        );
                     }
                 }
                 for (x, a) in acc.iter().enumerate() {
@@ -82,9 +127,13 @@ pub(crate) unsafe fn msda_sample(
             }
             while d0 + 8 <= dh {
                 let mut a = _mm256_setzero_ps();
-                for &(off, w) in &taps {
+                for &(off, w) in taps {
                     // SAFETY: off + dh ≤ value.len(), d0 + 8 ≤ dh.
-                    a = _mm256_fmadd_ps(_mm256_set1_ps(w), unsafe { _mm256_loadu_ps(value.as_ptr().add(off + d0)) }, a);
+                    a = _mm256_fmadd_ps(
+                        _mm256_set1_ps(w),
+                        unsafe { _mm256_loadu_ps(value.as_ptr().add(off + d0)) },
+                        a,
+                    );
                 }
                 // SAFETY: d0 + 8 ≤ dh = o.len().
                 unsafe { _mm256_storeu_ps(o.as_mut_ptr().add(d0), a) };
@@ -92,10 +141,142 @@ pub(crate) unsafe fn msda_sample(
             }
             for (d, od) in o.iter_mut().enumerate().skip(d0) {
                 let mut t = 0.0;
-                for &(off, w) in &taps {
+                for &(off, w) in taps {
                     t += w * value[off + d];
                 }
                 *od = t;
+            }
+        }
+    }
+}
+
+/// Records a tap (offset, weight) and prefetches its row.
+#[inline]
+#[target_feature(enable = "avx2,fma")]
+fn push_tap(value: &[f32], off: usize, dh: usize, w: f32, taps: &mut Vec<(usize, f32)>) {
+    assert!(off + dh <= value.len(), "msda_sample: tap outside value");
+    // SAFETY: off + dh ≤ value.len(); prefetching never faults.
+    unsafe {
+        let ptr = value.as_ptr().add(off).cast::<i8>();
+        _mm_prefetch::<_MM_HINT_T0>(ptr);
+        if dh > 16 {
+            _mm_prefetch::<_MM_HINT_T0>(ptr.add(64));
+        }
+    }
+    taps.push((off, w));
+}
+
+/// Bilinear taps of 8 consecutive (level, point) items of one head, formed
+/// with 8-lane arithmetic in exactly the scalar path's operation order
+/// (no contraction), pushing only the in-range taps.
+///
+/// # Safety
+/// AVX2+FMA must be available; `lv.len() == 8`, `loc.len() == 16`,
+/// `attn.len() == 8`.
+#[target_feature(enable = "avx2,fma")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn form8(
+    value: &[f32],
+    ld: usize,
+    c0: usize,
+    dh: usize,
+    lv: &[Level],
+    loc: &[f32],
+    attn: &[f32],
+    taps: &mut Vec<(usize, f32)>,
+) {
+    assert!(lv.len() == 8 && loc.len() == 16 && attn.len() == 8);
+    let wf: [f32; 8] = core::array::from_fn(|k| lv[k].w as f32);
+    let hf: [f32; 8] = core::array::from_fn(|k| lv[k].h as f32);
+    // SAFETY: the arrays and slices hold 8 / 16 floats (asserted).
+    let (a, b, vw, vh, va) = unsafe {
+        (
+            _mm256_loadu_ps(loc.as_ptr()),
+            _mm256_loadu_ps(loc.as_ptr().add(8)),
+            _mm256_loadu_ps(wf.as_ptr()),
+            _mm256_loadu_ps(hf.as_ptr()),
+            _mm256_loadu_ps(attn.as_ptr()),
+        )
+    };
+    // de-interleave (x, y) pairs: x0 x1 x4 x5 | x2 x3 x6 x7 → x0..x7
+    let fix =
+        |v: __m256| _mm256_castpd_ps(_mm256_permute4x64_pd::<0b11_01_10_00>(_mm256_castps_pd(v)));
+    let lx = fix(_mm256_shuffle_ps::<0b10_00_10_00>(a, b));
+    let ly = fix(_mm256_shuffle_ps::<0b11_01_11_01>(a, b));
+    let one = _mm256_set1_ps(1.0);
+    let two = _mm256_set1_ps(2.0);
+    let to_pix = |l: __m256, size: __m256| {
+        let g = _mm256_sub_ps(_mm256_mul_ps(two, l), one);
+        _mm256_div_ps(
+            _mm256_sub_ps(_mm256_mul_ps(_mm256_add_ps(g, one), size), one),
+            two,
+        )
+    };
+    let ix = to_pix(lx, vw);
+    let iy = to_pix(ly, vh);
+    let x0 = _mm256_floor_ps(ix);
+    let y0 = _mm256_floor_ps(iy);
+    let fx = _mm256_sub_ps(ix, x0);
+    let fy = _mm256_sub_ps(iy, y0);
+    let x1 = _mm256_add_ps(x0, one);
+    let y1 = _mm256_add_ps(y0, one);
+    let gx = _mm256_sub_ps(one, fx);
+    let gy = _mm256_sub_ps(one, fy);
+    let zero = _mm256_setzero_ps();
+    let inx = |t: __m256| {
+        _mm256_and_ps(
+            _mm256_cmp_ps::<_CMP_GE_OQ>(t, zero),
+            _mm256_cmp_ps::<_CMP_LT_OQ>(t, vw),
+        )
+    };
+    let iny = |t: __m256| {
+        _mm256_and_ps(
+            _mm256_cmp_ps::<_CMP_GE_OQ>(t, zero),
+            _mm256_cmp_ps::<_CMP_LT_OQ>(t, vh),
+        )
+    };
+    let (mx0, mx1, my0, my1) = (inx(x0), inx(x1), iny(y0), iny(y1));
+    // tap order as the scalar path: (x0,y0) (x1,y0) (x0,y1) (x1,y1)
+    let wts = [
+        _mm256_mul_ps(_mm256_mul_ps(gx, gy), va),
+        _mm256_mul_ps(_mm256_mul_ps(fx, gy), va),
+        _mm256_mul_ps(_mm256_mul_ps(gx, fy), va),
+        _mm256_mul_ps(_mm256_mul_ps(fx, fy), va),
+    ];
+    let masks = [
+        _mm256_movemask_ps(_mm256_and_ps(mx0, my0)),
+        _mm256_movemask_ps(_mm256_and_ps(mx1, my0)),
+        _mm256_movemask_ps(_mm256_and_ps(mx0, my1)),
+        _mm256_movemask_ps(_mm256_and_ps(mx1, my1)),
+    ];
+    if masks.iter().all(|&m| m == 0) {
+        return;
+    }
+    let mut w4 = [[0.0f32; 8]; 4];
+    let mut xs = [[0.0f32; 8]; 2];
+    let mut ys = [[0.0f32; 8]; 2];
+    // SAFETY: every destination holds 8 floats.
+    unsafe {
+        for (d, v) in w4.iter_mut().zip(&wts) {
+            _mm256_storeu_ps(d.as_mut_ptr(), *v);
+        }
+        _mm256_storeu_ps(xs[0].as_mut_ptr(), x0);
+        _mm256_storeu_ps(xs[1].as_mut_ptr(), x1);
+        _mm256_storeu_ps(ys[0].as_mut_ptr(), y0);
+        _mm256_storeu_ps(ys[1].as_mut_ptr(), y1);
+    }
+    for k in 0..8 {
+        let l = lv[k];
+        for (t, &m) in masks.iter().enumerate() {
+            if m & (1 << k) != 0 {
+                let (tx, ty) = (xs[t & 1][k] as usize, ys[t >> 1][k] as usize);
+                push_tap(
+                    value,
+                    (l.start + ty * l.w + tx) * ld + c0,
+                    dh,
+                    w4[t][k],
+                    taps,
+                );
             }
         }
     }

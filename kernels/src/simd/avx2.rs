@@ -47,15 +47,22 @@ pub(crate) fn exp_ps(x: __m256) -> __m256 {
     y = _mm256_fmadd_ps(y, r, _mm256_set1_ps(8.333_452e-3));
     y = _mm256_fmadd_ps(y, r, _mm256_set1_ps(4.166_579_6e-2));
     y = _mm256_fmadd_ps(y, r, _mm256_set1_ps(1.666_666_5e-1));
-    y = _mm256_fmadd_ps(y, r, _mm256_set1_ps(5.000_000_1e-1));
+    y = _mm256_fmadd_ps(y, r, _mm256_set1_ps(0.5));
     let r2 = _mm256_mul_ps(r, r);
     y = _mm256_fmadd_ps(y, r2, _mm256_add_ps(r, _mm256_set1_ps(1.0)));
     // 2^fx; fx in [-126, 128)
     let n = _mm256_cvtps_epi32(fx);
-    let pow2 = _mm256_castsi256_ps(_mm256_slli_epi32::<23>(_mm256_add_epi32(n, _mm256_set1_epi32(127))));
+    let pow2 = _mm256_castsi256_ps(_mm256_slli_epi32::<23>(_mm256_add_epi32(
+        n,
+        _mm256_set1_epi32(127),
+    )));
     let mut out = _mm256_mul_ps(y, pow2);
     // x > 88.37 → inf (pow2 overflows to inf only for n = 128)
-    out = _mm256_blendv_ps(out, _mm256_set1_ps(f32::INFINITY), _mm256_cmp_ps::<_CMP_GT_OQ>(x, hi));
+    out = _mm256_blendv_ps(
+        out,
+        _mm256_set1_ps(f32::INFINITY),
+        _mm256_cmp_ps::<_CMP_GT_OQ>(x, hi),
+    );
     out = _mm256_blendv_ps(out, _mm256_setzero_ps(), _mm256_cmp_ps::<_CMP_LT_OQ>(x, lo));
     // NaN in → NaN out
     _mm256_blendv_ps(out, x, _mm256_cmp_ps::<_CMP_UNORD_Q>(x, x))
@@ -77,54 +84,82 @@ fn poly(s: __m256, c: &[f32]) -> __m256 {
 /// relative of libm's `erff`.
 #[inline]
 #[target_feature(enable = "avx2,fma")]
+#[allow(clippy::excessive_precision)] // libm's own decimal literals
 pub(crate) fn erf_ps(x: __m256) -> __m256 {
-    const PP: [f32; 5] = [1.283_791_7e-1, -3.250_421e-1, -2.848_175e-2, -5.770_270_2e-3, -2.376_301_7e-5];
-    const QQ: [f32; 6] = [1.0, 3.979_172e-1, 6.502_225e-2, 5.081_306e-3, 1.324_947_4e-4, -3.960_228e-6];
-    const PA: [f32; 7] = [
-        -2.362_118_6e-3,
-        4.148_561e-1,
-        -3.722_078_8e-1,
-        3.183_466_2e-1,
-        -1.108_946_9e-1,
-        3.547_830_5e-2,
-        -2.166_375_5e-3,
+    const PP: [f32; 5] = [
+        1.2837916613e-01,
+        -3.2504209876e-01,
+        -2.8481749818e-02,
+        -5.7702702470e-03,
+        -2.3763017452e-05,
     ];
-    const QA: [f32; 7] =
-        [1.0, 1.064_208_8e-1, 5.403_979_5e-1, 7.182_865_6e-2, 1.261_712_1e-1, 1.363_708_4e-2, 1.198_450_0e-2];
+    const QQ: [f32; 6] = [
+        1.0,
+        3.9791721106e-01,
+        6.5022252500e-02,
+        5.0813062117e-03,
+        1.3249473704e-04,
+        -3.9602282413e-06,
+    ];
+    const PA: [f32; 7] = [
+        -2.3621185683e-03,
+        4.1485610604e-01,
+        -3.7220788002e-01,
+        3.1834661961e-01,
+        -1.1089469492e-01,
+        3.5478305072e-02,
+        -2.1663755178e-03,
+    ];
+    const QA: [f32; 7] = [
+        1.0,
+        1.0642088205e-01,
+        5.4039794207e-01,
+        7.1828655899e-02,
+        1.2617121637e-01,
+        1.3637083583e-02,
+        1.1984500103e-02,
+    ];
     const RA: [f32; 8] = [
-        -9.864_944e-3,
-        -6.938_586e-1,
-        -1.055_862_6e1,
-        -6.237_533e1,
-        -1.623_966_7e2,
-        -1.846_050_9e2,
-        -8.128_744e1,
-        -9.814_329,
+        -9.8649440333e-03,
+        -6.9385856390e-01,
+        -1.0558626175e+01,
+        -6.2375331879e+01,
+        -1.6239666748e+02,
+        -1.8460508728e+02,
+        -8.1287437439e+01,
+        -9.8143291473e+00,
     ];
     const SA: [f32; 9] = [
         1.0,
-        1.965_127_2e1,
-        1.376_577_6e2,
-        4.345_658_9e2,
-        6.453_872_7e2,
-        4.290_081_5e2,
-        1.086_350_0e2,
-        6.570_249_6,
-        -6.042_441_4e-2,
+        1.9651271820e+01,
+        1.3765776062e+02,
+        4.3456588745e+02,
+        6.4538726807e+02,
+        4.2900814819e+02,
+        1.0863500214e+02,
+        6.5702495575e+00,
+        -6.0424413532e-02,
     ];
-    const RB: [f32; 7] =
-        [-9.864_943e-3, -7.992_833e-1, -1.775_795_6e1, -1.606_363_8e2, -6.375_664_7e2, -1.025_095_1e3, -4.835_192e2];
+    const RB: [f32; 7] = [
+        -9.8649431020e-03,
+        -7.9928326607e-01,
+        -1.7757955551e+01,
+        -1.6063638306e+02,
+        -6.3756646729e+02,
+        -1.0250950928e+03,
+        -4.8351919556e+02,
+    ];
     const SB: [f32; 8] = [
         1.0,
-        3.033_806e1,
-        3.257_925e2,
-        1.536_729_6e3,
-        3.199_858_2e3,
-        2.553_050_3e3,
-        4.745_285_3e2,
-        -2.244_095_2e1,
+        3.0338060379e+01,
+        3.2579251099e+02,
+        1.5367296143e+03,
+        3.1998581543e+03,
+        2.5530502930e+03,
+        4.7452853394e+02,
+        -2.2440952301e+01,
     ];
-    const ERX: f32 = 8.450_629e-1;
+    const ERX: f32 = 8.4506291151e-01;
     let sign_mask = _mm256_set1_ps(-0.0);
     let ax = _mm256_andnot_ps(sign_mask, x);
     let sign = _mm256_and_ps(sign_mask, x);
@@ -134,20 +169,38 @@ pub(crate) fn erf_ps(x: __m256) -> __m256 {
     let small = _mm256_fmadd_ps(x, _mm256_div_ps(poly(z, &PP), poly(z, &QQ)), x);
     // 0.84375 ≤ |x| < 1.25: erx + P(s)/Q(s), s = |x| − 1
     let s1 = _mm256_sub_ps(ax, one);
-    let mid = _mm256_add_ps(_mm256_set1_ps(ERX), _mm256_div_ps(poly(s1, &PA), poly(s1, &QA)));
+    let mid = _mm256_add_ps(
+        _mm256_set1_ps(ERX),
+        _mm256_div_ps(poly(s1, &PA), poly(s1, &QA)),
+    );
     // 1.25 ≤ |x| < 6: 1 − exp(−z²−0.5625)·exp((z−x)(z+x) + R/S)/x
     let s = _mm256_div_ps(one, _mm256_mul_ps(ax, ax));
     let near = _mm256_cmp_ps::<_CMP_LT_OQ>(ax, _mm256_set1_ps(1.0 / 0.35));
     let r = _mm256_blendv_ps(poly(s, &RB), poly(s, &RA), near);
     let bs = _mm256_blendv_ps(poly(s, &SB), poly(s, &SA), near);
-    let zt = _mm256_castsi256_ps(_mm256_and_si256(_mm256_castps_si256(ax), _mm256_set1_epi32(0xffff_e000_u32 as i32)));
+    let zt = _mm256_castsi256_ps(_mm256_and_si256(
+        _mm256_castps_si256(ax),
+        _mm256_set1_epi32(0xffff_e000_u32 as i32),
+    ));
     let e1 = exp_ps(_mm256_fnmadd_ps(zt, zt, _mm256_set1_ps(-0.5625)));
-    let e2 = exp_ps(_mm256_fmadd_ps(_mm256_sub_ps(zt, ax), _mm256_add_ps(zt, ax), _mm256_div_ps(r, bs)));
+    let e2 = exp_ps(_mm256_fmadd_ps(
+        _mm256_sub_ps(zt, ax),
+        _mm256_add_ps(zt, ax),
+        _mm256_div_ps(r, bs),
+    ));
     let far = _mm256_sub_ps(one, _mm256_div_ps(_mm256_mul_ps(e1, e2), ax));
-    let mut y = _mm256_blendv_ps(far, mid, _mm256_cmp_ps::<_CMP_LT_OQ>(ax, _mm256_set1_ps(1.25)));
+    let mut y = _mm256_blendv_ps(
+        far,
+        mid,
+        _mm256_cmp_ps::<_CMP_LT_OQ>(ax, _mm256_set1_ps(1.25)),
+    );
     y = _mm256_blendv_ps(y, one, _mm256_cmp_ps::<_CMP_GE_OQ>(ax, _mm256_set1_ps(6.0)));
     y = _mm256_or_ps(y, sign);
-    let out = _mm256_blendv_ps(y, small, _mm256_cmp_ps::<_CMP_LT_OQ>(ax, _mm256_set1_ps(0.84375)));
+    let out = _mm256_blendv_ps(
+        y,
+        small,
+        _mm256_cmp_ps::<_CMP_LT_OQ>(ax, _mm256_set1_ps(0.84375)),
+    );
     // NaN in → NaN out
     _mm256_blendv_ps(out, x, _mm256_cmp_ps::<_CMP_UNORD_Q>(x, x))
 }
@@ -156,8 +209,14 @@ pub(crate) fn erf_ps(x: __m256) -> __m256 {
 #[inline]
 #[target_feature(enable = "avx2,fma")]
 pub(crate) fn gelu_ps(x: __m256) -> __m256 {
-    let e = erf_ps(_mm256_mul_ps(x, _mm256_set1_ps(core::f32::consts::FRAC_1_SQRT_2)));
-    _mm256_mul_ps(_mm256_mul_ps(_mm256_set1_ps(0.5), x), _mm256_add_ps(_mm256_set1_ps(1.0), e))
+    let e = erf_ps(_mm256_mul_ps(
+        x,
+        _mm256_set1_ps(core::f32::consts::FRAC_1_SQRT_2),
+    ));
+    _mm256_mul_ps(
+        _mm256_mul_ps(_mm256_set1_ps(0.5), x),
+        _mm256_add_ps(_mm256_set1_ps(1.0), e),
+    )
 }
 
 /// GELU in place over a slice.
@@ -185,7 +244,12 @@ pub(crate) fn relu(x: &mut [f32]) {
     let mut chunks = x.chunks_exact_mut(8);
     for c in &mut chunks {
         // SAFETY: c holds exactly 8 floats.
-        unsafe { _mm256_storeu_ps(c.as_mut_ptr(), _mm256_max_ps(_mm256_loadu_ps(c.as_ptr()), z)) };
+        unsafe {
+            _mm256_storeu_ps(
+                c.as_mut_ptr(),
+                _mm256_max_ps(_mm256_loadu_ps(c.as_ptr()), z),
+            )
+        };
     }
     for v in chunks.into_remainder() {
         *v = v.max(0.0);
@@ -214,7 +278,10 @@ pub(crate) fn axpy(alpha: f32, x: &[f32], y: &mut [f32]) {
         // SAFETY: i + 8 ≤ n ≤ both lengths.
         unsafe {
             let p = y.as_mut_ptr().add(i);
-            _mm256_storeu_ps(p, _mm256_fmadd_ps(va, _mm256_loadu_ps(x.as_ptr().add(i)), _mm256_loadu_ps(p)));
+            _mm256_storeu_ps(
+                p,
+                _mm256_fmadd_ps(va, _mm256_loadu_ps(x.as_ptr().add(i)), _mm256_loadu_ps(p)),
+            );
         }
         i += 8;
     }
@@ -231,7 +298,12 @@ pub(crate) fn scale(alpha: f32, y: &mut [f32]) {
     let mut chunks = y.chunks_exact_mut(8);
     for c in &mut chunks {
         // SAFETY: c holds exactly 8 floats.
-        unsafe { _mm256_storeu_ps(c.as_mut_ptr(), _mm256_mul_ps(va, _mm256_loadu_ps(c.as_ptr()))) };
+        unsafe {
+            _mm256_storeu_ps(
+                c.as_mut_ptr(),
+                _mm256_mul_ps(va, _mm256_loadu_ps(c.as_ptr())),
+            )
+        };
     }
     for v in chunks.into_remainder() {
         *v *= alpha;
@@ -316,8 +388,15 @@ fn layer_norm_row(x: &[f32], out: &mut [f32], gamma: &[f32], beta: &[f32], eps: 
     while i + 8 <= d {
         // SAFETY: i + 8 ≤ d = out.len() = gamma.len() = beta.len() (checked by caller).
         unsafe {
-            let c = _mm256_mul_ps(_mm256_sub_ps(_mm256_loadu_ps(x.as_ptr().add(i)), vmean), vinv);
-            let r = _mm256_fmadd_ps(c, _mm256_loadu_ps(gamma.as_ptr().add(i)), _mm256_loadu_ps(beta.as_ptr().add(i)));
+            let c = _mm256_mul_ps(
+                _mm256_sub_ps(_mm256_loadu_ps(x.as_ptr().add(i)), vmean),
+                vinv,
+            );
+            let r = _mm256_fmadd_ps(
+                c,
+                _mm256_loadu_ps(gamma.as_ptr().add(i)),
+                _mm256_loadu_ps(beta.as_ptr().add(i)),
+            );
             _mm256_storeu_ps(out.as_mut_ptr().add(i), r);
         }
         i += 8;
@@ -329,7 +408,14 @@ fn layer_norm_row(x: &[f32], out: &mut [f32], gamma: &[f32], beta: &[f32], eps: 
 
 /// LayerNorm of rows of `d`, `x` → `out`.
 #[target_feature(enable = "avx2,fma")]
-pub(crate) fn layer_norm_to(x: &[f32], out: &mut [f32], d: usize, gamma: &[f32], beta: &[f32], eps: f32) {
+pub(crate) fn layer_norm_to(
+    x: &[f32],
+    out: &mut [f32],
+    d: usize,
+    gamma: &[f32],
+    beta: &[f32],
+    eps: f32,
+) {
     let (g, b) = (&gamma[..d], &beta[..d]);
     for (xr, or) in x.chunks_exact(d).zip(out.chunks_exact_mut(d)) {
         layer_norm_row(xr, or, g, b, eps);

@@ -59,6 +59,7 @@ impl ConvBnRelu {
     pub fn forward(&self, x: &[f32], h: usize, w: usize, par: Par) -> (Vec<f32>, usize, usize) {
         let (ho, wo) = self.conv.out_size(h, w);
         let mut out = vec![0.0; self.conv.cout * ho * wo];
+        crate::layers::flops::gemm(self.conv.cout, ho * wo, self.conv.cin * 9);
         conv2d(
             x,
             h,

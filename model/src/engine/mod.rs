@@ -13,11 +13,15 @@
 mod dims;
 mod load;
 mod model;
+mod random_weights;
+mod timing;
 mod tracker;
 
 pub use dims::ModelDims;
 pub use load::{LoadedCheckpoint, ResolvedCheckpoint, load_checkpoint, resolve_checkpoint};
 pub use model::Model;
+pub use random_weights::random_weights;
+pub use timing::{NUM_STAGES, STAGE_NAMES, Stage, StageTimes};
 pub use tracker::{
     EngineError, FrameInternals, FrameResult, TrackedPoint, Tracker, TrackerOptions,
 };

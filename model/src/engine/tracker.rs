@@ -1,6 +1,7 @@
 //! The online tracker: queries, memories and the per-frame step.
 
 use super::model::Model;
+use super::timing::{Stage, StageTimes, Stopwatch};
 use crate::tracker::levels::Pyramid;
 use crate::tracker::rerank::rerank_pyramid;
 use crate::tracker::correlation::CorrTarget;
@@ -182,6 +183,8 @@ pub struct Tracker<'m> {
     frame_wh: Option<(usize, usize)>,
     record: bool,
     last_internals: Option<FrameInternals>,
+    /// Per-stage seconds and operations of the last processed frame.
+    last_times: StageTimes,
 }
 
 impl<'m> Tracker<'m> {
@@ -204,6 +207,7 @@ impl<'m> Tracker<'m> {
             frame_wh: None,
             record: false,
             last_internals: None,
+            last_times: StageTimes::default(),
         }
     }
 
@@ -215,6 +219,40 @@ impl<'m> Tracker<'m> {
     /// The stage tensors of the last frame, when recording.
     pub fn internals(&self) -> Option<&FrameInternals> {
         self.last_internals.as_ref()
+    }
+
+    /// Seconds and counted floating-point operations per stage of the last
+    /// [`step`](Self::step) (zero for a frame without any started query).
+    pub fn stage_times(&self) -> &StageTimes {
+        &self.last_times
+    }
+
+    /// Number of started queries (user and support-grid rows) computed per
+    /// frame.
+    pub fn num_active(&self) -> usize {
+        self.rows.len()
+    }
+
+    /// Fills every slot of both memories of every started query with
+    /// seeded random entries, neither masked nor occluded, as after a long
+    /// fully visible run: for benchmarks that need the memory attention at
+    /// full size from the first measured frame. Changes the results.
+    pub fn prefill_memory_for_benchmark(&mut self, seed: u64) {
+        let n = self.rows.len();
+        let d = self.model.dims.dim();
+        let mut state = seed ^ 0x5EED_0F_3E3;
+        let mut rnd = move || {
+            state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            ((state >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+        };
+        let cap = self.spatial.capacity();
+        let flags = vec![false; n];
+        for _ in 0..cap {
+            let s: Vec<f32> = (0..n * d).map(|_| rnd()).collect();
+            let c: Vec<f32> = (0..n * d).map(|_| rnd()).collect();
+            self.spatial.push(&s, &flags, &flags);
+            self.context.push(&c, &flags, &flags);
+        }
     }
 
     /// Index of the next frame [`step`](Self::step) will process.
@@ -267,6 +305,7 @@ impl<'m> Tracker<'m> {
         if self.rows.is_empty() && starting_users.is_empty() && !grid_starts {
             // Nothing started: no compute at all.
             self.last_internals = None;
+            self.last_times = StageTimes::default();
             return Ok(FrameResult { frame: t, points: vec![None; self.users.len()] });
         }
         let m = self.model;
@@ -274,6 +313,7 @@ impl<'m> Tracker<'m> {
         let raw_hw = (height, width);
         let input_hw = m.dims.input_hw();
 
+        let mut sw = Stopwatch::start();
         // (P, D) frame tokens
         let f_t = m.backbone.encode(rgb, height, width, par);
         let p = f_t.len() / d;
@@ -309,55 +349,77 @@ impl<'m> Tracker<'m> {
             self.order = order;
         }
 
+        sw.lap(Stage::Backbone);
         let n = self.rows.len();
         let (kc, ks) = m.memory_sizes();
-        // Gather in reference order: (n, D) q_init, (n, Ks, D) spatial
-        // memory + ignore flags, (n, Kc, D) context memory + mask.
+        // Gather in reference order: (n, D) q_init, then (n, Ks, D) spatial
+        // memory + ignore flags for the read (dropped right after it), then
+        // (n, Kc, D) context memory + mask for the query decoder.
         let mut q_init = Vec::with_capacity(n * d);
-        let mut smem = vec![0.0f32; n * ks * d];
-        let mut ignore = vec![true; n * ks];
-        let mut cmem = vec![0.0f32; n * kc * d];
-        let mut cmask = vec![true; n * kc];
-        {
+        for &r in &self.order {
+            q_init.extend_from_slice(&self.q_init[r * d..(r + 1) * d]);
+        }
+        // (n, D) spatial-memory read (q_init at t = 0 or with no usable slot)
+        let q_init_t = if t == 0 {
+            q_init.clone()
+        } else {
+            let mut smem = vec![0.0f32; n * ks * d];
+            let mut ignore = vec![true; n * ks];
             let sv = self.spatial.view(ks);
-            let cv = self.context.view(kc);
             let mut occ_s = vec![false; ks];
             let mut mask_s = vec![false; ks];
-            let mut occ_c = vec![false; kc];
             for (a, &r) in self.order.iter().enumerate() {
-                q_init.extend_from_slice(&self.q_init[r * d..(r + 1) * d]);
                 sv.gather(r, &mut smem[a * ks * d..(a + 1) * ks * d], &mut mask_s, &mut occ_s);
                 for j in 0..ks {
                     ignore[a * ks + j] = mask_s[j] || occ_s[j];
                 }
-                cv.gather(r, &mut cmem[a * kc * d..(a + 1) * kc * d], &mut cmask[a * kc..(a + 1) * kc], &mut occ_c);
             }
-        }
-
-        // (n, D) spatial-memory read (q_init at t = 0 or with no usable slot)
-        let q_init_t = if t == 0 { q_init.clone() } else { m.spatial_read.forward(&q_init, n, &smem, &ignore, ks, par) };
+            m.spatial_read.forward(&q_init, n, &smem, &ignore, ks, par)
+        };
+        sw.lap(Stage::SpatialMemoryRead);
         // (P, D) feature decoder
         let h_t = m.feature_decoder.forward(&f_t, p, par);
+        sw.lap(Stage::FeatureDecoder);
         // Query decoder with the context memory, then projection1.
-        let qd = m.query_decoder.forward(&q_init_t, n, &f_t, p, &cmem, &cmask, kc, None, par);
+        let qd = {
+            let mut cmem = vec![0.0f32; n * kc * d];
+            let mut cmask = vec![true; n * kc];
+            let cv = self.context.view(kc);
+            let mut occ_c = vec![false; kc];
+            for (a, &r) in self.order.iter().enumerate() {
+                cv.gather(r, &mut cmem[a * kc * d..(a + 1) * kc * d], &mut cmask[a * kc..(a + 1) * kc], &mut occ_c);
+            }
+            m.query_decoder.forward(&q_init_t, n, &f_t, p, &cmem, &cmask, kc, None, par)
+        };
+        sw.lap(Stage::QueryDecoder);
         // Correlation on h_t and re-ranking.
         let heads = &m.dims.heads;
         let target = CorrTarget::of_map(&h_t, heads);
-        let c1 = m.correlation.forward(&qd.projected, n, &target, par);
+        let mut c1 = m.correlation.forward(&qd.projected, n, &target, par);
+        sw.lap(Stage::Correlation);
         // The re-ranker's pyramid has the reference's quirky coarsest level.
+        let topk = m.rerank.topk(&c1, n);
+        if !self.record {
+            c1 = Vec::new();
+        }
         let rr_pyr = rerank_pyramid(&h_t, heads);
-        let rr = m.rerank.forward(&qd.projected, n, &c1, &rr_pyr, par);
+        let rr = m.rerank.forward_topk(&qd.projected, n, topk, &rr_pyr, par);
         drop(rr_pyr);
-        let h_pyr = Pyramid::of_map(&h_t, heads);
+        sw.lap(Stage::Rerank);
         // (n, D) projection2, second correlation, argmax patch centre
         let qc = m.projection2.apply(&rr.q, n, par);
         let c2 = m.correlation.forward(&qc, n, &target, par);
         let c2_argmax: Vec<usize> = c2.chunks_exact(p).map(argmax).collect();
         let p_patch: Vec<f32> = c2_argmax.iter().flat_map(|&k| heads.patch_centre(k)).collect();
+        sw.lap(Stage::Correlation);
+        let h_pyr = Pyramid::of_map(&h_t, heads);
         // Offset head → final points (n, 2) in model pixels.
         let off = m.offset_head.forward(&qc, n, &h_pyr, &p_patch, par);
+        sw.lap(Stage::OffsetHead);
         // Visibility from the re-ranked query at the final point.
         let vis = m.visibility_head.forward(&rr.q, n, &h_pyr, &off.p, par);
+        sw.lap(Stage::Visibility);
+        drop(h_pyr);
         // Memory write over f_t's pyramid.
         let f_pyr = Pyramid::of_map(&f_t, heads);
         let q_aug = m.memory_writer.forward(&rr.q, &q_init, n, &f_pyr, &off.p, par);
@@ -374,6 +436,8 @@ impl<'m> Tracker<'m> {
         let started = vec![false; n];
         self.spatial.push(&s_rows, &started, &occ);
         self.context.push(&c_rows, &started, &occ);
+        sw.lap(Stage::MemoryWrite);
+        self.last_times = sw.times;
 
         // Outputs for user queries.
         let mut pos_of_row = vec![0usize; n];

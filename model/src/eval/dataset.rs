@@ -46,8 +46,12 @@ pub struct Preset {
 
 impl DatasetKind {
     /// Every kind, in a fixed order.
-    pub const ALL: [DatasetKind; 4] =
-        [DatasetKind::Davis, DatasetKind::Kinetics, DatasetKind::RgbStacking, DatasetKind::RoboTap];
+    pub const ALL: [DatasetKind; 4] = [
+        DatasetKind::Davis,
+        DatasetKind::Kinetics,
+        DatasetKind::RgbStacking,
+        DatasetKind::RoboTap,
+    ];
 
     /// `davis`, `kinetics`, `rgb_stacking` or `robotap`.
     pub fn name(self) -> &'static str {
@@ -67,14 +71,19 @@ impl DatasetKind {
             DatasetKind::Kinetics => (96, 0.8),
             DatasetKind::RgbStacking => (80, 0.5),
         };
-        Preset { memory_size, visibility_threshold }
+        Preset {
+            memory_size,
+            visibility_threshold,
+        }
     }
 
     /// Guesses the kind from a file or directory name (`davis`, `kinetics`,
     /// `rgb_stacking`, `robotap` anywhere in the last component).
     pub fn from_path(path: &Path) -> Option<DatasetKind> {
         let name = path.file_name()?.to_string_lossy().to_lowercase();
-        DatasetKind::ALL.into_iter().find(|k| name.contains(k.name()))
+        DatasetKind::ALL
+            .into_iter()
+            .find(|k| name.contains(k.name()))
     }
 
     /// The pickle files a directory of this benchmark holds, as the
@@ -82,7 +91,8 @@ impl DatasetKind {
     /// `robotap_split*.pkl` for RoboTAP, any `*.pkl` otherwise), sorted by
     /// name.
     pub fn files_in(self, dir: &Path) -> Result<Vec<PathBuf>, DatasetError> {
-        let rd = std::fs::read_dir(dir).map_err(|e| DatasetError::Io(format!("{}: {e}", dir.display())))?;
+        let rd = std::fs::read_dir(dir)
+            .map_err(|e| DatasetError::Io(format!("{}: {e}", dir.display())))?;
         let mut files = Vec::new();
         for entry in rd {
             let entry = entry.map_err(|e| DatasetError::Io(format!("{}: {e}", dir.display())))?;
@@ -121,7 +131,9 @@ impl std::str::FromStr for DatasetKind {
         DatasetKind::ALL
             .into_iter()
             .find(|k| k.name() == s)
-            .ok_or_else(|| format!("unknown dataset kind `{s}` (davis, kinetics, rgb_stacking or robotap)"))
+            .ok_or_else(|| {
+                format!("unknown dataset kind `{s}` (davis, kinetics, rgb_stacking or robotap)")
+            })
     }
 }
 
@@ -141,7 +153,9 @@ pub enum DatasetError {
 impl fmt::Display for DatasetError {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match self {
-            DatasetError::Io(m) | DatasetError::Format(m) | DatasetError::Decode(m) => f.write_str(m),
+            DatasetError::Io(m) | DatasetError::Format(m) | DatasetError::Decode(m) => {
+                f.write_str(m)
+            }
             DatasetError::Pickle(e) => write!(f, "{e}"),
         }
     }
@@ -206,7 +220,8 @@ impl Frames {
                 let mut data = Vec::new();
                 let mut size = None;
                 for (t, bytes) in list.iter().enumerate() {
-                    let (rgb, w, h) = decode(bytes).map_err(|e| DatasetError::Decode(format!("frame {t}: {e}")))?;
+                    let (rgb, w, h) = decode(bytes)
+                        .map_err(|e| DatasetError::Decode(format!("frame {t}: {e}")))?;
                     if rgb.len() != w * h * 3 {
                         return Err(DatasetError::Decode(format!(
                             "frame {t}: decoder gave {} bytes for {w}x{h} RGB",
@@ -226,7 +241,12 @@ impl Frames {
                     data.extend_from_slice(&rgb);
                 }
                 let (width, height) = size.unwrap_or((0, 0));
-                Ok(RgbVideo { num_frames: list.len(), height, width, data })
+                Ok(RgbVideo {
+                    num_frames: list.len(),
+                    height,
+                    width,
+                    data,
+                })
             }
         }
     }
@@ -252,7 +272,11 @@ pub struct TapVidVideo {
 /// Reads a benchmark: one pickle file, or a directory of the kind's pickle
 /// files (see [`DatasetKind::files_in`]), concatenated.
 pub fn load_dataset(path: &Path, kind: DatasetKind) -> Result<Vec<TapVidVideo>, DatasetError> {
-    let files = if path.is_dir() { kind.files_in(path)? } else { vec![path.to_path_buf()] };
+    let files = if path.is_dir() {
+        kind.files_in(path)?
+    } else {
+        vec![path.to_path_buf()]
+    };
     let mut out = Vec::new();
     for f in &files {
         let value = load_pickle_file(f).map_err(|e| match e {
@@ -296,9 +320,11 @@ pub fn parse_dataset(value: Value, kind: DatasetKind) -> Result<Vec<TapVidVideo>
                 (name, v)
             })
             .collect(),
-        Value::List(items) | Value::Tuple(items) => {
-            items.into_iter().enumerate().map(|(i, v)| (i.to_string(), v)).collect()
-        }
+        Value::List(items) | Value::Tuple(items) => items
+            .into_iter()
+            .enumerate()
+            .map(|(i, v)| (i.to_string(), v))
+            .collect(),
         other => {
             return Err(DatasetError::Format(format!(
                 "a TAP-Vid file holds a dict or a list of videos, found a {}",
@@ -335,40 +361,74 @@ fn fmt_err<T>(m: impl Into<String>) -> Result<T, DatasetError> {
 fn parse_video(name: &str, v: Value) -> Result<TapVidVideo, DatasetError> {
     let mut items = match v {
         Value::Dict(items) => items,
-        other => return fmt_err(format!("expected a dict with video/points/occluded, found a {}", other.kind())),
+        other => {
+            return fmt_err(format!(
+                "expected a dict with video/points/occluded, found a {}",
+                other.kind()
+            ));
+        }
     };
-    let video = take(&mut items, "video").ok_or_else(|| DatasetError::Format("no `video` entry".into()))?;
-    let points = take(&mut items, "points").ok_or_else(|| DatasetError::Format("no `points` entry".into()))?;
-    let occluded = take(&mut items, "occluded").ok_or_else(|| DatasetError::Format("no `occluded` entry".into()))?;
+    let video =
+        take(&mut items, "video").ok_or_else(|| DatasetError::Format("no `video` entry".into()))?;
+    let points = take(&mut items, "points")
+        .ok_or_else(|| DatasetError::Format("no `points` entry".into()))?;
+    let occluded = take(&mut items, "occluded")
+        .ok_or_else(|| DatasetError::Format("no `occluded` entry".into()))?;
     let frames = parse_frames(video)?;
 
     let points = match points {
         Value::Array(a) => a,
-        other => return fmt_err(format!("`points` is a {}, expected an array (N, T, 2)", other.kind())),
+        other => {
+            return fmt_err(format!(
+                "`points` is a {}, expected an array (N, T, 2)",
+                other.kind()
+            ));
+        }
     };
     if points.shape.len() != 3 || points.shape[2] != 2 {
-        return fmt_err(format!("`points` has shape {:?}, expected (N, T, 2)", points.shape));
+        return fmt_err(format!(
+            "`points` has shape {:?}, expected (N, T, 2)",
+            points.shape
+        ));
     }
     if !points.dtype.is_float() {
-        return fmt_err(format!("`points` is {}, expected a float array", points.dtype));
+        return fmt_err(format!(
+            "`points` is {}, expected a float array",
+            points.dtype
+        ));
     }
     let (n, t) = (points.shape[0], points.shape[1]);
     let occluded = match occluded {
         Value::Array(a) => a,
-        other => return fmt_err(format!("`occluded` is a {}, expected an array (N, T)", other.kind())),
+        other => {
+            return fmt_err(format!(
+                "`occluded` is a {}, expected an array (N, T)",
+                other.kind()
+            ));
+        }
     };
     if occluded.shape != [n, t] {
-        return fmt_err(format!("`occluded` has shape {:?}, but `points` is {:?}", occluded.shape, points.shape));
+        return fmt_err(format!(
+            "`occluded` has shape {:?}, but `points` is {:?}",
+            occluded.shape, points.shape
+        ));
     }
     if !matches!(occluded.dtype, DType::Bool | DType::U8 | DType::I8) {
         return fmt_err(format!("`occluded` is {}, expected bool", occluded.dtype));
     }
     if frames.len() != t {
-        return fmt_err(format!("`video` has {} frames, but the tracks have {t}", frames.len()));
+        return fmt_err(format!(
+            "`video` has {} frames, but the tracks have {t}",
+            frames.len()
+        ));
     }
     let xy = points.to_f32();
     if let Some(i) = xy.iter().position(|v| !v.is_finite()) {
-        return fmt_err(format!("`points` holds a non-finite value at track {}, frame {}", i / 2 / t, i / 2 % t));
+        return fmt_err(format!(
+            "`points` holds a non-finite value at track {}, frame {}",
+            i / 2 / t,
+            i / 2 % t
+        ));
     }
     Ok(TapVidVideo {
         name: name.to_string(),
@@ -386,7 +446,10 @@ fn rgb_array(a: NdArray, what: &str) -> Result<(usize, usize, Vec<u8>), DatasetE
     }
     match a.shape[..] {
         [h, w, 3] if h > 0 && w > 0 => Ok((h, w, a.data)),
-        _ => fmt_err(format!("{what} has shape {:?}, expected (H, W, 3)", a.shape)),
+        _ => fmt_err(format!(
+            "{what} has shape {:?}, expected (H, W, 3)",
+            a.shape
+        )),
     }
 }
 
@@ -397,10 +460,16 @@ fn parse_frames(video: Value) -> Result<Frames, DatasetError> {
                 return fmt_err(format!("`video` is {}, expected uint8", a.dtype));
             }
             match a.shape[..] {
-                [t, h, w, 3] if h > 0 && w > 0 => {
-                    Ok(Frames::Rgb(RgbVideo { num_frames: t, height: h, width: w, data: a.data }))
-                }
-                _ => fmt_err(format!("`video` has shape {:?}, expected (T, H, W, 3)", a.shape)),
+                [t, h, w, 3] if h > 0 && w > 0 => Ok(Frames::Rgb(RgbVideo {
+                    num_frames: t,
+                    height: h,
+                    width: w,
+                    data: a.data,
+                })),
+                _ => fmt_err(format!(
+                    "`video` has shape {:?}, expected (T, H, W, 3)",
+                    a.shape
+                )),
             }
         }
         Value::List(items) | Value::Tuple(items) => {
@@ -413,7 +482,10 @@ fn parse_frames(video: Value) -> Result<Frames, DatasetError> {
                     match it {
                         Value::Bytes(b) => out.push(b),
                         other => {
-                            return fmt_err(format!("`video` frame {t} is a {}, expected encoded bytes", other.kind()));
+                            return fmt_err(format!(
+                                "`video` frame {t} is a {}, expected encoded bytes",
+                                other.kind()
+                            ));
                         }
                     }
                 }
@@ -436,15 +508,26 @@ fn parse_frames(video: Value) -> Result<Frames, DatasetError> {
                 match size {
                     None => size = Some((h, w)),
                     Some(s) if s != (h, w) => {
-                        return fmt_err(format!("`video` frame {t} is {h}x{w}, frame 0 is {}x{}", s.0, s.1));
+                        return fmt_err(format!(
+                            "`video` frame {t} is {h}x{w}, frame 0 is {}x{}",
+                            s.0, s.1
+                        ));
                     }
                     _ => {}
                 }
                 data.extend_from_slice(&d);
             }
             let (height, width) = size.unwrap_or((0, 0));
-            Ok(Frames::Rgb(RgbVideo { num_frames, height, width, data }))
+            Ok(Frames::Rgb(RgbVideo {
+                num_frames,
+                height,
+                width,
+                data,
+            }))
         }
-        other => fmt_err(format!("`video` is a {}, expected a uint8 array or a list of frames", other.kind())),
+        other => fmt_err(format!(
+            "`video` is a {}, expected a uint8 array or a list of frames",
+            other.kind()
+        )),
     }
 }

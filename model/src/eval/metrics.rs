@@ -110,13 +110,19 @@ impl TapVidMetrics {
             v.push((format!("jaccard_{d}"), x));
         }
         v.push(("average_jaccard".to_string(), self.average_jaccard));
-        v.push(("average_pts_within_thresh".to_string(), self.average_pts_within_thresh));
+        v.push((
+            "average_pts_within_thresh".to_string(),
+            self.average_pts_within_thresh,
+        ));
         v
     }
 
     /// The metric with the reference's key (`jaccard_4`, ...), if it is one.
     pub fn get(&self, key: &str) -> Option<f64> {
-        self.entries().into_iter().find(|(k, _)| k == key).map(|(_, v)| v)
+        self.entries()
+            .into_iter()
+            .find(|(k, _)| k == key)
+            .map(|(_, v)| v)
     }
 
     /// A JSON object keyed as the reference's dict (NaN becomes `null`).
@@ -125,7 +131,8 @@ impl TapVidMetrics {
             self.entries()
                 .into_iter()
                 .map(|(k, v)| {
-                    let n = serde_json::Number::from_f64(v).map_or(serde_json::Value::Null, serde_json::Value::Number);
+                    let n = serde_json::Number::from_f64(v)
+                        .map_or(serde_json::Value::Null, serde_json::Value::Number);
                     (k, n)
                 })
                 .collect(),
@@ -182,7 +189,10 @@ impl MetricCounts {
         let mut jac = [0.0; 5];
         for i in 0..5 {
             pts[i] = ratio(self.within_visible[i], self.gt_visible);
-            jac[i] = ratio(self.true_positives[i], self.gt_visible + self.false_positives[i]);
+            jac[i] = ratio(
+                self.true_positives[i],
+                self.gt_visible + self.false_positives[i],
+            );
         }
         TapVidMetrics {
             occlusion_accuracy: ratio(self.occlusion_correct, self.evaluated),
@@ -246,11 +256,25 @@ pub enum MetricsError {
 impl fmt::Display for MetricsError {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match self {
-            MetricsError::Shape { what, expected, found } => {
-                write!(f, "metrics: {what} holds {found} elements, expected {expected}")
+            MetricsError::Shape {
+                what,
+                expected,
+                found,
+            } => {
+                write!(
+                    f,
+                    "metrics: {what} holds {found} elements, expected {expected}"
+                )
             }
-            MetricsError::QueryFrame { track, frame, num_frames } => {
-                write!(f, "metrics: track {track} is queried at frame {frame}, but the video has {num_frames} frames")
+            MetricsError::QueryFrame {
+                track,
+                frame,
+                num_frames,
+            } => {
+                write!(
+                    f,
+                    "metrics: track {track} is queried at frame {frame}, but the video has {num_frames} frames"
+                )
             }
         }
     }
@@ -281,11 +305,22 @@ pub fn round_query_frame(t: f64) -> Option<usize> {
 }
 
 /// Counts the metric events of one video.
-pub fn count_tapvid_metrics(inp: &MetricInputs<'_>, mode: QueryMode) -> Result<MetricCounts, MetricsError> {
+pub fn count_tapvid_metrics(
+    inp: &MetricInputs<'_>,
+    mode: QueryMode,
+) -> Result<MetricCounts, MetricsError> {
     let (n, t) = (inp.num_tracks, inp.num_frames);
-    let nt = n.checked_mul(t).unwrap_or(usize::MAX);
+    let nt = n.saturating_mul(t);
     let check = |what, expected: usize, found: usize| {
-        if expected == found { Ok(()) } else { Err(MetricsError::Shape { what, expected, found }) }
+        if expected == found {
+            Ok(())
+        } else {
+            Err(MetricsError::Shape {
+                what,
+                expected,
+                found,
+            })
+        }
     };
     check("query_frames", n, inp.query_frames.len())?;
     check("gt_occluded", nt, inp.gt_occluded.len())?;
@@ -293,7 +328,11 @@ pub fn count_tapvid_metrics(inp: &MetricInputs<'_>, mode: QueryMode) -> Result<M
     check("pred_occluded", nt, inp.pred_occluded.len())?;
     check("pred_tracks", nt, inp.pred_tracks.len())?;
     if let Some((track, &frame)) = inp.query_frames.iter().enumerate().find(|(_, f)| **f >= t) {
-        return Err(MetricsError::QueryFrame { track, frame, num_frames: t });
+        return Err(MetricsError::QueryFrame {
+            track,
+            frame,
+            num_frames: t,
+        });
     }
     let thresh2: [f32; 5] = THRESHOLDS.map(|d| (d * d) as f32);
     let mut c = MetricCounts::default();
@@ -320,7 +359,10 @@ pub fn count_tapvid_metrics(inp: &MetricInputs<'_>, mode: QueryMode) -> Result<M
 }
 
 /// The TAP-Vid metrics of one video (see the module documentation).
-pub fn compute_tapvid_metrics(inp: &MetricInputs<'_>, mode: QueryMode) -> Result<TapVidMetrics, MetricsError> {
+pub fn compute_tapvid_metrics(
+    inp: &MetricInputs<'_>,
+    mode: QueryMode,
+) -> Result<TapVidMetrics, MetricsError> {
     Ok(count_tapvid_metrics(inp, mode)?.metrics())
 }
 
@@ -367,7 +409,13 @@ mod tests {
         // Frame 2 predicted visible but occluded: always a false positive.
         assert_eq!(m.jaccard, [0.0, 0.5, 0.5, 0.5, 0.5]);
         assert_eq!(m.average_jaccard, 0.4);
-        let bad = MetricInputs { query_frames: &[3], ..inp };
-        assert!(matches!(compute_tapvid_metrics(&bad, QueryMode::First), Err(MetricsError::QueryFrame { .. })));
+        let bad = MetricInputs {
+            query_frames: &[3],
+            ..inp
+        };
+        assert!(matches!(
+            compute_tapvid_metrics(&bad, QueryMode::First),
+            Err(MetricsError::QueryFrame { .. })
+        ));
     }
 }

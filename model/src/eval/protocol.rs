@@ -56,14 +56,23 @@ pub fn sample_queries(
     mode: QueryMode,
 ) -> Vec<EvalQuery> {
     let (n, t) = (num_tracks, num_frames);
-    let at = |i: usize, f: usize| EvalQuery { track: i, t: f, x: points[i * t + f][0], y: points[i * t + f][1] };
+    let at = |i: usize, f: usize| EvalQuery {
+        track: i,
+        t: f,
+        x: points[i * t + f][0],
+        y: points[i * t + f][1],
+    };
     match mode {
-        QueryMode::First => {
-            (0..n).filter_map(|i| (0..t).find(|&f| !occluded[i * t + f]).map(|f| at(i, f))).collect()
-        }
+        QueryMode::First => (0..n)
+            .filter_map(|i| (0..t).find(|&f| !occluded[i * t + f]).map(|f| at(i, f)))
+            .collect(),
         QueryMode::Strided => (0..t)
             .step_by(QUERY_STRIDE)
-            .flat_map(|f| (0..n).filter(move |&i| !occluded[i * t + f]).map(move |i| (i, f)))
+            .flat_map(|f| {
+                (0..n)
+                    .filter(move |&i| !occluded[i * t + f])
+                    .map(move |i| (i, f))
+            })
             .map(|(i, f)| at(i, f))
             .collect(),
     }
@@ -122,15 +131,36 @@ impl From<EngineError> for ProtocolError {
 
 /// Resizes every frame to `size × size` with Pillow's `filter`
 /// (`mediapy.resize_video(video, (size, size))` for [`Filter::Lanczos`]).
-pub fn resize_video(video: &RgbVideo, size: usize, filter: Filter) -> Result<RgbVideo, ProtocolError> {
+pub fn resize_video(
+    video: &RgbVideo,
+    size: usize,
+    filter: Filter,
+) -> Result<RgbVideo, ProtocolError> {
     let mut data = Vec::with_capacity(video.num_frames * size * size * 3);
     for t in 0..video.num_frames {
-        let out = resize_u8(video.frame(t), video.width, video.height, 3, size, size, filter).ok_or_else(|| {
-            ProtocolError::Video(format!("frame {t}: cannot resize a {}x{} frame", video.width, video.height))
+        let out = resize_u8(
+            video.frame(t),
+            video.width,
+            video.height,
+            3,
+            size,
+            size,
+            filter,
+        )
+        .ok_or_else(|| {
+            ProtocolError::Video(format!(
+                "frame {t}: cannot resize a {}x{} frame",
+                video.width, video.height
+            ))
         })?;
         data.extend_from_slice(&out);
     }
-    Ok(RgbVideo { num_frames: video.num_frames, height: size, width: size, data })
+    Ok(RgbVideo {
+        num_frames: video.num_frames,
+        height: size,
+        width: size,
+        data,
+    })
 }
 
 /// Steps 1 and 2 of the protocol for one video whose frames are decoded
@@ -159,7 +189,11 @@ pub fn prepare_video(
     }
     let frames = resize_video(rgb, EVAL_SIZE, filter)?;
     let scale = EVAL_SIZE as f32;
-    let points: Vec<[f32; 2]> = video.points.iter().map(|p| [p[0] * scale, p[1] * scale]).collect();
+    let points: Vec<[f32; 2]> = video
+        .points
+        .iter()
+        .map(|p| [p[0] * scale, p[1] * scale])
+        .collect();
     let queries = sample_queries(&video.occluded, &points, video.num_tracks, t, mode);
     let mut gt_tracks = Vec::with_capacity(queries.len() * t);
     let mut gt_occluded = Vec::with_capacity(queries.len() * t);
@@ -167,7 +201,14 @@ pub fn prepare_video(
         gt_tracks.extend_from_slice(&points[q.track * t..(q.track + 1) * t]);
         gt_occluded.extend_from_slice(&video.occluded[q.track * t..(q.track + 1) * t]);
     }
-    Ok(PreparedVideo { name: video.name.clone(), frames, num_tracks: video.num_tracks, queries, gt_tracks, gt_occluded })
+    Ok(PreparedVideo {
+        name: video.name.clone(),
+        frames,
+        num_tracks: video.num_tracks,
+        queries,
+        gt_tracks,
+        gt_occluded,
+    })
 }
 
 /// The tracker's outputs for every query and frame, `(Nq, T)` row-major.
@@ -255,7 +296,11 @@ impl VideoReport {
 }
 
 /// Step 4: the metrics of the predictions against the prepared ground truth.
-pub fn score_video(video: &PreparedVideo, pred: &Predictions, mode: QueryMode) -> Result<VideoReport, ProtocolError> {
+pub fn score_video(
+    video: &PreparedVideo,
+    pred: &Predictions,
+    mode: QueryMode,
+) -> Result<VideoReport, ProtocolError> {
     let query_frames: Vec<usize> = video.queries.iter().map(|q| q.t).collect();
     let inp = MetricInputs {
         num_tracks: video.queries.len(),
@@ -266,7 +311,8 @@ pub fn score_video(video: &PreparedVideo, pred: &Predictions, mode: QueryMode) -
         pred_occluded: &pred.occluded,
         pred_tracks: &pred.tracks,
     };
-    let counts = count_tapvid_metrics(&inp, mode).map_err(|e| ProtocolError::Video(e.to_string()))?;
+    let counts =
+        count_tapvid_metrics(&inp, mode).map_err(|e| ProtocolError::Video(e.to_string()))?;
     Ok(VideoReport {
         name: video.name.clone(),
         num_frames: video.num_frames(),
@@ -287,22 +333,33 @@ mod tests {
         // visible before frame 5, then visible.
         let t = 7;
         let mut occ = vec![true; 2 * t];
-        for f in 2..t {
-            occ[f] = false;
-        }
+        occ[2..t].fill(false);
         occ[t + 5] = false;
         let pts: Vec<[f32; 2]> = (0..2 * t).map(|k| [k as f32, 100.0 + k as f32]).collect();
         let first = sample_queries(&occ, &pts, 2, t, QueryMode::First);
         assert_eq!(
             first,
             vec![
-                EvalQuery { track: 0, t: 2, x: 2.0, y: 102.0 },
-                EvalQuery { track: 1, t: 5, x: 12.0, y: 112.0 }
+                EvalQuery {
+                    track: 0,
+                    t: 2,
+                    x: 2.0,
+                    y: 102.0
+                },
+                EvalQuery {
+                    track: 1,
+                    t: 5,
+                    x: 12.0,
+                    y: 112.0
+                }
             ]
         );
         let strided = sample_queries(&occ, &pts, 2, t, QueryMode::Strided);
         // Frame 0: nobody visible; frame 5: both, track order.
-        assert_eq!(strided.iter().map(|q| (q.t, q.track)).collect::<Vec<_>>(), vec![(5, 0), (5, 1)]);
+        assert_eq!(
+            strided.iter().map(|q| (q.t, q.track)).collect::<Vec<_>>(),
+            vec![(5, 0), (5, 1)]
+        );
         // A never-visible track gives no query.
         let none = vec![true; t];
         assert!(sample_queries(&none, &pts[..t], 1, t, QueryMode::First).is_empty());

@@ -76,7 +76,9 @@ impl std::str::FromStr for Filter {
             "lanczos" => Ok(Filter::Lanczos),
             "bicubic" => Ok(Filter::Bicubic),
             "bilinear" => Ok(Filter::Bilinear),
-            _ => Err(format!("unknown resize filter `{s}` (lanczos, bicubic or bilinear)")),
+            _ => Err(format!(
+                "unknown resize filter `{s}` (lanczos, bicubic or bilinear)"
+            )),
         }
     }
 }
@@ -127,7 +129,11 @@ fn coeffs(in_size: usize, out_size: usize, filter: Filter) -> Coeffs {
         for (x, kx) in row.iter_mut().enumerate().take(n) {
             let v = if ww != 0.0 { w[x] / ww } else { w[x] };
             let f = v * (1u32 << PRECISION_BITS) as f64;
-            *kx = if v < 0.0 { (-0.5 + f) as i32 } else { (0.5 + f) as i32 };
+            *kx = if v < 0.0 {
+                (-0.5 + f) as i32
+            } else {
+                (0.5 + f) as i32
+            };
         }
         bounds.push((xmin, n));
     }
@@ -177,7 +183,8 @@ pub fn resize_u8(
         let rows = ybox_last - ybox_first;
         let mut out = vec![0u8; rows * out_w * channels];
         for y in 0..rows {
-            let srow = &src[(y + ybox_first) * in_w * channels..(y + ybox_first + 1) * in_w * channels];
+            let srow =
+                &src[(y + ybox_first) * in_w * channels..(y + ybox_first + 1) * in_w * channels];
             let drow = &mut out[y * out_w * channels..(y + 1) * out_w * channels];
             for xx in 0..out_w {
                 let (xmin, n) = hor.bounds[xx];
@@ -224,7 +231,10 @@ mod tests {
     #[test]
     fn identity_size_copies() {
         let src: Vec<u8> = (0..2 * 3 * 3).map(|i| i as u8).collect();
-        assert_eq!(resize_u8(&src, 2, 3, 3, 2, 3, Filter::Lanczos).unwrap(), src);
+        assert_eq!(
+            resize_u8(&src, 2, 3, 3, 2, 3, Filter::Lanczos).unwrap(),
+            src
+        );
     }
 
     #[test]

@@ -7,6 +7,7 @@
 use crate::layers::linear::Linear;
 use crate::layers::msda::Msda;
 use crate::layers::norm::LayerNorm;
+use crate::layers::parallel::{chunk_size, for_each_rows_mut, opt_enabled};
 use crate::weights::{WeightError, Weights};
 use trackon_kernels::Par;
 use trackon_kernels::gemm::Act;
@@ -77,8 +78,51 @@ impl DeformBlock {
     /// Block forward with an already-projected value `(nv, D)`:
     /// `q (nq, D)`, `ref_points (nq, ref_levels, 2)` normalised `(x, y)`;
     /// returns the updated queries `(nq, D)`.
+    ///
+    /// Queries are independent: with several threads they run in chunks
+    /// (of at most 256), chunks in parallel, each single-threaded (the
+    /// sampling kernel is sequential, and the chunk's working set stays
+    /// small).
     #[allow(clippy::too_many_arguments)]
     pub fn forward_projected(
+        &self,
+        q: &[f32],
+        nq: usize,
+        value_proj: &[f32],
+        levels: &[Level],
+        ref_points: &[f32],
+        ref_levels: usize,
+        par: Par,
+    ) -> Vec<f32> {
+        let d = self.dim();
+        let chunk = chunk_size(par, nq, 16, 256);
+        if par.threads() == 1 || nq <= chunk || !opt_enabled("chunks") {
+            return self.forward_projected_seq(q, nq, value_proj, levels, ref_points, ref_levels, par);
+        }
+        assert_eq!(q.len(), nq * d, "deformable block: query shape");
+        assert_eq!(ref_points.len(), nq * ref_levels * 2, "deformable block: reference shape");
+        let mut out = vec![0.0; nq * d];
+        let rl = ref_levels * 2;
+        for_each_rows_mut(par, &mut out, d, chunk, |r0, piece, inner| {
+            let c = piece.len() / d;
+            let y = self.forward_projected_seq(
+                &q[r0 * d..(r0 + c) * d],
+                c,
+                value_proj,
+                levels,
+                &ref_points[r0 * rl..(r0 + c) * rl],
+                ref_levels,
+                inner,
+            );
+            piece.copy_from_slice(&y);
+        });
+        out
+    }
+
+    /// [`DeformBlock::forward_projected`] on the calling thread's chunking
+    /// (the kernels split by `par` themselves).
+    #[allow(clippy::too_many_arguments)]
+    fn forward_projected_seq(
         &self,
         q: &[f32],
         nq: usize,

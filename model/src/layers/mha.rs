@@ -7,7 +7,7 @@ use crate::layers::norm::LayerNorm;
 use crate::weights::{WeightError, Weights};
 use trackon_kernels::Par;
 use trackon_kernels::attention::{AttnShape, attention};
-use trackon_kernels::gemm::{Act, linear};
+use trackon_kernels::gemm::Act;
 
 /// LayerNorm epsilon of `MHA_Block` (PyTorch's default).
 pub const MHA_BLOCK_LN_EPS: f32 = 1e-5;
@@ -19,11 +19,10 @@ pub const MHA_BLOCK_FFN_MULT: usize = 4;
 /// `in_proj` `[Wq; Wk; Wv]` and `out_proj`.
 #[derive(Clone, Debug)]
 pub struct MultiheadAttention {
-    /// `(3D, D)` row-major: rows `[0, D)` project queries, `[D, 2D)` keys,
-    /// `[2D, 3D)` values.
-    in_proj_weight: Vec<f32>,
-    /// `(3D)`.
-    in_proj_bias: Vec<f32>,
+    /// `D → 3D` packed in-projection: weight rows `[0, D)` project
+    /// queries, `[D, 2D)` keys, `[2D, 3D)` values (`in_proj_weight`,
+    /// `in_proj_bias`).
+    in_proj: Linear,
     /// `(D, D)` output projection with bias.
     out_proj: Linear,
     /// Model width `D`.
@@ -44,12 +43,12 @@ impl MultiheadAttention {
             )));
         }
         Ok(Self {
-            in_proj_weight: w
-                .get(&format!("{prefix}.in_proj_weight"), &[3 * dim, dim])?
-                .to_vec(),
-            in_proj_bias: w
-                .get(&format!("{prefix}.in_proj_bias"), &[3 * dim])?
-                .to_vec(),
+            in_proj: Linear::from_parts(
+                w.get(&format!("{prefix}.in_proj_weight"), &[3 * dim, dim])?.to_vec(),
+                Some(w.get(&format!("{prefix}.in_proj_bias"), &[3 * dim])?.to_vec()),
+                dim,
+                3 * dim,
+            ),
             out_proj: Linear::new(w, &format!("{prefix}.out_proj"), dim, dim)?,
             dim,
             heads,
@@ -72,17 +71,7 @@ impl MultiheadAttention {
         let d = self.dim;
         let n = (r1 - r0) * d;
         let mut y = vec![0.0; m * n];
-        linear(
-            x,
-            m,
-            d,
-            &self.in_proj_weight[r0 * d * d..r1 * d * d],
-            n,
-            Some(&self.in_proj_bias[r0 * d..r1 * d]),
-            Act::None,
-            &mut y,
-            par,
-        );
+        self.in_proj.forward_rows(x, m, r0 * d, r1 * d, Act::None, &mut y, par);
         y
     }
 
@@ -139,6 +128,7 @@ impl MultiheadAttention {
         // (batch·nq, D) per-head attention outputs, heads concatenated
         let mut attn = vec![0.0; mq * d];
         let mask = key_padding_mask.map(|m| &m[..mk]);
+        crate::layers::flops::attention(batch, nq, nk, d);
         let shared_qk = std::ptr::eq(q, k) && nq == nk;
         if shared_qk && std::ptr::eq(k, v) {
             // (n, 3D) packed [q | k | v]

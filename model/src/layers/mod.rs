@@ -7,5 +7,6 @@ pub mod msda;
 pub mod deform_block;
 pub mod mha;
 pub mod flops;
+pub mod parallel;
 
 pub use linear::{Precision, with_weight_precision};

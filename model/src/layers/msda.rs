@@ -8,6 +8,7 @@
 //! back: the module returns `output_proj(attn) + query`.
 
 use crate::layers::linear::Linear;
+use crate::layers::parallel::{chunk_size, for_each_rows_mut, opt_enabled};
 use crate::weights::{WeightError, Weights};
 use trackon_kernels::Par;
 use trackon_kernels::activation::softmax_rows;
@@ -96,8 +97,48 @@ impl Msda {
     ///   equal the number of levels.
     ///
     /// Returns `output_proj(sampled) + query` (the mmcv residual) as `(nq, dim)`.
+    ///
+    /// Queries are independent: with several threads they run in chunks,
+    /// chunks in parallel (the sampling kernel itself is sequential).
     #[allow(clippy::too_many_arguments)]
     pub fn forward_projected(
+        &self,
+        query: &[f32],
+        nq: usize,
+        value_proj: &[f32],
+        levels: &[Level],
+        ref_points: &[f32],
+        ref_levels: usize,
+        par: Par,
+    ) -> Vec<f32> {
+        let d = self.dim;
+        let chunk = chunk_size(par, nq, 32, 512);
+        if par.threads() == 1 || nq <= chunk || !opt_enabled("chunks") {
+            return self.forward_projected_seq(query, nq, value_proj, levels, ref_points, ref_levels, par);
+        }
+        assert_eq!(query.len(), nq * d, "MSDA: query shape");
+        assert_eq!(ref_points.len(), nq * ref_levels * 2, "MSDA: reference shape");
+        let rl = ref_levels * 2;
+        let mut out = vec![0.0; nq * d];
+        for_each_rows_mut(par, &mut out, d, chunk, |r0, piece, inner| {
+            let c = piece.len() / d;
+            let y = self.forward_projected_seq(
+                &query[r0 * d..(r0 + c) * d],
+                c,
+                value_proj,
+                levels,
+                &ref_points[r0 * rl..(r0 + c) * rl],
+                ref_levels,
+                inner,
+            );
+            piece.copy_from_slice(&y);
+        });
+        out
+    }
+
+    /// [`Msda::forward_projected`] without query chunking.
+    #[allow(clippy::too_many_arguments)]
+    fn forward_projected_seq(
         &self,
         query: &[f32],
         nq: usize,
@@ -144,6 +185,8 @@ impl Msda {
 
         // (nq, dim) sampled, heads concatenated
         let mut sampled = vec![0.0; nq * d];
+        // 4 bilinear taps, a multiply-add each, per channel and point
+        crate::layers::flops::add(8 * (nq * nl * np * d) as u64);
         msda_sample(
             value_proj,
             levels,

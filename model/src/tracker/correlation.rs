@@ -7,6 +7,7 @@
 //! (`align_corners=False`); a 1x1 convolution without bias (one learned
 //! weight per level) sums them into `(N, P)`.
 
+use crate::layers::parallel::{chunk_size, for_each_rows_mut};
 use crate::tracker::levels::{HeadDims, Pyramid};
 use crate::weights::{WeightError, Weights};
 use trackon_kernels::Par;
@@ -70,40 +71,38 @@ impl Correlation {
             self.weight.len(),
             "correlation: level count"
         );
-        // (n, D) unit queries
-        let mut qn = q.to_vec();
-        l2_normalize_rows(&mut qn, d, NORM_EPS);
-        // (n, P) weighted sum of the upsampled level maps
-        let mut out = vec![0.0; n * h * w];
-        let mut up = vec![0.0; n * h * w];
-        for (l, lv) in target.pyramid.levels.iter().enumerate() {
-            let pl = lv.h * lv.w;
-            // (n, h_l·w_l) cosine map of level l
-            let mut c = vec![0.0; n * pl];
-            linear(
-                &qn,
-                n,
-                d,
-                target.pyramid.level(l),
-                pl,
-                None,
-                Act::None,
-                &mut c,
-                par,
-            );
-            let wl = self.weight[l];
-            if lv.h == h && lv.w == w {
-                for (o, v) in out.iter_mut().zip(&c) {
-                    *o += wl * v;
-                }
-            } else {
-                // (n, H', W') upsampled
-                resize_bilinear(&c, n, lv.h, lv.w, h, w, false, &mut up);
-                for (o, v) in out.iter_mut().zip(&up) {
+        let p = h * w;
+        // (n, P) weighted sum of the upsampled level maps, computed per
+        // chunk of queries (in parallel: the resizes are single-threaded).
+        let mut out = vec![0.0; n * p];
+        let chunk = chunk_size(par, n, 8, 64);
+        for_each_rows_mut(par, &mut out, p, chunk, |r0, out, inner| {
+            let c = out.len() / p;
+            // (c, D) unit queries
+            let mut qn = q[r0 * d..(r0 + c) * d].to_vec();
+            l2_normalize_rows(&mut qn, d, NORM_EPS);
+            let mut up = vec![0.0; c * p];
+            let mut cl = Vec::new();
+            for (l, lv) in target.pyramid.levels.iter().enumerate() {
+                let pl = lv.h * lv.w;
+                // (c, h_l·w_l) cosine map of level l
+                cl.clear();
+                cl.resize(c * pl, 0.0);
+                crate::layers::flops::gemm(c, pl, d);
+                linear(&qn, c, d, target.pyramid.level(l), pl, None, Act::None, &mut cl, inner);
+                let wl = self.weight[l];
+                let src: &[f32] = if lv.h == h && lv.w == w {
+                    &cl
+                } else {
+                    // (c, H', W') upsampled
+                    resize_bilinear(&cl, c, lv.h, lv.w, h, w, false, &mut up);
+                    &up
+                };
+                for (o, v) in out.iter_mut().zip(src) {
                     *o += wl * v;
                 }
             }
-        }
+        });
         out
     }
 }

@@ -10,6 +10,8 @@
 
 use crate::layers::deform_block::DeformDims;
 use crate::weights::WeightError;
+use crate::layers::linear::Linear;
+use trackon_kernels::Par;
 use trackon_kernels::conv::avg_pool_hwc;
 use trackon_kernels::sample::Level;
 
@@ -221,6 +223,9 @@ pub struct Pyramid {
     pub levels: Vec<Level>,
     /// Token width `D`.
     pub dim: usize,
+    /// `pooled[l]`: level `l ≥ 1` is the average pool of level 0 (false
+    /// for a level built otherwise, like the re-ranker's quirky one).
+    pub pooled: Vec<bool>,
 }
 
 impl Pyramid {
@@ -251,7 +256,38 @@ impl Pyramid {
             tokens,
             levels,
             dim: d,
+            pooled: (0..n_levels).map(|l| l > 0).collect(),
         }
+    }
+
+    /// `lin` (an MSDA `value_proj`) applied to every token, `(len, D')`.
+    ///
+    /// Linear maps commute with average pooling, so only level 0 is
+    /// projected; the pooled levels are pooled from its projection (the
+    /// same values up to rounding: about 1e-7 relative), the others
+    /// projected as they are. Saves `1 − P / len` (a quarter with 4
+    /// levels) of the projection.
+    pub fn project_value(&self, lin: &Linear, par: Par) -> Vec<f32> {
+        let (d, dout) = (self.dim, lin.d_out);
+        assert_eq!(lin.d_in, d, "pyramid: projection width");
+        let l0 = self.levels[0];
+        let p = l0.h * l0.w;
+        let mut v = vec![0.0; self.len() * dout];
+        if !crate::layers::parallel::opt_enabled("pyr_proj") {
+            lin.forward(&self.tokens, self.len(), &mut v, par);
+            return v;
+        }
+        lin.forward(&self.tokens[..p * d], p, &mut v[..p * dout], par);
+        let (v0, rest) = v.split_at_mut(p * dout);
+        for (l, lv) in self.levels.iter().enumerate().skip(1) {
+            let out = &mut rest[(lv.start - p) * dout..(lv.start - p + lv.h * lv.w) * dout];
+            if self.pooled[l] && crate::layers::parallel::opt_enabled("pyr_proj") {
+                avg_pool_hwc(v0, l0.h, l0.w, dout, 1 << l, out);
+            } else {
+                lin.forward(self.level(l), lv.h * lv.w, out, par);
+            }
+        }
+        v
     }
 
     /// The pyramid of a `(P, D)` map on the heads' `H'×W'` grid.

@@ -60,7 +60,8 @@ impl MemoryWriter {
         // (n, D) augment_layer([q, q_init])
         let mut a = self.augment.apply(&concat_rows(q, d, q_init, d, n), n, par);
         for block in &self.blocks {
-            a = block.forward(&a, n, &f.tokens, &f.levels, &refs, 1, par);
+            let v = f.project_value(&block.mha.value_proj, par);
+            a = block.forward_projected(&a, n, &v, &f.levels, &refs, 1, par);
         }
         a
     }

@@ -75,7 +75,7 @@ impl OffsetHead {
         let mut q = qc.to_vec();
         let mut offsets = Vec::with_capacity(self.blocks.len() * n * 2);
         for block in &self.blocks {
-            let v = block.project_value(&h.tokens, h.len(), par);
+            let v = h.project_value(&block.mha.value_proj, par);
             q = block.forward_projected(&q, n, &v, &h.levels, &refs, 1, par);
             // (n, 2) tanh(Linear(LN(q))) · S
             let mut o = self.linear.apply(&self.norm.apply(&q), n, par);

@@ -17,9 +17,14 @@
 
 use crate::layers::linear::Linear;
 use crate::layers::mha::MhaBlock;
+use crate::layers::parallel::{chunk_size, map_chunks, opt_enabled};
 use crate::weights::{WeightError, Weights};
 use trackon_kernels::Par;
 use trackon_memory::extend_time_embedding;
+
+/// Queries per chunk of the memory-attention blocks (bounds their working
+/// set: about `chunk·(K+1)·9·D` floats per thread).
+pub const MEMORY_CHUNK: usize = 16;
 
 /// Sizes of the query-side stages: feature decoder, query initialisation,
 /// spatial-memory read and query decoder.
@@ -285,32 +290,62 @@ impl QueryDecoder {
             mask.push(false);
         }
         let f_t = &f_t[..p * d];
+        let layers = self.token_to_query.len();
+        // Memory blocks run per chunk of active queries, chunks in parallel
+        // (each sequence is independent): the working set stays
+        // `O(chunk·(Kc+1)·4D)` whatever the number of queries.
+        let chunk = chunk_size(par, u, 2, MEMORY_CHUNK);
         // (n, D) running queries
         let mut q = q_init_t[..n * d].to_vec();
-        for layer in 0..self.token_to_query.len() {
+        for layer in 0..layers {
             q = self.token_to_query[layer].forward(&q, f_t, f_t, 1, n, p, None, par);
             q = self.query_to_query[layer].forward(&q, &q, &q, 1, n, n, not_started, par);
             if u == 0 {
                 continue;
             }
-            // (u, Kc + 1, D) values [mem…, q] and q/k sides + γc
-            let mut seq = Vec::with_capacity(u * s * d);
-            for (a, &i) in active.iter().enumerate() {
-                seq.extend_from_slice(&memory[a * kc * d..(a + 1) * kc * d]);
-                seq.extend_from_slice(&q[i * d..(i + 1) * d]);
-            }
-            let mut qk = seq.clone();
-            for row in qk.chunks_exact_mut(s * d) {
-                for (x, g) in row.iter_mut().zip(&self.time_embedding) {
-                    *x += g;
+            // The last layer's transformed memory is never read: only the
+            // current token runs through the block (as the only query).
+            let last = layer + 1 == layers && opt_enabled("last_layer");
+            let block = &self.memory_to_query[layer];
+            let (qr, mr) = (&q, &memory);
+            let outs = map_chunks(par, u, chunk, |a0, a1, inner| {
+                let c = a1 - a0;
+                // (c, Kc + 1, D) values [mem…, q] and q/k sides + γc
+                let mut seq = Vec::with_capacity(c * s * d);
+                for (a, &i) in active[a0..a1].iter().enumerate() {
+                    let a = a0 + a;
+                    seq.extend_from_slice(&mr[a * kc * d..(a + 1) * kc * d]);
+                    seq.extend_from_slice(&qr[i * d..(i + 1) * d]);
                 }
-            }
-            let out =
-                self.memory_to_query[layer].forward(&qk, &qk, &seq, u, s, s, Some(&mask), par);
-            for (a, &i) in active.iter().enumerate() {
-                let o = &out[a * s * d..(a + 1) * s * d];
-                memory[a * kc * d..(a + 1) * kc * d].copy_from_slice(&o[..kc * d]);
-                q[i * d..(i + 1) * d].copy_from_slice(&o[kc * d..]);
+                let mut qk = seq.clone();
+                for row in qk.chunks_exact_mut(s * d) {
+                    for (x, g) in row.iter_mut().zip(&self.time_embedding) {
+                        *x += g;
+                    }
+                }
+                let cm = &mask[a0 * s..a1 * s];
+                if last {
+                    // (c, D) the current tokens (+ γc[Kc]) as queries
+                    let qlast: Vec<f32> = qk.chunks_exact(s * d).flat_map(|r| r[kc * d..].iter().copied()).collect();
+                    block.forward(&qlast, &qk, &seq, c, 1, s, Some(cm), inner)
+                } else {
+                    block.forward(&qk, &qk, &seq, c, s, s, Some(cm), inner)
+                }
+            });
+            let mut a = 0;
+            for out in outs {
+                let c = out.len() / if last { d } else { s * d };
+                for j in 0..c {
+                    let i = active[a + j];
+                    if last {
+                        q[i * d..(i + 1) * d].copy_from_slice(&out[j * d..(j + 1) * d]);
+                    } else {
+                        let o = &out[j * s * d..(j + 1) * s * d];
+                        memory[(a + j) * kc * d..(a + j + 1) * kc * d].copy_from_slice(&o[..kc * d]);
+                        q[i * d..(i + 1) * d].copy_from_slice(&o[kc * d..]);
+                    }
+                }
+                a += c;
             }
         }
         let projected = self.projection1.apply(&q, n, par);

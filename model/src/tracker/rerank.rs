@@ -73,6 +73,7 @@ pub fn rerank_pyramid(h_t: &[f32], dims: &HeadDims) -> Pyramid {
     let last: Level = pyr.levels[dims.levels - 1];
     let pl = last.h * last.w;
     // (P_L, D) tokens: token q, channel c = y[c·P_L + q]
+    pyr.pooled[dims.levels - 1] = false;
     let out = &mut pyr.tokens[last.start * d..(last.start + pl) * d];
     for q in 0..pl {
         for c in 0..d {
@@ -198,7 +199,7 @@ impl Rerank {
             .collect();
         let mut local = q_rep.clone();
         for block in &self.encoder {
-            let v = block.project_value(&h.tokens, h.len(), par);
+            let v = h.project_value(&block.mha.value_proj, par);
             local = block.forward_projected(&local, nk, &v, &h.levels, &refs, 1, par);
         }
 

@@ -11,7 +11,8 @@
 
 use crate::layers::linear::Linear;
 use crate::layers::mha::MhaBlock;
-use crate::tracker::query_decoder::{DecoderDims, load_time_embedding};
+use crate::layers::parallel::{chunk_size, map_chunks};
+use crate::tracker::query_decoder::{DecoderDims, MEMORY_CHUNK, load_time_embedding};
 use crate::weights::{WeightError, Weights};
 use trackon_kernels::Par;
 
@@ -94,23 +95,9 @@ impl SpatialRead {
         if u == 0 {
             return out;
         }
-        // (u, Ks, D) memory, (u, Ks) mask, (u, D) queries + γs[Ks]
-        let mut kv = Vec::with_capacity(u * ks * d);
-        let mut mask = Vec::with_capacity(u * ks);
-        let mut q = Vec::with_capacity(u * d);
         let now = &self.time_embedding[ks * d..];
-        for &i in &active {
-            kv.extend_from_slice(&mem[(i * m + m - ks) * d..(i + 1) * m * d]);
-            mask.extend_from_slice(&ignore[i * m + m - ks..(i + 1) * m]);
-            q.extend(
-                q_init[i * d..(i + 1) * d]
-                    .iter()
-                    .zip(now)
-                    .map(|(a, b)| a + b),
-            );
-        }
+        let past = &self.time_embedding[..ks * d];
         let with_time = |x: &[f32]| -> Vec<f32> {
-            let past = &self.time_embedding[..ks * d];
             let mut y = x.to_vec();
             for row in y.chunks_exact_mut(ks * d) {
                 for (a, b) in row.iter_mut().zip(past) {
@@ -119,21 +106,35 @@ impl SpatialRead {
             }
             y
         };
-        for block in &self.memory_to_memory {
-            let kvp = with_time(&kv);
-            kv = block.forward(&kvp, &kvp, &kv, u, ks, ks, Some(&mask), par);
-        }
-        let k = with_time(&kv);
-        for block in &self.query_to_memory {
-            q = block.forward(&q, &k, &kv, u, 1, ks, Some(&mask), par);
-        }
-        // (u, D) residual
-        let r = self.query_residual.apply(&q, u, par);
+        // Each query's read is independent: chunks of queries, in parallel,
+        // bound the working set to `O(chunk·Ks·4D)`.
+        let chunk = chunk_size(par, u, 2, MEMORY_CHUNK);
+        let rs = map_chunks(par, u, chunk, |a0, a1, inner| {
+            let c = a1 - a0;
+            // (c, Ks, D) memory, (c, Ks) mask, (c, D) queries + γs[Ks]
+            let mut kv = Vec::with_capacity(c * ks * d);
+            let mut mask = Vec::with_capacity(c * ks);
+            let mut q = Vec::with_capacity(c * d);
+            for &i in &active[a0..a1] {
+                kv.extend_from_slice(&mem[(i * m + m - ks) * d..(i + 1) * m * d]);
+                mask.extend_from_slice(&ignore[i * m + m - ks..(i + 1) * m]);
+                q.extend(q_init[i * d..(i + 1) * d].iter().zip(now).map(|(a, b)| a + b));
+            }
+            for block in &self.memory_to_memory {
+                let kvp = with_time(&kv);
+                kv = block.forward(&kvp, &kvp, &kv, c, ks, ks, Some(&mask), inner);
+            }
+            let k = with_time(&kv);
+            for block in &self.query_to_memory {
+                q = block.forward(&q, &k, &kv, c, 1, ks, Some(&mask), inner);
+            }
+            // (c, D) residual
+            self.query_residual.apply(&q, c, inner)
+        });
+        let rs: Vec<f32> = rs.concat();
         for (a, &i) in active.iter().enumerate() {
-            for (o, x) in out[i * d..(i + 1) * d]
-                .iter_mut()
-                .zip(&r[a * d..(a + 1) * d])
-            {
+            let r = &rs[a * d..(a + 1) * d];
+            for (o, x) in out[i * d..(i + 1) * d].iter_mut().zip(r) {
                 *o += x;
             }
         }

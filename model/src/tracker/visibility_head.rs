@@ -53,7 +53,7 @@ impl VisibilityHead {
         // (n, D) local feature
         let local = self
             .block
-            .forward(q, n, &h.tokens, &h.levels, &refs, 1, par);
+            .forward_projected(q, n, &h.project_value(&self.block.mha.value_proj, par), &h.levels, &refs, 1, par);
         // (n, 2D) [q, local]
         let qq = concat_rows(q, d, &local, d, n);
         VisibilityOut {

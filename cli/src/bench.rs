@@ -1,0 +1,277 @@
+//! `trackon bench`: steady-state speed, stage breakdown, operation count and
+//! peak memory of the engine, on seeded random weights in the official
+//! layout (or a real checkpoint) and synthetic frames.
+//!
+//! Protocol: build the model (the load peak is reported apart, then the
+//! kernel's peak-RSS counter is reset), add `--queries` user queries at
+//! frame 0 (plus the support grid), run frame 0, then — unless
+//! `--no-prefill` — fill every memory slot of every query with random,
+//! unmasked, visible entries so that every memory-attention block runs at
+//! its full size `K` from the first measured frame (with `--no-prefill`,
+//! give `--warmup` ≥ K+1 to get there by tracking). Then `--warmup` frames,
+//! then `--frames` measured frames.
+
+use crate::run::Failure;
+use std::path::PathBuf;
+use std::time::Instant;
+use trackon_kernels::Par;
+use trackon_model::config::ModelConfig;
+use trackon_model::engine::{Model, ModelDims, NUM_STAGES, STAGE_NAMES, Tracker, TrackerOptions, random_weights};
+use trackon_model::layers::{Precision, with_weight_precision};
+
+/// Options of `trackon bench`.
+#[derive(clap::Args, Debug)]
+pub struct BenchArgs {
+    /// Measured frames (after warm-up).
+    #[arg(long, default_value_t = 5)]
+    pub frames: usize,
+    /// Warm-up frames after frame 0 (not measured).
+    #[arg(long, default_value_t = 1)]
+    pub warmup: usize,
+    /// User queries (random positions, all starting at frame 0).
+    #[arg(long, default_value_t = 5)]
+    pub queries: usize,
+    /// Side of the support grid (0 = none) [default: the configuration's, 20].
+    #[arg(long, value_name = "G")]
+    pub support_grid: Option<usize>,
+    /// Memory slots K (both memories).
+    #[arg(long, value_name = "K", default_value_t = 48)]
+    pub memory_size: usize,
+    /// Worker threads.
+    #[arg(long, value_name = "T", default_value_t = 2)]
+    pub threads: usize,
+    /// Real checkpoint instead of random weights.
+    #[arg(long, value_name = "FILE")]
+    pub checkpoint: Option<PathBuf>,
+    /// Configuration JSON (golden `config.json` layout).
+    #[arg(long, value_name = "FILE.json")]
+    pub config: Option<PathBuf>,
+    /// Weight storage precision: f32 (default, the parity reference) or f16.
+    #[arg(long, value_name = "P", default_value = "f32", value_parser = parse_precision)]
+    pub precision: Precision,
+    /// Do not pre-fill the memories (reach the steady state by warm-up).
+    #[arg(long)]
+    pub no_prefill: bool,
+    /// Raw frame size WxH [default: the model input size].
+    #[arg(long, value_name = "WxH")]
+    pub size: Option<String>,
+    /// Seed of the weights, queries and frames.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Print JSON instead of a table.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// `f32` / `f16`.
+pub fn parse_precision(s: &str) -> Result<Precision, String> {
+    match s.to_ascii_lowercase().as_str() {
+        "f32" | "fp32" | "float32" => Ok(Precision::F32),
+        "f16" | "fp16" | "half" | "float16" => Ok(Precision::F16),
+        _ => Err(format!("unknown precision `{s}` (f32 or f16)")),
+    }
+}
+
+/// `VmHWM` / `VmRSS` of this process in MiB (0 where /proc is missing).
+fn proc_status_mib(key: &str) -> f64 {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with(key))
+                .and_then(|l| l.split_whitespace().nth(1)?.parse::<f64>().ok())
+        })
+        .map_or(0.0, |kb| kb / 1024.0)
+}
+
+/// Resets the kernel's peak-RSS counter (`VmHWM`) to the current RSS.
+fn reset_peak_rss() {
+    let _ = std::fs::write("/proc/self/clear_refs", "5");
+}
+
+struct Lcg(u64);
+impl Lcg {
+    fn next(&mut self) -> f32 {
+        self.0 = self.0.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        (self.0 >> 40) as f32 / (1u64 << 24) as f32
+    }
+}
+
+/// A smooth synthetic RGB frame (a drifting pattern plus noise).
+fn frame(w: usize, h: usize, t: usize, rng: &mut Lcg) -> Vec<u8> {
+    let mut out = Vec::with_capacity(w * h * 3);
+    let dx = 2.0 * t as f32;
+    for y in 0..h {
+        for x in 0..w {
+            let (fx, fy) = (x as f32 + dx, y as f32 + 0.5 * dx);
+            let r = 128.0 + 100.0 * (fx * 0.05).sin() * (fy * 0.03).cos();
+            let g = 128.0 + 100.0 * (fx * 0.021 + fy * 0.017).sin();
+            let b = 128.0 + 100.0 * ((fx - fy) * 0.04).cos();
+            for v in [r, g, b] {
+                out.push((v + 20.0 * (rng.next() - 0.5)).clamp(0.0, 255.0) as u8);
+            }
+        }
+    }
+    out
+}
+
+fn median(v: &[f64]) -> f64 {
+    let mut s = v.to_vec();
+    s.sort_by(|a, b| a.total_cmp(b));
+    if s.is_empty() {
+        0.0
+    } else if s.len() % 2 == 1 {
+        s[s.len() / 2]
+    } else {
+        0.5 * (s[s.len() / 2 - 1] + s[s.len() / 2])
+    }
+}
+
+/// Runs the benchmark.
+pub fn bench(a: BenchArgs) -> Result<(), Failure> {
+    if a.threads == 0 {
+        return Err(Failure::Usage("--threads needs T ≥ 1".into()));
+    }
+    if a.memory_size == 0 {
+        return Err(Failure::Usage("--memory-size needs K ≥ 1".into()));
+    }
+    if a.frames == 0 {
+        return Err(Failure::Usage("--frames needs F ≥ 1".into()));
+    }
+    let _ = rayon::ThreadPoolBuilder::new().num_threads(a.threads).build_global();
+    let par = Par::Rayon(a.threads);
+
+    let t_load = Instant::now();
+    let model = with_weight_precision(a.precision, || -> Result<Model, Failure> {
+        match &a.checkpoint {
+            Some(p) => Model::load(p, a.config.as_deref(), Some(a.memory_size)).map_err(Failure::Input),
+            None => {
+                let cfg = match &a.config {
+                    Some(p) => ModelConfig::from_json_file(p).map_err(|e| Failure::Input(e.to_string()))?,
+                    None => ModelConfig::default(),
+                };
+                let dims = ModelDims::from_config(&cfg)
+                    .map_err(|e| Failure::Input(e.to_string()))?
+                    .with_memory_size(a.memory_size);
+                let w = random_weights(&cfg, a.seed);
+                Model::new(&w, dims).map_err(|e| Failure::Input(e.to_string()))
+            }
+        }
+    })?;
+    let load_seconds = t_load.elapsed().as_secs_f64();
+    let load_peak = proc_status_mib("VmHWM:");
+    reset_peak_rss();
+    let rss_model = proc_status_mib("VmRSS:");
+
+    let (hin, win) = model.dims.input_hw();
+    let (w, h) = match &a.size {
+        Some(s) => {
+            let (x, y) = s.split_once(['x', 'X']).ok_or_else(|| Failure::Usage(format!("--size {s}: expected WxH")))?;
+            let p = |v: &str| v.parse::<usize>().map_err(|_| Failure::Usage(format!("--size {s}: expected WxH")));
+            (p(x)?, p(y)?)
+        }
+        None => (win, hin),
+    };
+    let opts = TrackerOptions { visibility_threshold: None, support_grid: a.support_grid, par };
+    let mut tracker = Tracker::new(&model, opts);
+    let mut rng = Lcg(a.seed ^ 0xB37C);
+    for _ in 0..a.queries {
+        let (x, y) = (rng.next() * w as f32, rng.next() * h as f32);
+        tracker.add_query(0, x, y).map_err(|e| Failure::Input(e.to_string()))?;
+    }
+    let total_frames = 1 + a.warmup + a.frames;
+    let frames: Vec<Vec<u8>> = (0..total_frames.min(4)).map(|t| frame(w, h, t, &mut rng)).collect();
+    let fr = |t: usize| &frames[t % frames.len()];
+
+    tracker.step(fr(0), w, h).map_err(|e| Failure::Input(e.to_string()))?;
+    let first_frame = tracker.stage_times().total_seconds();
+    if !a.no_prefill {
+        tracker.prefill_memory_for_benchmark(a.seed);
+    }
+    for t in 1..=a.warmup {
+        tracker.step(fr(t), w, h).map_err(|e| Failure::Input(e.to_string()))?;
+    }
+    let mut frame_s = Vec::with_capacity(a.frames);
+    let mut stage_s = [0.0f64; NUM_STAGES];
+    let mut stage_f = [0u64; NUM_STAGES];
+    for t in 1 + a.warmup..total_frames {
+        let t0 = Instant::now();
+        tracker.step(fr(t), w, h).map_err(|e| Failure::Input(e.to_string()))?;
+        frame_s.push(t0.elapsed().as_secs_f64());
+        let st = tracker.stage_times();
+        for i in 0..NUM_STAGES {
+            stage_s[i] += st.seconds[i] / a.frames as f64;
+            stage_f[i] += st.flops[i] / a.frames as u64;
+        }
+    }
+    let med = median(&frame_s);
+    let gflop: f64 = stage_f.iter().sum::<u64>() as f64 * 1e-9;
+    let peak = proc_status_mib("VmHWM:");
+    let n_active = tracker.num_active();
+    let precision = match a.precision {
+        Precision::F32 => "f32",
+        Precision::F16 => "f16",
+    };
+
+    if a.json {
+        let stages: serde_json::Map<String, serde_json::Value> =
+            (0..NUM_STAGES).map(|i| (STAGE_NAMES[i].to_string(), serde_json::json!(stage_s[i]))).collect();
+        let stage_gflop: serde_json::Map<String, serde_json::Value> =
+            (0..NUM_STAGES).map(|i| (STAGE_NAMES[i].to_string(), serde_json::json!(stage_f[i] as f64 * 1e-9))).collect();
+        let stage_rate: serde_json::Map<String, serde_json::Value> = (0..NUM_STAGES)
+            .map(|i| {
+                let r = if stage_s[i] > 0.0 { stage_f[i] as f64 * 1e-9 / stage_s[i] } else { 0.0 };
+                (STAGE_NAMES[i].to_string(), serde_json::json!(r))
+            })
+            .collect();
+        let doc = serde_json::json!({
+            "weights": if a.checkpoint.is_some() { "checkpoint" } else { "random" },
+            "precision": precision,
+            "threads": a.threads,
+            "user_queries": a.queries,
+            "active_queries": n_active,
+            "memory_size": a.memory_size,
+            "prefilled_memory": !a.no_prefill,
+            "frame_size": [w, h],
+            "warmup_frames": a.warmup,
+            "measured_frames": a.frames,
+            "median_frame_seconds": med,
+            "mean_frame_seconds": frame_s.iter().sum::<f64>() / frame_s.len() as f64,
+            "frame_seconds": frame_s,
+            "first_frame_seconds": first_frame,
+            "stages": stages,
+            "stage_gflop": stage_gflop,
+            "stage_gflop_per_second": stage_rate,
+            "gflop_per_frame": gflop,
+            "gflop_per_second": gflop / med,
+            "peak_rss_mib": peak,
+            "model_rss_mib": rss_model,
+            "load_peak_rss_mib": load_peak,
+            "load_seconds": load_seconds,
+        });
+        println!("{doc}");
+    } else {
+        println!(
+            "trackon bench: {} weights ({precision}), {} user + {} active queries, K = {}, {} thread(s), {}x{} frames, memory {}",
+            if a.checkpoint.is_some() { "checkpoint" } else { "random" },
+            a.queries,
+            n_active,
+            a.memory_size,
+            a.threads,
+            w,
+            h,
+            if a.no_prefill { "by warm-up" } else { "pre-filled" }
+        );
+        println!("{:<22} {:>10} {:>10} {:>10}", "stage", "s/frame", "GFLOP", "GFLOP/s");
+        for i in 0..NUM_STAGES {
+            let g = stage_f[i] as f64 * 1e-9;
+            let r = if stage_s[i] > 0.0 { g / stage_s[i] } else { 0.0 };
+            println!("{:<22} {:>10.3} {:>10.2} {:>10.1}", STAGE_NAMES[i], stage_s[i], g, r);
+        }
+        println!("{:<22} {:>10.3} {:>10.2} {:>10.1}", "frame (median)", med, gflop, gflop / med);
+        println!(
+            "peak RSS {peak:.0} MiB steady state (model {rss_model:.0} MiB; {load_peak:.0} MiB while loading, {load_seconds:.1} s)"
+        );
+    }
+    Ok(())
+}

@@ -1,0 +1,87 @@
+//! Parallelism across independent queries, where the kernels themselves
+//! would only split one small GEMM at a time.
+
+use std::sync::OnceLock;
+use trackon_kernels::Par;
+
+/// Whether the optimisation `name` is on: all are, unless the environment
+/// variable `TRACKON_NO_OPT` lists it (comma-separated, or `all`). For
+/// before/after measurements only; every setting gives the reference's
+/// results within the parity tolerances. Names: `chunks` (query-chunked
+/// parallel memory attention, deformable blocks, MSDA and correlation),
+/// `last_layer` (only the current token through the last memory block of
+/// the query decoder), `pyr_proj` (value projection of pyramid level 0
+/// only, pooled for the others).
+pub fn opt_enabled(name: &str) -> bool {
+    static OFF: OnceLock<String> = OnceLock::new();
+    let off = OFF.get_or_init(|| std::env::var("TRACKON_NO_OPT").unwrap_or_default());
+    !(off == "all" || off.split(',').any(|s| s.trim() == name))
+}
+
+/// Calls `f(start, end, inner)` for consecutive ranges of at most `chunk`
+/// of `0..n` and returns the results in range order; the ranges run on up
+/// to `par.threads()` threads of the current rayon pool, and `inner` is the
+/// parallelism each call may use itself (`Par::Seq` then).
+pub fn map_chunks<T: Send>(par: Par, n: usize, chunk: usize, f: impl Fn(usize, usize, Par) -> T + Sync + Send) -> Vec<T> {
+    if !opt_enabled("chunks") {
+        return vec![f(0, n, par)];
+    }
+    let chunk = chunk.max(1);
+    let nch = n.div_ceil(chunk);
+    let range = |c: usize| (c * chunk, ((c + 1) * chunk).min(n));
+    #[cfg(feature = "rayon")]
+    if par.threads() > 1 && nch > 1 {
+        use rayon::prelude::*;
+        return (0..nch)
+            .into_par_iter()
+            .with_max_len(1)
+            .map(|c| {
+                let (a, b) = range(c);
+                f(a, b, Par::Seq)
+            })
+            .collect();
+    }
+    let _ = par;
+    (0..nch)
+        .map(|c| {
+            let (a, b) = range(c);
+            f(a, b, par)
+        })
+        .collect()
+}
+
+/// The chunk size that splits `n` items into about `4·threads` pieces of at
+/// least `min` (at most `max`) items.
+pub fn chunk_size(par: Par, n: usize, min: usize, max: usize) -> usize {
+    n.div_ceil(4 * par.threads()).clamp(min.max(1), max.max(min.max(1)))
+}
+
+/// Splits `out` into pieces of `rows_per_chunk · row_len` values and calls
+/// `f(first_row, piece, inner)` on each, in parallel on up to
+/// `par.threads()` threads (`inner` as for [`map_chunks`]).
+pub fn for_each_rows_mut(
+    par: Par,
+    out: &mut [f32],
+    row_len: usize,
+    rows_per_chunk: usize,
+    f: impl Fn(usize, &mut [f32], Par) + Sync + Send,
+) {
+    if !opt_enabled("chunks") {
+        f(0, out, par);
+        return;
+    }
+    let step = (rows_per_chunk.max(1) * row_len).max(1);
+    #[cfg(feature = "rayon")]
+    if par.threads() > 1 && out.len() > step {
+        use rayon::prelude::*;
+        out.par_chunks_mut(step)
+            .with_max_len(1)
+            .enumerate()
+            .for_each(|(c, piece)| f(c * rows_per_chunk.max(1), piece, Par::Seq));
+        return;
+    }
+    let _ = par;
+    for (c, piece) in out.chunks_mut(step).enumerate() {
+        f(c * rows_per_chunk.max(1), piece, par);
+    }
+}

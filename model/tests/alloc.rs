@@ -1,0 +1,196 @@
+//! Steady-state behaviour of `Tracker::step` on the golden tiny case:
+//! heap allocations per frame (a counting global allocator), the
+//! multi-threaded paths against the sequential one, and the accuracy of
+//! f16 weight storage against the reference.
+//!
+//! The tests of this file share the allocator counters, so they take a
+//! lock and run one at a time.
+
+mod common;
+
+use common::{golden_dir, load};
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::sync::Mutex;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use trackon_kernels::Par;
+use trackon_model::Weights;
+use trackon_model::engine::{FrameResult, Model, ModelDims, Tracker, TrackerOptions};
+use trackon_model::layers::{Precision, with_weight_precision};
+
+struct Counting;
+
+static ON: AtomicBool = AtomicBool::new(false);
+static ALLOCS: AtomicU64 = AtomicU64::new(0);
+static BYTES: AtomicU64 = AtomicU64::new(0);
+
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
+        if ON.load(Ordering::Relaxed) {
+            ALLOCS.fetch_add(1, Ordering::Relaxed);
+            BYTES.fetch_add(l.size() as u64, Ordering::Relaxed);
+        }
+        unsafe { System.alloc(l) }
+    }
+    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
+        unsafe { System.dealloc(p, l) }
+    }
+    unsafe fn alloc_zeroed(&self, l: Layout) -> *mut u8 {
+        if ON.load(Ordering::Relaxed) {
+            ALLOCS.fetch_add(1, Ordering::Relaxed);
+            BYTES.fetch_add(l.size() as u64, Ordering::Relaxed);
+        }
+        unsafe { System.alloc_zeroed(l) }
+    }
+    unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
+        if ON.load(Ordering::Relaxed) {
+            ALLOCS.fetch_add(1, Ordering::Relaxed);
+            BYTES.fetch_add(n as u64, Ordering::Relaxed);
+        }
+        unsafe { System.realloc(p, l, n) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+static LOCK: Mutex<()> = Mutex::new(());
+
+struct Tiny {
+    model: Model,
+    frames: Vec<Vec<u8>>,
+    wh: (usize, usize),
+    queries: Vec<[f32; 3]>,
+}
+
+fn tiny(precision: Precision) -> Tiny {
+    let dir = golden_dir().join("tiny");
+    let w = Weights::from_safetensors_file(&dir.join("weights.safetensors")).expect("weights");
+    let cfg = std::fs::read_to_string(dir.join("config.json")).expect("config");
+    let dims = ModelDims::from_config_json(&cfg).expect("dims");
+    let model = with_weight_precision(precision, || Model::new(&w, dims)).expect("model");
+    let inputs = load("tiny/inputs.safetensors");
+    let video = &inputs["video"];
+    let (t_len, h, wd) = (video.shape[0], video.shape[1], video.shape[2]);
+    let bytes: Vec<u8> = video.ints.iter().map(|&v| v as u8).collect();
+    let fb = h * wd * 3;
+    Tiny {
+        model,
+        frames: (0..t_len).map(|t| bytes[t * fb..(t + 1) * fb].to_vec()).collect(),
+        wh: (wd, h),
+        queries: inputs["queries"].data.chunks_exact(3).map(|q| [q[0], q[1], q[2]]).collect(),
+    }
+}
+
+fn run(t: &Tiny, par: Par) -> Vec<FrameResult> {
+    let mut tr = Tracker::new(&t.model, TrackerOptions { par, ..TrackerOptions::default() });
+    for q in &t.queries {
+        tr.add_query(q[0] as usize, q[1], q[2]).expect("query");
+    }
+    t.frames.iter().map(|f| tr.step(f, t.wh.0, t.wh.1).expect("step")).collect()
+}
+
+/// Heap allocations per steady-state frame. Not zero yet: nearly all come
+/// from the attention kernel (`trackon-kernels`, flash path), which
+/// allocates 4 scratch vectors per (sequence, head) job — the memory blocks
+/// and the re-ranking fusion run one sequence per query, so about
+/// `4·heads·6·N` per frame — and the stages still return fresh `Vec`s (a
+/// few per layer call). This test pins that the count is bounded
+/// (`< 250·N + 10000`, documented in the engine's module docs) and does not
+/// grow from frame to frame, and prints it.
+#[test]
+fn steady_state_allocations_are_bounded() {
+    let _g = LOCK.lock().unwrap_or_else(|e| e.into_inner());
+    let t = tiny(Precision::F32);
+    let mut tr = Tracker::new(&t.model, TrackerOptions::default());
+    for q in &t.queries {
+        tr.add_query(q[0] as usize, q[1], q[2]).expect("query");
+    }
+    // Every query has started by frame 5; memory (6 slots) is full after 6.
+    for f in &t.frames[..6] {
+        tr.step(f, t.wh.0, t.wh.1).expect("step");
+    }
+    let mut counts = Vec::new();
+    for f in &t.frames[6..] {
+        ALLOCS.store(0, Ordering::SeqCst);
+        BYTES.store(0, Ordering::SeqCst);
+        ON.store(true, Ordering::SeqCst);
+        let r = tr.step(f, t.wh.0, t.wh.1).expect("step");
+        ON.store(false, Ordering::SeqCst);
+        counts.push((ALLOCS.load(Ordering::SeqCst), BYTES.load(Ordering::SeqCst)));
+        drop(r);
+    }
+    eprintln!("steady-state allocations per frame (count, bytes): {counts:?}");
+    let (lo, hi) = counts.iter().fold((u64::MAX, 0), |(a, b), &(c, _)| (a.min(c), b.max(c)));
+    assert!(hi <= lo + lo / 20, "allocation count varies between frames: {counts:?}");
+    // Documented bound (engine module docs).
+    let n = tr.num_active() as u64;
+    assert!(hi < 250 * n + 10_000, "too many allocations per frame for {n} queries: {counts:?}");
+}
+
+/// The chunked multi-threaded paths (memory attention, deformable heads,
+/// correlation) give the sequential results.
+#[test]
+fn threads_match_sequential() {
+    let _g = LOCK.lock().unwrap_or_else(|e| e.into_inner());
+    let t = tiny(Precision::F32);
+    let a = run(&t, Par::Seq);
+    let b = run(&t, Par::Rayon(2));
+    let mut worst = 0.0f32;
+    for (fa, fb) in a.iter().zip(&b) {
+        for (pa, pb) in fa.points.iter().zip(&fb.points) {
+            match (pa, pb) {
+                (Some(x), Some(y)) => {
+                    worst = worst.max((x.x - y.x).abs()).max((x.y - y.y).abs());
+                    assert_eq!(x.visible, y.visible, "visibility differs with threads");
+                    assert!((x.vis_logit - y.vis_logit).abs() < 1e-3);
+                }
+                (None, None) => {}
+                _ => panic!("started state differs with threads"),
+            }
+        }
+    }
+    assert!(worst < 1e-2, "threads move points by {worst} px");
+}
+
+/// f16 weight storage against the reference outputs: prints the max point
+/// error (raw pixels) and the visibility flips over all frames and user
+/// queries; asserts only loose bounds (the figures are documented).
+#[test]
+fn f16_weights_accuracy_on_tiny() {
+    let _g = LOCK.lock().unwrap_or_else(|e| e.into_inner());
+    let out = load("tiny/outputs.safetensors");
+    let gp = &out["points"];
+    let gv = &out["visibility"];
+    let nu = gp.shape[1];
+    for (name, prec) in [("f32", Precision::F32), ("f16", Precision::F16)] {
+        let t = tiny(prec);
+        let r = run(&t, Par::Seq);
+        let (mut worst, mut sum, mut cnt, mut flips, mut total) = (0.0f32, 0.0f64, 0usize, 0usize, 0usize);
+        let mut errs = Vec::new();
+        for (ti, fr) in r.iter().enumerate() {
+            for (q, p) in fr.points.iter().enumerate() {
+                let Some(p) = p else { continue };
+                let i = ti * nu + q;
+                let e = ((p.x - gp.data[2 * i]).powi(2) + (p.y - gp.data[2 * i + 1]).powi(2)).sqrt();
+                worst = worst.max(e);
+                sum += e as f64;
+                cnt += 1;
+                errs.push(e);
+                total += 1;
+                if p.visible != (gv.data[i] > 0.5) {
+                    flips += 1;
+                }
+            }
+        }
+        errs.sort_by(|a, b| a.total_cmp(b));
+        eprintln!(
+            "{name} weights vs reference: point error max {worst:.4} px, mean {:.4} px, median {:.4} px; visibility flips {flips} of {total}",
+            sum / cnt.max(1) as f64,
+            errs.get(errs.len() / 2).copied().unwrap_or(0.0)
+        );
+        assert!(worst.is_finite());
+        if prec == Precision::F32 {
+            assert!(worst < 2e-2 && flips == 0, "f32 must match the reference");
+        }
+    }
+}
