@@ -19,15 +19,25 @@ fn best<F: FnMut()>(reps: usize, mut f: F) -> f64 {
 }
 
 fn main() {
-    let reps: usize = std::env::args().nth(1).and_then(|s| s.parse().ok()).unwrap_or(7);
+    let reps: usize = std::env::args()
+        .nth(1)
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(7);
     for t in [1usize, 2] {
-        let p = (0..5).map(|_| trackon_benches::peak::fma_peak_gflops(t, 20_000_000).unwrap_or(0.0)).fold(0.0, f64::max);
+        let p = (0..5)
+            .map(|_| trackon_benches::peak::fma_peak_gflops(t, 20_000_000).unwrap_or(0.0))
+            .fold(0.0, f64::max);
         println!("peak avx2 fma, {t} thread(s): {p:.1} GFLOP/s");
     }
     println!("shape (m x k x n) | threads | ours | dispatched | faer  (GFLOP/s, best of {reps})");
-    for (m, k, n) in
-        [(12288, 384, 256), (973, 384, 1152), (973, 1536, 384), (4032, 384, 384), (19845, 256, 1024), (405, 256, 256)]
-    {
+    for (m, k, n) in [
+        (12288, 384, 256),
+        (973, 384, 1152),
+        (973, 1536, 384),
+        (4032, 384, 384),
+        (19845, 256, 1024),
+        (405, 256, 256),
+    ] {
         let x = rand_vec(m * k, 1);
         let w = rand_vec(n * k, 2);
         let mut y = vec![0.0f32; m * n];
@@ -35,10 +45,21 @@ fn main() {
         for (t, par) in [(1, Par::Seq), (2, Par::Rayon(2))] {
             let a = MatRef::row_major(&x, m, k);
             let b = MatRef::row_major(&w, n, k).t();
-            let ours = best(reps, || gemm_blocked(1.0, a, b, 0.0, MatMut::row_major(&mut y, m, n), par));
-            let disp = best(reps, || linear(&x, m, k, &w, n, None, Act::None, &mut y, par));
-            let fa = best(reps, || gemm_faer(1.0, a, b, 0.0, MatMut::row_major(&mut y, m, n), par));
-            println!("{m}x{k}x{n} | {t} | {:.1} | {:.1} | {:.1}", fl / ours, fl / disp, fl / fa);
+            let ours = best(reps, || {
+                gemm_blocked(1.0, a, b, 0.0, MatMut::row_major(&mut y, m, n), par)
+            });
+            let disp = best(reps, || {
+                linear(&x, m, k, &w, n, None, Act::None, &mut y, par)
+            });
+            let fa = best(reps, || {
+                gemm_faer(1.0, a, b, 0.0, MatMut::row_major(&mut y, m, n), par)
+            });
+            println!(
+                "{m}x{k}x{n} | {t} | {:.1} | {:.1} | {:.1}",
+                fl / ours,
+                fl / disp,
+                fl / fa
+            );
         }
     }
 }

@@ -22,6 +22,8 @@ pub enum Command {
     Inspect(InspectArgs),
     /// Convert a checkpoint (.pt or .safetensors) to safetensors.
     Convert(ConvertArgs),
+    /// TAP-Vid metrics of a checkpoint on a benchmark pickle (DAVIS, Kinetics, RGB-Stacking, RoboTAP).
+    Eval(Box<crate::eval::EvalArgs>),
 }
 
 /// `trackon track`.

@@ -32,6 +32,7 @@ fn main() -> ExitCode {
         Command::Track(_) => "track",
         Command::Inspect(_) => "inspect",
         Command::Convert(_) => "convert",
+        Command::Eval(_) => "eval",
     };
     match std::panic::catch_unwind(|| run(cli)) {
         Ok(Ok(())) => ExitCode::SUCCESS,

@@ -40,6 +40,12 @@ fn make(t: f64, x: f64, y: f64, at: &str) -> Result<QuerySpec, QueryError> {
             "{at}: start frame t={t} must be a non-negative whole number"
         )));
     }
+    // Finite as f64 but beyond f32 (e.g. 1e39) would become infinite.
+    if !((x as f32).is_finite() && (y as f32).is_finite()) {
+        return Err(QueryError(format!(
+            "{at}: coordinates must be finite numbers (x={x}, y={y} are out of range)"
+        )));
+    }
     Ok(QuerySpec {
         t: t as usize,
         x: x as f32,
@@ -190,6 +196,8 @@ mod tests {
             ("# only\n", "no query"),
             ("0,nan,1", "finite"),
             ("0,inf,1", "finite"),
+            ("0,4.5,1e39", "out of range"),
+            ("[[0, -1e300, 2]]", "out of range"),
             ("-1,2,3", "non-negative"),
             ("1.5,2,3", "whole"),
             ("0,1", "expected `t,x,y`"),

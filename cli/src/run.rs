@@ -40,6 +40,7 @@ pub fn run(cli: Cli) -> Result<(), Failure> {
         Command::Track(a) => track(*a),
         Command::Inspect(a) => inspect(a),
         Command::Convert(a) => convert(a),
+        Command::Eval(a) => crate::eval::eval(*a),
     }
 }
 

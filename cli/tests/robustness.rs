@@ -824,6 +824,7 @@ fn non_finite_queries_are_refused() {
         "0,10,inf",
         "0,-inf,3",
         "0,1e999,3",
+        "0,1e39,3",
         "nan,1,1",
         "inf,1,1",
     ] {

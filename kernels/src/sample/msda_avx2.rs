@@ -59,9 +59,8 @@ pub(crate) unsafe fn msda_sample(
                 };
                 k += 8;
             }
-            for kk in k..per_head {
+            for (kk, &lv) in item_lv.iter().enumerate().skip(k) {
                 let i = base + kk;
-                let lv = item_lv[kk];
                 let gx = 2.0 * loc[2 * i] - 1.0;
                 let gy = 2.0 * loc[2 * i + 1] - 1.0;
                 let ix = ((gx + 1.0) * lv.w as f32 - 1.0) / 2.0;
