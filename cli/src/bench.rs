@@ -84,6 +84,19 @@ fn proc_status_mib(key: &str) -> f64 {
         .map_or(0.0, |kb| kb / 1024.0)
 }
 
+/// CPU seconds (user + system, all threads) this process has used.
+fn cpu_seconds() -> f64 {
+    std::fs::read_to_string("/proc/self/stat")
+        .ok()
+        .and_then(|s| {
+            let rest = s.rsplit_once(')')?.1;
+            let f: Vec<&str> = rest.split_whitespace().collect();
+            // fields 14 and 15 of stat (utime, stime) are 12 and 13 after ")"
+            Some((f.get(11)?.parse::<f64>().ok()? + f.get(12)?.parse::<f64>().ok()?) / 100.0)
+        })
+        .unwrap_or(0.0)
+}
+
 /// Resets the kernel's peak-RSS counter (`VmHWM`) to the current RSS.
 fn reset_peak_rss() {
     let _ = std::fs::write("/proc/self/clear_refs", "5");
@@ -113,6 +126,14 @@ fn frame(w: usize, h: usize, t: usize, rng: &mut Lcg) -> Vec<u8> {
         }
     }
     out
+}
+
+/// The 1-minute load average (other work on the machine skews timings).
+fn load_average() -> String {
+    std::fs::read_to_string("/proc/loadavg")
+        .ok()
+        .and_then(|s| s.split_whitespace().next().map(str::to_string))
+        .unwrap_or_default()
 }
 
 fn median(v: &[f64]) -> f64 {
@@ -192,12 +213,14 @@ pub fn bench(a: BenchArgs) -> Result<(), Failure> {
         tracker.step(fr(t), w, h).map_err(|e| Failure::Input(e.to_string()))?;
     }
     let mut frame_s = Vec::with_capacity(a.frames);
+    let mut cpu_s = Vec::with_capacity(a.frames);
     let mut stage_s = [0.0f64; NUM_STAGES];
     let mut stage_f = [0u64; NUM_STAGES];
     for t in 1 + a.warmup..total_frames {
-        let t0 = Instant::now();
+        let (t0, c0) = (Instant::now(), cpu_seconds());
         tracker.step(fr(t), w, h).map_err(|e| Failure::Input(e.to_string()))?;
         frame_s.push(t0.elapsed().as_secs_f64());
+        cpu_s.push(cpu_seconds() - c0);
         let st = tracker.stage_times();
         for i in 0..NUM_STAGES {
             stage_s[i] += st.seconds[i] / a.frames as f64;
@@ -238,6 +261,8 @@ pub fn bench(a: BenchArgs) -> Result<(), Failure> {
             "median_frame_seconds": med,
             "mean_frame_seconds": frame_s.iter().sum::<f64>() / frame_s.len() as f64,
             "frame_seconds": frame_s,
+            "median_frame_cpu_seconds": median(&cpu_s),
+            "load_average": load_average(),
             "first_frame_seconds": first_frame,
             "stages": stages,
             "stage_gflop": stage_gflop,
@@ -269,6 +294,7 @@ pub fn bench(a: BenchArgs) -> Result<(), Failure> {
             println!("{:<22} {:>10.3} {:>10.2} {:>10.1}", STAGE_NAMES[i], stage_s[i], g, r);
         }
         println!("{:<22} {:>10.3} {:>10.2} {:>10.1}", "frame (median)", med, gflop, gflop / med);
+        println!("CPU {:.3} s/frame (all threads); load average {}", median(&cpu_s), load_average());
         println!(
             "peak RSS {peak:.0} MiB steady state (model {rss_model:.0} MiB; {load_peak:.0} MiB while loading, {load_seconds:.1} s)"
         );

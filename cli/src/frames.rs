@@ -133,7 +133,7 @@ fn check_size(width: usize, height: usize) -> Result<(), String> {
     if width * height > MAX_PIXELS {
         return Err(format!(
             "frame size {width}x{height} exceeds the limit of {MAX_PIXELS} pixels per frame ({} MiB of rgb24)",
-            MAX_PIXELS * 3 >> 20
+            (MAX_PIXELS * 3) >> 20
         ));
     }
     Ok(())
@@ -451,7 +451,7 @@ mod tests {
 
     #[test]
     fn raw_frames_and_truncation() {
-        let data = vec![7u8; 2 * 3 * 3 * 2 + 5];
+        let data = [7u8; 2 * 3 * 3 * 2 + 5];
         let mut s = RawSource::new(&data[..], 3, 2).unwrap();
         assert_eq!(s.next_frame().unwrap().unwrap().rgb.len(), 18);
         assert!(s.next_frame().unwrap().is_some());

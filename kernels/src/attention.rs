@@ -1,6 +1,6 @@
 //! Multi-head scaled dot-product attention on projected q, k, v.
 //!
-//! Paths: AVX2+FMA tiled online softmax ([`flash`]: K tiles transposed once,
+//! Paths: AVX2+FMA tiled online softmax (`flash`: K tiles transposed once,
 //! running max and sum, `O(nq·dh + KB·dh)` memory) used for every shape, from
 //! 405 queries × 12288 keys to thousands of 49-token sequences; work is split
 //! over (batch, head, query block) jobs under [`Par::Rayon`]. The scalar

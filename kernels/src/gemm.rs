@@ -1,7 +1,7 @@
 //! f32 GEMM `C = alpha·A·B + beta·C` with strides, and the `linear` layer
 //! built on it.
 //!
-//! Paths: a cache-blocked driver ([`blocked`]) around an AVX2+FMA 6×16
+//! Paths: a cache-blocked driver (`blocked`) around an AVX2+FMA 6×16
 //! register tile (chosen at run time) or a portable 4×8 tile (the scalar
 //! path, also under `TRACKON_FORCE_SCALAR=1`); threads split C into column
 //! or row bands under [`Par::Rayon`]. [`gemm_faer`] runs faer's matmul on the

@@ -2,7 +2,7 @@
 //! (`align_corners=False`) and the sampling core of multi-scale deformable
 //! attention (MSDA).
 //!
-//! Paths: [`msda_sample`] runs an AVX2+FMA body ([`msda_avx2`]) when
+//! Paths: [`msda_sample`] runs an AVX2+FMA body (`msda_avx2`) when
 //! available, [`msda_sample_scalar`] otherwise; the per-tap channel loops of
 //! [`grid_sample_hwc`] use the dispatched vector `axpy`.
 

@@ -132,14 +132,24 @@ fn numpy_layout_pickles() {
         let clip = v.get("clip").unwrap();
         let arr = |k: &str| clip.get(k).and_then(Value::as_array).unwrap().clone();
         let video = arr("video");
-        assert_eq!((video.dtype, video.shape.clone()), (DType::U8, vec![2, 2, 2, 3]));
+        assert_eq!(
+            (video.dtype, video.shape.clone()),
+            (DType::U8, vec![2, 2, 2, 3])
+        );
         assert_eq!(video.data, (0u8..24).collect::<Vec<_>>());
         let want = [0.0, 0.25, -1.5, 3.0, 100.0, -0.125];
         assert_eq!(arr("points").to_f32(), want, "protocol {p}");
         let bf = arr("points_be_fortran");
-        assert_eq!((bf.shape.clone(), bf.to_f32()), (vec![3, 2], want.to_vec()), "protocol {p}");
+        assert_eq!(
+            (bf.shape.clone(), bf.to_f32()),
+            (vec![3, 2], want.to_vec()),
+            "protocol {p}"
+        );
         let occ = arr("occluded");
-        assert_eq!((occ.dtype, occ.data.clone()), (DType::Bool, vec![0, 1, 1, 0, 0, 1]));
+        assert_eq!(
+            (occ.dtype, occ.data.clone()),
+            (DType::Bool, vec![0, 1, 1, 0, 0, 1])
+        );
         let ids = arr("ids");
         assert_eq!(ids.dtype, DType::I64);
         assert_eq!(ids.data[8..16], (1i64 << 40).to_le_bytes());

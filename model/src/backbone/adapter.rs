@@ -240,8 +240,11 @@ impl InteractionBlock {
     /// Runs the block on `s` in place.
     pub fn forward(&self, s: &mut AdapterState, geo: &AdapterGeometry, par: Par) {
         let cdim = s.cls.len();
+        let prof = super::profile_on();
+        let t0 = std::time::Instant::now();
         self.injector
             .forward(&mut s.x, &s.c, &geo.vit_refs, &geo.c_levels, par);
+        let t1 = std::time::Instant::now();
         // (1 + Hv·Wv, C) class token first
         let n = 1 + s.x.len() / cdim;
         let mut t = Vec::with_capacity(n * cdim);
@@ -252,6 +255,7 @@ impl InteractionBlock {
         }
         s.cls.copy_from_slice(&t[..cdim]);
         s.x.copy_from_slice(&t[cdim..]);
+        let t2 = std::time::Instant::now();
         for e in std::iter::once(&self.extractor).chain(&self.extra_extractors) {
             e.forward(
                 &mut s.c,
@@ -260,6 +264,14 @@ impl InteractionBlock {
                 geo.vit_level,
                 &geo.c_grids,
                 par,
+            );
+        }
+        if prof {
+            eprintln!(
+                "  interaction: injector {:.3} s, vit blocks {:.3} s, extractors {:.3} s",
+                (t1 - t0).as_secs_f64(),
+                (t2 - t1).as_secs_f64(),
+                t2.elapsed().as_secs_f64()
             );
         }
     }

@@ -34,6 +34,13 @@ const PREFIX: &str = "backbone";
 /// Checkpoint prefix of the ViT-Adapter.
 const VIT_PREFIX: &str = "backbone.vit_encoder";
 
+/// Whether `TRACKON_PROFILE_BACKBONE` asks for sub-stage timings of the
+/// backbone on stderr (debugging aid).
+pub(crate) fn profile_on() -> bool {
+    static ON: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *ON.get_or_init(|| std::env::var_os("TRACKON_PROFILE_BACKBONE").is_some())
+}
+
 /// The whole frame encoder with its weights.
 #[derive(Clone, Debug)]
 pub struct Backbone {
@@ -105,16 +112,31 @@ impl Backbone {
 
     /// Normalised frame `(3, Hin, Win)` → `f1 (C, Hin/4, Win/4)`.
     pub fn adapter(&self, frame: &[f32], par: Par) -> Vec<f32> {
+        let prof = profile_on();
+        let t0 = std::time::Instant::now();
         let spm = self.spm(frame, par);
+        let t1 = std::time::Instant::now();
         let mut s = AdapterState {
             x: self.vit_tokens(frame, par),
             c: self.adapter_tokens(&spm),
             cls: self.cls_in().to_vec(),
         };
+        let t2 = std::time::Instant::now();
         for i in 0..self.interactions.len() {
             self.interaction(i, &mut s, par);
         }
-        self.f1(&s.c, &spm.c1)
+        let t3 = std::time::Instant::now();
+        let f1 = self.f1(&s.c, &spm.c1);
+        if prof {
+            eprintln!(
+                "backbone: spm {:.3} s, patch embed {:.3} s, interactions {:.3} s, f1 {:.3} s",
+                (t1 - t0).as_secs_f64(),
+                (t2 - t1).as_secs_f64(),
+                (t3 - t2).as_secs_f64(),
+                t3.elapsed().as_secs_f64()
+            );
+        }
+        f1
     }
 
     /// Raw RGB `(hraw, wraw, 3)` → normalised `(3, Hin, Win)`.

@@ -438,7 +438,10 @@ mod tests {
         }
         let mut bad = z.clone();
         bad[60] ^= 1; // a data byte: CRC mismatch on read
-        let e = ZipArchive::new(&bad).unwrap().read_name("a/data.pkl").unwrap_err();
+        let e = ZipArchive::new(&bad)
+            .unwrap()
+            .read_name("a/data.pkl")
+            .unwrap_err();
         assert!(e.0.contains("corrupt"), "{e}");
     }
 

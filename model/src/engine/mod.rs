@@ -9,6 +9,9 @@
 //! head, visibility head, memory write. Only started queries are computed:
 //! a query that has not started is masked everywhere in the reference, so
 //! leaving it out changes nothing for the others.
+//!
+//! Cost per stage, the peak-memory formula and the allocation bound: see
+//! the `tracker` module ([`Tracker`], [`StageTimes`]).
 
 mod dims;
 mod load;

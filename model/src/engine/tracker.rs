@@ -1,4 +1,53 @@
 //! The online tracker: queries, memories and the per-frame step.
+//!
+//! # Cost
+//!
+//! Per frame [`Tracker::stage_times`] gives the wall seconds and counted
+//! floating-point operations of each stage (always on). With `N` started
+//! queries, `Ki` memory slots, `P = H'·W'` patches and width `D`, the
+//! memory-attention blocks (3 of the query decoder, 2 of the spatial read;
+//! an MHA block costs `24·s·D²` per sequence of `s` tokens) cost about
+//! `N·D²·(80·Ki + 52)` and dominate the heads; the cross-attention to the
+//! frame `≈ 3·(4·P·D² + 4·N·P·D)`; the official model at `N = 405`,
+//! `Ki = 48` counts ≈ 293 GFLOP a frame (backbone 92).
+//!
+//! Work the reference does that cannot change an output is skipped: queries
+//! not started; the transformed memory of the last query-decoder layer
+//! (only the current token runs through that block, as the only query);
+//! the value projection of pooled pyramid levels (level 0 is projected and
+//! its projection pooled: linear maps commute with average pooling, up to
+//! rounding). Independent queries run in chunks, chunks in parallel
+//! (memory attention, deformable blocks, MSDA, correlation), which also
+//! bounds the working set.
+//!
+//! # Memory
+//!
+//! Steady-state peak resident memory, in f32 (4 bytes) units, is bounded by
+//!
+//! ```text
+//! weights                      W  (49.0 M parameters: 196 MB f32; with f16
+//!                                  storage of the linear layers ≈ 115 MB)
+//! + rings                      2·N·Ki·D + N·D
+//! + max over the stages of
+//!     query decoder            2·N·Ki·D (gathered context + working copy)
+//!                              + 2·P·D (f_t, h_t) + 2·P·D (cross-attn K|V)
+//!     correlation / re-rank    2·N·P (c1, c2) + 4·N·16·D (re-ranked rows)
+//!                              + 2·P·D + 2·(4/3)·P·D (pyramid, its projection)
+//! + per thread                 16·(Ki+1)·10·D (one memory-attention chunk)
+//! ```
+//!
+//! e.g. `N = 405`, `Ki = 48`, `P = 12288`, `D = 256`: 193 MiB of model, the
+//! rest ≈ 210 MiB, measured 401 MiB peak (`trackon bench`); 339 MiB with
+//! f16 weights. Memory grows linearly in `N` (`4·(4·Ki·D + 2·P + 64·D)`
+//! bytes ≈ 0.5 MiB per query at `Ki = 48`) and in `N·Ki`.
+//!
+//! # Allocations
+//!
+//! A steady-state [`Tracker::step`] still allocates: the stages return
+//! fresh `Vec`s (a few per layer call), and the attention kernel allocates
+//! scratch per (sequence, head) job, which with one sequence per query in
+//! the memory blocks dominates the count. `tests/alloc.rs` pins the bound:
+//! fewer than `250·N + 10000` allocations a frame, the same every frame.
 
 use super::model::Model;
 use super::timing::{Stage, StageTimes, Stopwatch};

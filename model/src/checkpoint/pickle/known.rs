@@ -108,14 +108,17 @@ impl Machine<'_> {
             },
             // Tensor subclasses: `_rebuild_from_type_v2(func, type, args, state)`
             // is `func(*args)` with a type tag; only a plain rebuild may be inside.
-            ("torch._tensor", "_rebuild_from_type_v2") => match argv.as_slice() {
-                [inner, _, inner_args, ..]
-                    if matches!(self.global_name(inner), Some((m, n)) if &*m == "torch._utils" && n.starts_with("_rebuild_")) =>
-                {
-                    self.call(inner.clone(), inner_args.clone(), None)
+            ("torch._tensor", "_rebuild_from_type_v2") => {
+                let plain = |g: Option<(Rc<str>, Rc<str>)>| {
+                    g.is_some_and(|(m, n)| &*m == "torch._utils" && n.starts_with("_rebuild_"))
+                };
+                match argv.as_slice() {
+                    [inner, _, inner_args, ..] if plain(self.global_name(inner)) => {
+                        self.call(inner.clone(), inner_args.clone(), None)
+                    }
+                    _ => self.inert_call(func, args, kwargs),
                 }
-                _ => self.inert_call(func, args, kwargs),
-            },
+            }
             ("torch", "Size") => match argv.first() {
                 Some(t) if self.arena.seq(t).is_some() => Ok(t.clone()),
                 _ => self.err("torch.Size without a tuple"),

@@ -414,3 +414,43 @@ fn stop_offset_is_reported() {
     let d = load_prefix(&b, &Limits::default()).unwrap();
     assert_eq!((d.value, d.end), (Value::Int(1), n));
 }
+
+#[test]
+fn tensor_subclass_and_parameter_wrappers() {
+    let args = |p: P| {
+        storage(p.op(b'('), "FloatStorage", 2)
+            .i(0)
+            .op(b'(')
+            .i(2)
+            .op(b't')
+            .op(b'(')
+            .i(1)
+            .op(b't')
+            .op(0x89)
+            .op(b'}')
+            .op(b't')
+    };
+    // _rebuild_from_type_v2(_rebuild_tensor_v2, Tensor, args, {})
+    let p = P::new()
+        .global("torch._tensor", "_rebuild_from_type_v2")
+        .op(b'(')
+        .global("torch._utils", "_rebuild_tensor_v2")
+        .global("torch", "Tensor");
+    let b = args(p).op(b'}').op(b't').op(b'R').stop();
+    assert!(matches!(load(&b).unwrap(), Value::Tensor(t) if t.shape == [2]));
+    // _rebuild_parameter(_rebuild_tensor_v2(...), True, OrderedDict())
+    let p = P::new()
+        .global("torch._utils", "_rebuild_parameter")
+        .op(b'(')
+        .global("torch._utils", "_rebuild_tensor_v2");
+    let b = args(p).op(b'R').op(0x88).op(b'}').op(b't').op(b'R').stop();
+    assert!(matches!(load(&b).unwrap(), Value::Tensor(t) if t.shape == [2]));
+    // A non-torch inner function stays an inert call.
+    let p = P::new()
+        .global("torch._tensor", "_rebuild_from_type_v2")
+        .op(b'(')
+        .global("os", "system")
+        .global("torch", "Tensor");
+    let b = args(p).op(b'}').op(b't').op(b'R').stop();
+    assert!(matches!(load(&b).unwrap(), Value::Call { .. }));
+}
