@@ -230,7 +230,7 @@ fn zip(entries: &[(String, Vec<u8>)]) -> Vec<u8> {
         central.extend_from_slice(b"PK\x01\x02");
         central.extend_from_slice(&20u16.to_le_bytes()); // version made by
         central.extend_from_slice(&common);
-        central.extend_from_slice(&[0; 8]); // comment len, disk, internal attrs
+        central.extend_from_slice(&[0; 6]); // comment len, disk, internal attrs
         central.extend_from_slice(&0u32.to_le_bytes()); // external attrs
         central.extend_from_slice(&offset.to_le_bytes());
         central.extend_from_slice(name.as_bytes());
@@ -390,12 +390,12 @@ fn random_bytes_are_not_a_checkpoint() {
     // Random bytes behind a pickle protocol byte go through the pickle reader.
     bytes[0] = 0x80;
     bytes[1] = 2;
-    let p = write(&d, "random-pickle.pt", &bytes);
-    fails(&track_frames_with(&p), 1, &["random-pickle.pt", "pickle"]);
+    let p = write(&d, "r2.pt", &bytes);
+    fails(&track_frames_with(&p), 1, &["r2.pt", "pickle: at byte"]);
     // ... and behind a zip magic through the zip reader.
     bytes[..4].copy_from_slice(b"PK\x03\x04");
-    let p = write(&d, "random-zip.pt", &bytes);
-    fails(&track_frames_with(&p), 1, &["random-zip.pt", "zip"]);
+    let p = write(&d, "r3.pt", &bytes);
+    fails(&track_frames_with(&p), 1, &["r3.pt", "zip:"]);
 }
 
 #[test]
@@ -437,8 +437,16 @@ fn zip_whose_pickle_is_truncated() {
     fails(
         &track_frames_with(&p),
         1,
-        &["trunc-pickle.pt", "pickle", "truncated"],
+        &["trunc-pickle.pt", "pickle: at byte", "truncated"],
     );
+    // The zip writer itself is sound: the same entries untruncated track.
+    let whole: Vec<(String, Vec<u8>)> = z
+        .entries()
+        .iter()
+        .map(|e| (e.name.clone(), z.read(e).unwrap().to_vec()))
+        .collect();
+    let p = write(&d, "rezipped.pt", &zip(&whole));
+    assert_eq!(succeeds(&track_frames_with(&p)).lines().count(), 10);
 }
 
 #[test]
@@ -456,8 +464,10 @@ fn pickles_that_call_os_system_or_exec_are_never_run() {
         ("builtins", "exec", py.as_str()),
         ("builtins", "eval", py.as_str()),
     ];
-    let mut cases: Vec<(String, Vec<u8>)> = Vec::new();
-    for (m, n, arg) in calls {
+    // (file name, bytes, the global it calls, how it is placed). File names
+    // do not contain the global, so a message naming it really names it.
+    let mut cases: Vec<(String, Vec<u8>, String, &str)> = Vec::new();
+    for (i, (m, n, arg)) in calls.into_iter().enumerate() {
         let mut top = pickle_call_global(m, n, arg);
         top.push(b'.');
         let mut stack = pickle_call_stack_global(m, n, arg);
@@ -469,29 +479,40 @@ fn pickles_that_call_os_system_or_exec_are_never_run() {
             ("stack-global", stack),
             ("in-state-dict", nested),
         ] {
-            cases.push((format!("{m}.{n}-{kind}-legacy.pt"), p.clone()));
+            let g = format!("{m}.{n}");
+            cases.push((
+                format!("evil{i}-{kind}-legacy.pt"),
+                p.clone(),
+                g.clone(),
+                kind,
+            ));
             let z = zip(&[
                 ("archive/data.pkl".into(), p),
                 ("archive/version".into(), b"3\n".to_vec()),
             ]);
-            cases.push((format!("{m}.{n}-{kind}-zip.pt"), z));
+            cases.push((format!("evil{i}-{kind}-zip.pt"), z, g, kind));
         }
     }
-    for (name, bytes) in &cases {
+    for (name, bytes, global, kind) in &cases {
         let p = write(&d, name, bytes);
         let o = track_frames_with(&p);
         let e = fails(&o, 1, &[name]);
-        // The message says why: a call / a global that is not a tensor.
-        let (m, n) = name.split_once('-').unwrap().0.split_once('.').unwrap();
+        // The message says why: the call of a global where a dict was
+        // expected, or a state dict without tensors.
+        let why = if *kind == "in-state-dict" {
+            "no tensors"
+        } else {
+            "call"
+        };
         assert!(
-            e.contains(&format!("{m}.{n}")) || e.contains("call"),
+            e.contains(global.as_str()) || e.contains(why),
             "{name}: message does not say what the pickle holds: {e}"
         );
         assert!(o.stdout.is_empty(), "{name}: output written");
         assert!(!marker.exists(), "{name}: the pickle's code ran");
     }
     // `inspect` reads the same files: still nothing runs.
-    for (name, _) in &cases {
+    for (name, ..) in &cases {
         let o = Command::new(env!("CARGO_BIN_EXE_trackon"))
             .arg("inspect")
             .arg(d.join(name))
@@ -507,14 +528,21 @@ fn safetensors_header_length_beyond_the_file() {
     let d = scratch("st-header");
     let mut b = 1_000_000u64.to_le_bytes().to_vec();
     b.extend_from_slice(b"{\"a\": {\"dtype\": \"F32\", \"shape\": [1], \"data_offsets\": [0, 4]}}");
-    let p = write(&d, "long-header.safetensors", &b);
-    let e = fails(&track_frames_with(&p), 1, &["long-header.safetensors"]);
-    assert!(e.to_lowercase().contains("header"), "{e}");
+    let p = write(&d, "st1.safetensors", &b);
+    fails(
+        &track_frames_with(&p),
+        1,
+        &["st1.safetensors", "header length 1000000", "exceeds"],
+    );
     // An absurd length (u64::MAX) too.
     let mut b = u64::MAX.to_le_bytes().to_vec();
     b.extend_from_slice(b"{}");
-    let p = write(&d, "huge-header.safetensors", &b);
-    fails(&track_frames_with(&p), 1, &["huge-header.safetensors"]);
+    let p = write(&d, "st2.safetensors", &b);
+    fails(
+        &track_frames_with(&p),
+        1,
+        &["st2.safetensors", "header length"],
+    );
 }
 
 #[test]
@@ -525,9 +553,14 @@ fn tensor_with_the_wrong_shape_is_named() {
     let e = t.iter_mut().find(|e| e.0 == name).unwrap();
     assert_eq!(e.2, [2, 64]);
     e.2 = vec![64, 2]; // same bytes, transposed shape
-    let p = write(&d, "shape.safetensors", &safetensors_bytes(&t));
-    let msg = fails(&track_frames_with(&p), 1, &["shape.safetensors", name]);
-    assert!(msg.contains("64") && msg.contains('2'), "{msg}");
+    let p = write(&d, "s.safetensors", &safetensors_bytes(&t));
+    let msg = fails(&track_frames_with(&p), 1, &["s.safetensors", name]);
+    // Both shapes are named, the expected and the found.
+    let shapes = ["[2, 64]", "[64, 2]", "(2, 64)", "(64, 2)", "2x64", "64x2"];
+    assert!(
+        shapes.iter().filter(|s| msg.contains(*s)).count() >= 2,
+        "{msg}"
+    );
 }
 
 #[test]
@@ -538,8 +571,8 @@ fn missing_tensor_is_named() {
     let before = t.len();
     t.retain(|e| e.0 != name);
     assert_eq!(t.len(), before - 1);
-    let p = write(&d, "missing.safetensors", &safetensors_bytes(&t));
-    let msg = fails(&track_frames_with(&p), 1, &["missing.safetensors", name]);
+    let p = write(&d, "m.safetensors", &safetensors_bytes(&t));
+    let msg = fails(&track_frames_with(&p), 1, &["m.safetensors", name]);
     assert!(msg.contains("missing"), "{msg}");
     // The re-packer itself is sound: the full set loads and tracks.
     let p = write(
@@ -582,9 +615,12 @@ fn corrupt_png_mid_way_keeps_the_earlier_frames() {
         let mut c = golden_track();
         c.arg("--frames").arg(&d);
         let o = run(c);
-        fails(&o, 1, &["frame 5", "000005.png"]);
+        let e = fails(&o, 1, &["frame 5", "000005.png"]);
+        assert!(
+            !e.contains("frame 6"),
+            "{what}: reading stops at the bad frame: {e}"
+        );
         first_frames_intact(&o, 5);
-        let _ = what;
     }
 }
 

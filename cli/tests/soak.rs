@@ -4,7 +4,7 @@
 //!
 //! Memory is read from `/proc/<pid>/status` while the binary runs: the peak
 //! resident set (`VmHWM`) when the baseline frame's line arrives, and again
-//! when the last frame's line arrives (before the process exits). A leak or a
+//! when the last frame's line arrives (stdin is closed only after that). A leak or a
 //! buffer that grows with the stream raises the peak; a flat engine keeps it
 //! within 2 %.
 //!
@@ -89,6 +89,10 @@ fn soak(frames: usize, baseline: usize) -> (u64, u64) {
         .unwrap();
     let pid = child.id();
     let mut stdin = child.stdin.take().unwrap();
+    // stdin stays open after the last frame until its line has been read and
+    // the memory measured: the process is then still alive, blocked on the
+    // next read (an exited process has no VmHWM).
+    let (measured, wait_measured) = std::sync::mpsc::channel::<()>();
     let writer = std::thread::spawn(move || {
         let mut buf = vec![0u8; W * H * 3];
         for t in 0..frames {
@@ -97,6 +101,9 @@ fn soak(frames: usize, baseline: usize) -> (u64, u64) {
                 return t;
             }
         }
+        let _ = stdin.flush();
+        let _ = wait_measured.recv();
+        drop(stdin);
         frames
     });
     let reader = BufReader::new(child.stdout.take().unwrap());
@@ -126,6 +133,7 @@ fn soak(frames: usize, baseline: usize) -> (u64, u64) {
         }
         if lines + 1 == frames {
             at_end = Some(memory_kib(pid));
+            let _ = measured.send(());
         }
         lines += 1;
     }

@@ -97,5 +97,21 @@ impl Stopwatch {
         self.times.flops[s as usize] += f.saturating_sub(self.f);
         self.t = now;
         self.f = f;
+        if rss_profile_on() {
+            // Debugging aid: the peak RSS within this stage, then a reset.
+            let hwm = std::fs::read_to_string("/proc/self/status")
+                .ok()
+                .and_then(|t| t.lines().find(|l| l.starts_with("VmHWM:")).map(str::to_string))
+                .unwrap_or_default();
+            eprintln!("{:<20} {hwm}", STAGE_NAMES[s as usize]);
+            let _ = std::fs::write("/proc/self/clear_refs", "5");
+        }
     }
+}
+
+/// Whether `TRACKON_PROFILE_RSS` asks for the peak RSS of every stage on
+/// stderr.
+fn rss_profile_on() -> bool {
+    static ON: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *ON.get_or_init(|| std::env::var_os("TRACKON_PROFILE_RSS").is_some())
 }

@@ -438,27 +438,37 @@ impl<'m> Tracker<'m> {
             for (a, &r) in self.order.iter().enumerate() {
                 cv.gather(r, &mut cmem[a * kc * d..(a + 1) * kc * d], &mut cmask[a * kc..(a + 1) * kc], &mut occ_c);
             }
-            m.query_decoder.forward(&q_init_t, n, &f_t, p, &cmem, &cmask, kc, None, par)
+            m.query_decoder.forward_owned(&q_init_t, n, &f_t, p, cmem, &cmask, kc, None, par)
         };
         sw.lap(Stage::QueryDecoder);
         // Correlation on h_t and re-ranking.
         let heads = &m.dims.heads;
         let target = CorrTarget::of_map(&h_t, heads);
-        let mut c1 = m.correlation.forward(&qd.projected, n, &target, par);
+        // The (n, P) maps are kept only when recording; otherwise each chunk
+        // of rows is reduced to its top-k / argmax as it is computed.
+        let (c1, topk) = if self.record {
+            let c1 = m.correlation.forward(&qd.projected, n, &target, par);
+            let topk = m.rerank.topk(&c1, n);
+            (c1, topk)
+        } else {
+            (Vec::new(), m.correlation.topk(&qd.projected, n, &target, heads.top_k, par))
+        };
         sw.lap(Stage::Correlation);
         // The re-ranker's pyramid has the reference's quirky coarsest level.
-        let topk = m.rerank.topk(&c1, n);
-        if !self.record {
-            c1 = Vec::new();
-        }
         let rr_pyr = rerank_pyramid(&h_t, heads);
         let rr = m.rerank.forward_topk(&qd.projected, n, topk, &rr_pyr, par);
         drop(rr_pyr);
         sw.lap(Stage::Rerank);
         // (n, D) projection2, second correlation, argmax patch centre
         let qc = m.projection2.apply(&rr.q, n, par);
-        let c2 = m.correlation.forward(&qc, n, &target, par);
-        let c2_argmax: Vec<usize> = c2.chunks_exact(p).map(argmax).collect();
+        let (c2, c2_argmax) = if self.record {
+            let c2 = m.correlation.forward(&qc, n, &target, par);
+            let am: Vec<usize> = c2.chunks_exact(p).map(argmax).collect();
+            (c2, am)
+        } else {
+            (Vec::new(), m.correlation.topk(&qc, n, &target, 1, par))
+        };
+        drop(target);
         let p_patch: Vec<f32> = c2_argmax.iter().flat_map(|&k| heads.patch_centre(k)).collect();
         sw.lap(Stage::Correlation);
         let h_pyr = Pyramid::of_map(&h_t, heads);

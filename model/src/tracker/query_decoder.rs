@@ -178,6 +178,21 @@ pub fn load_time_embedding(
     Ok(extend_time_embedding(te, kt, dims.dim, k))
 }
 
+/// The context memory handed to the decoder.
+enum Memory<'a> {
+    Borrowed(&'a [f32]),
+    Owned(Vec<f32>),
+}
+
+impl Memory<'_> {
+    fn as_slice(&self) -> &[f32] {
+        match self {
+            Memory::Borrowed(s) => s,
+            Memory::Owned(v) => v,
+        }
+    }
+}
+
 /// Outputs of [`QueryDecoder::forward`].
 #[derive(Clone, Debug, PartialEq)]
 pub struct QueryDecoderOutput {
@@ -264,6 +279,41 @@ impl QueryDecoder {
         not_started: Option<&[bool]>,
         par: Par,
     ) -> QueryDecoderOutput {
+        self.forward_impl(q_init_t, n, f_t, p, Memory::Borrowed(context), past_mask, m, not_started, par)
+    }
+
+    /// [`QueryDecoder::forward`] taking the context memory by value: when
+    /// every query is active and `m = Kc` it becomes the working copy
+    /// itself (saves one `(n, Kc, D)` buffer).
+    #[allow(clippy::too_many_arguments)]
+    pub fn forward_owned(
+        &self,
+        q_init_t: &[f32],
+        n: usize,
+        f_t: &[f32],
+        p: usize,
+        context: Vec<f32>,
+        past_mask: &[bool],
+        m: usize,
+        not_started: Option<&[bool]>,
+        par: Par,
+    ) -> QueryDecoderOutput {
+        self.forward_impl(q_init_t, n, f_t, p, Memory::Owned(context), past_mask, m, not_started, par)
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn forward_impl(
+        &self,
+        q_init_t: &[f32],
+        n: usize,
+        f_t: &[f32],
+        p: usize,
+        context: Memory<'_>,
+        past_mask: &[bool],
+        m: usize,
+        not_started: Option<&[bool]>,
+        par: Par,
+    ) -> QueryDecoderOutput {
         let (d, kc) = (self.dim, self.slots);
         assert!(m >= kc, "query decoder: {m} memory slots, need {kc}");
         assert!(
@@ -271,7 +321,7 @@ impl QueryDecoder {
             "query decoder: input shape"
         );
         assert!(
-            context.len() >= n * m * d && past_mask.len() >= n * m,
+            context.as_slice().len() >= n * m * d && past_mask.len() >= n * m,
             "query decoder: memory shape"
         );
         // Queries with at least one unmasked context slot among the last Kc.
@@ -280,15 +330,24 @@ impl QueryDecoder {
             .collect();
         let u = active.len();
         let s = kc + 1;
-        // (u, Kc, D) working copy of the active queries' memory
-        let mut memory = Vec::with_capacity(u * kc * d);
         // (u, Kc + 1) attention mask [past_mask…, false]
         let mut mask = Vec::with_capacity(u * s);
         for &i in &active {
-            memory.extend_from_slice(&context[(i * m + m - kc) * d..(i + 1) * m * d]);
             mask.extend_from_slice(&past_mask[i * m + m - kc..(i + 1) * m]);
             mask.push(false);
         }
+        // (u, Kc, D) working copy of the active queries' memory
+        let mut memory = match context {
+            Memory::Owned(v) if u == n && m == kc && v.len() == n * kc * d => v,
+            ctx => {
+                let context = ctx.as_slice();
+                let mut memory = Vec::with_capacity(u * kc * d);
+                for &i in &active {
+                    memory.extend_from_slice(&context[(i * m + m - kc) * d..(i + 1) * m * d]);
+                }
+                memory
+            }
+        };
         let f_t = &f_t[..p * d];
         let layers = self.token_to_query.len();
         // Memory blocks run per chunk of active queries, chunks in parallel
