@@ -16,7 +16,9 @@ use std::path::PathBuf;
 use std::time::Instant;
 use trackon_kernels::Par;
 use trackon_model::config::ModelConfig;
-use trackon_model::engine::{Model, ModelDims, NUM_STAGES, STAGE_NAMES, Tracker, TrackerOptions, random_weights};
+use trackon_model::engine::{
+    Model, ModelDims, NUM_STAGES, STAGE_NAMES, Tracker, TrackerOptions, random_weights,
+};
 use trackon_model::layers::{Precision, with_weight_precision};
 
 /// Options of `trackon bench`.
@@ -105,7 +107,10 @@ fn reset_peak_rss() {
 struct Lcg(u64);
 impl Lcg {
     fn next(&mut self) -> f32 {
-        self.0 = self.0.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        self.0 = self
+            .0
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
         (self.0 >> 40) as f32 / (1u64 << 24) as f32
     }
 }
@@ -159,16 +164,22 @@ pub fn bench(a: BenchArgs) -> Result<(), Failure> {
     if a.frames == 0 {
         return Err(Failure::Usage("--frames needs F ≥ 1".into()));
     }
-    let _ = rayon::ThreadPoolBuilder::new().num_threads(a.threads).build_global();
+    let _ = rayon::ThreadPoolBuilder::new()
+        .num_threads(a.threads)
+        .build_global();
     let par = Par::Rayon(a.threads);
 
     let t_load = Instant::now();
     let model = with_weight_precision(a.precision, || -> Result<Model, Failure> {
         match &a.checkpoint {
-            Some(p) => Model::load(p, a.config.as_deref(), Some(a.memory_size)).map_err(Failure::Input),
+            Some(p) => {
+                Model::load(p, a.config.as_deref(), Some(a.memory_size)).map_err(Failure::Input)
+            }
             None => {
                 let cfg = match &a.config {
-                    Some(p) => ModelConfig::from_json_file(p).map_err(|e| Failure::Input(e.to_string()))?,
+                    Some(p) => {
+                        ModelConfig::from_json_file(p).map_err(|e| Failure::Input(e.to_string()))?
+                    }
                     None => ModelConfig::default(),
                 };
                 let dims = ModelDims::from_config(&cfg)
@@ -187,30 +198,47 @@ pub fn bench(a: BenchArgs) -> Result<(), Failure> {
     let (hin, win) = model.dims.input_hw();
     let (w, h) = match &a.size {
         Some(s) => {
-            let (x, y) = s.split_once(['x', 'X']).ok_or_else(|| Failure::Usage(format!("--size {s}: expected WxH")))?;
-            let p = |v: &str| v.parse::<usize>().map_err(|_| Failure::Usage(format!("--size {s}: expected WxH")));
+            let (x, y) = s
+                .split_once(['x', 'X'])
+                .ok_or_else(|| Failure::Usage(format!("--size {s}: expected WxH")))?;
+            let p = |v: &str| {
+                v.parse::<usize>()
+                    .map_err(|_| Failure::Usage(format!("--size {s}: expected WxH")))
+            };
             (p(x)?, p(y)?)
         }
         None => (win, hin),
     };
-    let opts = TrackerOptions { visibility_threshold: None, support_grid: a.support_grid, par };
+    let opts = TrackerOptions {
+        visibility_threshold: None,
+        support_grid: a.support_grid,
+        par,
+    };
     let mut tracker = Tracker::new(&model, opts);
     let mut rng = Lcg(a.seed ^ 0xB37C);
     for _ in 0..a.queries {
         let (x, y) = (rng.next() * w as f32, rng.next() * h as f32);
-        tracker.add_query(0, x, y).map_err(|e| Failure::Input(e.to_string()))?;
+        tracker
+            .add_query(0, x, y)
+            .map_err(|e| Failure::Input(e.to_string()))?;
     }
     let total_frames = 1 + a.warmup + a.frames;
-    let frames: Vec<Vec<u8>> = (0..total_frames.min(4)).map(|t| frame(w, h, t, &mut rng)).collect();
+    let frames: Vec<Vec<u8>> = (0..total_frames.min(4))
+        .map(|t| frame(w, h, t, &mut rng))
+        .collect();
     let fr = |t: usize| &frames[t % frames.len()];
 
-    tracker.step(fr(0), w, h).map_err(|e| Failure::Input(e.to_string()))?;
+    tracker
+        .step(fr(0), w, h)
+        .map_err(|e| Failure::Input(e.to_string()))?;
     let first_frame = tracker.stage_times().total_seconds();
     if !a.no_prefill {
         tracker.prefill_memory_for_benchmark(a.seed);
     }
     for t in 1..=a.warmup {
-        tracker.step(fr(t), w, h).map_err(|e| Failure::Input(e.to_string()))?;
+        tracker
+            .step(fr(t), w, h)
+            .map_err(|e| Failure::Input(e.to_string()))?;
     }
     let mut frame_s = Vec::with_capacity(a.frames);
     let mut cpu_s = Vec::with_capacity(a.frames);
@@ -218,7 +246,9 @@ pub fn bench(a: BenchArgs) -> Result<(), Failure> {
     let mut stage_f = [0u64; NUM_STAGES];
     for t in 1 + a.warmup..total_frames {
         let (t0, c0) = (Instant::now(), cpu_seconds());
-        tracker.step(fr(t), w, h).map_err(|e| Failure::Input(e.to_string()))?;
+        tracker
+            .step(fr(t), w, h)
+            .map_err(|e| Failure::Input(e.to_string()))?;
         frame_s.push(t0.elapsed().as_secs_f64());
         cpu_s.push(cpu_seconds() - c0);
         let st = tracker.stage_times();
@@ -237,13 +267,24 @@ pub fn bench(a: BenchArgs) -> Result<(), Failure> {
     };
 
     if a.json {
-        let stages: serde_json::Map<String, serde_json::Value> =
-            (0..NUM_STAGES).map(|i| (STAGE_NAMES[i].to_string(), serde_json::json!(stage_s[i]))).collect();
-        let stage_gflop: serde_json::Map<String, serde_json::Value> =
-            (0..NUM_STAGES).map(|i| (STAGE_NAMES[i].to_string(), serde_json::json!(stage_f[i] as f64 * 1e-9))).collect();
+        let stages: serde_json::Map<String, serde_json::Value> = (0..NUM_STAGES)
+            .map(|i| (STAGE_NAMES[i].to_string(), serde_json::json!(stage_s[i])))
+            .collect();
+        let stage_gflop: serde_json::Map<String, serde_json::Value> = (0..NUM_STAGES)
+            .map(|i| {
+                (
+                    STAGE_NAMES[i].to_string(),
+                    serde_json::json!(stage_f[i] as f64 * 1e-9),
+                )
+            })
+            .collect();
         let stage_rate: serde_json::Map<String, serde_json::Value> = (0..NUM_STAGES)
             .map(|i| {
-                let r = if stage_s[i] > 0.0 { stage_f[i] as f64 * 1e-9 / stage_s[i] } else { 0.0 };
+                let r = if stage_s[i] > 0.0 {
+                    stage_f[i] as f64 * 1e-9 / stage_s[i]
+                } else {
+                    0.0
+                };
                 (STAGE_NAMES[i].to_string(), serde_json::json!(r))
             })
             .collect();
@@ -278,23 +319,51 @@ pub fn bench(a: BenchArgs) -> Result<(), Failure> {
     } else {
         println!(
             "trackon bench: {} weights ({precision}), {} user + {} active queries, K = {}, {} thread(s), {}x{} frames, memory {}",
-            if a.checkpoint.is_some() { "checkpoint" } else { "random" },
+            if a.checkpoint.is_some() {
+                "checkpoint"
+            } else {
+                "random"
+            },
             a.queries,
             n_active,
             a.memory_size,
             a.threads,
             w,
             h,
-            if a.no_prefill { "by warm-up" } else { "pre-filled" }
+            if a.no_prefill {
+                "by warm-up"
+            } else {
+                "pre-filled"
+            }
         );
-        println!("{:<22} {:>10} {:>10} {:>10}", "stage", "s/frame", "GFLOP", "GFLOP/s");
+        println!(
+            "{:<22} {:>10} {:>10} {:>10}",
+            "stage", "s/frame", "GFLOP", "GFLOP/s"
+        );
         for i in 0..NUM_STAGES {
             let g = stage_f[i] as f64 * 1e-9;
-            let r = if stage_s[i] > 0.0 { g / stage_s[i] } else { 0.0 };
-            println!("{:<22} {:>10.3} {:>10.2} {:>10.1}", STAGE_NAMES[i], stage_s[i], g, r);
+            let r = if stage_s[i] > 0.0 {
+                g / stage_s[i]
+            } else {
+                0.0
+            };
+            println!(
+                "{:<22} {:>10.3} {:>10.2} {:>10.1}",
+                STAGE_NAMES[i], stage_s[i], g, r
+            );
         }
-        println!("{:<22} {:>10.3} {:>10.2} {:>10.1}", "frame (median)", med, gflop, gflop / med);
-        println!("CPU {:.3} s/frame (all threads); load average {}", median(&cpu_s), load_average());
+        println!(
+            "{:<22} {:>10.3} {:>10.2} {:>10.1}",
+            "frame (median)",
+            med,
+            gflop,
+            gflop / med
+        );
+        println!(
+            "CPU {:.3} s/frame (all threads); load average {}",
+            median(&cpu_s),
+            load_average()
+        );
         println!(
             "peak RSS {peak:.0} MiB steady state (model {rss_model:.0} MiB; {load_peak:.0} MiB while loading, {load_seconds:.1} s)"
         );

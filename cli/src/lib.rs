@@ -2,8 +2,8 @@
 //! overlays. The binary in `main.rs` wires them to the engine.
 
 pub mod args;
-pub mod eval;
 pub mod bench;
+pub mod eval;
 pub mod frames;
 pub mod output;
 pub mod overlay;

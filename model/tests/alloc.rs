@@ -75,18 +75,33 @@ fn tiny(precision: Precision) -> Tiny {
     let fb = h * wd * 3;
     Tiny {
         model,
-        frames: (0..t_len).map(|t| bytes[t * fb..(t + 1) * fb].to_vec()).collect(),
+        frames: (0..t_len)
+            .map(|t| bytes[t * fb..(t + 1) * fb].to_vec())
+            .collect(),
         wh: (wd, h),
-        queries: inputs["queries"].data.chunks_exact(3).map(|q| [q[0], q[1], q[2]]).collect(),
+        queries: inputs["queries"]
+            .data
+            .chunks_exact(3)
+            .map(|q| [q[0], q[1], q[2]])
+            .collect(),
     }
 }
 
 fn run(t: &Tiny, par: Par) -> Vec<FrameResult> {
-    let mut tr = Tracker::new(&t.model, TrackerOptions { par, ..TrackerOptions::default() });
+    let mut tr = Tracker::new(
+        &t.model,
+        TrackerOptions {
+            par,
+            ..TrackerOptions::default()
+        },
+    );
     for q in &t.queries {
         tr.add_query(q[0] as usize, q[1], q[2]).expect("query");
     }
-    t.frames.iter().map(|f| tr.step(f, t.wh.0, t.wh.1).expect("step")).collect()
+    t.frames
+        .iter()
+        .map(|f| tr.step(f, t.wh.0, t.wh.1).expect("step"))
+        .collect()
 }
 
 /// Heap allocations per steady-state frame. Not zero yet: nearly all come
@@ -120,11 +135,19 @@ fn steady_state_allocations_are_bounded() {
         drop(r);
     }
     eprintln!("steady-state allocations per frame (count, bytes): {counts:?}");
-    let (lo, hi) = counts.iter().fold((u64::MAX, 0), |(a, b), &(c, _)| (a.min(c), b.max(c)));
-    assert!(hi <= lo + lo / 20, "allocation count varies between frames: {counts:?}");
+    let (lo, hi) = counts
+        .iter()
+        .fold((u64::MAX, 0), |(a, b), &(c, _)| (a.min(c), b.max(c)));
+    assert!(
+        hi <= lo + lo / 20,
+        "allocation count varies between frames: {counts:?}"
+    );
     // Documented bound (engine module docs).
     let n = tr.num_active() as u64;
-    assert!(hi < 250 * n + 10_000, "too many allocations per frame for {n} queries: {counts:?}");
+    assert!(
+        hi < 250 * n + 10_000,
+        "too many allocations per frame for {n} queries: {counts:?}"
+    );
 }
 
 /// The chunked multi-threaded paths (memory attention, deformable heads,
@@ -165,13 +188,15 @@ fn f16_weights_accuracy_on_tiny() {
     for (name, prec) in [("f32", Precision::F32), ("f16", Precision::F16)] {
         let t = tiny(prec);
         let r = run(&t, Par::Seq);
-        let (mut worst, mut sum, mut cnt, mut flips, mut total) = (0.0f32, 0.0f64, 0usize, 0usize, 0usize);
+        let (mut worst, mut sum, mut cnt, mut flips, mut total) =
+            (0.0f32, 0.0f64, 0usize, 0usize, 0usize);
         let mut errs = Vec::new();
         for (ti, fr) in r.iter().enumerate() {
             for (q, p) in fr.points.iter().enumerate() {
                 let Some(p) = p else { continue };
                 let i = ti * nu + q;
-                let e = ((p.x - gp.data[2 * i]).powi(2) + (p.y - gp.data[2 * i + 1]).powi(2)).sqrt();
+                let e =
+                    ((p.x - gp.data[2 * i]).powi(2) + (p.y - gp.data[2 * i + 1]).powi(2)).sqrt();
                 worst = worst.max(e);
                 sum += e as f64;
                 cnt += 1;

@@ -39,7 +39,11 @@ pub fn random_weights(c: &ModelConfig, seed: u64) -> Weights {
         }
         let n: usize = spec.shape.iter().product();
         let name = spec.name.as_str();
-        let fan_in: usize = if spec.shape.len() >= 2 { spec.shape[1..].iter().product() } else { 1 };
+        let fan_in: usize = if spec.shape.len() >= 2 {
+            spec.shape[1..].iter().product()
+        } else {
+            1
+        };
         let leaf = name.rsplit('.').next().unwrap_or("");
         let is_norm_scale = leaf == "weight" && spec.shape.len() == 1;
         let is_matrix = spec.shape.len() >= 2 && !name.contains("embed") && !name.contains("token");

@@ -87,7 +87,11 @@ pub(crate) struct Stopwatch {
 
 impl Stopwatch {
     pub(crate) fn start() -> Self {
-        Self { t: Instant::now(), f: crate::layers::flops::total(), times: StageTimes::default() }
+        Self {
+            t: Instant::now(),
+            f: crate::layers::flops::total(),
+            times: StageTimes::default(),
+        }
     }
 
     pub(crate) fn lap(&mut self, s: Stage) {
@@ -101,7 +105,11 @@ impl Stopwatch {
             // Debugging aid: the peak RSS within this stage, then a reset.
             let hwm = std::fs::read_to_string("/proc/self/status")
                 .ok()
-                .and_then(|t| t.lines().find(|l| l.starts_with("VmHWM:")).map(str::to_string))
+                .and_then(|t| {
+                    t.lines()
+                        .find(|l| l.starts_with("VmHWM:"))
+                        .map(str::to_string)
+                })
                 .unwrap_or_default();
             eprintln!("{:<20} {hwm}", STAGE_NAMES[s as usize]);
             let _ = std::fs::write("/proc/self/clear_refs", "5");

@@ -51,10 +51,10 @@
 
 use super::model::Model;
 use super::timing::{Stage, StageTimes, Stopwatch};
-use crate::tracker::levels::Pyramid;
-use crate::tracker::rerank::rerank_pyramid;
 use crate::tracker::correlation::CorrTarget;
+use crate::tracker::levels::Pyramid;
 use crate::tracker::query_init::{model_to_raw, raw_to_model, support_grid};
+use crate::tracker::rerank::rerank_pyramid;
 use std::fmt;
 use trackon_kernels::Par;
 use trackon_kernels::activation::sigmoid;
@@ -78,7 +78,11 @@ pub struct TrackerOptions {
 
 impl Default for TrackerOptions {
     fn default() -> Self {
-        Self { visibility_threshold: None, support_grid: None, par: Par::Seq }
+        Self {
+            visibility_threshold: None,
+            support_grid: None,
+            par: Par::Seq,
+        }
     }
 }
 
@@ -117,16 +121,30 @@ pub enum EngineError {
 impl fmt::Display for EngineError {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match self {
-            EngineError::FrameSize { frame, expected, found } => write!(
+            EngineError::FrameSize {
+                frame,
+                expected,
+                found,
+            } => write!(
                 f,
                 "frame {frame} is {}x{}, but the first frame is {}x{}",
                 found.0, found.1, expected.0, expected.1
             ),
-            EngineError::FrameBuffer { frame, expected, found } => {
-                write!(f, "frame {frame}: pixel buffer holds {found} bytes, expected {expected}")
+            EngineError::FrameBuffer {
+                frame,
+                expected,
+                found,
+            } => {
+                write!(
+                    f,
+                    "frame {frame}: pixel buffer holds {found} bytes, expected {expected}"
+                )
             }
             EngineError::QueryInPast { t, next } => {
-                write!(f, "query starts at frame {t}, but frame {next} is next: queries cannot start in the past")
+                write!(
+                    f,
+                    "query starts at frame {t}, but frame {next} is next: queries cannot start in the past"
+                )
             }
             EngineError::QueryNotFinite => f.write_str("query coordinates must be finite"),
         }
@@ -244,7 +262,9 @@ impl<'m> Tracker<'m> {
         Self {
             model,
             par: opts.par,
-            threshold: opts.visibility_threshold.unwrap_or(model.dims.visibility_threshold),
+            threshold: opts
+                .visibility_threshold
+                .unwrap_or(model.dims.visibility_threshold),
             grid: opts.support_grid.unwrap_or(model.dims.support_grid),
             users: Vec::new(),
             rows: Vec::new(),
@@ -289,9 +309,11 @@ impl<'m> Tracker<'m> {
     pub fn prefill_memory_for_benchmark(&mut self, seed: u64) {
         let n = self.rows.len();
         let d = self.model.dims.dim();
-        let mut state = seed ^ 0x5EED_0F_3E3;
+        let mut state = seed ^ 0x5EED_F3E3;
         let mut rnd = move || {
-            state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
             ((state >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
         };
         let cap = self.spatial.capacity();
@@ -319,43 +341,70 @@ impl<'m> Tracker<'m> {
     /// (sampling clamps to the border, as the reference does).
     pub fn add_query(&mut self, t: usize, x: f32, y: f32) -> Result<usize, EngineError> {
         if t < self.next_frame {
-            return Err(EngineError::QueryInPast { t, next: self.next_frame });
+            return Err(EngineError::QueryInPast {
+                t,
+                next: self.next_frame,
+            });
         }
         if !(x.is_finite() && y.is_finite()) {
             return Err(EngineError::QueryNotFinite);
         }
-        self.users.push(UserQuery { t, xy: [x, y], row: None });
+        self.users.push(UserQuery {
+            t,
+            xy: [x, y],
+            row: None,
+        });
         Ok(self.users.len() - 1)
     }
 
     /// Adds queries that start at the next frame; returns their indices.
     pub fn add_queries(&mut self, points: &[(f32, f32)]) -> Result<Vec<usize>, EngineError> {
         let t = self.next_frame;
-        points.iter().map(|&(x, y)| self.add_query(t, x, y)).collect()
+        points
+            .iter()
+            .map(|&(x, y)| self.add_query(t, x, y))
+            .collect()
     }
 
     /// Processes one RGB frame `(height, width, 3)` and returns every user
     /// query's point (`None` before its start frame).
-    pub fn step(&mut self, rgb: &[u8], width: usize, height: usize) -> Result<FrameResult, EngineError> {
+    pub fn step(
+        &mut self,
+        rgb: &[u8],
+        width: usize,
+        height: usize,
+    ) -> Result<FrameResult, EngineError> {
         let t = self.next_frame;
         if rgb.len() != width * height * 3 {
-            return Err(EngineError::FrameBuffer { frame: t, expected: width * height * 3, found: rgb.len() });
+            return Err(EngineError::FrameBuffer {
+                frame: t,
+                expected: width * height * 3,
+                found: rgb.len(),
+            });
         }
         match self.frame_wh {
             Some(wh) if wh != (width, height) => {
-                return Err(EngineError::FrameSize { frame: t, expected: wh, found: (width, height) });
+                return Err(EngineError::FrameSize {
+                    frame: t,
+                    expected: wh,
+                    found: (width, height),
+                });
             }
             _ => self.frame_wh = Some((width, height)),
         }
-        let starting_users: Vec<usize> =
-            (0..self.users.len()).filter(|&i| self.users[i].t == t && self.users[i].row.is_none()).collect();
+        let starting_users: Vec<usize> = (0..self.users.len())
+            .filter(|&i| self.users[i].t == t && self.users[i].row.is_none())
+            .collect();
         let grid_starts = t == 0 && self.grid > 0;
         self.next_frame += 1;
         if self.rows.is_empty() && starting_users.is_empty() && !grid_starts {
             // Nothing started: no compute at all.
             self.last_internals = None;
             self.last_times = StageTimes::default();
-            return Ok(FrameResult { frame: t, points: vec![None; self.users.len()] });
+            return Ok(FrameResult {
+                frame: t,
+                points: vec![None; self.users.len()],
+            });
         }
         let m = self.model;
         let (d, par) = (m.dims.dim(), self.par);
@@ -418,7 +467,12 @@ impl<'m> Tracker<'m> {
             let mut occ_s = vec![false; ks];
             let mut mask_s = vec![false; ks];
             for (a, &r) in self.order.iter().enumerate() {
-                sv.gather(r, &mut smem[a * ks * d..(a + 1) * ks * d], &mut mask_s, &mut occ_s);
+                sv.gather(
+                    r,
+                    &mut smem[a * ks * d..(a + 1) * ks * d],
+                    &mut mask_s,
+                    &mut occ_s,
+                );
                 for j in 0..ks {
                     ignore[a * ks + j] = mask_s[j] || occ_s[j];
                 }
@@ -436,22 +490,33 @@ impl<'m> Tracker<'m> {
             let cv = self.context.view(kc);
             let mut occ_c = vec![false; kc];
             for (a, &r) in self.order.iter().enumerate() {
-                cv.gather(r, &mut cmem[a * kc * d..(a + 1) * kc * d], &mut cmask[a * kc..(a + 1) * kc], &mut occ_c);
+                cv.gather(
+                    r,
+                    &mut cmem[a * kc * d..(a + 1) * kc * d],
+                    &mut cmask[a * kc..(a + 1) * kc],
+                    &mut occ_c,
+                );
             }
-            m.query_decoder.forward_owned(&q_init_t, n, &f_t, p, cmem, &cmask, kc, None, par)
+            m.query_decoder
+                .forward_owned(&q_init_t, n, &f_t, p, cmem, &cmask, kc, None, par)
         };
         sw.lap(Stage::QueryDecoder);
         // Correlation on h_t and re-ranking.
         let heads = &m.dims.heads;
-        let target = CorrTarget::of_map(&h_t, heads);
+        // (P, D) fused correlation target of h_t, shared by c1 and c2
+        let fused = m.correlation.fuse(&CorrTarget::of_map(&h_t, heads), par);
         // The (n, P) maps are kept only when recording; otherwise each chunk
         // of rows is reduced to its top-k / argmax as it is computed.
         let (c1, topk) = if self.record {
-            let c1 = m.correlation.forward(&qd.projected, n, &target, par);
+            let c1 = m.correlation.forward_fused(&qd.projected, n, &fused, par);
             let topk = m.rerank.topk(&c1, n);
             (c1, topk)
         } else {
-            (Vec::new(), m.correlation.topk(&qd.projected, n, &target, heads.top_k, par))
+            (
+                Vec::new(),
+                m.correlation
+                    .topk_fused(&qd.projected, n, &fused, heads.top_k, par),
+            )
         };
         sw.lap(Stage::Correlation);
         // The re-ranker's pyramid has the reference's quirky coarsest level.
@@ -462,14 +527,17 @@ impl<'m> Tracker<'m> {
         // (n, D) projection2, second correlation, argmax patch centre
         let qc = m.projection2.apply(&rr.q, n, par);
         let (c2, c2_argmax) = if self.record {
-            let c2 = m.correlation.forward(&qc, n, &target, par);
+            let c2 = m.correlation.forward_fused(&qc, n, &fused, par);
             let am: Vec<usize> = c2.chunks_exact(p).map(argmax).collect();
             (c2, am)
         } else {
-            (Vec::new(), m.correlation.topk(&qc, n, &target, 1, par))
+            (Vec::new(), m.correlation.topk_fused(&qc, n, &fused, 1, par))
         };
-        drop(target);
-        let p_patch: Vec<f32> = c2_argmax.iter().flat_map(|&k| heads.patch_centre(k)).collect();
+        drop(fused);
+        let p_patch: Vec<f32> = c2_argmax
+            .iter()
+            .flat_map(|&k| heads.patch_centre(k))
+            .collect();
         sw.lap(Stage::Correlation);
         let h_pyr = Pyramid::of_map(&h_t, heads);
         // Offset head → final points (n, 2) in model pixels.
@@ -481,7 +549,9 @@ impl<'m> Tracker<'m> {
         drop(h_pyr);
         // Memory write over f_t's pyramid.
         let f_pyr = Pyramid::of_map(&f_t, heads);
-        let q_aug = m.memory_writer.forward(&rr.q, &q_init, n, &f_pyr, &off.p, par);
+        let q_aug = m
+            .memory_writer
+            .forward(&rr.q, &q_init, n, &f_pyr, &off.p, par);
 
         // Push in ring-row order.
         let mut s_rows = vec![0.0f32; n * d];
@@ -511,7 +581,12 @@ impl<'m> Tracker<'m> {
                     let a = pos_of_row[r];
                     let [x, y] = model_to_raw([off.p[2 * a], off.p[2 * a + 1]], raw_hw, input_hw);
                     let v = vis.vis[a];
-                    TrackedPoint { x, y, visible: sigmoid(v) > self.threshold, vis_logit: v }
+                    TrackedPoint {
+                        x,
+                        y,
+                        visible: sigmoid(v) > self.threshold,
+                        vis_logit: v,
+                    }
                 })
             })
             .collect();

@@ -97,10 +97,15 @@ impl DeformBlock {
         let d = self.dim();
         let chunk = chunk_size(par, nq, 16, 256);
         if par.threads() == 1 || nq <= chunk || !opt_enabled("chunks") {
-            return self.forward_projected_seq(q, nq, value_proj, levels, ref_points, ref_levels, par);
+            return self
+                .forward_projected_seq(q, nq, value_proj, levels, ref_points, ref_levels, par);
         }
         assert_eq!(q.len(), nq * d, "deformable block: query shape");
-        assert_eq!(ref_points.len(), nq * ref_levels * 2, "deformable block: reference shape");
+        assert_eq!(
+            ref_points.len(),
+            nq * ref_levels * 2,
+            "deformable block: reference shape"
+        );
         let mut out = vec![0.0; nq * d];
         let rl = ref_levels * 2;
         for_each_rows_mut(par, &mut out, d, chunk, |r0, piece, inner| {

@@ -133,7 +133,12 @@ impl Linear {
     /// load precision.
     pub fn from_parts(weight: Vec<f32>, bias: Option<Vec<f32>>, d_in: usize, d_out: usize) -> Self {
         assert_eq!(weight.len(), d_in * d_out, "linear: weight shape");
-        Self { weight: WeightStore::new(weight), bias, d_in, d_out }
+        Self {
+            weight: WeightStore::new(weight),
+            bias,
+            d_in,
+            d_out,
+        }
     }
 
     /// Loads `{prefix}.weight (d_out, d_in)` and `{prefix}.bias (d_out)`.
@@ -147,15 +152,31 @@ impl Linear {
     }
 
     /// Loads `{prefix}.weight` only (no bias).
-    pub fn new_no_bias(w: &Weights, prefix: &str, d_in: usize, d_out: usize) -> Result<Self, WeightError> {
-        Ok(Self::from_parts(w.get(&format!("{prefix}.weight"), &[d_out, d_in])?.to_vec(), None, d_in, d_out))
+    pub fn new_no_bias(
+        w: &Weights,
+        prefix: &str,
+        d_in: usize,
+        d_out: usize,
+    ) -> Result<Self, WeightError> {
+        Ok(Self::from_parts(
+            w.get(&format!("{prefix}.weight"), &[d_out, d_in])?.to_vec(),
+            None,
+            d_in,
+            d_out,
+        ))
     }
 
     /// Loads a 1x1 convolution `{prefix}.weight (d_out, d_in, 1, 1)` + bias
     /// as a linear layer over channel-last tokens.
-    pub fn new_conv1x1(w: &Weights, prefix: &str, d_in: usize, d_out: usize) -> Result<Self, WeightError> {
+    pub fn new_conv1x1(
+        w: &Weights,
+        prefix: &str,
+        d_in: usize,
+        d_out: usize,
+    ) -> Result<Self, WeightError> {
         Ok(Self::from_parts(
-            w.get(&format!("{prefix}.weight"), &[d_out, d_in, 1, 1])?.to_vec(),
+            w.get(&format!("{prefix}.weight"), &[d_out, d_in, 1, 1])?
+                .to_vec(),
             Some(w.get(&format!("{prefix}.bias"), &[d_out])?.to_vec()),
             d_in,
             d_out,
@@ -170,12 +191,22 @@ impl Linear {
     /// `y (m, r1 − r0) = act(x (m, d_in)·W[r0..r1]ᵀ + b[r0..r1])`: output
     /// features `[r0, r1)` only.
     #[allow(clippy::too_many_arguments)]
-    pub fn forward_rows(&self, x: &[f32], m: usize, r0: usize, r1: usize, act: Act, y: &mut [f32], par: Par) {
+    pub fn forward_rows(
+        &self,
+        x: &[f32],
+        m: usize,
+        r0: usize,
+        r1: usize,
+        act: Act,
+        y: &mut [f32],
+        par: Par,
+    ) {
         let k = self.d_in;
         let n = r1 - r0;
         flops::gemm(m, n, k);
         let bias = self.bias.as_deref().map(|b| &b[r0..r1]);
-        self.weight.with_f32(r0 * k, r1 * k, |w| linear(x, m, k, w, n, bias, act, y, par));
+        self.weight
+            .with_f32(r0 * k, r1 * k, |w| linear(x, m, k, w, n, bias, act, y, par));
     }
 
     /// `y (m, d_out) = act(x (m, d_in)·Wᵀ + b)`.

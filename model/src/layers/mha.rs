@@ -44,8 +44,12 @@ impl MultiheadAttention {
         }
         Ok(Self {
             in_proj: Linear::from_parts(
-                w.get(&format!("{prefix}.in_proj_weight"), &[3 * dim, dim])?.to_vec(),
-                Some(w.get(&format!("{prefix}.in_proj_bias"), &[3 * dim])?.to_vec()),
+                w.get(&format!("{prefix}.in_proj_weight"), &[3 * dim, dim])?
+                    .to_vec(),
+                Some(
+                    w.get(&format!("{prefix}.in_proj_bias"), &[3 * dim])?
+                        .to_vec(),
+                ),
                 dim,
                 3 * dim,
             ),
@@ -71,7 +75,8 @@ impl MultiheadAttention {
         let d = self.dim;
         let n = (r1 - r0) * d;
         let mut y = vec![0.0; m * n];
-        self.in_proj.forward_rows(x, m, r0 * d, r1 * d, Act::None, &mut y, par);
+        self.in_proj
+            .forward_rows(x, m, r0 * d, r1 * d, Act::None, &mut y, par);
         y
     }
 

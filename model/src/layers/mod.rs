@@ -1,12 +1,12 @@
 //! Reusable layers built from [`crate::Weights`]: each is a small struct
 //! with `new(weights, prefix, dims)` (shape-checked lookups) and `forward`.
 
-pub mod linear;
-pub mod norm;
-pub mod msda;
 pub mod deform_block;
-pub mod mha;
 pub mod flops;
+pub mod linear;
+pub mod mha;
+pub mod msda;
+pub mod norm;
 pub mod parallel;
 
 pub use linear::{Precision, with_weight_precision};

@@ -114,10 +114,15 @@ impl Msda {
         let d = self.dim;
         let chunk = chunk_size(par, nq, 32, 512);
         if par.threads() == 1 || nq <= chunk || !opt_enabled("chunks") {
-            return self.forward_projected_seq(query, nq, value_proj, levels, ref_points, ref_levels, par);
+            return self
+                .forward_projected_seq(query, nq, value_proj, levels, ref_points, ref_levels, par);
         }
         assert_eq!(query.len(), nq * d, "MSDA: query shape");
-        assert_eq!(ref_points.len(), nq * ref_levels * 2, "MSDA: reference shape");
+        assert_eq!(
+            ref_points.len(),
+            nq * ref_levels * 2,
+            "MSDA: reference shape"
+        );
         let rl = ref_levels * 2;
         let mut out = vec![0.0; nq * d];
         for_each_rows_mut(par, &mut out, d, chunk, |r0, piece, inner| {

@@ -22,7 +22,12 @@ pub fn opt_enabled(name: &str) -> bool {
 /// of `0..n` and returns the results in range order; the ranges run on up
 /// to `par.threads()` threads of the current rayon pool, and `inner` is the
 /// parallelism each call may use itself (`Par::Seq` then).
-pub fn map_chunks<T: Send>(par: Par, n: usize, chunk: usize, f: impl Fn(usize, usize, Par) -> T + Sync + Send) -> Vec<T> {
+pub fn map_chunks<T: Send>(
+    par: Par,
+    n: usize,
+    chunk: usize,
+    f: impl Fn(usize, usize, Par) -> T + Sync + Send,
+) -> Vec<T> {
     if !opt_enabled("chunks") {
         return vec![f(0, n, par)];
     }
@@ -53,7 +58,8 @@ pub fn map_chunks<T: Send>(par: Par, n: usize, chunk: usize, f: impl Fn(usize, u
 /// The chunk size that splits `n` items into about `4·threads` pieces of at
 /// least `min` (at most `max`) items.
 pub fn chunk_size(par: Par, n: usize, min: usize, max: usize) -> usize {
-    n.div_ceil(4 * par.threads()).clamp(min.max(1), max.max(min.max(1)))
+    n.div_ceil(4 * par.threads())
+        .clamp(min.max(1), max.max(min.max(1)))
 }
 
 /// Splits `out` into pieces of `rows_per_chunk · row_len` values and calls

@@ -104,12 +104,121 @@ impl Correlation {
         .concat()
     }
 
+    /// The fused target `G (P, D) = Σ_l w_l · up_l(F̂_l)`: bilinear
+    /// upsampling (align_corners=False) is linear along the grid, so
+    /// `Σ_l w_l · up_l(q̂·F̂_lᵀ) = q̂·Gᵀ` — one GEMM per correlation instead
+    /// of one per level plus the upsampling of every `(n, h_l·w_l)` map
+    /// (the same values up to rounding). Build once per frame, use for
+    /// `c1` and `c2` with [`Correlation::forward_fused`] /
+    /// [`Correlation::topk_fused`].
+    pub fn fuse(&self, target: &CorrTarget, par: Par) -> Vec<f32> {
+        let d = target.pyramid.dim;
+        let (h, w) = (target.h, target.w);
+        let p = h * w;
+        assert_eq!(target.pyramid.levels.len(), self.weight.len(), "correlation: level count");
+        let mut g = vec![0.0f32; p * d];
+        // Output rows in parallel bands; each adds every level's upsampled,
+        // weighted tokens (contiguous in D).
+        let band = h.div_ceil(4 * par.threads()).max(1);
+        for_each_rows_mut(par, &mut g, w * d, band, |y0, out, _| {
+            let rows = out.len() / (w * d);
+            for (l, lv) in target.pyramid.levels.iter().enumerate() {
+                let wl = self.weight[l];
+                let f = target.pyramid.level(l);
+                let (sh, sw) = (lv.h as f32 / h as f32, lv.w as f32 / w as f32);
+                let axis = |inp: usize, scale: f32, i: usize| -> (usize, usize, f32) {
+                    let s = (scale * (i as f32 + 0.5) - 0.5).max(0.0);
+                    let i0 = (s as usize).min(inp - 1);
+                    let i1 = if i0 < inp - 1 { i0 + 1 } else { i0 };
+                    (i0, i1, s - i0 as f32)
+                };
+                for yr in 0..rows {
+                    let yo = y0 + yr;
+                    let (a0, a1, ly) = if lv.h == h { (yo, yo, 0.0) } else { axis(lv.h, sh, yo) };
+                    for xo in 0..w {
+                        let o = &mut out[(yr * w + xo) * d..(yr * w + xo + 1) * d];
+                        if lv.h == h && lv.w == w {
+                            for (o, v) in o.iter_mut().zip(&f[(yo * w + xo) * d..(yo * w + xo + 1) * d]) {
+                                *o += wl * v;
+                            }
+                            continue;
+                        }
+                        let (b0, b1, lx) = axis(lv.w, sw, xo);
+                        let r = |y: usize, x: usize| &f[(y * lv.w + x) * d..(y * lv.w + x + 1) * d];
+                        let (p00, p01, p10, p11) = (r(a0, b0), r(a0, b1), r(a1, b0), r(a1, b1));
+                        for c in 0..d {
+                            let v = (1.0 - ly) * ((1.0 - lx) * p00[c] + lx * p01[c])
+                                + ly * ((1.0 - lx) * p10[c] + lx * p11[c]);
+                            o[c] += wl * v;
+                        }
+                    }
+                }
+            }
+        });
+        g
+    }
+
+    /// `corr(q (n, D), ·)` → `(n, P)` from the fused target `g (P, D)` of
+    /// [`Correlation::fuse`].
+    pub fn forward_fused(&self, q: &[f32], n: usize, g: &[f32], par: Par) -> Vec<f32> {
+        let d = self.fused_dim(q, n, g);
+        let p = g.len() / d;
+        let mut out = vec![0.0; n * p];
+        let chunk = chunk_size(par, n, 8, 64);
+        for_each_rows_mut(par, &mut out, p, chunk, |r0, out, inner| {
+            let c = out.len() / p;
+            Self::fused_block(&q[r0 * d..(r0 + c) * d], c, d, g, out, inner);
+        });
+        out
+    }
+
+    /// [`Correlation::topk`] from the fused target.
+    pub fn topk_fused(&self, q: &[f32], n: usize, g: &[f32], k: usize, par: Par) -> Vec<usize> {
+        let d = self.fused_dim(q, n, g);
+        let p = g.len() / d;
+        let chunk = chunk_size(par, n, 8, 64);
+        map_chunks(par, n, chunk, |a0, a1, inner| {
+            let c = a1 - a0;
+            let mut out = vec![0.0; c * p];
+            Self::fused_block(&q[a0 * d..a1 * d], c, d, g, &mut out, inner);
+            let mut idx = vec![0usize; c * k];
+            for (row, o) in out.chunks_exact(p).zip(idx.chunks_exact_mut(k)) {
+                if k == 1 {
+                    o[0] = argmax(row);
+                } else {
+                    topk_desc(row, o);
+                }
+            }
+            idx
+        })
+        .concat()
+    }
+
+    fn fused_dim(&self, q: &[f32], n: usize, g: &[f32]) -> usize {
+        assert!(n > 0 && q.len().is_multiple_of(n), "correlation: query shape");
+        let d = q.len() / n;
+        assert!(d > 0 && g.len().is_multiple_of(d), "correlation: fused target shape");
+        d
+    }
+
+    fn fused_block(q: &[f32], c: usize, d: usize, g: &[f32], out: &mut [f32], par: Par) {
+        let p = g.len() / d;
+        let mut qn = q.to_vec();
+        l2_normalize_rows(&mut qn, d, NORM_EPS);
+        crate::layers::flops::gemm(c, p, d);
+        linear(&qn, c, d, g, p, None, Act::None, out, par);
+    }
+
     /// `out (c, P) = corr(q (c, D), target)`.
     fn block(&self, q: &[f32], c: usize, target: &CorrTarget, out: &mut [f32], par: Par) {
         let d = target.pyramid.dim;
         let (h, w) = (target.h, target.w);
         let p = h * w;
-        assert_eq!(target.pyramid.levels.len(), self.weight.len(), "correlation: level count");
+        assert_eq!(
+            target.pyramid.levels.len(),
+            self.weight.len(),
+            "correlation: level count"
+        );
         // (c, D) unit queries
         let mut qn = q.to_vec();
         l2_normalize_rows(&mut qn, d, NORM_EPS);
@@ -122,7 +231,17 @@ impl Correlation {
             cl.clear();
             cl.resize(c * pl, 0.0);
             crate::layers::flops::gemm(c, pl, d);
-            linear(&qn, c, d, target.pyramid.level(l), pl, None, Act::None, &mut cl, par);
+            linear(
+                &qn,
+                c,
+                d,
+                target.pyramid.level(l),
+                pl,
+                None,
+                Act::None,
+                &mut cl,
+                par,
+            );
             let wl = self.weight[l];
             let src: &[f32] = if lv.h == h && lv.w == w {
                 &cl

@@ -9,8 +9,8 @@
 //! on every level.
 
 use crate::layers::deform_block::DeformDims;
-use crate::weights::WeightError;
 use crate::layers::linear::Linear;
+use crate::weights::WeightError;
 use trackon_kernels::Par;
 use trackon_kernels::conv::avg_pool_hwc;
 use trackon_kernels::sample::Level;

@@ -279,7 +279,17 @@ impl QueryDecoder {
         not_started: Option<&[bool]>,
         par: Par,
     ) -> QueryDecoderOutput {
-        self.forward_impl(q_init_t, n, f_t, p, Memory::Borrowed(context), past_mask, m, not_started, par)
+        self.forward_impl(
+            q_init_t,
+            n,
+            f_t,
+            p,
+            Memory::Borrowed(context),
+            past_mask,
+            m,
+            not_started,
+            par,
+        )
     }
 
     /// [`QueryDecoder::forward`] taking the context memory by value: when
@@ -298,7 +308,17 @@ impl QueryDecoder {
         not_started: Option<&[bool]>,
         par: Par,
     ) -> QueryDecoderOutput {
-        self.forward_impl(q_init_t, n, f_t, p, Memory::Owned(context), past_mask, m, not_started, par)
+        self.forward_impl(
+            q_init_t,
+            n,
+            f_t,
+            p,
+            Memory::Owned(context),
+            past_mask,
+            m,
+            not_started,
+            par,
+        )
     }
 
     #[allow(clippy::too_many_arguments)]
@@ -385,7 +405,10 @@ impl QueryDecoder {
                 let cm = &mask[a0 * s..a1 * s];
                 if last {
                     // (c, D) the current tokens (+ γc[Kc]) as queries
-                    let qlast: Vec<f32> = qk.chunks_exact(s * d).flat_map(|r| r[kc * d..].iter().copied()).collect();
+                    let qlast: Vec<f32> = qk
+                        .chunks_exact(s * d)
+                        .flat_map(|r| r[kc * d..].iter().copied())
+                        .collect();
                     block.forward(&qlast, &qk, &seq, c, 1, s, Some(cm), inner)
                 } else {
                     block.forward(&qk, &qk, &seq, c, s, s, Some(cm), inner)
@@ -400,7 +423,8 @@ impl QueryDecoder {
                         q[i * d..(i + 1) * d].copy_from_slice(&out[j * d..(j + 1) * d]);
                     } else {
                         let o = &out[j * s * d..(j + 1) * s * d];
-                        memory[(a + j) * kc * d..(a + j + 1) * kc * d].copy_from_slice(&o[..kc * d]);
+                        memory[(a + j) * kc * d..(a + j + 1) * kc * d]
+                            .copy_from_slice(&o[..kc * d]);
                         q[i * d..(i + 1) * d].copy_from_slice(&o[kc * d..]);
                     }
                 }

@@ -20,7 +20,6 @@ use crate::layers::linear::Linear;
 use crate::layers::mha::MhaBlock;
 use crate::tracker::levels::{HeadDims, Pyramid, concat_rows};
 use crate::weights::{WeightError, Weights};
-use crate::layers::parallel::{chunk_size, map_chunks};
 use trackon_kernels::Par;
 use trackon_kernels::sample::Level;
 use trackon_kernels::select::topk_desc;
@@ -193,49 +192,35 @@ impl Rerank {
             .collect();
         let refs = self.dims.ref_points(&topk_coords);
 
-        // The value projections are shared by all queries; each query's K
-        // patches and its fusion are independent of the others: chunks of
-        // queries, in parallel, bound the `(n·K, ·)` working set.
-        let values: Vec<Vec<f32>> = self
-            .encoder
-            .iter()
-            .map(|block| h.project_value(&block.mha.value_proj, par))
+        // (n·K, D) one copy of each query per patch
+        let q_rep: Vec<f32> = q
+            .chunks_exact(d)
+            .flat_map(|r| (0..k).flat_map(move |_| r.iter().copied()))
             .collect();
-        let chunk = chunk_size(par, n, 4, 32);
-        let parts = map_chunks(par, n, chunk, |a0, a1, inner| {
-            let (c, ck) = (a1 - a0, (a1 - a0) * k);
-            let qc = &q[a0 * d..a1 * d];
-            // (c·K, D) one copy of each query per patch
-            let q_rep: Vec<f32> = qc
-                .chunks_exact(d)
-                .flat_map(|r| (0..k).flat_map(move |_| r.iter().copied()))
-                .collect();
-            let rc = &refs[a0 * k * 2..a1 * k * 2];
-            let mut local = q_rep.clone();
-            for (block, v) in self.encoder.iter().zip(&values) {
-                local = block.forward_projected(&local, ck, v, &h.levels, rc, 1, inner);
-            }
-            // (c·K, D) s = sample_projection([q, patch])
-            let s = self.sample_projection.apply(&concat_rows(&q_rep, d, &local, d, ck), ck, inner);
-            drop((q_rep, local));
-            // (c·K) uncertainty logits
-            let unc = self.sample_uncertainty.apply(&s, ck, inner);
-            // (c, D) query attends to its K projected patches
-            let mut fused = qc.to_vec();
-            for block in &self.decoder {
-                fused = block.forward(&fused, &s, &s, c, 1, k, None, inner);
-            }
-            // (c, D) sample_query_fusion([q, fused])
-            let qo = self.sample_query_fusion.apply(&concat_rows(qc, d, &fused, d, c), c, inner);
-            (unc, qo)
-        });
-        drop(values);
-        let mut topk_unc = Vec::with_capacity(nk);
-        let mut q_out = Vec::with_capacity(n * d);
-        for (u, qo) in parts {
-            topk_unc.extend_from_slice(&u);
-            q_out.extend_from_slice(&qo);
+        let mut local = q_rep.clone();
+        for block in &self.encoder {
+            let v = h.project_value(&block.mha.value_proj, par);
+            local = block.forward_projected(&local, nk, &v, &h.levels, &refs, 1, par);
         }
+
+        // (n·K, D) s = sample_projection([q, patch])
+        let s = self
+            .sample_projection
+            .apply(&concat_rows(&q_rep, d, &local, d, nk), nk, par);
+        drop((q_rep, local));
+        // (n·K) uncertainty logits
+        let topk_unc = self.sample_uncertainty.apply(&s, nk, par);
+
+        // (n, D) query attends to its K projected patches
+        let mut fused = q.to_vec();
+        for block in &self.decoder {
+            fused = block.forward(&fused, &s, &s, n, 1, k, None, par);
+        }
+
+        // (n, D) sample_query_fusion([q, fused])
+        let q_out = self
+            .sample_query_fusion
+            .apply(&concat_rows(q, d, &fused, d, n), n, par);
         RerankOut {
             topk_idx,
             topk_coords,

@@ -118,7 +118,12 @@ impl SpatialRead {
             for &i in &active[a0..a1] {
                 kv.extend_from_slice(&mem[(i * m + m - ks) * d..(i + 1) * m * d]);
                 mask.extend_from_slice(&ignore[i * m + m - ks..(i + 1) * m]);
-                q.extend(q_init[i * d..(i + 1) * d].iter().zip(now).map(|(a, b)| a + b));
+                q.extend(
+                    q_init[i * d..(i + 1) * d]
+                        .iter()
+                        .zip(now)
+                        .map(|(a, b)| a + b),
+                );
             }
             for block in &self.memory_to_memory {
                 let kvp = with_time(&kv);

@@ -51,9 +51,15 @@ impl VisibilityHead {
         assert_eq!(p.len(), n * 2, "visibility head: point shape");
         let refs = self.dims.ref_points(p);
         // (n, D) local feature
-        let local = self
-            .block
-            .forward_projected(q, n, &h.project_value(&self.block.mha.value_proj, par), &h.levels, &refs, 1, par);
+        let local = self.block.forward_projected(
+            q,
+            n,
+            &h.project_value(&self.block.mha.value_proj, par),
+            &h.levels,
+            &refs,
+            1,
+            par,
+        );
         // (n, 2D) [q, local]
         let qq = concat_rows(q, d, &local, d, n);
         VisibilityOut {
