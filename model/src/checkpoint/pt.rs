@@ -142,6 +142,19 @@ fn load_zip(bytes: &[u8]) -> Result<Checkpoint, CheckpointError> {
     )
 }
 
+/// `"; it names globals that were not called: a, b"` when `globals` is not
+/// empty (a file that tries to run code says so in its error).
+fn uncalled_note(globals: &[String]) -> String {
+    if globals.is_empty() {
+        String::new()
+    } else {
+        format!(
+            " (the file names globals that were left inert, never called: {})",
+            globals.join(", ")
+        )
+    }
+}
+
 /// Builds the checkpoint from a decoded pickle; `storage` returns the bytes of a storage.
 fn from_value<'a>(
     value: Value,
@@ -152,8 +165,9 @@ fn from_value<'a>(
     let unrecognised = value.globals();
     let Value::Dict(top) = value else {
         return Err(CheckpointError::Format(format!(
-            "top level is a {}, not a dict",
-            value.kind()
+            "top level is a {}, not a dict{}",
+            value.kind(),
+            uncalled_note(&unrecognised)
         )));
     };
     let top_level_keys: Vec<String> = top
@@ -224,9 +238,10 @@ fn from_value<'a>(
             .insert_with_dtype(name, Tensor::new(t.shape.clone(), data), t.dtype);
     }
     if ck.weights.is_empty() {
-        return Err(CheckpointError::Format(
-            "no tensors found in the checkpoint's state dict".into(),
-        ));
+        return Err(CheckpointError::Format(format!(
+            "no tensors found in the checkpoint's state dict{}",
+            uncalled_note(&ck.unrecognised)
+        )));
     }
     Ok(ck)
 }

@@ -16,7 +16,11 @@
 //! (only the current token runs through that block, as the only query);
 //! the value projection of pooled pyramid levels (level 0 is projected and
 //! its projection pooled: linear maps commute with average pooling, up to
-//! rounding). Independent queries run in chunks, chunks in parallel
+//! rounding); the per-level correlation maps and their upsampling (the
+//! correlation is linear in the upsampled target: one fused `(P, D)`
+//! target per frame, one GEMM per correlation); the `(n, P)` maps `c1`,
+//! `c2` themselves unless recording (each chunk of rows is reduced to its
+//! top-k / argmax as computed). Independent queries run in chunks, chunks in parallel
 //! (memory attention, deformable blocks, MSDA, correlation), which also
 //! bounds the working set.
 //!
@@ -31,7 +35,8 @@
 //! + max over the stages of
 //!     query decoder            2·N·Ki·D (gathered context + working copy)
 //!                              + 2·P·D (f_t, h_t) + 2·P·D (cross-attn K|V)
-//!     correlation / re-rank    2·N·P (c1, c2) + 4·N·16·D (re-ranked rows)
+//!     correlation / re-rank    T·64·P (row chunks; 2·N·P when recording)
+//!                              + 4·N·16·D (re-ranked rows)
 //!                              + 2·P·D + 2·(4/3)·P·D (pyramid, its projection)
 //! + per thread                 16·(Ki+1)·10·D (one memory-attention chunk)
 //! ```
@@ -39,7 +44,7 @@
 //! e.g. `N = 405`, `Ki = 48`, `P = 12288`, `D = 256`: 193 MiB of model, the
 //! rest ≈ 210 MiB, measured 401 MiB peak (`trackon bench`); 339 MiB with
 //! f16 weights. Memory grows linearly in `N` (`4·(4·Ki·D + 2·P + 64·D)`
-//! bytes ≈ 0.5 MiB per query at `Ki = 48`) and in `N·Ki`.
+//! bytes ≈ 0.3 MiB per query at `Ki = 48`, measured 0.2) and in `N·Ki`.
 //!
 //! # Allocations
 //!
