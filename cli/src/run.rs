@@ -104,12 +104,6 @@ fn track(a: TrackArgs) -> Result<(), Failure> {
 
     // Configuration (defaults ← checkpoint args ← shapes ← --config) and
     // validation of every tensor, before any compute.
-    if std::fs::metadata(&a.checkpoint).is_ok_and(|m| m.is_file() && m.len() == 0) {
-        return Err(Failure::Input(format!(
-            "checkpoint {}: the file is empty (0 bytes)",
-            a.checkpoint.display()
-        )));
-    }
     let resolved =
         resolve_checkpoint(&a.checkpoint, a.config.as_deref()).map_err(Failure::Input)?;
     let dims =
@@ -302,8 +296,7 @@ fn inspect(a: InspectArgs) -> Result<(), Failure> {
         }
         None => None,
     };
-    let ckpt = load_checkpoint(&a.file)
-        .map_err(|e| Failure::Input(format!("{}: {e}", a.file.display())))?;
+    let ckpt = load_checkpoint(&a.file).map_err(Failure::Input)?;
     let config = ModelConfig::resolve(ckpt.args.as_ref(), Some(&ckpt.weights), json.as_ref())
         .map_err(|e| Failure::Input(format!("{}: {e}", a.file.display())))?;
     let summary = summarize(&ckpt.weights);
@@ -354,8 +347,7 @@ fn inspect(a: InspectArgs) -> Result<(), Failure> {
 }
 
 fn convert(a: ConvertArgs) -> Result<(), Failure> {
-    let ckpt = load_checkpoint(&a.input)
-        .map_err(|e| Failure::Input(format!("{}: {e}", a.input.display())))?;
+    let ckpt = load_checkpoint(&a.input).map_err(Failure::Input)?;
     let store = match a.dtype {
         crate::args::StoreDtype::F32 => SafeStore::F32,
         crate::args::StoreDtype::F16 => SafeStore::F16,

@@ -16,25 +16,41 @@ pub struct LoadedCheckpoint {
 }
 
 /// Reads a `torch.save` checkpoint (zip or legacy) or a safetensors file,
-/// judged by its first bytes; nothing in the file is executed.
-pub fn load_checkpoint(path: &Path) -> Result<LoadedCheckpoint, CheckpointError> {
+/// judged by its first bytes; nothing in the file is executed. The error
+/// message starts with the file's path (once).
+pub fn load_checkpoint(path: &Path) -> Result<LoadedCheckpoint, String> {
+    read_checkpoint(path).map_err(|e| {
+        let shown = path.display().to_string();
+        let mut msg = e.to_string();
+        while let Some(rest) = msg.strip_prefix(&format!("{shown}: ")) {
+            msg = rest.to_string();
+        }
+        format!("{shown}: {msg}")
+    })
+}
+
+fn read_checkpoint(path: &Path) -> Result<LoadedCheckpoint, CheckpointError> {
     let f = checkpoint::FileBytes::open(path)?;
+    if f.bytes().is_empty() {
+        return Err(CheckpointError::Format(
+            "the file is empty (0 bytes)".into(),
+        ));
+    }
     match checkpoint::detect_format(f.bytes()) {
         Some(FileFormat::Safetensors) => Ok(LoadedCheckpoint {
-            weights: checkpoint::safetensors::load_file(path)?,
+            weights: checkpoint::safetensors::load_bytes(f.bytes())?,
             args: None,
         }),
         Some(FileFormat::TorchZip | FileFormat::TorchLegacy) => {
-            let c = checkpoint::pt::load_pt_file(path)?;
+            let c = checkpoint::pt::load_pt_bytes(f.bytes())?;
             Ok(LoadedCheckpoint {
                 weights: c.weights,
                 args: c.args,
             })
         }
-        None => Err(CheckpointError::Format(format!(
-            "{}: not a PyTorch checkpoint (zip or pickle) nor a safetensors file",
-            path.display()
-        ))),
+        None => Err(CheckpointError::Format(
+            "not a PyTorch checkpoint (zip or pickle) nor a safetensors file".into(),
+        )),
     }
 }
 
@@ -66,8 +82,7 @@ pub fn resolve_checkpoint(
         }
         None => None,
     };
-    let checkpoint =
-        load_checkpoint(path).map_err(|e| format!("checkpoint {}: {e}", path.display()))?;
+    let checkpoint = load_checkpoint(path).map_err(|e| format!("checkpoint {e}"))?;
     let config = ModelConfig::resolve(
         checkpoint.args.as_ref(),
         Some(&checkpoint.weights),
