@@ -602,4 +602,3 @@ fn binary_runs_eval_when_wired() {
     assert_eq!(bad.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&bad.stderr).contains("tapvid_davis.pkl"));
 }
-

@@ -2,9 +2,9 @@
 
 pub mod backbone;
 pub mod checkpoint;
+pub mod config;
 pub mod engine;
 pub mod eval;
-pub mod config;
 pub mod layers;
 pub mod tracker;
 pub mod weights;

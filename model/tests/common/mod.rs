@@ -27,19 +27,32 @@ pub fn load(rel: &str) -> HashMap<String, G> {
         let raw = v.data();
         let (data, ints): (Vec<f32>, Vec<i64>) = match v.dtype() {
             safetensors::Dtype::F32 => (
-                raw.chunks_exact(4).map(|b| f32::from_le_bytes(b.try_into().unwrap())).collect(),
+                raw.chunks_exact(4)
+                    .map(|b| f32::from_le_bytes(b.try_into().unwrap()))
+                    .collect(),
                 vec![],
             ),
             safetensors::Dtype::I64 => {
-                let i: Vec<i64> = raw.chunks_exact(8).map(|b| i64::from_le_bytes(b.try_into().unwrap())).collect();
+                let i: Vec<i64> = raw
+                    .chunks_exact(8)
+                    .map(|b| i64::from_le_bytes(b.try_into().unwrap()))
+                    .collect();
                 (i.iter().map(|&x| x as f32).collect(), i)
             }
-            safetensors::Dtype::BOOL | safetensors::Dtype::U8 => {
-                (raw.iter().map(|&b| b as f32).collect(), raw.iter().map(|&b| b as i64).collect())
-            }
+            safetensors::Dtype::BOOL | safetensors::Dtype::U8 => (
+                raw.iter().map(|&b| b as f32).collect(),
+                raw.iter().map(|&b| b as i64).collect(),
+            ),
             d => panic!("unsupported golden dtype {d:?} for {name}"),
         };
-        m.insert(name, G { shape: v.shape().to_vec(), data, ints });
+        m.insert(
+            name,
+            G {
+                shape: v.shape().to_vec(),
+                data,
+                ints,
+            },
+        );
     }
     m
 }
@@ -47,7 +60,13 @@ pub fn load(rel: &str) -> HashMap<String, G> {
 /// Asserts `got` equals `want` within `rel` of `want`'s max magnitude
 /// (plus a tiny absolute floor), naming the tensor and the worst element.
 pub fn assert_close(name: &str, got: &[f32], want: &[f32], rel: f32) {
-    assert_eq!(got.len(), want.len(), "{name}: length {} vs {}", got.len(), want.len());
+    assert_eq!(
+        got.len(),
+        want.len(),
+        "{name}: length {} vs {}",
+        got.len(),
+        want.len()
+    );
     let maxmag = want.iter().fold(0.0f32, |a, b| a.max(b.abs()));
     let tol = rel * maxmag.max(1e-30);
     let mut worst = (0usize, 0.0f32);
@@ -61,6 +80,10 @@ pub fn assert_close(name: &str, got: &[f32], want: &[f32], rel: f32) {
     assert!(
         worst.1 <= tol,
         "{name}: max abs error {:.3e} at index {} (got {}, want {}), tolerance {:.3e} (= {rel:e} x max |want| {maxmag:.3e})",
-        worst.1, worst.0, got[worst.0], want[worst.0], tol
+        worst.1,
+        worst.0,
+        got[worst.0],
+        want[worst.0],
+        tol
     );
 }
