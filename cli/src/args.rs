@@ -22,6 +22,9 @@ pub enum Command {
     Inspect(InspectArgs),
     /// Convert a checkpoint (.pt or .safetensors) to safetensors.
     Convert(ConvertArgs),
+    /// End-to-end frames/s and per-stage times (seeded random weights in the
+    /// official layout unless --checkpoint is given).
+    Bench(Box<crate::bench::BenchArgs>),
     /// TAP-Vid metrics of a checkpoint on a benchmark pickle (DAVIS, Kinetics, RGB-Stacking, RoboTAP).
     Eval(Box<crate::eval::EvalArgs>),
 }
@@ -83,6 +86,10 @@ pub struct TrackArgs {
     /// Write one PNG per frame with the tracks drawn into this directory.
     #[arg(long, value_name = "DIR")]
     pub overlay: Option<PathBuf>,
+    /// Weight storage: f32 (default, the parity reference) or f16 (half the
+    /// model memory, converted per use; changes results slightly).
+    #[arg(long, value_name = "f32|f16", value_parser = crate::bench::parse_precision, default_value = "f32")]
+    pub precision: trackon_model::layers::linear::Precision,
     /// Worker threads (default: all cores).
     #[arg(long, value_name = "N")]
     pub threads: Option<usize>,

@@ -33,6 +33,7 @@ fn main() -> ExitCode {
         Command::Inspect(_) => "inspect",
         Command::Convert(_) => "convert",
         Command::Eval(_) => "eval",
+        Command::Bench(_) => "bench",
     };
     match std::panic::catch_unwind(|| run(cli)) {
         Ok(Ok(())) => ExitCode::SUCCESS,

@@ -41,6 +41,7 @@ pub fn run(cli: Cli) -> Result<(), Failure> {
         Command::Inspect(a) => inspect(a),
         Command::Convert(a) => convert(a),
         Command::Eval(a) => crate::eval::eval(*a),
+        Command::Bench(a) => crate::bench::bench(*a),
     }
 }
 
@@ -130,8 +131,10 @@ fn track(a: TrackArgs) -> Result<(), Failure> {
             have >> 20
         )));
     }
-    let model = Model::new(&resolved.checkpoint.weights, dims)
-        .map_err(|e| Failure::Input(format!("checkpoint {}: {e}", a.checkpoint.display())))?;
+    let model = trackon_model::layers::linear::with_weight_precision(a.precision, || {
+        Model::new(&resolved.checkpoint.weights, dims)
+    })
+    .map_err(|e| Failure::Input(format!("checkpoint {}: {e}", a.checkpoint.display())))?;
     drop(resolved);
 
     // Frames.

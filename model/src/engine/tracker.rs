@@ -33,7 +33,7 @@
 //!                                  storage of the linear layers ≈ 115 MB)
 //! + rings                      2·N·Ki·D + N·D
 //! + max over the stages of
-//!     query decoder            2·N·Ki·D (gathered context + working copy)
+//!     query decoder            N·Ki·D (gathered context = working copy)
 //!                              + 2·P·D (f_t, h_t) + 2·P·D (cross-attn K|V)
 //!     correlation / re-rank    T·64·P (row chunks; 2·N·P when recording)
 //!                              + 4·N·16·D (re-ranked rows)
@@ -42,9 +42,10 @@
 //! ```
 //!
 //! e.g. `N = 405`, `Ki = 48`, `P = 12288`, `D = 256`: 193 MiB of model, the
-//! rest ≈ 210 MiB, measured 401 MiB peak (`trackon bench`); 339 MiB with
-//! f16 weights. Memory grows linearly in `N` (`4·(4·Ki·D + 2·P + 64·D)`
-//! bytes ≈ 0.3 MiB per query at `Ki = 48`, measured 0.2) and in `N·Ki`.
+//! rest ≈ 200 MiB, measured 390 MiB peak (`trackon bench`); 316 MiB with
+//! f16 weights (112 MiB of model). Memory grows linearly in `N`
+//! (`4·(3·Ki·D + 64·D)` bytes ≈ 0.2 MiB per query at `Ki = 48`, measured
+//! 0.22) and in `N·Ki` (measured 1.4 MiB per slot at `N = 405`).
 //!
 //! # Allocations
 //!

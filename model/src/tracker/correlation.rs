@@ -115,7 +115,11 @@ impl Correlation {
         let d = target.pyramid.dim;
         let (h, w) = (target.h, target.w);
         let p = h * w;
-        assert_eq!(target.pyramid.levels.len(), self.weight.len(), "correlation: level count");
+        assert_eq!(
+            target.pyramid.levels.len(),
+            self.weight.len(),
+            "correlation: level count"
+        );
         let mut g = vec![0.0f32; p * d];
         // Output rows in parallel bands; each adds every level's upsampled,
         // weighted tokens (contiguous in D).
@@ -134,11 +138,18 @@ impl Correlation {
                 };
                 for yr in 0..rows {
                     let yo = y0 + yr;
-                    let (a0, a1, ly) = if lv.h == h { (yo, yo, 0.0) } else { axis(lv.h, sh, yo) };
+                    let (a0, a1, ly) = if lv.h == h {
+                        (yo, yo, 0.0)
+                    } else {
+                        axis(lv.h, sh, yo)
+                    };
                     for xo in 0..w {
                         let o = &mut out[(yr * w + xo) * d..(yr * w + xo + 1) * d];
                         if lv.h == h && lv.w == w {
-                            for (o, v) in o.iter_mut().zip(&f[(yo * w + xo) * d..(yo * w + xo + 1) * d]) {
+                            for (o, v) in o
+                                .iter_mut()
+                                .zip(&f[(yo * w + xo) * d..(yo * w + xo + 1) * d])
+                            {
                                 *o += wl * v;
                             }
                             continue;
@@ -195,9 +206,15 @@ impl Correlation {
     }
 
     fn fused_dim(&self, q: &[f32], n: usize, g: &[f32]) -> usize {
-        assert!(n > 0 && q.len().is_multiple_of(n), "correlation: query shape");
+        assert!(
+            n > 0 && q.len().is_multiple_of(n),
+            "correlation: query shape"
+        );
         let d = q.len() / n;
-        assert!(d > 0 && g.len().is_multiple_of(d), "correlation: fused target shape");
+        assert!(
+            d > 0 && g.len().is_multiple_of(d),
+            "correlation: fused target shape"
+        );
         d
     }
 
