@@ -199,3 +199,72 @@ fn dir_raw_and_ppm_inputs_and_both_checkpoint_formats_agree_with_the_reference()
     assert!(compared >= 40, "{compared}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+#[test]
+fn converted_checkpoints_track_like_the_original_and_inspect_validates() {
+    let dir = scratch("convert");
+    let q = query_file(&dir);
+    let st = dir.join("converted.safetensors");
+    let out = bin()
+        .arg("convert")
+        .arg(tiny("checkpoint.pt"))
+        .arg(&st)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let run = |ckpt: &Path| {
+        let mut c = bin();
+        track_args(&mut c, ckpt, &q);
+        c.arg("--frames").arg(tiny("frames"));
+        ok(&c.output().unwrap())
+    };
+    assert_eq!(
+        run(&st),
+        run(&tiny("checkpoint.pt")),
+        "f32 conversion changed the tracks"
+    );
+
+    let st16 = dir.join("converted-f16.safetensors");
+    let out = bin()
+        .arg("convert")
+        .arg(tiny("checkpoint.pt"))
+        .arg(&st16)
+        .args(["--dtype", "f16"])
+        .output()
+        .unwrap();
+    assert!(out.status.success());
+    let (a, b) = (
+        std::fs::metadata(&st).unwrap().len(),
+        std::fs::metadata(&st16).unwrap().len(),
+    );
+    assert!(
+        b * 10 < a * 6,
+        "f16 file ({b} bytes) is not about half of f32 ({a})"
+    );
+
+    let out = bin()
+        .arg("inspect")
+        .arg(tiny("checkpoint.pt"))
+        .arg("--json")
+        .output()
+        .unwrap();
+    let v: serde_json::Value = serde_json::from_slice(&ok_bytes(&out)).unwrap();
+    assert_eq!(v["valid"], true);
+    assert_eq!(v["summary"]["tensors"], 641);
+    assert_eq!(v["config"]["args"]["transformer_embedding_dim"], 64);
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+fn ok_bytes(out: &Output) -> Vec<u8> {
+    assert!(
+        out.status.success(),
+        "exit {:?}\nstderr: {}",
+        out.status,
+        String::from_utf8_lossy(&out.stderr)
+    );
+    out.stdout.clone()
+}
