@@ -126,35 +126,47 @@ fn attention_avx2(
     let nblk = s.nq.div_ceil(qb);
     let jobs = units * nblk;
     let optr = flash::OutPtr(out.as_mut_ptr());
-    let job = |idx: usize| {
+    let job = |idx: usize, scratch: &mut flash::FlashScratch| {
         let (u, blk) = (idx / nblk, idx % nblk);
         let (b, h) = (u / s.heads, u % s.heads);
         let i0 = blk * qb;
         let i1 = (i0 + qb).min(s.nq);
         // SAFETY: AVX2+FMA were detected; bounds were checked above; job idx
         // alone writes rows [i0, i1) of batch b, columns of head h.
-        unsafe { flash::head_block(q, k, v, key_mask, s, b, h, i0, i1, optr) };
+        unsafe { flash::head_block(q, k, v, key_mask, s, b, h, i0, i1, optr, scratch) };
     };
-    run_jobs(jobs, threads, &job);
+    let scratch = || flash::FlashScratch::new(qb, s.dh);
+    run_jobs(jobs, threads, &scratch, &job);
 }
 
-/// Runs `job(0..jobs)` on up to `threads` threads (contiguous ranges).
+/// Runs `job(0..jobs)` on up to `threads` threads (contiguous ranges), each
+/// worker with one scratch from `scratch()` reused for all its jobs.
 #[cfg(target_arch = "x86_64")]
-fn run_jobs(jobs: usize, threads: usize, job: &(dyn Fn(usize) + Sync)) {
+fn run_jobs<S>(
+    jobs: usize,
+    threads: usize,
+    scratch: &(dyn Fn() -> S + Sync),
+    job: &(dyn Fn(usize, &mut S) + Sync),
+) {
+    let range = |lo: usize, hi: usize| {
+        let mut sc = scratch();
+        (lo..hi).for_each(|i| job(i, &mut sc));
+    };
     let t = threads.min(jobs).max(1);
     if t == 1 {
-        (0..jobs).for_each(job);
+        range(0, jobs);
         return;
     }
     #[cfg(feature = "rayon")]
     rayon::scope(|sc| {
+        let range = &range;
         for w in 1..t {
-            sc.spawn(move |_| (jobs * w / t..jobs * (w + 1) / t).for_each(job));
+            sc.spawn(move |_| range(jobs * w / t, jobs * (w + 1) / t));
         }
-        (0..jobs / t).for_each(job);
+        range(0, jobs / t);
     });
     #[cfg(not(feature = "rayon"))]
-    (0..jobs).for_each(job);
+    range(0, jobs);
 }
 
 /// Portable reference attention (same contract as [`attention`]).

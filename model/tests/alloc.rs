@@ -104,14 +104,12 @@ fn run(t: &Tiny, par: Par) -> Vec<FrameResult> {
         .collect()
 }
 
-/// Heap allocations per steady-state frame. Not zero yet: nearly all come
-/// from the attention kernel (`trackon-kernels`, flash path), which
-/// allocates 4 scratch vectors per (sequence, head) job — the memory blocks
-/// and the re-ranking fusion run one sequence per query, so about
-/// `4·heads·6·N` per frame — and the stages still return fresh `Vec`s (a
-/// few per layer call). This test pins that the count is bounded
-/// (`< 250·N + 10000`, documented in the engine's module docs) and does not
-/// grow from frame to frame, and prints it.
+/// Heap allocations per steady-state frame. Not zero yet: the stages still
+/// return fresh `Vec`s (a few per layer call and query chunk); the
+/// attention kernel's scratch is per worker and call. This test pins that
+/// the count is bounded (`< 10·N + 1000`, documented in the engine's module
+/// docs; about 2,800 for N = 406) and does not grow from frame to frame,
+/// and prints it.
 #[test]
 fn steady_state_allocations_are_bounded() {
     let _g = LOCK.lock().unwrap_or_else(|e| e.into_inner());
@@ -145,7 +143,7 @@ fn steady_state_allocations_are_bounded() {
     // Documented bound (engine module docs).
     let n = tr.num_active() as u64;
     assert!(
-        hi < 250 * n + 10_000,
+        hi < 10 * n + 1_000,
         "too many allocations per frame for {n} queries: {counts:?}"
     );
 }

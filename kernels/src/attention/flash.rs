@@ -6,6 +6,7 @@
 use super::AttnShape;
 use crate::simd::avx2::{exp_ps, hmax, hsum};
 use alloc::vec;
+use alloc::vec::Vec;
 use core::arch::x86_64::*;
 
 /// Keys per tile (K and V tiles of 128 × 32 floats stay in L1).
@@ -19,6 +20,27 @@ pub(crate) struct OutPtr(pub *mut f32);
 unsafe impl Send for OutPtr {}
 // SAFETY: as above.
 unsafe impl Sync for OutPtr {}
+
+/// Working memory of [`head_block`], allocated once per worker and reused by
+/// every (sequence, head, query block) job it runs.
+pub(crate) struct FlashScratch {
+    mx: Vec<f32>,
+    sum: Vec<f32>,
+    acc: Vec<f32>,
+    kt: Vec<f32>,
+}
+
+impl FlashScratch {
+    /// Scratch for query blocks of up to `qb` rows of head width `dh`.
+    pub(crate) fn new(qb: usize, dh: usize) -> Self {
+        Self {
+            mx: vec![0.0; qb],
+            sum: vec![0.0; qb],
+            acc: vec![0.0; qb * dh],
+            kt: vec![0.0; dh * KB],
+        }
+    }
+}
 
 /// Attention of queries `[i0, i1)` of batch `b`, head `h`, written to
 /// `out[(b·nq + i)·ldo + h·dh ..][..dh]`.
@@ -41,14 +63,20 @@ pub(crate) unsafe fn head_block(
     i0: usize,
     i1: usize,
     out: OutPtr,
+    scratch: &mut FlashScratch,
 ) {
     let dh = s.dh;
     let c0 = h * dh;
     let nqb = i1 - i0;
-    let mut mx = vec![f32::NEG_INFINITY; nqb];
-    let mut sum = vec![0.0f32; nqb];
-    let mut acc = vec![0.0f32; nqb * dh]; // (nqb, dh) running numerators
-    let mut kt = vec![0.0f32; dh * KB]; // (dh, KB) transposed K tile
+    // Reused scratch, reset to exactly what fresh buffers would hold.
+    let mx = &mut scratch.mx[..nqb];
+    mx.fill(f32::NEG_INFINITY);
+    let sum = &mut scratch.sum[..nqb];
+    sum.fill(0.0);
+    let acc = &mut scratch.acc[..nqb * dh]; // (nqb, dh) running numerators
+    acc.fill(0.0);
+    let kt = &mut scratch.kt[..dh * KB]; // (dh, KB) transposed K tile
+    kt.fill(0.0);
     let mut bias = [0.0f32; KB]; // 0 or −inf per key of the tile
     let mut p2 = [[0.0f32; KB]; 2]; // probabilities of the query pair
     let vscale = _mm256_set1_ps(s.scale);

@@ -50,10 +50,12 @@
 //! # Allocations
 //!
 //! A steady-state [`Tracker::step`] still allocates: the stages return
-//! fresh `Vec`s (a few per layer call), and the attention kernel allocates
-//! scratch per (sequence, head) job, which with one sequence per query in
-//! the memory blocks dominates the count. `tests/alloc.rs` pins the bound:
-//! fewer than `250·N + 10000` allocations a frame, the same every frame.
+//! fresh `Vec`s (a few per layer call and per query chunk); the attention
+//! kernel's scratch is allocated once per worker and call, not per job.
+//! Measured on the tiny case (N = 406): about 2,800 allocations a frame,
+//! the same every frame. `tests/alloc.rs` pins the bound: fewer than
+//! `10·N + 1000` allocations a frame and no growth between frames. Planning
+//! every buffer at start-up (zero allocations) is not done yet.
 
 use super::model::Model;
 use super::timing::{Stage, StageTimes, Stopwatch};
