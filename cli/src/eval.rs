@@ -175,23 +175,11 @@ pub fn eval(a: EvalArgs) -> Result<(), Failure> {
     let visibility_threshold = a
         .visibility_threshold
         .unwrap_or(preset.visibility_threshold);
-    if !(visibility_threshold.is_finite() && (0.0..=1.0).contains(&visibility_threshold)) {
-        return Err(Failure::Usage(
-            "--visibility-threshold needs 0 ≤ T ≤ 1".into(),
-        ));
-    }
+    crate::run::check_threshold(visibility_threshold)?;
     if a.max_videos == Some(0) {
         return Err(Failure::Usage("--max-videos needs N ≥ 1".into()));
     }
-    let threads = a
-        .threads
-        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
-    if threads == 0 {
-        return Err(Failure::Usage("--threads needs N ≥ 1".into()));
-    }
-    let _ = rayon::ThreadPoolBuilder::new()
-        .num_threads(threads)
-        .build_global();
+    let threads = crate::run::setup_threads(a.threads)?;
 
     // The dataset first: a malformed file fails before the model loads.
     let mut videos = load_dataset(&a.dataset, kind)

@@ -34,6 +34,31 @@ fn io_fail(e: std::io::Error, what: &str) -> Failure {
     }
 }
 
+/// Validates `--threads` (default: every core) and sizes the global rayon
+/// pool once; returns the thread count.
+pub fn setup_threads(requested: Option<usize>) -> Result<usize, Failure> {
+    let threads =
+        requested.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    if threads == 0 {
+        return Err(Failure::Usage("--threads needs N ≥ 1".into()));
+    }
+    let _ = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build_global();
+    Ok(threads)
+}
+
+/// Validates a visibility threshold on `sigmoid(logit)`: finite, in `[0, 1]`.
+pub fn check_threshold(t: f32) -> Result<(), Failure> {
+    if t.is_finite() && (0.0..=1.0).contains(&t) {
+        Ok(())
+    } else {
+        Err(Failure::Usage(
+            "--visibility-threshold needs 0 ≤ T ≤ 1".into(),
+        ))
+    }
+}
+
 /// Runs a parsed command line.
 pub fn run(cli: Cli) -> Result<(), Failure> {
     match cli.command {
@@ -93,15 +118,10 @@ fn track(a: TrackArgs) -> Result<(), Failure> {
     if a.grid == Some(0) {
         return Err(Failure::Usage("--grid needs N ≥ 1".into()));
     }
-    let threads = a
-        .threads
-        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
-    if threads == 0 {
-        return Err(Failure::Usage("--threads needs N ≥ 1".into()));
+    let threads = setup_threads(a.threads)?;
+    if let Some(t) = a.visibility_threshold {
+        check_threshold(t)?;
     }
-    let _ = rayon::ThreadPoolBuilder::new()
-        .num_threads(threads)
-        .build_global();
 
     // Configuration (defaults ← checkpoint args ← shapes ← --config) and
     // validation of every tensor, before any compute.
