@@ -101,7 +101,7 @@ pub(crate) unsafe fn head_block(
         let vbase = (b * s.nk + t0) * s.ldv + c0;
         let qrow = |qi: usize| (b * s.nq + i0 + qi) * s.ldq + c0;
         let t = Tile {
-            kt: &kt,
+            kt,
             kb,
             nv,
             vscale,
