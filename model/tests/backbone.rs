@@ -13,6 +13,7 @@ use std::sync::OnceLock;
 use trackon_kernels::Par;
 use trackon_model::Weights;
 use trackon_model::backbone::{AdapterState, Backbone, BackboneDims};
+use trackon_model::engine::ModelDims;
 
 /// Relative tolerance (of the golden tensor's max magnitude) for f32 stages.
 const REL: f32 = 1e-4;
@@ -44,7 +45,9 @@ fn fixture() -> &'static Fixture {
     static F: OnceLock<Fixture> = OnceLock::new();
     F.get_or_init(|| {
         let text = std::fs::read_to_string(golden_dir().join("tiny/config.json")).expect("config");
-        let dims = BackboneDims::from_config_json(&text).expect("tiny dims");
+        let dims = ModelDims::from_config_json(&text)
+            .map(|d| d.backbone)
+            .expect("tiny dims");
         let w = Weights::from_safetensors_file(&golden_dir().join("tiny/weights.safetensors"))
             .expect("weights");
         Fixture {
@@ -83,7 +86,9 @@ impl Fixture {
 #[test]
 fn dims_from_tiny_config() {
     let text = std::fs::read_to_string(golden_dir().join("tiny/config.json")).unwrap();
-    let d = BackboneDims::from_config_json(&text).unwrap();
+    let d = ModelDims::from_config_json(&text)
+        .map(|d| d.backbone)
+        .unwrap();
     assert_eq!(d.input_hw, (96, 128));
     assert_eq!(
         (d.embed_dim, d.depth, d.num_heads, d.conv_inplane, d.d),
@@ -283,7 +288,9 @@ fn portrait_input_runs() {
     // 128x96 (portrait): ViT grid 9x6 after resizing to 126x84, c grids
     // 16x12 / 8x6 / 4x3; nothing in the backbone assumes landscape.
     let text = std::fs::read_to_string(golden_dir().join("tiny/config.json")).unwrap();
-    let mut dims = BackboneDims::from_config_json(&text).unwrap();
+    let mut dims = ModelDims::from_config_json(&text)
+        .map(|d| d.backbone)
+        .unwrap();
     dims.input_hw = (128, 96);
     let b = Backbone::new(&tiny_weights_for(&dims, None), &dims).unwrap();
     let raw: Vec<u8> = (0..150 * 100 * 3).map(|i| (i * 7 % 251) as u8).collect();
@@ -295,7 +302,9 @@ fn portrait_input_runs() {
 #[test]
 fn missing_tensor_is_an_error() {
     let text = std::fs::read_to_string(golden_dir().join("tiny/config.json")).unwrap();
-    let dims = BackboneDims::from_config_json(&text).unwrap();
+    let dims = ModelDims::from_config_json(&text)
+        .map(|d| d.backbone)
+        .unwrap();
     let name = "backbone.vit_encoder.interactions.3.extra_extractors.1.ffn.dwconv.dwconv.bias";
     let err = Backbone::new(&tiny_weights_for(&dims, Some(name)), &dims).unwrap_err();
     assert_eq!(err, trackon_model::WeightError::Missing(name.to_string()));

@@ -8,6 +8,7 @@ use common::{G, assert_close, golden_dir, load};
 use std::collections::HashMap;
 use trackon_kernels::Par;
 use trackon_model::Weights;
+use trackon_model::engine::ModelDims;
 use trackon_model::tracker::feature_decoder::FeatureDecoder;
 use trackon_model::tracker::query_decoder::{DecoderDims, QueryDecoder};
 use trackon_model::tracker::query_init::{QueryInit, model_queries, support_grid};
@@ -15,7 +16,9 @@ use trackon_model::tracker::spatial_read::SpatialRead;
 
 fn dims() -> DecoderDims {
     let text = std::fs::read_to_string(golden_dir().join("tiny/config.json")).unwrap();
-    DecoderDims::from_config_json(&text).unwrap()
+    ModelDims::from_config_json(&text)
+        .map(|d| d.decoder)
+        .unwrap()
 }
 
 fn weights() -> Weights {

@@ -12,6 +12,7 @@ use std::collections::HashMap;
 use std::sync::OnceLock;
 use trackon_kernels::Par;
 use trackon_model::Weights;
+use trackon_model::engine::ModelDims;
 use trackon_model::tracker::HeadDims;
 use trackon_model::tracker::correlation::{CorrTarget, Correlation};
 use trackon_model::tracker::levels::Pyramid;
@@ -37,7 +38,9 @@ fn golden() -> &'static Golden {
     G.get_or_init(|| {
         let cfg =
             std::fs::read_to_string(golden_dir().join("tiny/config.json")).expect("config.json");
-        let dims = HeadDims::from_config_json(&cfg).expect("head dims");
+        let dims = ModelDims::from_config_json(&cfg)
+            .map(|d| d.heads)
+            .expect("head dims");
         let weights =
             Weights::from_safetensors_file(&golden_dir().join("tiny/weights.safetensors"))
                 .expect("weights");

@@ -34,32 +34,16 @@ impl ModelDims {
         }
     }
 
-    /// Reads a golden-case `config.json` (`args`, `backbone`, `tracker`).
+    /// Reads a golden-case `config.json` (`args`, `backbone`, `tracker`) over
+    /// the official defaults, through [`ModelConfig::apply_json`].
     pub fn from_config_json(text: &str) -> Result<Self, WeightError> {
         let v: serde_json::Value = serde_json::from_str(text)
             .map_err(|e| WeightError::Other(format!("config JSON: {e}")))?;
-        let t = v.get("tracker");
-        let thr = t
-            .and_then(|t| t.get("visibility_threshold"))
-            .and_then(|x| x.as_f64())
-            .unwrap_or(0.8) as f32;
-        let grid = match t
-            .and_then(|t| t.get("extend_queries"))
-            .and_then(|x| x.as_bool())
-        {
-            Some(false) => 0,
-            _ => t
-                .and_then(|t| t.get("extend_queries_K"))
-                .and_then(|x| x.as_u64())
-                .unwrap_or(20) as usize,
-        };
-        Ok(Self {
-            backbone: BackboneDims::from_config_json(text)?,
-            decoder: DecoderDims::from_config_json(text)?,
-            heads: HeadDims::from_config_json(text)?,
-            visibility_threshold: thr,
-            support_grid: grid,
-        })
+        let mut c = ModelConfig::default();
+        c.apply_json(&v)
+            .and_then(|()| c.check())
+            .map_err(|e| WeightError::Other(e.to_string()))?;
+        Self::from_config(&c)
     }
 
     /// The sizes of a resolved [`ModelConfig`] (defaults ← checkpoint

@@ -68,57 +68,6 @@ impl HeadDims {
         }
     }
 
-    /// Reads the `tracker` section of a golden-case `config.json`
-    /// (`embedding_dim`, `stride`, `input_size`, `nhead`, `msda_num_levels`,
-    /// `msda_num_points`, `mha_ffn_mult`, `layer_norm_eps`, `top_k_regions`,
-    /// `num_layers_rerank`, `num_layers_rerank_fusion`,
-    /// `num_layers_offset_head`, `num_layers_spatial_writer`).
-    pub fn from_config_json(text: &str) -> Result<Self, WeightError> {
-        let v: serde_json::Value = serde_json::from_str(text)
-            .map_err(|e| WeightError::Other(format!("config.json: {e}")))?;
-        let bad = |what: &str| {
-            WeightError::Other(format!("config.json: missing or invalid `tracker.{what}`"))
-        };
-        let t = v.get("tracker").ok_or_else(|| bad(""))?;
-        let uint = |k: &str| -> Result<usize, WeightError> {
-            t.get(k)
-                .and_then(|x| x.as_u64())
-                .map(|x| x as usize)
-                .ok_or_else(|| bad(k))
-        };
-        let input = t
-            .get("input_size")
-            .and_then(|x| x.as_array())
-            .ok_or_else(|| bad("input_size"))?;
-        let side = |i: usize| {
-            input
-                .get(i)
-                .and_then(|x| x.as_u64())
-                .map(|x| x as usize)
-                .ok_or_else(|| bad("input_size"))
-        };
-        let d = Self {
-            dim: uint("embedding_dim")?,
-            stride: uint("stride")?,
-            input_hw: (side(0)?, side(1)?),
-            heads: uint("nhead")?,
-            levels: uint("msda_num_levels")?,
-            points: uint("msda_num_points")?,
-            ffn_mult: uint("mha_ffn_mult")?,
-            ln_eps: t
-                .get("layer_norm_eps")
-                .and_then(|x| x.as_f64())
-                .ok_or_else(|| bad("layer_norm_eps"))? as f32,
-            top_k: uint("top_k_regions")?,
-            rerank_layers: uint("num_layers_rerank")?,
-            rerank_fusion_layers: uint("num_layers_rerank_fusion")?,
-            offset_layers: uint("num_layers_offset_head")?,
-            writer_layers: uint("num_layers_spatial_writer")?,
-        };
-        d.validate()?;
-        Ok(d)
-    }
-
     /// Checks that the sizes are usable: the input divides by the stride,
     /// the coarsest pyramid level is non-empty, `D` divides by the heads and
     /// `top_k ≤ P`.

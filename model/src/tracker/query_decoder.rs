@@ -73,46 +73,6 @@ impl DecoderDims {
         }
     }
 
-    /// Reads the `tracker` section of a golden-case `config.json`
-    /// (`embedding_dim`, `nhead`, `stride`, `input_size`, `num_layers`,
-    /// `memory_size_train`, `memory_size_context`, `memory_size_spatial`,
-    /// `num_layers_spatial_self`, `num_layers_spatial_cross`).
-    pub fn from_config_json(text: &str) -> Result<Self, WeightError> {
-        let v: serde_json::Value = serde_json::from_str(text)
-            .map_err(|e| WeightError::Other(format!("config.json: {e}")))?;
-        let bad = |what: &str| {
-            WeightError::Other(format!("config.json: missing or invalid `tracker.{what}`"))
-        };
-        let t = v.get("tracker").ok_or_else(|| bad(""))?;
-        let uint = |k: &str| -> Result<usize, WeightError> {
-            t.get(k)
-                .and_then(|x| x.as_u64())
-                .map(|x| x as usize)
-                .ok_or_else(|| bad(k))
-        };
-        let side = |i: usize| -> Result<usize, WeightError> {
-            t.get("input_size")
-                .and_then(|x| x.get(i))
-                .and_then(|x| x.as_u64())
-                .map(|x| x as usize)
-                .ok_or_else(|| bad("input_size"))
-        };
-        let d = Self {
-            dim: uint("embedding_dim")?,
-            heads: uint("nhead")?,
-            stride: uint("stride")?,
-            input_hw: (side(0)?, side(1)?),
-            layers: uint("num_layers")?,
-            memory_train: uint("memory_size_train")?,
-            context_memory: uint("memory_size_context")?,
-            spatial_memory: uint("memory_size_spatial")?,
-            spatial_self_layers: uint("num_layers_spatial_self")?,
-            spatial_cross_layers: uint("num_layers_spatial_cross")?,
-        };
-        d.validate()?;
-        Ok(d)
-    }
-
     /// Checks that the sizes are usable: `D` a positive multiple of the
     /// heads, the input a multiple of the stride, every memory non-empty.
     pub fn validate(&self) -> Result<(), WeightError> {
