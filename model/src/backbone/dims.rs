@@ -6,7 +6,7 @@ use crate::weights::WeightError;
 ///
 /// Nothing in the backbone is hard-coded: the official model is
 /// [`BackboneDims::official`]; other cases (the tiny golden model) come from
-/// [`BackboneDims::from_config_json`] or are built field by field.
+/// [`crate::engine::ModelDims::from_config`] or are built field by field.
 #[derive(Clone, Debug, PartialEq)]
 pub struct BackboneDims {
     /// Model input `(Hin, Win)`; both must be multiples of 32.
