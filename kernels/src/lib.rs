@@ -37,6 +37,7 @@ pub mod norm;
 pub mod par;
 pub mod resize;
 pub mod sample;
+pub mod scratch;
 pub mod select;
 mod simd;
 
