@@ -10,11 +10,17 @@
 //! its full size `K` from the first measured frame (with `--no-prefill`,
 //! give `--warmup` ≥ K+1 to get there by tracking). Then `--warmup` frames,
 //! then `--frames` measured frames.
+//!
+//! `heap_allocations_per_frame` counts the allocations inside each measured
+//! `step` (the `trackon` binary's global allocator counts; the returned
+//! result is one of them, so the steady state shows 1 per frame; other
+//! binaries calling [`bench`] without the counting allocator see 0).
 
 use crate::run::Failure;
 use std::path::PathBuf;
 use std::time::Instant;
 use trackon_kernels::Par;
+use trackon_kernels::alloc_count::allocations;
 use trackon_model::config::ModelConfig;
 use trackon_model::engine::{
     Model, ModelDims, NUM_STAGES, STAGE_NAMES, Tracker, TrackerOptions, random_weights,
@@ -242,14 +248,19 @@ pub fn bench(a: BenchArgs) -> Result<(), Failure> {
     }
     let mut frame_s = Vec::with_capacity(a.frames);
     let mut cpu_s = Vec::with_capacity(a.frames);
+    // Heap allocations inside each measured `step` (counted by the binary's
+    // global allocator; the returned result is one of them).
+    let mut allocs: Vec<u64> = Vec::with_capacity(a.frames);
     let mut stage_s = [0.0f64; NUM_STAGES];
     let mut stage_f = [0u64; NUM_STAGES];
     for t in 1 + a.warmup..total_frames {
         let (t0, c0) = (Instant::now(), cpu_seconds());
-        tracker
-            .step(fr(t), w, h)
-            .map_err(|e| Failure::Input(e.to_string()))?;
+        let a0 = allocations().0;
+        let result = tracker.step(fr(t), w, h);
+        let a1 = allocations().0;
+        result.map_err(|e| Failure::Input(e.to_string()))?;
         frame_s.push(t0.elapsed().as_secs_f64());
+        allocs.push(a1 - a0);
         cpu_s.push(cpu_seconds() - c0);
         let st = tracker.stage_times();
         for i in 0..NUM_STAGES {
@@ -311,6 +322,7 @@ pub fn bench(a: BenchArgs) -> Result<(), Failure> {
             "gflop_per_frame": gflop,
             "gflop_per_second": gflop / med,
             "peak_rss_mib": peak,
+            "heap_allocations_per_frame": allocs,
             "model_rss_mib": rss_model,
             "load_peak_rss_mib": load_peak,
             "load_seconds": load_seconds,
@@ -367,6 +379,7 @@ pub fn bench(a: BenchArgs) -> Result<(), Failure> {
         println!(
             "peak RSS {peak:.0} MiB steady state (model {rss_model:.0} MiB; {load_peak:.0} MiB while loading, {load_seconds:.1} s)"
         );
+        println!("heap allocations per measured frame: {allocs:?}");
     }
     Ok(())
 }

@@ -4,6 +4,12 @@ use clap::Parser;
 use std::process::ExitCode;
 use trackon_cli::args::{Cli, Command};
 use trackon_cli::run::{Failure, run};
+use trackon_kernels::alloc_count::CountingAlloc;
+
+/// Counts heap allocations for `trackon bench` (two relaxed atomic adds per
+/// allocation on top of the system allocator).
+#[global_allocator]
+static ALLOC: CountingAlloc = CountingAlloc;
 
 fn main() -> ExitCode {
     // A bug must not print a raw panic report: say so in one line.

@@ -29,6 +29,8 @@ extern crate alloc;
 extern crate std;
 
 pub mod activation;
+#[cfg(feature = "std")]
+pub mod alloc_count;
 pub mod attention;
 pub mod conv;
 pub mod cpu;

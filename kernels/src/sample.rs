@@ -123,7 +123,7 @@ fn accumulate_bilinear(
 }
 
 /// One level of an MSDA value pyramid.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct Level {
     /// Grid height.
     pub h: usize,

@@ -123,7 +123,14 @@ macro_rules! pooled {
     )*};
 }
 
-pooled!(f32 => POOL_F32, usize => POOL_USIZE, u32 => POOL_U32, bool => POOL_BOOL, u8 => POOL_U8);
+pooled!(
+    f32 => POOL_F32,
+    usize => POOL_USIZE,
+    u32 => POOL_U32,
+    bool => POOL_BOOL,
+    u8 => POOL_U8,
+    crate::sample::Level => POOL_LEVEL,
+);
 
 /// Frees every buffer the pools hold (buffers in use are unaffected and
 /// return to the pool when dropped).
@@ -133,6 +140,7 @@ pub fn release() {
     u32::pool().release();
     bool::pool().release();
     u8::pool().release();
+    crate::sample::Level::pool().release();
 }
 
 /// Bytes the pools hold in free buffers.
@@ -142,6 +150,7 @@ pub fn retained_bytes() -> usize {
         + u32::pool().retained_bytes()
         + bool::pool().retained_bytes()
         + u8::pool().retained_bytes()
+        + crate::sample::Level::pool().retained_bytes()
 }
 
 /// A `Vec<T>` borrowed from the pool of `T`, given back on drop. Derefs to
@@ -231,6 +240,35 @@ impl<T: Pooled> Default for Buf<T> {
 impl<T: Pooled + PartialEq> PartialEq for Buf<T> {
     fn eq(&self, other: &Self) -> bool {
         self.v == other.v
+    }
+}
+
+impl<'a, T: Pooled> IntoIterator for &'a Buf<T> {
+    type Item = &'a T;
+    type IntoIter = core::slice::Iter<'a, T>;
+    fn into_iter(self) -> Self::IntoIter {
+        self.v.iter()
+    }
+}
+
+impl<'a, T: Pooled> IntoIterator for &'a mut Buf<T> {
+    type Item = &'a mut T;
+    type IntoIter = core::slice::IterMut<'a, T>;
+    fn into_iter(self) -> Self::IntoIter {
+        self.v.iter_mut()
+    }
+}
+
+/// Collects into a pooled buffer sized by the iterator's upper size hint
+/// (its lower one when unbounded): exact for slices, ranges and their
+/// maps, an upper bound through filters.
+impl<T: Pooled> FromIterator<T> for Buf<T> {
+    fn from_iter<I: IntoIterator<Item = T>>(it: I) -> Self {
+        let it = it.into_iter();
+        let (lo, hi) = it.size_hint();
+        let mut b = Self::with_capacity(hi.unwrap_or(lo));
+        b.v.extend(it);
+        b
     }
 }
 

@@ -14,7 +14,7 @@ use std::sync::Mutex;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use trackon_kernels::Par;
 use trackon_model::Weights;
-use trackon_model::engine::{FrameResult, Model, ModelDims, Tracker, TrackerOptions};
+use trackon_model::engine::{FrameResult, Model, ModelDims, TrackedPoint, Tracker, TrackerOptions};
 use trackon_model::layers::{Precision, with_weight_precision};
 
 struct Counting;
@@ -104,48 +104,48 @@ fn run(t: &Tiny, par: Par) -> Vec<FrameResult> {
         .collect()
 }
 
-/// Heap allocations per steady-state frame. Not zero yet: the stages still
-/// return fresh `Vec`s (a few per layer call and query chunk); the
-/// attention kernel's scratch is per worker and call. This test pins that
-/// the count is bounded (`< 10·N + 1000`, documented in the engine's module
-/// docs; about 2,800 for N = 406) and does not grow from frame to frame,
-/// and prints it.
+/// Heap allocations per steady-state frame: exactly one, the returned
+/// `FrameResult`'s point vector, once the scratch pool holds the working
+/// set (engine module docs) — sequentially and with two threads. The tiny
+/// video runs three times through one tracker: the first pass starts every
+/// query and fills both memories and the pool, the second settles the
+/// pool under threads, the third is counted.
 #[test]
-fn steady_state_allocations_are_bounded() {
+fn steady_state_frames_allocate_only_their_result() {
     let _g = LOCK.lock().unwrap_or_else(|e| e.into_inner());
     let t = tiny(Precision::F32);
-    let mut tr = Tracker::new(&t.model, TrackerOptions::default());
-    for q in &t.queries {
-        tr.add_query(q[0] as usize, q[1], q[2]).expect("query");
+    for par in [Par::Seq, Par::Rayon(2)] {
+        let mut tr = Tracker::new(
+            &t.model,
+            TrackerOptions {
+                par,
+                ..TrackerOptions::default()
+            },
+        );
+        for q in &t.queries {
+            tr.add_query(q[0] as usize, q[1], q[2]).expect("query");
+        }
+        for f in t.frames.iter().chain(&t.frames) {
+            tr.step(f, t.wh.0, t.wh.1).expect("step");
+        }
+        let mut counts = Vec::new();
+        for f in &t.frames {
+            ALLOCS.store(0, Ordering::SeqCst);
+            BYTES.store(0, Ordering::SeqCst);
+            ON.store(true, Ordering::SeqCst);
+            let r = tr.step(f, t.wh.0, t.wh.1).expect("step");
+            ON.store(false, Ordering::SeqCst);
+            counts.push((ALLOCS.load(Ordering::SeqCst), BYTES.load(Ordering::SeqCst)));
+            drop(r);
+        }
+        eprintln!("{par:?}: steady-state allocations per frame (count, bytes): {counts:?}");
+        let result_bytes = (t.queries.len() * std::mem::size_of::<Option<TrackedPoint>>()) as u64;
+        assert!(
+            counts.iter().all(|&c| c == (1, result_bytes)),
+            "{par:?}: a steady-state frame allocates more than its result \
+             ({result_bytes} bytes): {counts:?}"
+        );
     }
-    // Every query has started by frame 5; memory (6 slots) is full after 6.
-    for f in &t.frames[..6] {
-        tr.step(f, t.wh.0, t.wh.1).expect("step");
-    }
-    let mut counts = Vec::new();
-    for f in &t.frames[6..] {
-        ALLOCS.store(0, Ordering::SeqCst);
-        BYTES.store(0, Ordering::SeqCst);
-        ON.store(true, Ordering::SeqCst);
-        let r = tr.step(f, t.wh.0, t.wh.1).expect("step");
-        ON.store(false, Ordering::SeqCst);
-        counts.push((ALLOCS.load(Ordering::SeqCst), BYTES.load(Ordering::SeqCst)));
-        drop(r);
-    }
-    eprintln!("steady-state allocations per frame (count, bytes): {counts:?}");
-    let (lo, hi) = counts
-        .iter()
-        .fold((u64::MAX, 0), |(a, b), &(c, _)| (a.min(c), b.max(c)));
-    assert!(
-        hi <= lo + lo / 20,
-        "allocation count varies between frames: {counts:?}"
-    );
-    // Documented bound (engine module docs).
-    let n = tr.num_active() as u64;
-    assert!(
-        hi < 10 * n + 1_000,
-        "too many allocations per frame for {n} queries: {counts:?}"
-    );
 }
 
 /// The chunked multi-threaded paths (memory attention, deformable heads,

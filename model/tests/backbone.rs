@@ -11,6 +11,7 @@ use common::{G, golden_dir, load};
 use std::collections::HashMap;
 use std::sync::OnceLock;
 use trackon_kernels::Par;
+use trackon_kernels::scratch::Buf;
 use trackon_model::Weights;
 use trackon_model::backbone::{AdapterState, Backbone, BackboneDims};
 use trackon_model::engine::ModelDims;
@@ -182,9 +183,9 @@ fn check_interaction(i: usize) {
         (format!("{p}.x"), format!("{p}.c"), format!("{p}.cls"))
     };
     let mut s = AdapterState {
-        x: f.g(&x).to_vec(),
-        c: f.g(&c).to_vec(),
-        cls: f.g(&cls).to_vec(),
+        x: Buf::from_slice(f.g(&x)),
+        c: Buf::from_slice(f.g(&c)),
+        cls: Buf::from_slice(f.g(&cls)),
     };
     f.backbone.interaction(i, &mut s, Par::Seq);
     let p = format!("f0.interaction{i}");

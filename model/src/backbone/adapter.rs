@@ -10,6 +10,7 @@ use crate::layers::norm::LayerNorm;
 use crate::weights::{WeightError, Weights};
 use trackon_kernels::Par;
 use trackon_kernels::sample::Level;
+use trackon_kernels::scratch::Buf;
 
 /// Cell-centre reference points of the grids, concatenated:
 /// `(Σ h·w, 1, 2)` as `((j + 0.5)/w, (i + 0.5)/h)` for cell `(i, j)`, as
@@ -158,11 +159,11 @@ impl Extractor {
 #[derive(Clone, Debug, PartialEq)]
 pub struct AdapterState {
     /// `(Hv·Wv, C)` ViT tokens (class token removed).
-    pub x: Vec<f32>,
+    pub x: Buf<f32>,
     /// `(Nc, C)` adapter tokens c2 | c3 | c4.
-    pub c: Vec<f32>,
+    pub c: Buf<f32>,
     /// `(C)` class token.
-    pub cls: Vec<f32>,
+    pub cls: Buf<f32>,
 }
 
 /// One `InteractionBlockWithCls`: injector, the ViT block range with the
@@ -247,7 +248,7 @@ impl InteractionBlock {
         let t1 = std::time::Instant::now();
         // (1 + Hv·Wv, C) class token first
         let n = 1 + s.x.len() / cdim;
-        let mut t = Vec::with_capacity(n * cdim);
+        let mut t = Buf::with_capacity(n * cdim);
         t.extend_from_slice(&s.cls);
         t.extend_from_slice(&s.x);
         for b in &self.blocks {

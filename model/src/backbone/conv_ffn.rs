@@ -8,6 +8,7 @@ use crate::weights::{WeightError, Weights};
 use trackon_kernels::Par;
 use trackon_kernels::activation::gelu;
 use trackon_kernels::conv::{Conv2d, conv2d};
+use trackon_kernels::scratch::Buf;
 
 /// `fc2(GELU(DWConv(fc1(x))))` over the concatenated c2, c3, c4 tokens.
 #[derive(Clone, Debug)]
@@ -42,7 +43,7 @@ impl ConvFfn {
 
     /// `x (Σ grids, C)` tokens, the levels laid out one after another as
     /// `grids` lists them → `(Σ grids, C)`.
-    pub fn forward(&self, x: &[f32], grids: &[Grid], par: Par) -> Vec<f32> {
+    pub fn forward(&self, x: &[f32], grids: &[Grid], par: Par) -> Buf<f32> {
         let n: usize = grids.iter().map(Grid::len).sum();
         let hid = self.fc1.d_out;
         // (n, hidden)
@@ -61,7 +62,7 @@ impl ConvFfn {
             let rows = &mut h[start * hid..(start + g.len()) * hid];
             // (hidden, gh, gw) map of this level, zero-padded on its own
             let chw = transpose(rows, g.len(), hid);
-            let mut out = vec![0.0; hid * g.len()];
+            let mut out = Buf::<f32>::zeros(hid * g.len());
             conv2d(
                 &chw,
                 g.h,

@@ -26,6 +26,7 @@ use output::{F1Head, TokenProjection};
 use pos_embed::PosEmbed;
 use spm::Spm;
 use trackon_kernels::Par;
+use trackon_kernels::scratch::Buf;
 use vit::PatchEmbed;
 
 /// Checkpoint prefix of the backbone (`token_projection`,
@@ -99,19 +100,19 @@ impl Backbone {
     ///
     /// # Panics
     /// If `raw.len() != hraw·wraw·3`.
-    pub fn encode(&self, raw: &[u8], hraw: usize, wraw: usize, par: Par) -> Vec<f32> {
+    pub fn encode(&self, raw: &[u8], hraw: usize, wraw: usize, par: Par) -> Buf<f32> {
         let frame = self.preprocess(raw, hraw, wraw);
         self.encode_frame(&frame, par)
     }
 
     /// Normalised frame `(3, Hin, Win)` → `f_t (P, D)`.
-    pub fn encode_frame(&self, frame: &[f32], par: Par) -> Vec<f32> {
+    pub fn encode_frame(&self, frame: &[f32], par: Par) -> Buf<f32> {
         let f1 = self.adapter(frame, par);
         self.project(&f1, par)
     }
 
     /// Normalised frame `(3, Hin, Win)` → `f1 (C, Hin/4, Win/4)`.
-    pub fn adapter(&self, frame: &[f32], par: Par) -> Vec<f32> {
+    pub fn adapter(&self, frame: &[f32], par: Par) -> Buf<f32> {
         let prof = profile_on();
         let t0 = std::time::Instant::now();
         let spm = self.spm(frame, par);
@@ -119,7 +120,7 @@ impl Backbone {
         let mut s = AdapterState {
             x: self.vit_tokens(frame, par),
             c: self.adapter_tokens(&spm),
-            cls: self.cls_in().to_vec(),
+            cls: Buf::from_slice(self.cls_in()),
         };
         let t2 = std::time::Instant::now();
         for i in 0..self.interactions.len() {
@@ -140,7 +141,7 @@ impl Backbone {
     }
 
     /// Raw RGB `(hraw, wraw, 3)` → normalised `(3, Hin, Win)`.
-    pub fn preprocess(&self, raw: &[u8], hraw: usize, wraw: usize) -> Vec<f32> {
+    pub fn preprocess(&self, raw: &[u8], hraw: usize, wraw: usize) -> Buf<f32> {
         let d = &self.dims;
         preprocess::preprocess(raw, hraw, wraw, d.input_hw, &d.mean, &d.std)
     }
@@ -152,9 +153,9 @@ impl Backbone {
     }
 
     /// Adapter tokens `c (Nc, C)` = `[c2 + le0, c3 + le1, c4 + le2]`.
-    pub fn adapter_tokens(&self, spm: &SpmOut) -> Vec<f32> {
+    pub fn adapter_tokens(&self, spm: &SpmOut) -> Buf<f32> {
         let c = self.dims.embed_dim;
-        let mut out = Vec::with_capacity(self.dims.n_c() * c);
+        let mut out = Buf::with_capacity(self.dims.n_c() * c);
         for (level, le) in [&spm.c2, &spm.c3, &spm.c4]
             .into_iter()
             .zip(self.level_embed.chunks_exact(c))
@@ -167,13 +168,13 @@ impl Backbone {
     }
 
     /// ViT patch embedding `(Hv·Wv, C)` of the normalised frame.
-    pub fn patch_embed(&self, frame: &[f32], par: Par) -> Vec<f32> {
+    pub fn patch_embed(&self, frame: &[f32], par: Par) -> Buf<f32> {
         self.patch_embed.forward(frame, par)
     }
 
     /// ViT tokens entering interaction 0: patch embedding + resized position
     /// embedding, `(Hv·Wv, C)`.
-    pub fn vit_tokens(&self, frame: &[f32], par: Par) -> Vec<f32> {
+    pub fn vit_tokens(&self, frame: &[f32], par: Par) -> Buf<f32> {
         let mut x = self.patch_embed(frame, par);
         for (a, b) in x.iter_mut().zip(&self.pos_embed.grid) {
             *a += b;
@@ -194,12 +195,12 @@ impl Backbone {
 
     /// `f1 (C, H/4, W/4)` from the final adapter tokens `c (Nc, C)` and the
     /// SPM's `c1 (C, H/4, W/4)`.
-    pub fn f1(&self, c: &[f32], c1: &[f32]) -> Vec<f32> {
+    pub fn f1(&self, c: &[f32], c1: &[f32]) -> Buf<f32> {
         self.f1_head.forward(c, c1)
     }
 
     /// `f1 (C, H', W')` → `f_t (P, D)`.
-    pub fn project(&self, f1: &[f32], par: Par) -> Vec<f32> {
+    pub fn project(&self, f1: &[f32], par: Par) -> Buf<f32> {
         self.projection.forward(f1, par)
     }
 }

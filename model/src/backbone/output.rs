@@ -9,6 +9,7 @@ use crate::weights::{WeightError, Weights};
 use trackon_kernels::Par;
 use trackon_kernels::conv::conv_transpose2x2_s2;
 use trackon_kernels::norm::{BatchNorm, batch_norm_chw};
+use trackon_kernels::scratch::Buf;
 
 /// `f1 = BN(ConvTranspose2x2/2(c2) + c1)`.
 #[derive(Clone, Debug)]
@@ -54,12 +55,12 @@ impl F1Head {
 
     /// `c` `(Nc, C)` final adapter tokens (c2 first) and `c1 (C, H/4, W/4)`
     /// from the SPM → `f1 (C, H/4, W/4)`.
-    pub fn forward(&self, c: &[f32], c1: &[f32]) -> Vec<f32> {
+    pub fn forward(&self, c: &[f32], c1: &[f32]) -> Buf<f32> {
         let g = self.c2;
         // (C, H/8, W/8)
         let c2 = transpose(&c[..g.len() * self.c], g.len(), self.c);
         // (C, H/4, W/4)
-        let mut f1 = vec![0.0; self.c * 4 * g.len()];
+        let mut f1 = Buf::<f32>::zeros(self.c * 4 * g.len());
         conv_transpose2x2_s2(
             &c2,
             self.c,
@@ -104,13 +105,13 @@ impl TokenProjection {
         let pos = w.get(&format!("{prefix}.frame_pos_embedding"), &[1, d, g.h, g.w])?;
         Ok(Self {
             proj: Linear::new_conv1x1(w, &format!("{prefix}.token_projection"), c, d)?,
-            pos: transpose(pos, d, g.len()),
+            pos: transpose(pos, d, g.len()).into_vec(),
             p: g.len(),
         })
     }
 
     /// `f1 (C, H', W')` → `f_t (P, D)`.
-    pub fn forward(&self, f1: &[f32], par: Par) -> Vec<f32> {
+    pub fn forward(&self, f1: &[f32], par: Par) -> Buf<f32> {
         let mut t = conv1x1_tokens(&self.proj, f1, self.p, par);
         for (a, b) in t.iter_mut().zip(&self.pos) {
             *a += b;

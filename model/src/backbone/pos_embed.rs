@@ -3,6 +3,7 @@
 use super::dims::{BackboneDims, Grid};
 use crate::weights::{WeightError, Weights};
 use trackon_kernels::resize::resize_bicubic;
+use trackon_kernels::scratch::Buf;
 
 /// Position embedding resized once for the configured input.
 #[derive(Clone, Debug)]
@@ -45,15 +46,15 @@ pub fn resize_tokens_bicubic(tokens: &[f32], h: usize, w: usize, c: usize, to: G
     // (c, h, w)
     let chw = transpose(tokens, h * w, c);
     // (c, Hv, Wv)
-    let mut out = vec![0.0; c * to.len()];
+    let mut out = Buf::<f32>::zeros(c * to.len());
     resize_bicubic(&chw, c, h, w, to.h, to.w, &mut out);
     // (Hv·Wv, c)
-    transpose(&out, c, to.len())
+    transpose(&out, c, to.len()).into_vec()
 }
 
 /// Transpose of a row-major `(rows, cols)` matrix.
-pub fn transpose(x: &[f32], rows: usize, cols: usize) -> Vec<f32> {
-    let mut y = vec![0.0; rows * cols];
+pub fn transpose(x: &[f32], rows: usize, cols: usize) -> Buf<f32> {
+    let mut y = Buf::<f32>::zeros(rows * cols);
     for (r, row) in x.chunks_exact(cols).enumerate() {
         for (c, &v) in row.iter().enumerate() {
             y[c * rows + r] = v;

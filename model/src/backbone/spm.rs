@@ -8,6 +8,7 @@ use trackon_kernels::Par;
 use trackon_kernels::activation::relu;
 use trackon_kernels::conv::{Conv2d, conv2d, max_pool3x3_s2_p1};
 use trackon_kernels::gemm::{MatMut, MatRef, gemm};
+use trackon_kernels::scratch::Buf;
 
 /// A 3x3 convolution without bias followed by eval BatchNorm and ReLU, with
 /// the BatchNorm folded into the convolution at load time.
@@ -56,9 +57,9 @@ impl ConvBnRelu {
     }
 
     /// `x (cin, h, w)` → `(cout, ho, wo)` and its `(ho, wo)`.
-    pub fn forward(&self, x: &[f32], h: usize, w: usize, par: Par) -> (Vec<f32>, usize, usize) {
+    pub fn forward(&self, x: &[f32], h: usize, w: usize, par: Par) -> (Buf<f32>, usize, usize) {
         let (ho, wo) = self.conv.out_size(h, w);
-        let mut out = vec![0.0; self.conv.cout * ho * wo];
+        let mut out = Buf::<f32>::zeros(self.conv.cout * ho * wo);
         crate::layers::flops::gemm(self.conv.cout, ho * wo, self.conv.cin * 9);
         conv2d(
             x,
@@ -100,13 +101,13 @@ pub fn fold_batch_norm(
 #[derive(Clone, Debug)]
 pub struct SpmOut {
     /// `(C, H/4, W/4)` channel-major c1 map.
-    pub c1: Vec<f32>,
+    pub c1: Buf<f32>,
     /// `(H/8·W/8, C)` c2 tokens, row-major grid.
-    pub c2: Vec<f32>,
+    pub c2: Buf<f32>,
     /// `(H/16·W/16, C)` c3 tokens.
-    pub c3: Vec<f32>,
+    pub c3: Buf<f32>,
     /// `(H/32·W/32, C)` c4 tokens.
-    pub c4: Vec<f32>,
+    pub c4: Buf<f32>,
 }
 
 /// The spatial prior module with its `fc1..fc4` 1x1 projections.
@@ -169,7 +170,7 @@ impl Spm {
         let (s, sh, sw) = self.stem[2].forward(&s, sh, sw, par);
         // (I, H/4, W/4)
         let (h1, w1) = ((sh - 1) / 2 + 1, (sw - 1) / 2 + 1);
-        let mut m1 = vec![0.0; self.stem[2].conv.cout * h1 * w1];
+        let mut m1 = Buf::<f32>::zeros(self.stem[2].conv.cout * h1 * w1);
         max_pool3x3_s2_p1(&s, self.stem[2].conv.cout, sh, sw, &mut m1);
         // (2I, H/8, W/8), (4I, H/16, W/16), (4I, H/32, W/32)
         let (m2, h2, w2) = self.convs[0].forward(&m1, h1, w1, par);
@@ -191,8 +192,8 @@ impl Spm {
 
 /// 1x1 convolution of a channel-major map `x (cin, hw)` to channel-last
 /// tokens `(hw, cout)`.
-pub fn conv1x1_tokens(fc: &Linear, x: &[f32], hw: usize, par: Par) -> Vec<f32> {
-    let mut y = vec![0.0; hw * fc.d_out];
+pub fn conv1x1_tokens(fc: &Linear, x: &[f32], hw: usize, par: Par) -> Buf<f32> {
+    let mut y = Buf::<f32>::zeros(hw * fc.d_out);
     // (hw, cin) view of the (cin, hw) map times Wᵀ (cin, cout)
     let a = MatRef {
         data: x,
@@ -217,8 +218,8 @@ pub fn conv1x1_tokens(fc: &Linear, x: &[f32], hw: usize, par: Par) -> Vec<f32> {
 }
 
 /// 1x1 convolution of a channel-major map `x (cin, hw)` to `(cout, hw)`.
-pub fn conv1x1_chw(fc: &Linear, x: &[f32], hw: usize, par: Par) -> Vec<f32> {
-    let mut y = vec![0.0; fc.d_out * hw];
+pub fn conv1x1_chw(fc: &Linear, x: &[f32], hw: usize, par: Par) -> Buf<f32> {
+    let mut y = Buf::<f32>::zeros(fc.d_out * hw);
     crate::layers::flops::gemm(fc.d_out, hw, fc.d_in);
     fc.with_weight(|w| {
         let a = MatRef::row_major(w, fc.d_out, fc.d_in);

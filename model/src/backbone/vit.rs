@@ -8,6 +8,7 @@ use trackon_kernels::Par;
 use trackon_kernels::attention::{AttnShape, attention};
 use trackon_kernels::gemm::Act;
 use trackon_kernels::resize::resize_bilinear;
+use trackon_kernels::scratch::Buf;
 
 /// `patch x patch` stride-`patch` convolution with bias, as a linear layer
 /// over flattened patches.
@@ -42,7 +43,7 @@ impl PatchEmbed {
     /// `x (3, Hin, Win)` normalised frame → `(Hv·Wv, C)` patch tokens.
     /// The frame is first bilinearly resized (`align_corners=False`) to the
     /// floor multiples of the patch size when it is not one already.
-    pub fn forward(&self, x: &[f32], par: Par) -> Vec<f32> {
+    pub fn forward(&self, x: &[f32], par: Par) -> Buf<f32> {
         let p = self.patch;
         let (h, w) = self.input_hw;
         let (hv, wv) = (self.grid.h * p, self.grid.w * p);
@@ -51,14 +52,14 @@ impl PatchEmbed {
             x
         } else {
             // (3, hv, wv)
-            let mut r = vec![0.0; 3 * hv * wv];
+            let mut r = Buf::<f32>::zeros(3 * hv * wv);
             resize_bilinear(x, 3, h, w, hv, wv, false, &mut r);
             resized = r;
             &resized
         };
         // (Hv·Wv, 3·p·p) patches, each in (channel, ky, kx) order
         let k = 3 * p * p;
-        let mut patches = vec![0.0; self.grid.len() * k];
+        let mut patches = Buf::<f32>::zeros(self.grid.len() * k);
         for gy in 0..self.grid.h {
             for gx in 0..self.grid.w {
                 let dst = &mut patches[(gy * self.grid.w + gx) * k..][..k];
@@ -127,7 +128,7 @@ impl VitBlock {
         // (n, 3C) packed q | k | v
         let qkv = self.qkv.apply(&y, n, par);
         // (n, C) attention, heads concatenated
-        let mut att = vec![0.0; n * c];
+        let mut att = Buf::<f32>::zeros(n * c);
         let shape = AttnShape {
             batch: 1,
             nq: n,
@@ -147,7 +148,7 @@ impl VitBlock {
         add_scaled(x, &o, &self.ls1);
         // (n, ratio·C) MLP hidden
         let y = self.norm2.apply(x);
-        let mut hdn = vec![0.0; n * self.fc1.d_out];
+        let mut hdn = Buf::<f32>::zeros(n * self.fc1.d_out);
         self.fc1.forward_act(&y, n, Act::Gelu, &mut hdn, par);
         let o = self.fc2.apply(&hdn, n, par);
         add_scaled(x, &o, &self.ls2);

@@ -49,13 +49,17 @@
 //!
 //! # Allocations
 //!
-//! A steady-state [`Tracker::step`] still allocates: the stages return
-//! fresh `Vec`s (a few per layer call and per query chunk); the attention
-//! kernel's scratch is allocated once per worker and call, not per job.
-//! Measured on the tiny case (N = 406): about 2,800 allocations a frame,
-//! the same every frame. `tests/alloc.rs` pins the bound: fewer than
-//! `10·N + 1000` allocations a frame and no growth between frames. Planning
-//! every buffer at start-up (zero allocations) is not done yet.
+//! A steady-state [`Tracker::step`] makes one heap allocation: the
+//! [`FrameResult`] it returns. Every working buffer of the stages and
+//! kernels is a [`Buf`] from the process-wide scratch pool
+//! ([`trackon_kernels::scratch`]): the first frames fill the pool with the
+//! working set (its size is what the memory formula above bounds), and
+//! from then on a frame takes and returns the same buffers. A frame whose
+//! shapes change (a query starts, the memory fills) may add to the pool;
+//! with threads, the order of requests varies slightly and the pool settles
+//! within a few frames. `tests/alloc.rs` counts with a global allocator
+//! (sequential: exactly one allocation per frame; two threads: the same
+//! after warm-up), and `trackon bench` reports the count at any size.
 
 use super::model::Model;
 use super::timing::{Stage, StageTimes, Stopwatch};
@@ -66,6 +70,7 @@ use crate::tracker::rerank::rerank_pyramid;
 use std::fmt;
 use trackon_kernels::Par;
 use trackon_kernels::activation::sigmoid;
+use trackon_kernels::scratch::Buf;
 use trackon_kernels::select::argmax;
 use trackon_memory::QueryRing;
 
@@ -325,7 +330,7 @@ impl<'m> Tracker<'m> {
             ((state >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
         };
         let cap = self.spatial.capacity();
-        let flags = vec![false; n];
+        let flags = Buf::filled(n, false);
         for _ in 0..cap {
             let s: Vec<f32> = (0..n * d).map(|_| rnd()).collect();
             let c: Vec<f32> = (0..n * d).map(|_| rnd()).collect();
@@ -400,7 +405,7 @@ impl<'m> Tracker<'m> {
             }
             _ => self.frame_wh = Some((width, height)),
         }
-        let starting_users: Vec<usize> = (0..self.users.len())
+        let starting_users: Buf<usize> = (0..self.users.len())
             .filter(|&i| self.users[i].t == t && self.users[i].row.is_none())
             .collect();
         let grid_starts = t == 0 && self.grid > 0;
@@ -461,7 +466,7 @@ impl<'m> Tracker<'m> {
         // Gather in reference order: (n, D) q_init, then (n, Ks, D) spatial
         // memory + ignore flags for the read (dropped right after it), then
         // (n, Kc, D) context memory + mask for the query decoder.
-        let mut q_init = Vec::with_capacity(n * d);
+        let mut q_init = Buf::with_capacity(n * d);
         for &r in &self.order {
             q_init.extend_from_slice(&self.q_init[r * d..(r + 1) * d]);
         }
@@ -469,11 +474,11 @@ impl<'m> Tracker<'m> {
         let q_init_t = if t == 0 {
             q_init.clone()
         } else {
-            let mut smem = vec![0.0f32; n * ks * d];
-            let mut ignore = vec![true; n * ks];
+            let mut smem = Buf::<f32>::zeros(n * ks * d);
+            let mut ignore = Buf::filled(n * ks, true);
             let sv = self.spatial.view(ks);
-            let mut occ_s = vec![false; ks];
-            let mut mask_s = vec![false; ks];
+            let mut occ_s = Buf::filled(ks, false);
+            let mut mask_s = Buf::filled(ks, false);
             for (a, &r) in self.order.iter().enumerate() {
                 sv.gather(
                     r,
@@ -493,10 +498,10 @@ impl<'m> Tracker<'m> {
         sw.lap(Stage::FeatureDecoder);
         // Query decoder with the context memory, then projection1.
         let qd = {
-            let mut cmem = vec![0.0f32; n * kc * d];
-            let mut cmask = vec![true; n * kc];
+            let mut cmem = Buf::<f32>::zeros(n * kc * d);
+            let mut cmask = Buf::filled(n * kc, true);
             let cv = self.context.view(kc);
-            let mut occ_c = vec![false; kc];
+            let mut occ_c = Buf::filled(kc, false);
             for (a, &r) in self.order.iter().enumerate() {
                 cv.gather(
                     r,
@@ -521,7 +526,7 @@ impl<'m> Tracker<'m> {
             (c1, topk)
         } else {
             (
-                Vec::new(),
+                Buf::default(),
                 m.correlation
                     .topk_fused(&qd.projected, n, &fused, heads.top_k, par),
             )
@@ -536,16 +541,16 @@ impl<'m> Tracker<'m> {
         let qc = m.projection2.apply(&rr.q, n, par);
         let (c2, c2_argmax) = if self.record {
             let c2 = m.correlation.forward_fused(&qc, n, &fused, par);
-            let am: Vec<usize> = c2.chunks_exact(p).map(argmax).collect();
+            let am: Buf<usize> = c2.chunks_exact(p).map(argmax).collect();
             (c2, am)
         } else {
-            (Vec::new(), m.correlation.topk_fused(&qc, n, &fused, 1, par))
+            (
+                Buf::default(),
+                m.correlation.topk_fused(&qc, n, &fused, 1, par),
+            )
         };
         drop(fused);
-        let p_patch: Vec<f32> = c2_argmax
-            .iter()
-            .flat_map(|&k| heads.patch_centre(k))
-            .collect();
+        let p_patch = Buf::collect(n * 2, c2_argmax.iter().flat_map(|&k| heads.patch_centre(k)));
         sw.lap(Stage::Correlation);
         let h_pyr = Pyramid::of_map(&h_t, heads);
         // Offset head → final points (n, 2) in model pixels.
@@ -562,22 +567,22 @@ impl<'m> Tracker<'m> {
             .forward(&rr.q, &q_init, n, &f_pyr, &off.p, par);
 
         // Push in ring-row order.
-        let mut s_rows = vec![0.0f32; n * d];
-        let mut c_rows = vec![0.0f32; n * d];
-        let mut occ = vec![false; n];
+        let mut s_rows = Buf::<f32>::zeros(n * d);
+        let mut c_rows = Buf::<f32>::zeros(n * d);
+        let mut occ = Buf::filled(n, false);
         for (a, &r) in self.order.iter().enumerate() {
             s_rows[r * d..(r + 1) * d].copy_from_slice(&q_aug[a * d..(a + 1) * d]);
             c_rows[r * d..(r + 1) * d].copy_from_slice(&rr.q[a * d..(a + 1) * d]);
             occ[r] = sigmoid(vis.vis[a]) < self.threshold;
         }
-        let started = vec![false; n];
+        let started = Buf::filled(n, false);
         self.spatial.push(&s_rows, &started, &occ);
         self.context.push(&c_rows, &started, &occ);
         sw.lap(Stage::MemoryWrite);
         self.last_times = sw.times;
 
         // Outputs for user queries.
-        let mut pos_of_row = vec![0usize; n];
+        let mut pos_of_row = Buf::<usize>::zeros(n);
         for (a, &r) in self.order.iter().enumerate() {
             pos_of_row[r] = a;
         }
@@ -610,20 +615,20 @@ impl<'m> Tracker<'m> {
                         Owner::Grid(j) => n_user + j,
                     })
                     .collect(),
-                f_t,
-                h_t,
-                q_init,
-                q_init_t,
-                qdec_out: qd.decoded,
-                q_proj1: qd.projected,
-                c1,
-                topk_idx: rr.topk_idx,
-                q_rerank: rr.q,
-                c2,
-                c2_argmax,
-                p_head: off.p,
-                vis_logit: vis.vis,
-                q_aug,
+                f_t: f_t.into_vec(),
+                h_t: h_t.into_vec(),
+                q_init: q_init.into_vec(),
+                q_init_t: q_init_t.into_vec(),
+                qdec_out: qd.decoded.into_vec(),
+                q_proj1: qd.projected.into_vec(),
+                c1: c1.into_vec(),
+                topk_idx: rr.topk_idx.into_vec(),
+                q_rerank: rr.q.into_vec(),
+                c2: c2.into_vec(),
+                c2_argmax: c2_argmax.into_vec(),
+                p_head: off.p.into_vec(),
+                vis_logit: vis.vis.into_vec(),
+                q_aug: q_aug.into_vec(),
             }
         });
         Ok(FrameResult { frame: t, points })

@@ -12,6 +12,7 @@ use crate::weights::{WeightError, Weights};
 use trackon_kernels::Par;
 use trackon_kernels::gemm::Act;
 use trackon_kernels::sample::Level;
+use trackon_kernels::scratch::Buf;
 
 /// Sizes of a [`DeformBlock`].
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -71,7 +72,7 @@ impl DeformBlock {
 
     /// Projects the value tokens `(nv, D)` with this block's MSDA
     /// `value_proj` (to share between several [`DeformBlock::forward_projected`] calls).
-    pub fn project_value(&self, value: &[f32], nv: usize, par: Par) -> Vec<f32> {
+    pub fn project_value(&self, value: &[f32], nv: usize, par: Par) -> Buf<f32> {
         self.mha.project_value(value, nv, None, par)
     }
 
@@ -93,7 +94,7 @@ impl DeformBlock {
         ref_points: &[f32],
         ref_levels: usize,
         par: Par,
-    ) -> Vec<f32> {
+    ) -> Buf<f32> {
         let d = self.dim();
         let chunk = chunk_size(par, nq, 16, 256);
         if par.threads() == 1 || nq <= chunk || !opt_enabled("chunks") {
@@ -106,7 +107,7 @@ impl DeformBlock {
             nq * ref_levels * 2,
             "deformable block: reference shape"
         );
-        let mut out = vec![0.0; nq * d];
+        let mut out = Buf::<f32>::zeros(nq * d);
         let rl = ref_levels * 2;
         for_each_rows_mut(par, &mut out, d, chunk, |r0, piece, inner| {
             let c = piece.len() / d;
@@ -136,7 +137,7 @@ impl DeformBlock {
         ref_points: &[f32],
         ref_levels: usize,
         par: Par,
-    ) -> Vec<f32> {
+    ) -> Buf<f32> {
         // (nq, D) attn + q
         let mut x = self
             .mha
@@ -160,7 +161,7 @@ impl DeformBlock {
         ref_points: &[f32],
         ref_levels: usize,
         par: Par,
-    ) -> Vec<f32> {
+    ) -> Buf<f32> {
         let nv = value.len() / self.dim();
         let v = self.project_value(value, nv, par);
         self.forward_projected(q, nq, &v, levels, ref_points, ref_levels, par)
@@ -169,7 +170,7 @@ impl DeformBlock {
     /// `x = LN2(x + W2·relu(W1·x))` on `x (m, D)`, in place.
     fn ffn_inplace(&self, x: &mut [f32], m: usize, par: Par) {
         // (m, hidden)
-        let mut h = vec![0.0; m * self.linear1.d_out];
+        let mut h = Buf::<f32>::zeros(m * self.linear1.d_out);
         self.linear1.forward_act(x, m, Act::Relu, &mut h, par);
         // (m, D)
         let y = self.linear2.apply(&h, m, par);

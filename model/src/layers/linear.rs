@@ -15,6 +15,7 @@ use half::slice::HalfFloatSliceExt;
 use std::cell::{Cell, RefCell};
 use trackon_kernels::Par;
 use trackon_kernels::gemm::{Act, linear};
+use trackon_kernels::scratch::Buf;
 
 /// Storage precision of the weight matrices of linear layers.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
@@ -220,8 +221,8 @@ impl Linear {
     }
 
     /// Allocating form of [`Linear::forward`].
-    pub fn apply(&self, x: &[f32], m: usize, par: Par) -> Vec<f32> {
-        let mut y = vec![0.0; m * self.d_out];
+    pub fn apply(&self, x: &[f32], m: usize, par: Par) -> Buf<f32> {
+        let mut y = Buf::<f32>::zeros(m * self.d_out);
         self.forward(x, m, &mut y, par);
         y
     }

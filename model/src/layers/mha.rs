@@ -8,6 +8,7 @@ use crate::weights::{WeightError, Weights};
 use trackon_kernels::Par;
 use trackon_kernels::attention::{AttnShape, attention};
 use trackon_kernels::gemm::Act;
+use trackon_kernels::scratch::Buf;
 
 /// LayerNorm epsilon of `MHA_Block` (PyTorch's default).
 pub const MHA_BLOCK_LN_EPS: f32 = 1e-5;
@@ -71,10 +72,10 @@ impl MultiheadAttention {
 
     /// Projects `x (m, D)` with the in-projection rows `[r0·D, r1·D)`,
     /// giving `(m, (r1 − r0)·D)`.
-    fn project(&self, x: &[f32], m: usize, r0: usize, r1: usize, par: Par) -> Vec<f32> {
+    fn project(&self, x: &[f32], m: usize, r0: usize, r1: usize, par: Par) -> Buf<f32> {
         let d = self.dim;
         let n = (r1 - r0) * d;
-        let mut y = vec![0.0; m * n];
+        let mut y = Buf::<f32>::zeros(m * n);
         self.in_proj
             .forward_rows(x, m, r0 * d, r1 * d, Act::None, &mut y, par);
         y
@@ -102,7 +103,7 @@ impl MultiheadAttention {
         nk: usize,
         key_padding_mask: Option<&[bool]>,
         par: Par,
-    ) -> Vec<f32> {
+    ) -> Buf<f32> {
         let d = self.dim;
         let (mq, mk) = (batch * nq, batch * nk);
         assert!(
@@ -116,7 +117,7 @@ impl MultiheadAttention {
             );
         }
         if mq == 0 {
-            return Vec::new();
+            return Buf::default();
         }
         let shape = |ldq, ldk, ldv| AttnShape {
             batch,
@@ -131,7 +132,7 @@ impl MultiheadAttention {
             scale: 1.0 / ((d / self.heads) as f32).sqrt(),
         };
         // (batch·nq, D) per-head attention outputs, heads concatenated
-        let mut attn = vec![0.0; mq * d];
+        let mut attn = Buf::<f32>::zeros(mq * d);
         let mask = key_padding_mask.map(|m| &m[..mk]);
         crate::layers::flops::attention(batch, nq, nk, d);
         let shared_qk = std::ptr::eq(q, k) && nq == nk;
@@ -219,7 +220,7 @@ impl MhaBlock {
         nk: usize,
         key_padding_mask: Option<&[bool]>,
         par: Par,
-    ) -> Vec<f32> {
+    ) -> Buf<f32> {
         let d = self.dim();
         let m = batch * nq;
         // (m, D) attention + residual
@@ -231,7 +232,7 @@ impl MhaBlock {
         }
         self.norm1.forward_inplace(&mut x);
         // (m, 4D) hidden
-        let mut h = vec![0.0; m * self.linear1.d_out];
+        let mut h = Buf::<f32>::zeros(m * self.linear1.d_out);
         self.linear1.forward_act(&x, m, Act::Relu, &mut h, par);
         // (m, D) feed-forward output
         let y = self.linear2.apply(&h, m, par);

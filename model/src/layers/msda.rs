@@ -13,6 +13,7 @@ use crate::weights::{WeightError, Weights};
 use trackon_kernels::Par;
 use trackon_kernels::activation::softmax_rows;
 use trackon_kernels::sample::{Level, msda_sample};
+use trackon_kernels::scratch::Buf;
 
 /// Multi-scale deformable attention with its four linear layers.
 #[derive(Clone, Debug)]
@@ -73,7 +74,7 @@ impl Msda {
         nv: usize,
         key_padding_mask: Option<&[bool]>,
         par: Par,
-    ) -> Vec<f32> {
+    ) -> Buf<f32> {
         // (nv, dim) projected values
         let mut v = self.value_proj.apply(value, nv, par);
         if let Some(mask) = key_padding_mask {
@@ -110,7 +111,7 @@ impl Msda {
         ref_points: &[f32],
         ref_levels: usize,
         par: Par,
-    ) -> Vec<f32> {
+    ) -> Buf<f32> {
         let d = self.dim;
         let chunk = chunk_size(par, nq, 32, 512);
         if par.threads() == 1 || nq <= chunk || !opt_enabled("chunks") {
@@ -124,7 +125,7 @@ impl Msda {
             "MSDA: reference shape"
         );
         let rl = ref_levels * 2;
-        let mut out = vec![0.0; nq * d];
+        let mut out = Buf::<f32>::zeros(nq * d);
         for_each_rows_mut(par, &mut out, d, chunk, |r0, piece, inner| {
             let c = piece.len() / d;
             let y = self.forward_projected_seq(
@@ -152,7 +153,7 @@ impl Msda {
         ref_points: &[f32],
         ref_levels: usize,
         par: Par,
-    ) -> Vec<f32> {
+    ) -> Buf<f32> {
         let (d, nh, nl, np) = (self.dim, self.heads, self.levels, self.points);
         assert_eq!(levels.len(), nl, "MSDA: level count");
         assert!(
@@ -189,7 +190,7 @@ impl Msda {
         softmax_rows(&mut attn, nl * np);
 
         // (nq, dim) sampled, heads concatenated
-        let mut sampled = vec![0.0; nq * d];
+        let mut sampled = Buf::<f32>::zeros(nq * d);
         // 4 bilinear taps, a multiply-add each, per channel and point
         crate::layers::flops::add(8 * (nq * nl * np * d) as u64);
         msda_sample(
@@ -225,7 +226,7 @@ impl Msda {
         ref_levels: usize,
         key_padding_mask: Option<&[bool]>,
         par: Par,
-    ) -> Vec<f32> {
+    ) -> Buf<f32> {
         let nv = value.len() / self.dim;
         let v = self.project_value(value, nv, key_padding_mask, par);
         self.forward_projected(query, nq, &v, levels, ref_points, ref_levels, par)

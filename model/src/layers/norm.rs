@@ -1,6 +1,7 @@
 //! LayerNorm with loaded parameters.
 
 use crate::weights::{WeightError, Weights};
+use trackon_kernels::scratch::Buf;
 
 /// `nn.LayerNorm(d, eps)` over the last dimension.
 #[derive(Clone, Debug)]
@@ -34,8 +35,8 @@ impl LayerNorm {
     }
 
     /// Normalised copy of `x`.
-    pub fn apply(&self, x: &[f32]) -> Vec<f32> {
-        let mut y = x.to_vec();
+    pub fn apply(&self, x: &[f32]) -> Buf<f32> {
+        let mut y = Buf::from_slice(x);
         self.forward_inplace(&mut y);
         y
     }

@@ -65,12 +65,12 @@ pub fn chunk_size(par: Par, n: usize, min: usize, max: usize) -> usize {
 /// Splits `out` into pieces of `rows_per_chunk · row_len` values and calls
 /// `f(first_row, piece, inner)` on each, in parallel on up to
 /// `par.threads()` threads (`inner` as for [`map_chunks`]).
-pub fn for_each_rows_mut(
+pub fn for_each_rows_mut<T: Send>(
     par: Par,
-    out: &mut [f32],
+    out: &mut [T],
     row_len: usize,
     rows_per_chunk: usize,
-    f: impl Fn(usize, &mut [f32], Par) + Sync + Send,
+    f: impl Fn(usize, &mut [T], Par) + Sync + Send,
 ) {
     if !opt_enabled("chunks") {
         f(0, out, par);
@@ -89,5 +89,45 @@ pub fn for_each_rows_mut(
     let _ = par;
     for (c, piece) in out.chunks_mut(step).enumerate() {
         f(c * rows_per_chunk.max(1), piece, par);
+    }
+}
+
+/// [`for_each_rows_mut`] over two outputs split alike: chunk `c` gets rows
+/// `[c·rows_per_chunk, …)` of `a` (rows of `a_row`) and of `b` (rows of
+/// `b_row`), which must hold the same number of rows.
+#[allow(clippy::too_many_arguments)]
+pub fn for_each_rows_mut2<T: Send, U: Send>(
+    par: Par,
+    a: &mut [T],
+    a_row: usize,
+    b: &mut [U],
+    b_row: usize,
+    rows_per_chunk: usize,
+    f: impl Fn(usize, &mut [T], &mut [U], Par) + Sync + Send,
+) {
+    assert_eq!(
+        a.len() * b_row.max(1),
+        b.len() * a_row.max(1),
+        "for_each_rows_mut2: row counts differ"
+    );
+    if !opt_enabled("chunks") {
+        f(0, a, b, par);
+        return;
+    }
+    let rows = rows_per_chunk.max(1);
+    let (sa, sb) = ((rows * a_row).max(1), (rows * b_row).max(1));
+    #[cfg(feature = "rayon")]
+    if par.threads() > 1 && a.len() > sa {
+        use rayon::prelude::*;
+        a.par_chunks_mut(sa)
+            .zip(b.par_chunks_mut(sb))
+            .with_max_len(1)
+            .enumerate()
+            .for_each(|(c, (pa, pb))| f(c * rows, pa, pb, Par::Seq));
+        return;
+    }
+    let _ = par;
+    for (c, (pa, pb)) in a.chunks_mut(sa).zip(b.chunks_mut(sb)).enumerate() {
+        f(c * rows, pa, pb, par);
     }
 }

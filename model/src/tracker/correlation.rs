@@ -7,13 +7,14 @@
 //! (`align_corners=False`); a 1x1 convolution without bias (one learned
 //! weight per level) sums them into `(N, P)`.
 
-use crate::layers::parallel::{chunk_size, for_each_rows_mut, map_chunks};
+use crate::layers::parallel::{chunk_size, for_each_rows_mut};
 use crate::tracker::levels::{HeadDims, Pyramid};
 use crate::weights::{WeightError, Weights};
 use trackon_kernels::Par;
 use trackon_kernels::gemm::{Act, linear};
 use trackon_kernels::norm::l2_normalize_rows;
 use trackon_kernels::resize::resize_bilinear;
+use trackon_kernels::scratch::Buf;
 use trackon_kernels::select::{argmax, topk_desc};
 
 /// `F.normalize` epsilon.
@@ -63,13 +64,13 @@ impl Correlation {
     }
 
     /// `corr(q (n, D), target)` → `(n, H'·W')`.
-    pub fn forward(&self, q: &[f32], n: usize, target: &CorrTarget, par: Par) -> Vec<f32> {
+    pub fn forward(&self, q: &[f32], n: usize, target: &CorrTarget, par: Par) -> Buf<f32> {
         let d = target.pyramid.dim;
         let p = target.h * target.w;
         assert_eq!(q.len(), n * d, "correlation: query shape");
         // (n, P) weighted sum of the upsampled level maps, computed per
         // chunk of queries (in parallel: the resizes are single-threaded).
-        let mut out = vec![0.0; n * p];
+        let mut out = Buf::<f32>::zeros(n * p);
         let chunk = chunk_size(par, n, 8, 64);
         for_each_rows_mut(par, &mut out, p, chunk, |r0, out, inner| {
             let c = out.len() / p;
@@ -82,16 +83,18 @@ impl Correlation {
     /// as [`trackon_kernels::select::topk_desc`]) without keeping the
     /// `(n, P)` map: rows are computed and reduced chunk by chunk (the
     /// same values as [`Correlation::forward`]). `k = 1` is the argmax.
-    pub fn topk(&self, q: &[f32], n: usize, target: &CorrTarget, k: usize, par: Par) -> Vec<usize> {
+    pub fn topk(&self, q: &[f32], n: usize, target: &CorrTarget, k: usize, par: Par) -> Buf<usize> {
         let d = target.pyramid.dim;
         let p = target.h * target.w;
         assert_eq!(q.len(), n * d, "correlation: query shape");
         let chunk = chunk_size(par, n, 8, 64);
-        map_chunks(par, n, chunk, |a0, a1, inner| {
-            let c = a1 - a0;
-            let mut out = vec![0.0; c * p];
+        // (n, k), filled chunk by chunk from a (chunk, P) scratch map
+        let mut idx = Buf::<usize>::zeros(n * k);
+        for_each_rows_mut(par, &mut idx, k, chunk, |a0, idx, inner| {
+            let c = idx.len() / k.max(1);
+            let a1 = a0 + c;
+            let mut out = Buf::<f32>::zeros(c * p);
             self.block(&q[a0 * d..a1 * d], c, target, &mut out, inner);
-            let mut idx = vec![0usize; c * k];
             for (row, o) in out.chunks_exact(p).zip(idx.chunks_exact_mut(k)) {
                 if k == 1 {
                     o[0] = argmax(row);
@@ -99,9 +102,8 @@ impl Correlation {
                     topk_desc(row, o);
                 }
             }
-            idx
-        })
-        .concat()
+        });
+        idx
     }
 
     /// The fused target `G (P, D) = Σ_l w_l · up_l(F̂_l)`: bilinear
@@ -111,7 +113,7 @@ impl Correlation {
     /// (the same values up to rounding). Build once per frame, use for
     /// `c1` and `c2` with [`Correlation::forward_fused`] /
     /// [`Correlation::topk_fused`].
-    pub fn fuse(&self, target: &CorrTarget, par: Par) -> Vec<f32> {
+    pub fn fuse(&self, target: &CorrTarget, par: Par) -> Buf<f32> {
         let d = target.pyramid.dim;
         let (h, w) = (target.h, target.w);
         let p = h * w;
@@ -120,7 +122,7 @@ impl Correlation {
             self.weight.len(),
             "correlation: level count"
         );
-        let mut g = vec![0.0f32; p * d];
+        let mut g = Buf::<f32>::zeros(p * d);
         // Output rows in parallel bands; each adds every level's upsampled,
         // weighted tokens (contiguous in D).
         let band = h.div_ceil(4 * par.threads()).max(1);
@@ -171,10 +173,10 @@ impl Correlation {
 
     /// `corr(q (n, D), ·)` → `(n, P)` from the fused target `g (P, D)` of
     /// [`Correlation::fuse`].
-    pub fn forward_fused(&self, q: &[f32], n: usize, g: &[f32], par: Par) -> Vec<f32> {
+    pub fn forward_fused(&self, q: &[f32], n: usize, g: &[f32], par: Par) -> Buf<f32> {
         let d = self.fused_dim(q, n, g);
         let p = g.len() / d;
-        let mut out = vec![0.0; n * p];
+        let mut out = Buf::<f32>::zeros(n * p);
         let chunk = chunk_size(par, n, 8, 64);
         for_each_rows_mut(par, &mut out, p, chunk, |r0, out, inner| {
             let c = out.len() / p;
@@ -184,15 +186,17 @@ impl Correlation {
     }
 
     /// [`Correlation::topk`] from the fused target.
-    pub fn topk_fused(&self, q: &[f32], n: usize, g: &[f32], k: usize, par: Par) -> Vec<usize> {
+    pub fn topk_fused(&self, q: &[f32], n: usize, g: &[f32], k: usize, par: Par) -> Buf<usize> {
         let d = self.fused_dim(q, n, g);
         let p = g.len() / d;
         let chunk = chunk_size(par, n, 8, 64);
-        map_chunks(par, n, chunk, |a0, a1, inner| {
-            let c = a1 - a0;
-            let mut out = vec![0.0; c * p];
+        // (n, k), filled chunk by chunk from a (chunk, P) scratch map
+        let mut idx = Buf::<usize>::zeros(n * k);
+        for_each_rows_mut(par, &mut idx, k, chunk, |a0, idx, inner| {
+            let c = idx.len() / k.max(1);
+            let a1 = a0 + c;
+            let mut out = Buf::<f32>::zeros(c * p);
             Self::fused_block(&q[a0 * d..a1 * d], c, d, g, &mut out, inner);
-            let mut idx = vec![0usize; c * k];
             for (row, o) in out.chunks_exact(p).zip(idx.chunks_exact_mut(k)) {
                 if k == 1 {
                     o[0] = argmax(row);
@@ -200,9 +204,8 @@ impl Correlation {
                     topk_desc(row, o);
                 }
             }
-            idx
-        })
-        .concat()
+        });
+        idx
     }
 
     fn fused_dim(&self, q: &[f32], n: usize, g: &[f32]) -> usize {
@@ -220,7 +223,7 @@ impl Correlation {
 
     fn fused_block(q: &[f32], c: usize, d: usize, g: &[f32], out: &mut [f32], par: Par) {
         let p = g.len() / d;
-        let mut qn = q.to_vec();
+        let mut qn = Buf::from_slice(q);
         l2_normalize_rows(&mut qn, d, NORM_EPS);
         crate::layers::flops::gemm(c, p, d);
         linear(&qn, c, d, g, p, None, Act::None, out, par);
@@ -237,10 +240,10 @@ impl Correlation {
             "correlation: level count"
         );
         // (c, D) unit queries
-        let mut qn = q.to_vec();
+        let mut qn = Buf::from_slice(q);
         l2_normalize_rows(&mut qn, d, NORM_EPS);
-        let mut up = vec![0.0; c * p];
-        let mut cl = Vec::new();
+        let mut up = Buf::<f32>::zeros(c * p);
+        let mut cl = Buf::<f32>::with_capacity(c * p);
         out.fill(0.0);
         for (l, lv) in target.pyramid.levels.iter().enumerate() {
             let pl = lv.h * lv.w;

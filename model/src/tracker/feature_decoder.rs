@@ -6,6 +6,7 @@ use crate::tracker::query_decoder::DecoderDims;
 use crate::weights::{WeightError, Weights};
 use trackon_kernels::Par;
 use trackon_kernels::activation::relu;
+use trackon_kernels::scratch::Buf;
 
 /// `a = relu(L1 f + f)`, `a = relu(L2 a + a)`, `a = relu(L3 a + a)`,
 /// `h = L4 a`, every `L` a `D → D` linear layer (`feature_decoder.linear{1..4}`).
@@ -34,15 +35,15 @@ impl FeatureDecoder {
     }
 
     /// `f (p, D)` tokens → `h (p, D)`.
-    pub fn forward(&self, f: &[f32], p: usize, par: Par) -> Vec<f32> {
+    pub fn forward(&self, f: &[f32], p: usize, par: Par) -> Buf<f32> {
         let d = self.dim;
         assert!(
             f.len() >= p * d,
             "feature decoder: input shorter than (p, D)"
         );
         // (p, D) running activation
-        let mut a = f[..p * d].to_vec();
-        let mut y = vec![0.0; p * d];
+        let mut a = Buf::from_slice(&f[..p * d]);
+        let mut y = Buf::<f32>::zeros(p * d);
         for l in &self.residual {
             l.forward(&a, p, &mut y, par);
             for (yi, ai) in y.iter_mut().zip(&a) {

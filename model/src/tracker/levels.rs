@@ -14,6 +14,7 @@ use crate::weights::WeightError;
 use trackon_kernels::Par;
 use trackon_kernels::conv::avg_pool_hwc;
 use trackon_kernels::sample::Level;
+use trackon_kernels::scratch::Buf;
 
 /// Every size the tracker heads (correlation, re-ranking, offset,
 /// visibility, memory write) need.
@@ -155,11 +156,13 @@ impl HeadDims {
 
     /// Reference points `(n, 1, 2)` (one level, broadcast by MSDA) of the
     /// model-pixel positions `points (n, 2)`.
-    pub fn ref_points(&self, points: &[f32]) -> Vec<f32> {
-        points
-            .chunks_exact(2)
-            .flat_map(|p| self.ref_point([p[0], p[1]]))
-            .collect()
+    pub fn ref_points(&self, points: &[f32]) -> Buf<f32> {
+        Buf::collect(
+            points.len(),
+            points
+                .chunks_exact(2)
+                .flat_map(|p| self.ref_point([p[0], p[1]])),
+        )
     }
 }
 
@@ -167,14 +170,14 @@ impl HeadDims {
 #[derive(Clone, Debug, PartialEq)]
 pub struct Pyramid {
     /// `(sum_l h_l·w_l, D)` tokens, level 0 (the grid itself) first.
-    pub tokens: Vec<f32>,
+    pub tokens: Buf<f32>,
     /// Level geometry, finest first; `levels[l]` is pooled by `2^l`.
-    pub levels: Vec<Level>,
+    pub levels: Buf<Level>,
     /// Token width `D`.
     pub dim: usize,
     /// `pooled[l]`: level `l ≥ 1` is the average pool of level 0 (false
     /// for a level built otherwise, like the re-ranker's quirky one).
-    pub pooled: Vec<bool>,
+    pub pooled: Buf<bool>,
 }
 
 impl Pyramid {
@@ -182,7 +185,7 @@ impl Pyramid {
     /// and its average pools with kernel = stride `2^l` (floor).
     pub fn new(map: &[f32], h: usize, w: usize, d: usize, n_levels: usize) -> Self {
         assert_eq!(map.len(), h * w * d, "pyramid: map shape");
-        let mut levels = Vec::with_capacity(n_levels);
+        let mut levels = Buf::with_capacity(n_levels);
         let mut total = 0;
         for l in 0..n_levels {
             let k = 1usize << l;
@@ -195,7 +198,7 @@ impl Pyramid {
             levels.push(lv);
         }
         // (total, d) all levels
-        let mut tokens = vec![0.0; total * d];
+        let mut tokens = Buf::<f32>::zeros(total * d);
         tokens[..h * w * d].copy_from_slice(map);
         for (l, lv) in levels.iter().enumerate().skip(1) {
             let out = &mut tokens[lv.start * d..(lv.start + lv.h * lv.w) * d];
@@ -216,12 +219,12 @@ impl Pyramid {
     /// same values up to rounding: about 1e-7 relative), the others
     /// projected as they are. Saves `1 − P / len` (a quarter with 4
     /// levels) of the projection.
-    pub fn project_value(&self, lin: &Linear, par: Par) -> Vec<f32> {
+    pub fn project_value(&self, lin: &Linear, par: Par) -> Buf<f32> {
         let (d, dout) = (self.dim, lin.d_out);
         assert_eq!(lin.d_in, d, "pyramid: projection width");
         let l0 = self.levels[0];
         let p = l0.h * l0.w;
-        let mut v = vec![0.0; self.len() * dout];
+        let mut v = Buf::<f32>::zeros(self.len() * dout);
         if !crate::layers::parallel::opt_enabled("pyr_proj") {
             lin.forward(&self.tokens, self.len(), &mut v, par);
             return v;
@@ -263,12 +266,12 @@ impl Pyramid {
 
 /// Row-wise concatenation `[a | b]` of `a (n, da)` and `b (n, db)` into
 /// `(n, da + db)` (PyTorch `cat(dim=-1)`).
-pub fn concat_rows(a: &[f32], da: usize, b: &[f32], db: usize, n: usize) -> Vec<f32> {
+pub fn concat_rows(a: &[f32], da: usize, b: &[f32], db: usize, n: usize) -> Buf<f32> {
     assert!(
         a.len() == n * da && b.len() == n * db,
         "concat_rows: shapes"
     );
-    let mut out = Vec::with_capacity(n * (da + db));
+    let mut out = Buf::with_capacity(n * (da + db));
     for i in 0..n {
         out.extend_from_slice(&a[i * da..(i + 1) * da]);
         out.extend_from_slice(&b[i * db..(i + 1) * db]);

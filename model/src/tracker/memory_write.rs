@@ -11,6 +11,7 @@ use crate::layers::linear::Linear;
 use crate::tracker::levels::{HeadDims, Pyramid, concat_rows};
 use crate::weights::{WeightError, Weights};
 use trackon_kernels::Par;
+use trackon_kernels::scratch::Buf;
 
 /// The memory writer's layers.
 #[derive(Clone, Debug)]
@@ -49,7 +50,7 @@ impl MemoryWriter {
         f: &Pyramid,
         p: &[f32],
         par: Par,
-    ) -> Vec<f32> {
+    ) -> Buf<f32> {
         let d = self.dims.dim;
         assert!(
             q.len() == n * d && q_init.len() == n * d,

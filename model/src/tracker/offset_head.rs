@@ -13,14 +13,15 @@ use crate::tracker::levels::{HeadDims, Pyramid};
 use crate::weights::{WeightError, Weights};
 use trackon_kernels::Par;
 use trackon_kernels::activation::tanh;
+use trackon_kernels::scratch::Buf;
 
 /// Results of [`OffsetHead::forward`] for `n` queries.
 #[derive(Clone, Debug, PartialEq)]
 pub struct OffsetOut {
     /// `(layers, n, 2)` offsets `(x, y)` in model pixels, one per block.
-    pub offsets: Vec<f32>,
+    pub offsets: Buf<f32>,
     /// `(n, 2)` final points `p_patch + offsets[last]` in model pixels.
-    pub p: Vec<f32>,
+    pub p: Buf<f32>,
 }
 
 /// The offset head's layers.
@@ -72,8 +73,8 @@ impl OffsetHead {
         // (n, 1, 2) fixed references
         let refs = self.dims.ref_points(p_patch);
         let stride = self.dims.stride as f32;
-        let mut q = qc.to_vec();
-        let mut offsets = Vec::with_capacity(self.blocks.len() * n * 2);
+        let mut q = Buf::from_slice(qc);
+        let mut offsets = Buf::with_capacity(self.blocks.len() * n * 2);
         for block in &self.blocks {
             let v = h.project_value(&block.mha.value_proj, par);
             q = block.forward_projected(&q, n, &v, &h.levels, &refs, 1, par);
@@ -89,7 +90,7 @@ impl OffsetHead {
                 .zip(&offsets[s..])
                 .map(|(a, b)| a + b)
                 .collect(),
-            _ => p_patch.to_vec(),
+            _ => Buf::from_slice(p_patch),
         };
         OffsetOut { offsets, p }
     }

@@ -17,9 +17,10 @@
 
 use crate::layers::linear::Linear;
 use crate::layers::mha::MhaBlock;
-use crate::layers::parallel::{chunk_size, map_chunks, opt_enabled};
+use crate::layers::parallel::{chunk_size, for_each_rows_mut2, opt_enabled};
 use crate::weights::{WeightError, Weights};
 use trackon_kernels::Par;
+use trackon_kernels::scratch::Buf;
 use trackon_memory::extend_time_embedding;
 
 /// Queries per chunk of the memory-attention blocks (bounds their working
@@ -141,7 +142,7 @@ pub fn load_time_embedding(
 /// The context memory handed to the decoder.
 enum Memory<'a> {
     Borrowed(&'a [f32]),
-    Owned(Vec<f32>),
+    Owned(Buf<f32>),
 }
 
 impl Memory<'_> {
@@ -158,9 +159,9 @@ impl Memory<'_> {
 pub struct QueryDecoderOutput {
     /// `(n, D)` decoder output before `projection1` (the reference's
     /// `query_decoder(...)` return).
-    pub decoded: Vec<f32>,
+    pub decoded: Buf<f32>,
     /// `(n, D)` `projection1(decoded)`, the query fed to correlation 1.
-    pub projected: Vec<f32>,
+    pub projected: Buf<f32>,
 }
 
 /// `query_decoder.*` (3 layers of cross-, self- and memory-attention
@@ -262,7 +263,7 @@ impl QueryDecoder {
         n: usize,
         f_t: &[f32],
         p: usize,
-        context: Vec<f32>,
+        context: Buf<f32>,
         past_mask: &[bool],
         m: usize,
         not_started: Option<&[bool]>,
@@ -305,13 +306,13 @@ impl QueryDecoder {
             "query decoder: memory shape"
         );
         // Queries with at least one unmasked context slot among the last Kc.
-        let active: Vec<usize> = (0..n)
+        let active: Buf<usize> = (0..n)
             .filter(|&i| past_mask[i * m + m - kc..(i + 1) * m].iter().any(|&b| !b))
             .collect();
         let u = active.len();
         let s = kc + 1;
         // (u, Kc + 1) attention mask [past_mask…, false]
-        let mut mask = Vec::with_capacity(u * s);
+        let mut mask = Buf::with_capacity(u * s);
         for &i in &active {
             mask.extend_from_slice(&past_mask[i * m + m - kc..(i + 1) * m]);
             mask.push(false);
@@ -321,7 +322,7 @@ impl QueryDecoder {
             Memory::Owned(v) if u == n && m == kc && v.len() == n * kc * d => v,
             ctx => {
                 let context = ctx.as_slice();
-                let mut memory = Vec::with_capacity(u * kc * d);
+                let mut memory = Buf::with_capacity(u * kc * d);
                 for &i in &active {
                     memory.extend_from_slice(&context[(i * m + m - kc) * d..(i + 1) * m * d]);
                 }
@@ -335,7 +336,7 @@ impl QueryDecoder {
         // `O(chunk·(Kc+1)·4D)` whatever the number of queries.
         let chunk = chunk_size(par, u, 2, MEMORY_CHUNK);
         // (n, D) running queries
-        let mut q = q_init_t[..n * d].to_vec();
+        let mut q = Buf::from_slice(&q_init_t[..n * d]);
         for layer in 0..layers {
             q = self.token_to_query[layer].forward(&q, f_t, f_t, 1, n, p, None, par);
             q = self.query_to_query[layer].forward(&q, &q, &q, 1, n, n, not_started, par);
@@ -346,49 +347,51 @@ impl QueryDecoder {
             // current token runs through the block (as the only query).
             let last = layer + 1 == layers && opt_enabled("last_layer");
             let block = &self.memory_to_query[layer];
-            let (qr, mr) = (&q, &memory);
-            let outs = map_chunks(par, u, chunk, |a0, a1, inner| {
-                let c = a1 - a0;
-                // (c, Kc + 1, D) values [mem…, q] and q/k sides + γc
-                let mut seq = Vec::with_capacity(c * s * d);
-                for (a, &i) in active[a0..a1].iter().enumerate() {
-                    let a = a0 + a;
-                    seq.extend_from_slice(&mr[a * kc * d..(a + 1) * kc * d]);
-                    seq.extend_from_slice(&qr[i * d..(i + 1) * d]);
-                }
-                let mut qk = seq.clone();
-                for row in qk.chunks_exact_mut(s * d) {
-                    for (x, g) in row.iter_mut().zip(&self.time_embedding) {
-                        *x += g;
+            // (u, D) the active queries' new current tokens
+            let mut q_act = Buf::<f32>::zeros(u * d);
+            let qr = &q;
+            for_each_rows_mut2(
+                par,
+                &mut memory[..u * kc * d],
+                kc * d,
+                &mut q_act,
+                d,
+                chunk,
+                |a0, mem, q_out, inner| {
+                    let c = q_out.len() / d;
+                    // (c, Kc + 1, D) values [mem…, q] and q/k sides + γc
+                    let mut seq = Buf::with_capacity(c * s * d);
+                    for (a, &i) in active[a0..a0 + c].iter().enumerate() {
+                        seq.extend_from_slice(&mem[a * kc * d..(a + 1) * kc * d]);
+                        seq.extend_from_slice(&qr[i * d..(i + 1) * d]);
                     }
-                }
-                let cm = &mask[a0 * s..a1 * s];
-                if last {
-                    // (c, D) the current tokens (+ γc[Kc]) as queries
-                    let qlast: Vec<f32> = qk
-                        .chunks_exact(s * d)
-                        .flat_map(|r| r[kc * d..].iter().copied())
-                        .collect();
-                    block.forward(&qlast, &qk, &seq, c, 1, s, Some(cm), inner)
-                } else {
-                    block.forward(&qk, &qk, &seq, c, s, s, Some(cm), inner)
-                }
-            });
-            let mut a = 0;
-            for out in outs {
-                let c = out.len() / if last { d } else { s * d };
-                for j in 0..c {
-                    let i = active[a + j];
+                    let mut qk = seq.clone();
+                    for row in qk.chunks_exact_mut(s * d) {
+                        for (x, g) in row.iter_mut().zip(&self.time_embedding) {
+                            *x += g;
+                        }
+                    }
+                    let cm = &mask[a0 * s..(a0 + c) * s];
                     if last {
-                        q[i * d..(i + 1) * d].copy_from_slice(&out[j * d..(j + 1) * d]);
+                        // (c, D) the current tokens (+ γc[Kc]) as queries
+                        let qlast = Buf::collect(
+                            c * d,
+                            qk.chunks_exact(s * d)
+                                .flat_map(|r| r[kc * d..].iter().copied()),
+                        );
+                        let out = block.forward(&qlast, &qk, &seq, c, 1, s, Some(cm), inner);
+                        q_out.copy_from_slice(&out);
                     } else {
-                        let o = &out[j * s * d..(j + 1) * s * d];
-                        memory[(a + j) * kc * d..(a + j + 1) * kc * d]
-                            .copy_from_slice(&o[..kc * d]);
-                        q[i * d..(i + 1) * d].copy_from_slice(&o[kc * d..]);
+                        let out = block.forward(&qk, &qk, &seq, c, s, s, Some(cm), inner);
+                        for (j, o) in out.chunks_exact(s * d).enumerate() {
+                            mem[j * kc * d..(j + 1) * kc * d].copy_from_slice(&o[..kc * d]);
+                            q_out[j * d..(j + 1) * d].copy_from_slice(&o[kc * d..]);
+                        }
                     }
-                }
-                a += c;
+                },
+            );
+            for (a, &i) in active.iter().enumerate() {
+                q[i * d..(i + 1) * d].copy_from_slice(&q_act[a * d..(a + 1) * d]);
             }
         }
         let projected = self.projection1.apply(&q, n, par);

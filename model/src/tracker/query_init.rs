@@ -7,6 +7,7 @@
 
 use crate::tracker::query_decoder::DecoderDims;
 use trackon_kernels::sample::{Padding, grid_sample_hwc};
+use trackon_kernels::scratch::Buf;
 
 /// Raw pixel `(x, y)` of a `raw_hw = (Hraw, Wraw)` frame → model pixels
 /// of the `input_hw = (Hin, Win)` input: `(x / Wraw)·Win`, `(y / Hraw)·Hin`
@@ -126,7 +127,7 @@ impl QueryInit {
     /// False) of `f_t (P, D)` viewed as an `(H', W')` map at the model-pixel
     /// positions `points (n, 2)` = `(x, y)`, normalised as
     /// `(x / Win)·2 − 1`, `(y / Hin)·2 − 1`.
-    pub fn sample(&self, f_t: &[f32], points: &[f32]) -> Vec<f32> {
+    pub fn sample(&self, f_t: &[f32], points: &[f32]) -> Buf<f32> {
         let (hp, wp) = self.grid_hw;
         let (h, w) = (self.input_hw.0 as f32, self.input_hw.1 as f32);
         assert_eq!(f_t.len(), hp * wp * self.dim, "query init: f_t shape");
@@ -135,7 +136,7 @@ impl QueryInit {
             .chunks_exact(2)
             .flat_map(|p| [(p[0] / w) * 2.0 - 1.0, (p[1] / h) * 2.0 - 1.0])
             .collect();
-        let mut out = vec![0.0; grid.len() / 2 * self.dim];
+        let mut out = Buf::<f32>::zeros(grid.len() / 2 * self.dim);
         grid_sample_hwc(f_t, hp, wp, self.dim, &grid, Padding::Border, &mut out);
         out
     }

@@ -22,6 +22,7 @@ use crate::tracker::levels::{HeadDims, Pyramid, concat_rows};
 use crate::weights::{WeightError, Weights};
 use trackon_kernels::Par;
 use trackon_kernels::sample::Level;
+use trackon_kernels::scratch::Buf;
 use trackon_kernels::select::topk_desc;
 
 /// Levels of the re-ranking pyramid in the reference (`num_level = 4`);
@@ -58,7 +59,7 @@ pub fn rerank_pyramid(h_t: &[f32], dims: &HeadDims) -> Pyramid {
     let (rows, cols) = (p / k, d / k);
     let inv = (k * k) as f32;
     // (P/k · D/k) block means of the token matrix, row-major
-    let mut y = vec![0.0f32; rows * cols];
+    let mut y = Buf::<f32>::zeros(rows * cols);
     for i in 0..rows {
         for j in 0..cols {
             let mut s = 0.0f32;
@@ -87,13 +88,13 @@ pub fn rerank_pyramid(h_t: &[f32], dims: &HeadDims) -> Pyramid {
 #[derive(Clone, Debug, PartialEq)]
 pub struct RerankOut {
     /// `(n, K)` patch indices, highest `c1` first.
-    pub topk_idx: Vec<usize>,
+    pub topk_idx: Buf<usize>,
     /// `(n, K, 2)` patch centres `(x, y)` in model pixels.
-    pub topk_coords: Vec<f32>,
+    pub topk_coords: Buf<f32>,
     /// `(n, K)` per-patch uncertainty logits.
-    pub topk_unc: Vec<f32>,
+    pub topk_unc: Buf<f32>,
     /// `(n, D)` re-ranked queries.
-    pub q: Vec<f32>,
+    pub q: Buf<f32>,
 }
 
 /// The re-ranking module's layers.
@@ -152,10 +153,10 @@ impl Rerank {
 
     /// The `K` best patches of each row of `c1 (n, P)`: `(n, K)` indices,
     /// descending (ties: lower index first).
-    pub fn topk(&self, c1: &[f32], n: usize) -> Vec<usize> {
+    pub fn topk(&self, c1: &[f32], n: usize) -> Buf<usize> {
         let (p, k) = (self.dims.p(), self.dims.top_k);
         assert_eq!(c1.len(), n * p, "rerank: c1 shape");
-        let mut idx = vec![0usize; n * k];
+        let mut idx = Buf::<usize>::zeros(n * k);
         for (row, out) in c1.chunks_exact(p).zip(idx.chunks_exact_mut(k)) {
             topk_desc(row, out);
         }
@@ -176,7 +177,7 @@ impl Rerank {
         &self,
         q: &[f32],
         n: usize,
-        topk_idx: Vec<usize>,
+        topk_idx: Buf<usize>,
         h: &Pyramid,
         par: Par,
     ) -> RerankOut {
@@ -186,17 +187,18 @@ impl Rerank {
         let nk = n * k;
 
         // (n·K, 2) patch centres and their (n·K, 1, 2) references
-        let topk_coords: Vec<f32> = topk_idx
-            .iter()
-            .flat_map(|&i| self.dims.patch_centre(i))
-            .collect();
+        let topk_coords = Buf::collect(
+            nk * 2,
+            topk_idx.iter().flat_map(|&i| self.dims.patch_centre(i)),
+        );
         let refs = self.dims.ref_points(&topk_coords);
 
         // (n·K, D) one copy of each query per patch
-        let q_rep: Vec<f32> = q
-            .chunks_exact(d)
-            .flat_map(|r| (0..k).flat_map(move |_| r.iter().copied()))
-            .collect();
+        let q_rep = Buf::collect(
+            nk * d,
+            q.chunks_exact(d)
+                .flat_map(|r| (0..k).flat_map(move |_| r.iter().copied())),
+        );
         let mut local = q_rep.clone();
         for block in &self.encoder {
             let v = h.project_value(&block.mha.value_proj, par);
@@ -212,7 +214,7 @@ impl Rerank {
         let topk_unc = self.sample_uncertainty.apply(&s, nk, par);
 
         // (n, D) query attends to its K projected patches
-        let mut fused = q.to_vec();
+        let mut fused = Buf::from_slice(q);
         for block in &self.decoder {
             fused = block.forward(&fused, &s, &s, n, 1, k, None, par);
         }

@@ -11,10 +11,11 @@
 
 use crate::layers::linear::Linear;
 use crate::layers::mha::MhaBlock;
-use crate::layers::parallel::{chunk_size, map_chunks};
+use crate::layers::parallel::{chunk_size, for_each_rows_mut};
 use crate::tracker::query_decoder::{DecoderDims, MEMORY_CHUNK, load_time_embedding};
 use crate::weights::{WeightError, Weights};
 use trackon_kernels::Par;
+use trackon_kernels::scratch::Buf;
 
 /// `sm_query_updater.{memory_to_memory, query_to_memory, query_residual,
 /// time_embedding}`.
@@ -79,16 +80,16 @@ impl SpatialRead {
         ignore: &[bool],
         m: usize,
         par: Par,
-    ) -> Vec<f32> {
+    ) -> Buf<f32> {
         let (d, ks) = (self.dim, self.slots);
         assert!(m >= ks, "spatial read: {m} memory slots, need {ks}");
         assert!(
             q_init.len() >= n * d && mem.len() >= n * m * d && ignore.len() >= n * m,
             "spatial read: input shape"
         );
-        let mut out = q_init[..n * d].to_vec();
+        let mut out = Buf::from_slice(&q_init[..n * d]);
         // Queries with at least one usable slot among the last Ks.
-        let active: Vec<usize> = (0..n)
+        let active: Buf<usize> = (0..n)
             .filter(|&i| ignore[i * m + m - ks..(i + 1) * m].iter().any(|&b| !b))
             .collect();
         let u = active.len();
@@ -97,8 +98,8 @@ impl SpatialRead {
         }
         let now = &self.time_embedding[ks * d..];
         let past = &self.time_embedding[..ks * d];
-        let with_time = |x: &[f32]| -> Vec<f32> {
-            let mut y = x.to_vec();
+        let with_time = |x: &[f32]| -> Buf<f32> {
+            let mut y = Buf::from_slice(x);
             for row in y.chunks_exact_mut(ks * d) {
                 for (a, b) in row.iter_mut().zip(past) {
                     *a += b;
@@ -109,12 +110,15 @@ impl SpatialRead {
         // Each query's read is independent: chunks of queries, in parallel,
         // bound the working set to `O(chunk·Ks·4D)`.
         let chunk = chunk_size(par, u, 2, MEMORY_CHUNK);
-        let rs = map_chunks(par, u, chunk, |a0, a1, inner| {
-            let c = a1 - a0;
+        // (u, D) residuals of the active queries
+        let mut rs = Buf::<f32>::zeros(u * d);
+        for_each_rows_mut(par, &mut rs, d, chunk, |a0, r_out, inner| {
+            let c = r_out.len() / d;
+            let a1 = a0 + c;
             // (c, Ks, D) memory, (c, Ks) mask, (c, D) queries + γs[Ks]
-            let mut kv = Vec::with_capacity(c * ks * d);
-            let mut mask = Vec::with_capacity(c * ks);
-            let mut q = Vec::with_capacity(c * d);
+            let mut kv = Buf::with_capacity(c * ks * d);
+            let mut mask = Buf::with_capacity(c * ks);
+            let mut q = Buf::with_capacity(c * d);
             for &i in &active[a0..a1] {
                 kv.extend_from_slice(&mem[(i * m + m - ks) * d..(i + 1) * m * d]);
                 mask.extend_from_slice(&ignore[i * m + m - ks..(i + 1) * m]);
@@ -134,9 +138,8 @@ impl SpatialRead {
                 q = block.forward(&q, &k, &kv, c, 1, ks, Some(&mask), inner);
             }
             // (c, D) residual
-            self.query_residual.apply(&q, c, inner)
+            self.query_residual.forward(&q, c, r_out, inner);
         });
-        let rs: Vec<f32> = rs.concat();
         for (a, &i) in active.iter().enumerate() {
             let r = &rs[a * d..(a + 1) * d];
             for (o, x) in out[i * d..(i + 1) * d].iter_mut().zip(r) {

@@ -8,14 +8,15 @@ use crate::layers::linear::Linear;
 use crate::tracker::levels::{HeadDims, Pyramid, concat_rows};
 use crate::weights::{WeightError, Weights};
 use trackon_kernels::Par;
+use trackon_kernels::scratch::Buf;
 
 /// Results of [`VisibilityHead::forward`] for `n` queries.
 #[derive(Clone, Debug, PartialEq)]
 pub struct VisibilityOut {
     /// `(n)` visibility logits `v` (visible when `sigmoid(v) > τ`).
-    pub vis: Vec<f32>,
+    pub vis: Buf<f32>,
     /// `(n)` uncertainty logits `u`.
-    pub unc: Vec<f32>,
+    pub unc: Buf<f32>,
 }
 
 /// The visibility head's layers.
