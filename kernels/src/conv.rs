@@ -9,7 +9,7 @@
 
 use crate::Par;
 use crate::gemm::{MatMut, MatRef, gemm};
-use alloc::vec;
+use crate::scratch::Buf;
 
 /// Geometry of a 2-D convolution.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -106,7 +106,9 @@ fn conv2d_gemm(
         return;
     }
     let band = (IM2COL_BYTES / 4 / (kk * wo).max(1)).clamp(1, ho);
-    let mut col = vec![0.0f32; kk * band * wo];
+    // pooled, contents stale: every element of the band's `kk × ncol` block
+    // is written below before the GEMM reads it
+    let mut col = Buf::<f32>::scratch(kk * band * wo);
     for y0 in (0..ho).step_by(band) {
         let rows = (ho - y0).min(band);
         let ncol = rows * wo;
@@ -265,7 +267,8 @@ pub fn conv_transpose2x2_s2(
     let hw = h * w;
     assert!(x.len() >= cin * hw && weight.len() >= cin * cout * 4 && out.len() >= cout * ho * wo);
     // y (cout·4, h·w) = Wᵀ (cout·4, cin) · x (cin, h·w), row o·4 + 2a + b
-    let mut y = vec![0.0f32; cout * 4 * hw];
+    // pooled, contents stale: the GEMM (beta = 0) overwrites all of it
+    let mut y = Buf::<f32>::scratch(cout * 4 * hw);
     let wt = MatRef {
         data: &weight[..cin * cout * 4],
         rows: cout * 4,

@@ -3,16 +3,20 @@
 //!
 //! Paths: a cache-blocked driver (`blocked`) around an AVX2+FMA 6×16
 //! register tile (chosen at run time) or a portable 4×8 tile (the scalar
-//! path, also under `TRACKON_FORCE_SCALAR=1`); threads split C into column
-//! or row bands under [`Par::Rayon`]. [`gemm_faer`] runs faer's matmul on the
-//! same views (used where it is faster, and as the benchmark baseline);
-//! [`gemm_scalar`] is the naive reference.
+//! path, also under `TRACKON_FORCE_SCALAR=1`); large products on AVX-512
+//! CPUs go to faer's sequential matmul instead. Under [`Par::Rayon`] threads
+//! split C into column or row bands, each computed sequentially, for both
+//! (so that a repeated call allocates nothing: packing scratch comes from
+//! [`crate::scratch`], and faer's own threading, which allocates, is not
+//! used). [`gemm_faer`] is plain faer with its own threading (the benchmark
+//! baseline); [`gemm_scalar`] is the naive reference.
 
 #[cfg(target_arch = "x86_64")]
 mod avx2;
 mod blocked;
 
 use crate::Par;
+use crate::scratch::Buf;
 use blocked::{CPtr, Epilogue, MicroKernel};
 
 /// A read-only strided matrix view: element `(i, j)` is
@@ -119,7 +123,7 @@ pub fn gemm_blocked(alpha: f32, a: MatRef<'_>, b: MatRef<'_>, beta: f32, c: MatM
     #[cfg(target_arch = "x86_64")]
     if crate::cpu::avx2() {
         return split_run(
-            &avx2::Avx2Kernel,
+            &Blocked(avx2::Avx2Kernel),
             alpha,
             &a,
             &b,
@@ -132,7 +136,7 @@ pub fn gemm_blocked(alpha: f32, a: MatRef<'_>, b: MatRef<'_>, beta: f32, c: MatM
         );
     }
     split_run(
-        &blocked::Portable,
+        &Blocked(blocked::Portable),
         alpha,
         &a,
         &b,
@@ -209,32 +213,25 @@ fn gemm_epilogue(
         1
     };
     if prefer_faer(m, n, k) {
-        let rs = c.rs;
-        let cs = c.cs;
-        let data = c.data;
-        faer_matmul(
+        return split_run(&FaerSeq, alpha, a, b, beta, cp, m, n, epi, threads);
+    }
+    #[cfg(target_arch = "x86_64")]
+    if crate::cpu::avx2() {
+        return split_run(
+            &Blocked(avx2::Avx2Kernel),
             alpha,
             a,
             b,
             beta,
-            MatMut {
-                data: &mut *data,
-                rows: m,
-                cols: n,
-                rs,
-                cs,
-            },
-            par,
+            cp,
+            m,
+            n,
+            epi,
+            threads,
         );
-        apply_epilogue(data, m, n, rs, cs, epi);
-        return;
-    }
-    #[cfg(target_arch = "x86_64")]
-    if crate::cpu::avx2() {
-        return split_run(&avx2::Avx2Kernel, alpha, a, b, beta, cp, m, n, epi, threads);
     }
     split_run(
-        &blocked::Portable,
+        &Blocked(blocked::Portable),
         alpha,
         a,
         b,
@@ -258,14 +255,21 @@ fn prefer_faer(m: usize, n: usize, k: usize) -> bool {
 /// Minimum `m·n·k` handed to faer on AVX-512 CPUs.
 const FAER_MIN_FLOPS: usize = 1 << 18;
 
-/// Bias and activation applied after a GEMM that had no fused epilogue.
-fn apply_epilogue(c: &mut [f32], m: usize, n: usize, rs: usize, cs: usize, epi: &Epilogue<'_>) {
+/// Bias and activation applied to an `m × n` block of C after a GEMM that
+/// had no fused epilogue.
+///
+/// # Safety
+/// As [`blocked::gemm_seq`]: `c` addresses every `(i, j)` of the block for
+/// reads and writes, with no other live access; `epi.bias` holds `n` values.
+unsafe fn apply_epilogue(c: CPtr, m: usize, n: usize, epi: &Epilogue<'_>) {
     if epi.bias.is_none() && epi.act == Act::None {
         return;
     }
     for i in 0..m {
-        if cs == 1 {
-            let row = &mut c[i * rs..i * rs + n];
+        if c.cs == 1 {
+            // SAFETY: row i of the block, n contiguous elements (unit column
+            // stride) that only we access.
+            let row = unsafe { core::slice::from_raw_parts_mut(c.offset(i * c.rs).ptr, n) };
             if let Some(b) = epi.bias {
                 for (v, bb) in row.iter_mut().zip(b) {
                     *v += bb;
@@ -278,7 +282,8 @@ fn apply_epilogue(c: &mut [f32], m: usize, n: usize, rs: usize, cs: usize, epi: 
             }
         } else {
             for j in 0..n {
-                let v = &mut c[i * rs + j * cs];
+                // SAFETY: (i, j) is inside the block, accessed only by us.
+                let v = unsafe { &mut *c.offset(i * c.rs + j * c.cs).ptr };
                 if let Some(b) = epi.bias {
                     *v += b[j];
                 }
@@ -292,11 +297,100 @@ fn apply_epilogue(c: &mut [f32], m: usize, n: usize, rs: usize, cs: usize, epi: 
     }
 }
 
-/// Runs the blocked GEMM on `threads` bands of C (columns when C is at least
-/// as wide as tall, rows otherwise), each band sequentially.
+/// A sequential GEMM on one band of C, run by [`split_run`] on each band.
+trait BandGemm: Sync {
+    /// Row bands start at multiples of this many rows.
+    const MR: usize;
+    /// Column bands start at multiples of this many columns.
+    const NR: usize;
+    /// Floats of scratch [`BandGemm::run`] needs for an `m × n × k` band.
+    fn scratch_len(&self, m: usize, n: usize, k: usize) -> usize;
+    /// `C = alpha·A·B + beta·C` then the epilogue, on an `m × n` block
+    /// (`A` is `m × k`, `B` `k × n`); if `beta == 0`, C is not read.
+    /// `scratch` holds at least `scratch_len(m, n, k)` floats of any value.
+    ///
+    /// # Safety
+    /// As [`blocked::gemm_seq`].
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn run(
+        &self,
+        alpha: f32,
+        a: &MatRef<'_>,
+        b: &MatRef<'_>,
+        beta: f32,
+        c: CPtr,
+        m: usize,
+        n: usize,
+        epi: &Epilogue<'_>,
+        scratch: &mut [f32],
+    );
+}
+
+/// Our blocked driver around micro-kernel `K`.
+struct Blocked<K>(K);
+
+impl<K: MicroKernel> BandGemm for Blocked<K> {
+    const MR: usize = K::MR;
+    const NR: usize = K::NR;
+    fn scratch_len(&self, m: usize, n: usize, k: usize) -> usize {
+        blocked::scratch_len::<K>(m, n, k)
+    }
+    unsafe fn run(
+        &self,
+        alpha: f32,
+        a: &MatRef<'_>,
+        b: &MatRef<'_>,
+        beta: f32,
+        c: CPtr,
+        m: usize,
+        n: usize,
+        epi: &Epilogue<'_>,
+        scratch: &mut [f32],
+    ) {
+        // SAFETY: forwarded contract; `K` is only built where its
+        // instruction set was detected.
+        unsafe { blocked::gemm_seq(&self.0, alpha, a, b, beta, c, m, n, epi, scratch) }
+    }
+}
+
+/// faer's sequential matmul, then the epilogue (faer's own threading
+/// allocates per call; bands are split by [`split_run`] instead).
+struct FaerSeq;
+
+impl BandGemm for FaerSeq {
+    const MR: usize = 16;
+    const NR: usize = 16;
+    fn scratch_len(&self, _m: usize, _n: usize, _k: usize) -> usize {
+        0
+    }
+    unsafe fn run(
+        &self,
+        alpha: f32,
+        a: &MatRef<'_>,
+        b: &MatRef<'_>,
+        beta: f32,
+        c: CPtr,
+        m: usize,
+        n: usize,
+        epi: &Epilogue<'_>,
+        _scratch: &mut [f32],
+    ) {
+        // SAFETY: forwarded contract.
+        unsafe {
+            faer_raw(alpha, a, b, beta, c, m, n, faer::Par::Seq);
+            apply_epilogue(c, m, n, epi);
+        }
+    }
+}
+
+/// Runs `g` on `threads` bands of C (columns when C is at least as wide as
+/// tall, rows otherwise), each band sequentially, fanned out with
+/// [`crate::par::run_chunks_mut`] (no heap allocation). The bands' scratch
+/// is one pooled buffer taken here, on the calling thread, so that the
+/// pool sees the same request whatever the threads' timing.
 #[allow(clippy::too_many_arguments)]
-fn split_run<K: MicroKernel>(
-    kern: &K,
+fn split_run<G: BandGemm>(
+    g: &G,
     alpha: f32,
     a: &MatRef<'_>,
     b: &MatRef<'_>,
@@ -308,13 +402,15 @@ fn split_run<K: MicroKernel>(
     threads: usize,
 ) {
     let by_cols = n >= m;
-    let (len, unit) = if by_cols { (n, K::NR) } else { (m, K::MR) };
+    let (len, unit) = if by_cols { (n, G::NR) } else { (m, G::MR) };
     let units = len.div_ceil(unit);
+    let k = a.cols;
     let t = threads.min(units).max(1);
     if t == 1 {
+        let mut scratch = Buf::<f32>::scratch(g.scratch_len(m, n, k));
         // SAFETY: the caller checked that C addresses all m×n elements and
         // holds the only access to them (exclusive borrow of `c.data`).
-        unsafe { blocked::gemm_seq(kern, alpha, a, b, beta, c, m, n, epi) };
+        unsafe { g.run(alpha, a, b, beta, c, m, n, epi, &mut scratch) };
         return;
     }
     let band = |idx: usize| -> (usize, usize) {
@@ -322,7 +418,20 @@ fn split_run<K: MicroKernel>(
         let hi = (units * (idx + 1) / t * unit).min(len);
         (lo, hi)
     };
-    let job = |idx: usize| {
+    let per = (0..t)
+        .map(|idx| {
+            let (lo, hi) = band(idx);
+            let w = hi.saturating_sub(lo);
+            if by_cols {
+                g.scratch_len(m, w, k)
+            } else {
+                g.scratch_len(w, n, k)
+            }
+        })
+        .max()
+        .unwrap_or(0);
+    let mut scratch = Buf::<f32>::scratch(per * t);
+    let job = |idx: usize, scratch: &mut [f32]| {
         let (lo, hi) = band(idx);
         if lo >= hi {
             return;
@@ -342,7 +451,7 @@ fn split_run<K: MicroKernel>(
             };
             // SAFETY: columns [lo, hi) of C; bands are disjoint and C does not
             // overlap itself (checked), so no other job touches them.
-            unsafe { blocked::gemm_seq(kern, alpha, a, &bs, beta, cs, m, hi - lo, &e) };
+            unsafe { g.run(alpha, a, &bs, beta, cs, m, hi - lo, &e, scratch) };
         } else {
             let asub = MatRef {
                 data: &a.data[lo * a.rs..],
@@ -353,33 +462,56 @@ fn split_run<K: MicroKernel>(
             };
             let cs = c.offset(lo * c.rs);
             // SAFETY: rows [lo, hi) of C; disjoint as above.
-            unsafe { blocked::gemm_seq(kern, alpha, &asub, b, beta, cs, hi - lo, n, epi) };
+            unsafe { g.run(alpha, &asub, b, beta, cs, hi - lo, n, epi, scratch) };
         }
     };
-    #[cfg(feature = "rayon")]
-    rayon::scope(|s| {
-        for idx in 1..t {
-            let job = &job;
-            s.spawn(move |_| job(idx));
-        }
-        job(0);
-    });
-    #[cfg(not(feature = "rayon"))]
-    for idx in 0..t {
-        job(idx);
-    }
+    crate::par::run_chunks_mut(t, &mut scratch, per, &job);
 }
 
 /// The same contract as [`gemm`], computed by faer's
-/// `faer::linalg::matmul::matmul` (with its own threading under `par`).
+/// `faer::linalg::matmul::matmul` with faer's own threading under `par`
+/// (the benchmark baseline; unlike the dispatched [`gemm`], faer's parallel
+/// path allocates on each call).
 pub fn gemm_faer(alpha: f32, a: MatRef<'_>, b: MatRef<'_>, beta: f32, c: MatMut<'_>, par: Par) {
     check_shapes(&a, &b, &c);
-    faer_matmul(alpha, &a, &b, beta, c, par);
+    let (m, n) = (c.rows, c.cols);
+    if m == 0 || n == 0 {
+        return;
+    }
+    let fpar = match par.threads() {
+        #[cfg(feature = "rayon")]
+        t if t > 1 => faer::Par::Rayon(
+            core::num::NonZeroUsize::new(t).unwrap_or(core::num::NonZeroUsize::MIN),
+        ),
+        _ => faer::Par::Seq,
+    };
+    let cp = CPtr {
+        ptr: c.data.as_mut_ptr(),
+        rs: c.rs,
+        cs: c.cs,
+    };
+    // SAFETY: check_shapes verified that C addresses all m×n elements, and
+    // `c.data` is borrowed exclusively.
+    unsafe { faer_raw(alpha, &a, &b, beta, cp, m, n, fpar) };
 }
 
-/// faer's matmul on checked views.
-fn faer_matmul(alpha: f32, a: &MatRef<'_>, b: &MatRef<'_>, beta: f32, c: MatMut<'_>, par: Par) {
-    let (m, n, k) = (c.rows, c.cols, a.cols);
+/// faer's matmul `C = alpha·A·B + beta·C` on an `m × n` block of C
+/// (`A` is `m × k`, `B` `k × n`, views checked by the caller).
+///
+/// # Safety
+/// As [`blocked::gemm_seq`]; the views of `a` and `b` lie in their slices.
+#[allow(clippy::too_many_arguments)]
+unsafe fn faer_raw(
+    alpha: f32,
+    a: &MatRef<'_>,
+    b: &MatRef<'_>,
+    beta: f32,
+    c: CPtr,
+    m: usize,
+    n: usize,
+    fpar: faer::Par,
+) {
+    let k = a.cols;
     if m == 0 || n == 0 {
         return;
     }
@@ -389,22 +521,16 @@ fn faer_matmul(alpha: f32, a: &MatRef<'_>, b: &MatRef<'_>, beta: f32, c: MatMut<
         if beta != 1.0 {
             for i in 0..m {
                 for j in 0..n {
-                    c.data[i * c.rs + j * c.cs] *= beta;
+                    // SAFETY: (i, j) is inside the block, accessed only by us.
+                    unsafe { *c.offset(i * c.rs + j * c.cs).ptr *= beta };
                 }
             }
         }
         faer::Accum::Add
     };
-    let fpar = match par.threads() {
-        #[cfg(feature = "rayon")]
-        t if t > 1 => faer::Par::Rayon(
-            core::num::NonZeroUsize::new(t).unwrap_or(core::num::NonZeroUsize::MIN),
-        ),
-        _ => faer::Par::Seq,
-    };
-    // SAFETY: check_shapes verified that every element of each view lies in
-    // its slice; `c` is borrowed exclusively and A, B only read; strides fit
-    // isize because the slices do.
+    // SAFETY: the caller checked that every element of the A and B views lies
+    // in its slice (A and B are only read) and gave us exclusive access to the
+    // m×n block of C; strides fit isize because the allocations do.
     unsafe {
         let fa = faer::MatRef::<f32>::from_raw_parts(
             a.data.as_ptr(),
@@ -420,13 +546,7 @@ fn faer_matmul(alpha: f32, a: &MatRef<'_>, b: &MatRef<'_>, beta: f32, c: MatMut<
             b.rs as isize,
             b.cs as isize,
         );
-        let fc = faer::MatMut::<f32>::from_raw_parts_mut(
-            c.data.as_mut_ptr(),
-            m,
-            n,
-            c.rs as isize,
-            c.cs as isize,
-        );
+        let fc = faer::MatMut::<f32>::from_raw_parts_mut(c.ptr, m, n, c.rs as isize, c.cs as isize);
         faer::linalg::matmul::matmul(fc, accum, fa, fb, alpha, fpar);
     }
 }

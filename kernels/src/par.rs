@@ -51,6 +51,48 @@ pub fn run_indexed(n: usize, job: &(dyn Fn(usize) + Sync)) {
     split(0, n, job);
 }
 
+/// Calls `job(i, chunk)` for every `i` in `0..n`, `chunk` being the `i`-th
+/// run of `len` elements of `data` (so that each job owns its own slice of a
+/// scratch buffer taken once by the caller), spread like [`run_indexed`]
+/// (no heap allocation). Panics if `data` holds fewer than `n · len`.
+pub fn run_chunks_mut<T: Send>(
+    n: usize,
+    data: &mut [T],
+    len: usize,
+    job: &(dyn Fn(usize, &mut [T]) + Sync),
+) {
+    fn split<T: Send>(
+        lo: usize,
+        hi: usize,
+        data: &mut [T],
+        len: usize,
+        job: &(dyn Fn(usize, &mut [T]) + Sync),
+    ) {
+        match hi - lo {
+            0 => {}
+            1 => job(lo, data),
+            cnt => {
+                let mid = lo + cnt / 2;
+                let (l, r) = data.split_at_mut((mid - lo) * len);
+                #[cfg(feature = "rayon")]
+                rayon::join(
+                    || split(lo, mid, l, len, job),
+                    || split(mid, hi, r, len, job),
+                );
+                #[cfg(not(feature = "rayon"))]
+                {
+                    split(lo, mid, l, len, job);
+                    split(mid, hi, r, len, job);
+                }
+            }
+        }
+    }
+    let total = n
+        .checked_mul(len)
+        .expect("run_chunks_mut: n · len overflows");
+    split(0, n, &mut data[..total], len, job);
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -67,6 +109,21 @@ mod tests {
                 hits.iter().all(|h| h.load(Ordering::Relaxed) == 1),
                 "n = {n}"
             );
+        }
+    }
+
+    #[test]
+    fn run_chunks_mut_hands_each_job_its_chunk() {
+        for (n, len) in [(0usize, 3usize), (1, 4), (3, 0), (5, 3), (16, 2)] {
+            let mut data = alloc::vec![0usize; n * len + 1];
+            run_chunks_mut(n, &mut data, len, &|i, c| {
+                assert_eq!(c.len(), len);
+                c.fill(i + 1);
+            });
+            for (j, &v) in data[..n * len].iter().enumerate() {
+                assert_eq!(v, j / len + 1, "n = {n}, len = {len}");
+            }
+            assert_eq!(data[n * len], 0, "past n · len untouched");
         }
     }
 }

@@ -3,9 +3,10 @@
 //! another) stops touching the heap once the pool holds its working set.
 //!
 //! [`Buf<T>`] is a `Vec<T>` taken from the pool ([`Buf::zeros`],
-//! [`Buf::with_capacity`], [`Buf::from_slice`]) and given back when it is
-//! dropped. A request for `n` elements is served by the smallest free buffer
-//! whose capacity is at least `n` and at most `2n + 1024` (so that a small
+//! [`Buf::with_capacity`], [`Buf::from_slice`], [`Buf::scratch`]) and given
+//! back when it is dropped. A request for `n` elements is served by the
+//! smallest free buffer whose capacity is at least `n` and at most
+//! `2n + 1024` (so that a small
 //! request never pins a large buffer); otherwise a buffer of exactly `n` is
 //! allocated, and it joins the pool when dropped. With the same sequence of
 //! requests, the second pass therefore allocates nothing; with threads the
@@ -60,8 +61,9 @@ impl<T> Pool<T> {
         self.free.lock().unwrap_or_else(|e| e.into_inner())
     }
 
-    /// An empty vector with capacity of at least `n`.
-    fn take(&self, n: usize) -> Vec<T> {
+    /// A vector with capacity of at least `n`: empty, or with `keep` as
+    /// its last user left it (initialised values).
+    fn take(&self, n: usize, keep: bool) -> Vec<T> {
         if n == 0 {
             return Vec::new();
         }
@@ -69,7 +71,9 @@ impl<T> Pool<T> {
         let i = free.partition_point(|v| v.capacity() < n);
         if i < free.len() && free[i].capacity() <= 2 * n + 1024 {
             let mut v = free.remove(i);
-            v.clear();
+            if !keep {
+                v.clear();
+            }
             return v;
         }
         drop(free);
@@ -97,7 +101,7 @@ impl<T> Pool<T> {
 
 #[cfg(not(feature = "std"))]
 impl<T> Pool<T> {
-    fn take(&self, n: usize) -> Vec<T> {
+    fn take(&self, n: usize, _keep: bool) -> Vec<T> {
         Vec::with_capacity(n)
     }
 
@@ -154,8 +158,21 @@ impl<T: Pooled> Buf<T> {
     /// An empty buffer with capacity for at least `n` elements.
     pub fn with_capacity(n: usize) -> Self {
         Self {
-            v: T::pool().take(n),
+            v: T::pool().take(n, false),
         }
+    }
+
+    /// `n` elements of unspecified value: what the recycled buffer's last
+    /// user left there, `T::default()` beyond what it held. For scratch that
+    /// is written before it is read; saves the fill of [`Buf::zeros`].
+    pub fn scratch(n: usize) -> Self {
+        let mut v = T::pool().take(n, true);
+        if v.len() >= n {
+            v.truncate(n);
+        } else {
+            v.resize(n, T::default());
+        }
+        Self { v }
     }
 
     /// `n` copies of `T::default()` (zeros).
@@ -249,20 +266,20 @@ mod tests {
     fn pool_serves_best_fit_within_twice() {
         // A private pool: the global ones are shared with parallel tests.
         let pool = Pool::<u32>::new();
-        let a = pool.take(5000);
+        let a = pool.take(5000, false);
         let p = a.as_ptr();
         pool.give(a);
-        let b = pool.take(4000);
+        let b = pool.take(4000, false);
         assert_eq!(b.as_ptr(), p, "a free buffer within 2x is reused");
         assert!(b.is_empty() && b.capacity() >= 4000);
-        let c = pool.take(10);
+        let c = pool.take(10, false);
         assert_ne!(c.as_ptr(), p, "a small request does not pin a large buffer");
         pool.give(b);
         pool.give(c);
         assert_eq!(pool.retained_bytes(), 4 * (5000 + 10));
         // The 10-element buffer serves a request of 8, the large one 3000.
-        assert_eq!(pool.take(8).capacity(), 10);
-        let big = pool.take(3000);
+        assert_eq!(pool.take(8, false).capacity(), 10);
+        let big = pool.take(3000, false);
         assert_eq!(big.as_ptr(), p);
         pool.give(big);
         pool.release();
@@ -285,5 +302,23 @@ mod tests {
         assert_eq!(e.clone(), e);
         assert_eq!(Vec::from(d), alloc::vec![1, 2, 3]);
         assert_eq!(Buf::<f32>::filled(2, 1.5)[..], [1.5, 1.5]);
+        let s = Buf::<u8>::scratch(300);
+        assert_eq!(s.len(), 300);
+    }
+
+    #[cfg(feature = "std")]
+    #[test]
+    fn take_keep_leaves_contents() {
+        let pool = Pool::<u32>::new();
+        let mut a = pool.take(100, false);
+        a.extend(0..100);
+        let p = a.as_ptr();
+        pool.give(a);
+        let b = pool.take(60, true);
+        assert_eq!(b.as_ptr(), p);
+        assert_eq!(b.len(), 100, "kept as the last user left it");
+        assert!(b.iter().copied().eq(0..100));
+        pool.give(b);
+        assert!(pool.take(60, false).is_empty());
     }
 }

@@ -6,8 +6,6 @@
 //! ([`MicroKernel`]): an AVX2+FMA 6×16 tile or a portable 4×8 tile.
 
 use super::{Act, MatRef};
-use alloc::vec;
-use alloc::vec::Vec;
 
 /// Depth of one packed block (the `k` extent held in L1 per panel).
 pub(crate) const KC: usize = 256;
@@ -15,11 +13,6 @@ pub(crate) const KC: usize = 256;
 pub(crate) const MC: usize = 144;
 /// Columns of B packed per block.
 pub(crate) const NC: usize = 3072;
-
-/// A 32-byte aligned group of 8 floats, so packed panels start aligned.
-#[derive(Clone, Copy, Default)]
-#[repr(C, align(32))]
-pub(crate) struct F8(pub [f32; 8]);
 
 /// What happens to a finished element of C after `alpha·AB + beta·C`.
 #[derive(Clone, Copy, Debug)]
@@ -222,9 +215,31 @@ fn pack_b(b: &MatRef<'_>, p0: usize, kc: usize, j0: usize, nc: usize, nr: usize,
     }
 }
 
+/// Block sizes of an `m × n × k` product with an `mr × nr` tile:
+/// `(kc_max, mc_max, nc_max)`, balanced (k = 384 runs as 2 × 192 rather
+/// than 256 + 128).
+fn blocks(m: usize, n: usize, k: usize, mr: usize, nr: usize) -> (usize, usize, usize) {
+    let kc_max = k.div_ceil(k.div_ceil(KC));
+    let nc_max = n.div_ceil(n.div_ceil(NC)).div_ceil(nr) * nr;
+    let mc_max = m.div_ceil(m.div_ceil(MC)).div_ceil(mr) * mr;
+    (kc_max, mc_max, nc_max)
+}
+
+/// Floats of packing scratch [`gemm_seq`] needs for an `m × n × k` product
+/// with micro-kernel `K` (packed B, 8 spare floats to align it, packed A).
+pub(crate) fn scratch_len<K: MicroKernel>(m: usize, n: usize, k: usize) -> usize {
+    if m == 0 || n == 0 || k == 0 {
+        return 0;
+    }
+    let (kc_max, mc_max, nc_max) = blocks(m, n, k, K::MR, K::NR);
+    kc_max * nc_max + 8 + kc_max * mc_max
+}
+
 /// Sequential blocked GEMM on an `m × n` block of C:
 /// `C = alpha·A·B + beta·C`, then the epilogue. `A` is `m × k`, `B` `k × n`.
-/// If `beta == 0`, C is not read.
+/// If `beta == 0`, C is not read. `scratch` holds at least
+/// [`scratch_len`]`::<K>(m, n, k)` floats of any value (the packed panels;
+/// taken by the caller, so that threads do not race for pool buffers).
 ///
 /// # Safety
 /// `c` must address every `(i, j)`, `i < m`, `j < n`, for reads and writes,
@@ -241,6 +256,7 @@ pub(crate) unsafe fn gemm_seq<K: MicroKernel>(
     m: usize,
     n: usize,
     epi: &Epilogue<'_>,
+    scratch: &mut [f32],
 ) {
     let k = a.cols;
     let (mr, nr) = (K::MR, K::NR);
@@ -260,12 +276,18 @@ pub(crate) unsafe fn gemm_seq<K: MicroKernel>(
         }
         return;
     }
-    // balanced blocks: k = 384 runs as 2 × 192 rather than 256 + 128
-    let kc_max = k.div_ceil(k.div_ceil(KC));
-    let nc_max = n.div_ceil(n.div_ceil(NC)).div_ceil(nr) * nr;
-    let mc_max = m.div_ceil(m.div_ceil(MC)).div_ceil(mr) * mr;
-    let mut bpack: Vec<F8> = vec![F8::default(); (kc_max * nc_max).div_ceil(8)];
-    let mut apack: Vec<f32> = vec![0.0; kc_max * mc_max];
+    let (kc_max, mc_max, nc_max) = blocks(m, n, k, mr, nr);
+    // Packing scratch, contents stale: pack_a / pack_b write every element
+    // the micro-kernel then reads. B panels start 32-byte aligned: 8 spare
+    // floats let the packed block start at the first aligned one.
+    let blen = kc_max * nc_max;
+    assert!(
+        scratch.len() >= blen + 8 + kc_max * mc_max,
+        "gemm: scratch too short"
+    );
+    let (bbuf, apack) = scratch.split_at_mut(blen + 8);
+    let boff = ((bbuf.as_ptr() as usize).wrapping_neg() & 31) / 4;
+    let bpack = &mut bbuf[boff..boff + blen];
     let mut tmp = [0.0f32; 128];
     debug_assert!(mr * nr <= tmp.len());
     let gelu = epi.act == Act::Gelu;
@@ -278,21 +300,13 @@ pub(crate) unsafe fn gemm_seq<K: MicroKernel>(
             let first = pc == 0;
             let last = pc + kc == k;
             let beta_eff = if first { beta } else { 1.0 };
-            {
-                // SAFETY: F8 is 8 plain f32s with no padding, so the buffer is
-                // a valid, exclusively borrowed f32 slice of 8× its length.
-                let bflat: &mut [f32] = unsafe {
-                    core::slice::from_raw_parts_mut(
-                        bpack.as_mut_ptr().cast::<f32>(),
-                        bpack.len() * 8,
-                    )
-                };
-                pack_b(b, pc, kc, jc, nc, nr, bflat);
-            }
-            let bptr = bpack.as_ptr().cast::<f32>();
+            pack_b(b, pc, kc, jc, nc, nr, bpack);
+            // 32-byte aligned (boff above); panels are nr·kc floats, nr a
+            // multiple of 8, so each panel starts aligned too.
+            let bptr = bpack.as_ptr();
             for ic in (0..m).step_by(mc_max) {
                 let mc = (m - ic).min(mc_max);
-                pack_a(a, ic, mc, pc, kc, mr, &mut apack);
+                pack_a(a, ic, mc, pc, kc, mr, apack);
                 for jr in (0..nc).step_by(nr) {
                     let cols = (nc - jr).min(nr);
                     let j = jc + jr;

@@ -3,7 +3,7 @@
 //! 32-channel block of the head is accumulated in four ymm registers.
 
 use super::Level;
-use alloc::vec::Vec;
+use crate::scratch::Buf;
 use core::arch::x86_64::*;
 
 /// As [`super::msda_sample`] (same arguments and contract).
@@ -30,19 +30,29 @@ pub(crate) unsafe fn msda_sample(
     // `value`, weight), head `hd` owning `taps[ends[hd-1]..ends[hd]]`. Two
     // buffers: the next query's taps are formed (and their rows prefetched)
     // before the current query is accumulated, hiding the gather latency.
-    let mut taps: [Vec<(usize, f32)>; 2] =
-        [Vec::with_capacity(heads * nl * points * 4), Vec::new()];
-    taps[1].reserve(heads * nl * points * 4);
-    let mut ends = [alloc::vec![0usize; heads], alloc::vec![0usize; heads]];
-    // per item (level, point) of one head: level width, height, start row
+    // Pooled scratch with room for every tap (4 per item), so pushes never
+    // reallocate.
     let per_head = nl * points;
-    let item_lv: Vec<Level> = (0..per_head).map(|k| levels[k / points]).collect();
-    let form = |q: usize, taps: &mut Vec<(usize, f32)>, ends: &mut [usize]| {
+    let cap = heads * per_head * 4;
+    let mut taps = [Taps::with_capacity(cap), Taps::with_capacity(cap)];
+    let mut ends = [Buf::<usize>::zeros(heads), Buf::<usize>::zeros(heads)];
+    // item k (level k / points, point k % points) of a head
+    let form = |q: usize, taps: &mut Taps, ends: &mut [usize]| {
         taps.clear();
         for (hd, end) in ends.iter_mut().enumerate() {
             let base = (q * heads + hd) * per_head;
             let mut k = 0;
             while k + 8 <= per_head {
+                // levels of items k..k + 8 (one division per group)
+                let (mut l, mut r) = (k / points, k % points);
+                let mut lv = [levels[l]; 8];
+                for v in &mut lv {
+                    *v = levels[l];
+                    r += 1;
+                    if r == points {
+                        (l, r) = (l + 1, 0);
+                    }
+                }
                 // SAFETY: items base + k .. base + k + 8 exist in loc / attn
                 // (bounds checked on the slices inside).
                 unsafe {
@@ -51,7 +61,7 @@ pub(crate) unsafe fn msda_sample(
                         ld,
                         hd * dh,
                         dh,
-                        &item_lv[k..k + 8],
+                        lv,
                         &loc[2 * (base + k)..2 * (base + k + 8)],
                         &attn[base + k..base + k + 8],
                         taps,
@@ -59,7 +69,8 @@ pub(crate) unsafe fn msda_sample(
                 };
                 k += 8;
             }
-            for (kk, &lv) in item_lv.iter().enumerate().skip(k) {
+            for kk in k..per_head {
+                let lv = levels[kk / points];
                 let i = base + kk;
                 let gx = 2.0 * loc[2 * i] - 1.0;
                 let gy = 2.0 * loc[2 * i + 1] - 1.0;
@@ -101,12 +112,13 @@ pub(crate) unsafe fn msda_sample(
         }
         for hd in 0..heads {
             let lo = if hd == 0 { 0 } else { ends[cur][hd - 1] };
-            let taps = &taps[cur][lo..ends[cur][hd]];
+            let hi = ends[cur][hd];
+            let (offs, wts) = (&taps[cur].off[lo..hi], &taps[cur].w[lo..hi]);
             let o = &mut out[q * ld + hd * dh..q * ld + (hd + 1) * dh];
             let mut d0 = 0;
             while d0 + 32 <= dh {
                 let mut acc = [_mm256_setzero_ps(); 4];
-                for &(off, w) in taps {
+                for (&off, &w) in offs.iter().zip(wts) {
                     let wv = _mm256_set1_ps(w);
                     for (x, a) in acc.iter_mut().enumerate() {
                         // SAFETY: off + dh ≤ value.len() (asserted) and
@@ -126,7 +138,7 @@ pub(crate) unsafe fn msda_sample(
             }
             while d0 + 8 <= dh {
                 let mut a = _mm256_setzero_ps();
-                for &(off, w) in taps {
+                for (&off, &w) in offs.iter().zip(wts) {
                     // SAFETY: off + dh ≤ value.len(), d0 + 8 ≤ dh.
                     a = _mm256_fmadd_ps(
                         _mm256_set1_ps(w),
@@ -140,7 +152,7 @@ pub(crate) unsafe fn msda_sample(
             }
             for (d, od) in o.iter_mut().enumerate().skip(d0) {
                 let mut t = 0.0;
-                for &(off, w) in taps {
+                for (&off, &w) in offs.iter().zip(wts) {
                     t += w * value[off + d];
                 }
                 *od = t;
@@ -149,10 +161,35 @@ pub(crate) unsafe fn msda_sample(
     }
 }
 
+/// Taps as two parallel pooled lists: offset of the tap's head block in
+/// `value`, and weight.
+struct Taps {
+    off: Buf<usize>,
+    w: Buf<f32>,
+}
+
+impl Taps {
+    fn with_capacity(n: usize) -> Self {
+        Self {
+            off: Buf::with_capacity(n),
+            w: Buf::with_capacity(n),
+        }
+    }
+
+    fn clear(&mut self) {
+        self.off.clear();
+        self.w.clear();
+    }
+
+    fn len(&self) -> usize {
+        self.off.len()
+    }
+}
+
 /// Records a tap (offset, weight) and prefetches its row.
 #[inline]
 #[target_feature(enable = "avx2,fma")]
-fn push_tap(value: &[f32], off: usize, dh: usize, w: f32, taps: &mut Vec<(usize, f32)>) {
+fn push_tap(value: &[f32], off: usize, dh: usize, w: f32, taps: &mut Taps) {
     assert!(off + dh <= value.len(), "msda_sample: tap outside value");
     // SAFETY: off + dh ≤ value.len(); prefetching never faults.
     unsafe {
@@ -162,7 +199,8 @@ fn push_tap(value: &[f32], off: usize, dh: usize, w: f32, taps: &mut Vec<(usize,
             _mm_prefetch::<_MM_HINT_T0>(ptr.add(64));
         }
     }
-    taps.push((off, w));
+    taps.off.push(off);
+    taps.w.push(w);
 }
 
 /// Bilinear taps of 8 consecutive (level, point) items of one head, formed
@@ -170,8 +208,7 @@ fn push_tap(value: &[f32], off: usize, dh: usize, w: f32, taps: &mut Vec<(usize,
 /// (no contraction), pushing only the in-range taps.
 ///
 /// # Safety
-/// AVX2+FMA must be available; `lv.len() == 8`, `loc.len() == 16`,
-/// `attn.len() == 8`.
+/// AVX2+FMA must be available; `loc.len() == 16`, `attn.len() == 8`.
 #[target_feature(enable = "avx2,fma")]
 #[allow(clippy::too_many_arguments)]
 unsafe fn form8(
@@ -179,12 +216,12 @@ unsafe fn form8(
     ld: usize,
     c0: usize,
     dh: usize,
-    lv: &[Level],
+    lv: [Level; 8],
     loc: &[f32],
     attn: &[f32],
-    taps: &mut Vec<(usize, f32)>,
+    taps: &mut Taps,
 ) {
-    assert!(lv.len() == 8 && loc.len() == 16 && attn.len() == 8);
+    assert!(loc.len() == 16 && attn.len() == 8);
     let wf: [f32; 8] = core::array::from_fn(|k| lv[k].w as f32);
     let hf: [f32; 8] = core::array::from_fn(|k| lv[k].h as f32);
     // SAFETY: the arrays and slices hold 8 / 16 floats (asserted).

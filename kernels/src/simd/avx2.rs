@@ -352,21 +352,35 @@ pub(crate) fn softmax_rows(x: &mut [f32], n: usize) {
     }
 }
 
-/// LayerNorm of each row of `d` values (biased variance), `x` → `out`
-/// (`out` may be `x` itself through [`layer_norm_inplace`]).
+/// LayerNorm of one row of `d` values (biased variance), `x` → `out`;
+/// `out` may be `x` itself (each element is read before it is written, and
+/// only the final pass writes).
+///
+/// # Safety
+/// AVX2+FMA must be available; `x` must address `d` readable floats and
+/// `out` `d` writable floats (the same ones, or disjoint ones, with no other
+/// live access); `gamma` and `beta` hold at least `d` values.
 #[target_feature(enable = "avx2,fma")]
-fn layer_norm_row(x: &[f32], out: &mut [f32], gamma: &[f32], beta: &[f32], eps: f32) {
-    let d = x.len();
+unsafe fn layer_norm_row(
+    x: *const f32,
+    out: *mut f32,
+    d: usize,
+    gamma: &[f32],
+    beta: &[f32],
+    eps: f32,
+) {
+    assert!(gamma.len() >= d && beta.len() >= d);
     let mut vs = _mm256_setzero_ps();
     let mut i = 0;
     while i + 8 <= d {
         // SAFETY: i + 8 ≤ d.
-        vs = _mm256_add_ps(vs, unsafe { _mm256_loadu_ps(x.as_ptr().add(i)) });
+        vs = _mm256_add_ps(vs, unsafe { _mm256_loadu_ps(x.add(i)) });
         i += 8;
     }
     let mut s = hsum(vs);
-    for &v in &x[i..] {
-        s += v;
+    for j in i..d {
+        // SAFETY: j < d.
+        s += unsafe { *x.add(j) };
     }
     let mean = s / d as f32;
     let vmean = _mm256_set1_ps(mean);
@@ -374,35 +388,36 @@ fn layer_norm_row(x: &[f32], out: &mut [f32], gamma: &[f32], beta: &[f32], eps: 
     i = 0;
     while i + 8 <= d {
         // SAFETY: i + 8 ≤ d.
-        let c = _mm256_sub_ps(unsafe { _mm256_loadu_ps(x.as_ptr().add(i)) }, vmean);
+        let c = _mm256_sub_ps(unsafe { _mm256_loadu_ps(x.add(i)) }, vmean);
         vv = _mm256_fmadd_ps(c, c, vv);
         i += 8;
     }
     let mut var = hsum(vv);
-    for &v in &x[i..] {
+    for j in i..d {
+        // SAFETY: j < d.
+        let v = unsafe { *x.add(j) };
         var += (v - mean) * (v - mean);
     }
     let inv = 1.0 / libm::sqrtf(var / d as f32 + eps);
     let vinv = _mm256_set1_ps(inv);
     i = 0;
     while i + 8 <= d {
-        // SAFETY: i + 8 ≤ d = out.len() = gamma.len() = beta.len() (checked by caller).
+        // SAFETY: i + 8 ≤ d ≤ gamma.len(), beta.len() (asserted); lanes
+        // i..i + 8 of x are loaded before the same lanes of out are stored.
         unsafe {
-            let c = _mm256_mul_ps(
-                _mm256_sub_ps(_mm256_loadu_ps(x.as_ptr().add(i)), vmean),
-                vinv,
-            );
+            let c = _mm256_mul_ps(_mm256_sub_ps(_mm256_loadu_ps(x.add(i)), vmean), vinv);
             let r = _mm256_fmadd_ps(
                 c,
                 _mm256_loadu_ps(gamma.as_ptr().add(i)),
                 _mm256_loadu_ps(beta.as_ptr().add(i)),
             );
-            _mm256_storeu_ps(out.as_mut_ptr().add(i), r);
+            _mm256_storeu_ps(out.add(i), r);
         }
         i += 8;
     }
     for j in i..d {
-        out[j] = (x[j] - mean) * inv * gamma[j] + beta[j];
+        // SAFETY: j < d; x[j] is read before out[j] is written.
+        unsafe { *out.add(j) = (*x.add(j) - mean) * inv * gamma[j] + beta[j] };
     }
 }
 
@@ -418,7 +433,9 @@ pub(crate) fn layer_norm_to(
 ) {
     let (g, b) = (&gamma[..d], &beta[..d]);
     for (xr, or) in x.chunks_exact(d).zip(out.chunks_exact_mut(d)) {
-        layer_norm_row(xr, or, g, b, eps);
+        // SAFETY: AVX2+FMA (this function's contract); two distinct rows of
+        // d floats, `or` borrowed exclusively.
+        unsafe { layer_norm_row(xr.as_ptr(), or.as_mut_ptr(), d, g, b, eps) };
     }
 }
 
@@ -426,9 +443,10 @@ pub(crate) fn layer_norm_to(
 #[target_feature(enable = "avx2,fma")]
 pub(crate) fn layer_norm_inplace(x: &mut [f32], d: usize, gamma: &[f32], beta: &[f32], eps: f32) {
     let (g, b) = (&gamma[..d], &beta[..d]);
-    let mut tmp = alloc::vec![0.0f32; d];
     for row in x.chunks_exact_mut(d) {
-        tmp.copy_from_slice(row);
-        layer_norm_row(&tmp, row, g, b, eps);
+        let p = row.as_mut_ptr();
+        // SAFETY: AVX2+FMA (this function's contract); one exclusively
+        // borrowed row of d floats, read and written in place.
+        unsafe { layer_norm_row(p, p, d, g, b, eps) };
     }
 }
