@@ -1,7 +1,8 @@
-//! Attention: 405 queries × 12288 keys (256 wide, 8 heads; the query
-//! decoder's cross-attention) and 405 sequences of 49 tokens (the rerank
-//! blocks' shape), ours (flash / AVX2) vs the scalar twin; FLOPs = 4·nq·nk·D
-//! per sequence.
+//! Attention: 405 queries × 12288 keys (256 wide, 8 heads of 32; the query
+//! decoder's cross-attention), 405 sequences of 49 tokens (the rerank
+//! blocks' shape, 8 heads of 32) and the ViT self-attention (973 × 973, 384
+//! wide, 6 heads of 64), ours (flash / AVX2) vs the scalar twin; FLOPs =
+//! 4·nq·nk·D per sequence. Filter with e.g. `-- 405x12288` or `-- ours/t1`.
 
 use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
 use std::time::Duration;
@@ -14,12 +15,12 @@ fn bench(c: &mut Criterion) {
     g.sample_size(10)
         .warm_up_time(Duration::from_millis(500))
         .measurement_time(Duration::from_secs(3));
-    let (heads, dh) = (8, 32);
-    let d = heads * dh;
-    for (name, batch, nq, nk) in [
-        ("405x12288", 1usize, 405usize, 12288usize),
-        ("405x(49x49)", 405, 49, 49),
+    for (name, batch, nq, nk, heads, dh) in [
+        ("405x12288", 1usize, 405usize, 12288usize, 8usize, 32usize),
+        ("405x(49x49)", 405, 49, 49, 8, 32),
+        ("vit973x973", 1, 973, 973, 6, 64),
     ] {
+        let d = heads * dh;
         let q = rand_vec(batch * nq * d, 1);
         let k = rand_vec(batch * nk * d, 2);
         let v = rand_vec(batch * nk * d, 3);
@@ -42,9 +43,12 @@ fn bench(c: &mut Criterion) {
                 b.iter(|| attention(&q, &k, &v, None, &s, &mut out, par))
             });
         }
-        g.bench_function(BenchmarkId::new("scalar/t1", name), |b| {
-            b.iter(|| attention_scalar(&q, &k, &v, None, &s, &mut out))
-        });
+        // the scalar twin on the long case takes seconds per call
+        if batch * nq * nk * d <= 405 * 3000 * 256 {
+            g.bench_function(BenchmarkId::new("scalar/t1", name), |b| {
+                b.iter(|| attention_scalar(&q, &k, &v, None, &s, &mut out))
+            });
+        }
     }
     g.finish();
 }

@@ -1,10 +1,14 @@
 //! Multi-head scaled dot-product attention on projected q, k, v.
 //!
-//! Paths: AVX2+FMA tiled online softmax (`flash`: K tiles transposed once,
-//! running max and sum, `O(nq·dh + KB·dh)` memory) used for every shape, from
+//! Paths: AVX2+FMA tiled online softmax (`flash`: K and V tiles packed once
+//! per (batch, head), 6-query × 16-key register tiles for `q·Kᵀ` and
+//! 6-query × 16-column tiles for `P·V`, one max / rescale per query and key
+//! tile, `O(nq·dh + KB·dh)` memory) used for every shape and head width, from
 //! 405 queries × 12288 keys to thousands of 49-token sequences; work is split
 //! over (batch, head, query block) jobs under [`Par::Rayon`]. The scalar
-//! twin [`attention_scalar`] is the portable path.
+//! twin [`attention_scalar`] is the portable path. Working memory comes
+//! from the [`crate::scratch`] pool, so repeated calls with the same shapes
+//! make no heap allocation.
 
 #[cfg(target_arch = "x86_64")]
 mod flash;
@@ -139,8 +143,9 @@ fn attention_avx2(
     run_jobs(jobs, threads, &scratch, &job);
 }
 
-/// Runs `job(0..jobs)` on up to `threads` threads (contiguous ranges), each
-/// worker with one scratch from `scratch()` reused for all its jobs.
+/// Runs `job(0..jobs)` on up to `threads` workers (contiguous ranges, fanned
+/// out by [`crate::par::run_indexed`], which does not allocate), each worker
+/// with one scratch from `scratch()` (pool buffers) reused for all its jobs.
 #[cfg(target_arch = "x86_64")]
 fn run_jobs<S>(
     jobs: usize,
@@ -148,25 +153,16 @@ fn run_jobs<S>(
     scratch: &(dyn Fn() -> S + Sync),
     job: &(dyn Fn(usize, &mut S) + Sync),
 ) {
-    let range = |lo: usize, hi: usize| {
-        let mut sc = scratch();
-        (lo..hi).for_each(|i| job(i, &mut sc));
-    };
     let t = threads.min(jobs).max(1);
+    let range = |w: usize| {
+        let mut sc = scratch();
+        (jobs * w / t..jobs * (w + 1) / t).for_each(|i| job(i, &mut sc));
+    };
     if t == 1 {
-        range(0, jobs);
-        return;
+        range(0);
+    } else {
+        crate::par::run_indexed(t, &range);
     }
-    #[cfg(feature = "rayon")]
-    rayon::scope(|sc| {
-        let range = &range;
-        for w in 1..t {
-            sc.spawn(move |_| range(jobs * w / t, jobs * (w + 1) / t));
-        }
-        range(0, jobs / t);
-    });
-    #[cfg(not(feature = "rayon"))]
-    range(0, jobs);
 }
 
 /// Portable reference attention (same contract as [`attention`]).
@@ -178,7 +174,7 @@ pub fn attention_scalar(
     s: &AttnShape,
     out: &mut [f32],
 ) {
-    let mut scores = alloc::vec![0.0f32; s.nk];
+    let mut scores = crate::scratch::Buf::<f32>::zeros(s.nk);
     for b in 0..s.batch {
         let mask = key_mask.map(|m| &m[b * s.nk..(b + 1) * s.nk]);
         for h in 0..s.heads {

@@ -476,8 +476,14 @@ fn attention_matches_scalar() {
         (1, 33, 1023),
         (40, 49, 49),
         (5, 1, 7),
+        // key tile of 128 plus a last 8-wide / 16-wide block, queries not a
+        // multiple of the 6-query register tile
+        (2, 13, 136),
+        (1, 6, 129),
+        (1, 12, 24),
+        (2, 97, 300),
     ] {
-        for (heads, dh) in [(1, 8), (8, 32), (4, 8), (2, 7), (3, 40)] {
+        for (heads, dh) in [(1, 8), (8, 32), (4, 8), (2, 7), (3, 40), (2, 64), (1, 16)] {
             for masked in [false, true] {
                 check_attention(batch, nq, nk, heads, dh, false, masked, Par::Seq);
             }
@@ -485,6 +491,7 @@ fn attention_matches_scalar() {
         check_attention(batch, nq, nk, 8, 32, true, true, Par::Rayon(2));
     }
     check_attention(1, 405, 3000, 8, 32, false, false, Par::Rayon(2));
+    check_attention(1, 193, 193, 6, 64, true, true, Par::Rayon(2));
 }
 
 #[test]

@@ -1,0 +1,115 @@
+//! `attention` makes no heap allocation once the scratch pool holds its
+//! working set: a counting global allocator checks that the second of two
+//! identical calls allocates nothing, on the model's shapes (reduced key
+//! counts), sequential and, with the `rayon` feature, on two threads. One
+//! `#[test]` only: the pool and the counter are process-wide.
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::sync::atomic::{AtomicUsize, Ordering};
+use trackon_kernels::Par;
+use trackon_kernels::attention::{AttnShape, attention};
+
+struct Counting;
+
+static ALLOCS: AtomicUsize = AtomicUsize::new(0);
+
+// SAFETY: forwards to the system allocator, only counting calls.
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
+        ALLOCS.fetch_add(1, Ordering::Relaxed);
+        // SAFETY: same contract as the caller's.
+        unsafe { System.alloc(l) }
+    }
+    unsafe fn alloc_zeroed(&self, l: Layout) -> *mut u8 {
+        ALLOCS.fetch_add(1, Ordering::Relaxed);
+        // SAFETY: same contract as the caller's.
+        unsafe { System.alloc_zeroed(l) }
+    }
+    unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
+        ALLOCS.fetch_add(1, Ordering::Relaxed);
+        // SAFETY: same contract as the caller's.
+        unsafe { System.realloc(p, l, n) }
+    }
+    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
+        // SAFETY: same contract as the caller's.
+        unsafe { System.dealloc(p, l) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+fn rand_vec(n: usize, seed: u64) -> Vec<f32> {
+    let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15).wrapping_add(1);
+    (0..n)
+        .map(|_| {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            ((s >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+        })
+        .collect()
+}
+
+#[test]
+fn attention_second_call_allocates_nothing() {
+    let mut pars = vec![Par::Seq];
+    if cfg!(feature = "rayon") {
+        pars.push(Par::Rayon(2));
+    }
+    // (batch, nq, nk, heads, dh, masked): query decoder cross-attention
+    // (keys reduced), rerank blocks, ViT self-attention (reduced).
+    let cases = [
+        (1usize, 405usize, 768usize, 8usize, 32usize, false),
+        (1, 405, 768, 8, 32, true),
+        (50, 49, 49, 8, 32, false),
+        (50, 49, 49, 8, 32, true),
+        (1, 193, 193, 6, 64, false),
+    ];
+    let mut checked_counter = false;
+    for par in pars {
+        // Start every pool thread first: a worker still starting up (its
+        // own allocations) must not land in a counted call.
+        #[cfg(feature = "rayon")]
+        if par != Par::Seq {
+            rayon::broadcast(|_| ());
+        }
+        for (batch, nq, nk, heads, dh, masked) in cases {
+            let d = heads * dh;
+            let q = rand_vec(batch * nq * d, 1);
+            let k = rand_vec(batch * nk * d, 2);
+            let v = rand_vec(batch * nk * d, 3);
+            let mask: Vec<bool> = (0..batch * nk).map(|i| i % 5 == 2).collect();
+            let mask = masked.then_some(&mask[..]);
+            let mut out = vec![0.0f32; batch * nq * d];
+            let s = AttnShape {
+                batch,
+                nq,
+                nk,
+                heads,
+                dh,
+                ldq: d,
+                ldk: d,
+                ldv: d,
+                ldo: d,
+                scale: 1.0 / (dh as f32).sqrt(),
+            };
+            let start = ALLOCS.load(Ordering::SeqCst);
+            attention(&q, &k, &v, mask, &s, &mut out, par);
+            if !checked_counter {
+                // the pool starts empty: the counter must see the first call
+                assert!(ALLOCS.load(Ordering::SeqCst) > start, "counter inactive");
+                checked_counter = true;
+            }
+            let first = out.clone();
+            let before = ALLOCS.load(Ordering::SeqCst);
+            attention(&q, &k, &v, mask, &s, &mut out, par);
+            let n = ALLOCS.load(Ordering::SeqCst) - before;
+            assert_eq!(
+                n, 0,
+                "{n} allocations in the second call: b{batch} nq{nq} nk{nk} h{heads} dh{dh} masked={masked} {par:?}"
+            );
+            assert_eq!(out, first, "repeated call differs");
+        }
+    }
+}
