@@ -170,9 +170,7 @@ pub fn bench(a: BenchArgs) -> Result<(), Failure> {
     if a.frames == 0 {
         return Err(Failure::Usage("--frames needs F ≥ 1".into()));
     }
-    let _ = rayon::ThreadPoolBuilder::new()
-        .num_threads(a.threads)
-        .build_global();
+    crate::run::setup_threads(Some(a.threads))?;
     let par = Par::Rayon(a.threads);
 
     let t_load = Instant::now();
@@ -253,21 +251,28 @@ pub fn bench(a: BenchArgs) -> Result<(), Failure> {
     let mut allocs: Vec<u64> = Vec::with_capacity(a.frames);
     let mut stage_s = [0.0f64; NUM_STAGES];
     let mut stage_f = [0u64; NUM_STAGES];
-    for t in 1 + a.warmup..total_frames {
-        let (t0, c0) = (Instant::now(), cpu_seconds());
-        let a0 = allocations().0;
-        let result = tracker.step(fr(t), w, h);
-        let a1 = allocations().0;
-        result.map_err(|e| Failure::Input(e.to_string()))?;
-        frame_s.push(t0.elapsed().as_secs_f64());
-        allocs.push(a1 - a0);
-        cpu_s.push(cpu_seconds() - c0);
-        let st = tracker.stage_times();
-        for i in 0..NUM_STAGES {
-            stage_s[i] += st.seconds[i] / a.frames as f64;
-            stage_f[i] += st.flops[i] / a.frames as u64;
+    // Measured frames run inside the rayon pool, as a library user's frame
+    // loop would under `pool.install`: a step called from outside is one
+    // job on rayon's shared injector queue, which allocates a block every
+    // 63 jobs (the step itself does not).
+    par.install(|| -> Result<(), Failure> {
+        for t in 1 + a.warmup..total_frames {
+            let (t0, c0) = (Instant::now(), cpu_seconds());
+            let a0 = allocations().0;
+            let result = tracker.step(fr(t), w, h);
+            let a1 = allocations().0;
+            result.map_err(|e| Failure::Input(e.to_string()))?;
+            frame_s.push(t0.elapsed().as_secs_f64());
+            allocs.push(a1 - a0);
+            cpu_s.push(cpu_seconds() - c0);
+            let st = tracker.stage_times();
+            for i in 0..NUM_STAGES {
+                stage_s[i] += st.seconds[i] / a.frames as f64;
+                stage_f[i] += st.flops[i] / a.frames as u64;
+            }
         }
-    }
+        Ok(())
+    })?;
     let med = median(&frame_s);
     let gflop: f64 = stage_f.iter().sum::<u64>() as f64 * 1e-9;
     let peak = proc_status_mib("VmHWM:");

@@ -45,7 +45,27 @@ pub fn setup_threads(requested: Option<usize>) -> Result<usize, Failure> {
     let _ = rayon::ThreadPoolBuilder::new()
         .num_threads(threads)
         .build_global();
+    scratch_budget_from_env()?;
     Ok(threads)
+}
+
+/// `TRACKON_SCRATCH_IDLE_MIB=M`: idle scratch kept resident per pool
+/// (`trackon_kernels::scratch::set_idle_budget`; default 32 MiB; `max`
+/// keeps every idle buffer).
+fn scratch_budget_from_env() -> Result<(), Failure> {
+    let Ok(v) = std::env::var("TRACKON_SCRATCH_IDLE_MIB") else {
+        return Ok(());
+    };
+    let bytes = match v.trim() {
+        "max" => usize::MAX,
+        s => s.parse::<usize>().map(|m| m << 20).map_err(|_| {
+            Failure::Usage(format!(
+                "TRACKON_SCRATCH_IDLE_MIB={v}: expected a number of MiB or `max`"
+            ))
+        })?,
+    };
+    trackon_kernels::scratch::set_idle_budget(bytes);
+    Ok(())
 }
 
 /// Validates a visibility threshold on `sigmoid(logit)`: finite, in `[0, 1]`.

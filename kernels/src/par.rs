@@ -25,6 +25,20 @@ impl Par {
             }
         }
     }
+
+    /// Runs `f` on a worker thread of the current rayon pool when this
+    /// setting allows threads and the caller is not a worker, otherwise
+    /// here. The kernels' fan-outs inside then queue their halves on that
+    /// worker's own deque: called from outside, every fan-out goes through
+    /// the pool's shared injector queue, which allocates a block every 63
+    /// jobs. Wrapping a whole frame makes that one job per frame.
+    pub fn install<R: Send>(self, f: impl FnOnce() -> R + Send) -> R {
+        #[cfg(feature = "rayon")]
+        if self.threads() > 1 && rayon::current_thread_index().is_none() {
+            return rayon::join(f, || ()).0;
+        }
+        f()
+    }
 }
 
 /// Calls `job(i)` for every `i` in `0..n`, spread over the current rayon

@@ -6,14 +6,25 @@
 //! [`Buf::with_capacity`], [`Buf::from_slice`], [`Buf::scratch`]) and given
 //! back when it is dropped. A request for `n` elements is served by the
 //! smallest free buffer whose capacity is at least `n` and at most
-//! `2n + 1024` (so that a small
-//! request never pins a large buffer); otherwise a buffer of exactly `n` is
-//! allocated, and it joins the pool when dropped. With the same sequence of
-//! requests, the second pass therefore allocates nothing; with threads the
-//! order of requests varies a little and the pool settles after a few
-//! passes. The pool keeps what it is given (at most the largest set of
-//! buffers that were alive at once, plus the slack of the 2× rule) until
-//! [`release`] frees it.
+//! `2n + 1024` (at most `4n` for large requests, of 1 MiB or more), so that
+//! a small request never pins a large buffer. Otherwise a buffer of
+//! exactly `n` is allocated and joins the pool when dropped; for a large
+//! request, the largest smaller large free buffer is freed in exchange, so
+//! that the large buffers stay as few as the most that were alive at once.
+//! Repeating the same requests therefore stops allocating after a pass or
+//! two (sequentially: once the pass has been seen with the pool as it is;
+//! with threads the order varies a little and the pool settles after a few
+//! passes).
+//!
+//! Resident memory: a free buffer keeps its pages, which is what makes
+//! reuse cheap, but a pool that held every idle buffer resident would add
+//! the idle set to the process's peak. On Linux, a large free buffer that
+//! would take the idle resident bytes of its pool above
+//! [`idle_budget`] (default 32 MiB, [`set_idle_budget`]) gives its pages
+//! back to the kernel (`madvise(MADV_DONTNEED)`): it stays allocated, and
+//! its next user page-faults fresh zero pages in, as it would with a newly
+//! mapped allocation. Large buffers also ask for transparent huge pages
+//! (`MADV_HUGEPAGE`), which makes those faults and the TLB cheaper.
 //!
 //! Without the `std` feature there is no pool: a `Buf` allocates and frees
 //! like a `Vec`.
@@ -22,7 +33,12 @@ use alloc::vec::Vec;
 use core::ops::{Deref, DerefMut};
 
 /// Element types with a pool (plain-old-data numbers the kernels use).
-pub trait Pooled: Copy + Default + Send + 'static {
+///
+/// # Safety
+/// The all-zero bit pattern must be a valid value of the type: the pages of
+/// an idle buffer may be replaced by zero pages, and [`Buf::scratch`]
+/// exposes whatever the buffer then holds.
+pub unsafe trait Pooled: Copy + Default + Send + 'static {
     /// The pool of this element type.
     fn pool() -> &'static Pool<Self>;
 }
@@ -30,9 +46,32 @@ pub trait Pooled: Copy + Default + Send + 'static {
 /// Free buffers of one element type, sorted by capacity.
 pub struct Pool<T> {
     #[cfg(feature = "std")]
-    free: std::sync::Mutex<Vec<Vec<T>>>,
+    state: std::sync::Mutex<PoolState<T>>,
     #[cfg(not(feature = "std"))]
     _t: core::marker::PhantomData<T>,
+}
+
+/// The free list and how much of it is resident.
+#[cfg(feature = "std")]
+struct PoolState<T> {
+    /// Free buffers, ascending capacity.
+    free: Vec<Free<T>>,
+    /// Bytes of the free buffers whose pages are resident.
+    idle_resident: usize,
+}
+
+/// A free buffer and whether its pages are (assumed) resident.
+#[cfg(feature = "std")]
+struct Free<T> {
+    v: Vec<T>,
+    resident: bool,
+}
+
+#[cfg(feature = "std")]
+impl<T> Free<T> {
+    fn bytes(&self) -> usize {
+        self.v.capacity() * core::mem::size_of::<T>()
+    }
 }
 
 impl<T> Pool<T> {
@@ -40,11 +79,99 @@ impl<T> Pool<T> {
     pub const fn new() -> Self {
         Self {
             #[cfg(feature = "std")]
-            free: std::sync::Mutex::new(Vec::new()),
+            state: std::sync::Mutex::new(PoolState {
+                free: Vec::new(),
+                idle_resident: 0,
+            }),
             #[cfg(not(feature = "std"))]
             _t: core::marker::PhantomData,
         }
     }
+}
+
+/// Requests of at least this many bytes are "large": served within 4×,
+/// exchanged on a miss, and their idle pages can go back to the kernel.
+pub const LARGE_BYTES: usize = 1 << 20;
+
+#[cfg(feature = "std")]
+static IDLE_BUDGET: core::sync::atomic::AtomicUsize =
+    core::sync::atomic::AtomicUsize::new(32 << 20);
+
+/// Bytes of idle large buffers each pool keeps resident (default 32 MiB).
+pub fn idle_budget() -> usize {
+    #[cfg(feature = "std")]
+    {
+        IDLE_BUDGET.load(core::sync::atomic::Ordering::Relaxed)
+    }
+    #[cfg(not(feature = "std"))]
+    {
+        0
+    }
+}
+
+/// Sets [`idle_budget`]: `usize::MAX` keeps every idle buffer resident
+/// (fewest page faults, highest peak memory), 0 releases the pages of every
+/// idle large buffer (lowest peak memory).
+pub fn set_idle_budget(bytes: usize) {
+    #[cfg(feature = "std")]
+    IDLE_BUDGET.store(bytes, core::sync::atomic::Ordering::Relaxed);
+    #[cfg(not(feature = "std"))]
+    let _ = bytes;
+}
+
+/// `n` rounded up to its size class: 8 classes per octave above 64
+/// elements (at most 12.5% more), so that requests of nearly the same size
+/// — shapes that vary with the data, like the number of active queries —
+/// share buffers.
+pub fn size_class(n: usize) -> usize {
+    if n <= 64 {
+        return n;
+    }
+    let shift = usize::BITS - 1 - n.leading_zeros() - 3;
+    n.div_ceil(1 << shift) << shift
+}
+
+/// The page-aligned interior `(start, len)` of a buffer's allocation.
+#[cfg(all(feature = "std", target_os = "linux"))]
+fn interior<T>(v: &Vec<T>, align: usize) -> Option<(usize, usize)> {
+    let a = v.as_ptr() as usize;
+    let start = a.next_multiple_of(align);
+    let end = (a + v.capacity() * core::mem::size_of::<T>()) & !(align - 1);
+    (end > start).then(|| (start, end - start))
+}
+
+/// Gives the pages of a free buffer back to the kernel (Linux; elsewhere a
+/// no-op, so the buffer stays resident).
+#[cfg(feature = "std")]
+fn release_pages<T>(v: &Vec<T>) {
+    #[cfg(target_os = "linux")]
+    if let Some((start, len)) = interior(v, 4096) {
+        // SAFETY: [start, start + len) lies inside `v`'s allocation, which
+        // the pool owns with no outstanding reference; MADV_DONTNEED on the
+        // private anonymous memory the system allocator hands out only
+        // drops the pages (later reads see zeros, valid for every `Pooled`
+        // type); the allocation itself is untouched.
+        unsafe {
+            libc::madvise(start as *mut libc::c_void, len, libc::MADV_DONTNEED);
+        }
+    }
+    #[cfg(not(target_os = "linux"))]
+    let _ = v;
+}
+
+/// Asks for transparent huge pages on a new large buffer (Linux; a hint).
+#[cfg(feature = "std")]
+fn hint_huge_pages<T>(v: &Vec<T>) {
+    #[cfg(target_os = "linux")]
+    if let Some((start, len)) = interior(v, 2 << 20) {
+        // SAFETY: the range lies inside `v`'s fresh allocation, owned by the
+        // caller; MADV_HUGEPAGE only changes how its pages are backed.
+        unsafe {
+            libc::madvise(start as *mut libc::c_void, len, libc::MADV_HUGEPAGE);
+        }
+    }
+    #[cfg(not(target_os = "linux"))]
+    let _ = v;
 }
 
 impl<T> Default for Pool<T> {
@@ -55,10 +182,10 @@ impl<T> Default for Pool<T> {
 
 #[cfg(feature = "std")]
 impl<T> Pool<T> {
-    fn lock(&self) -> std::sync::MutexGuard<'_, Vec<Vec<T>>> {
-        // A panic while holding the lock leaves the list valid (every
-        // operation on it is a single insert or remove).
-        self.free.lock().unwrap_or_else(|e| e.into_inner())
+    fn lock(&self) -> std::sync::MutexGuard<'_, PoolState<T>> {
+        // A panic while holding the lock leaves the state valid (every
+        // operation on it is a single insert or remove plus its count).
+        self.state.lock().unwrap_or_else(|e| e.into_inner())
     }
 
     /// A vector with capacity of at least `n`: empty, or with `keep` as
@@ -67,35 +194,68 @@ impl<T> Pool<T> {
         if n == 0 {
             return Vec::new();
         }
-        let mut free = self.lock();
-        let i = free.partition_point(|v| v.capacity() < n);
-        if i < free.len() && free[i].capacity() <= 2 * n + 1024 {
-            let mut v = free.remove(i);
+        let size = core::mem::size_of::<T>().max(1);
+        let large = n * size >= LARGE_BYTES;
+        let limit = if large { 4 * n } else { 2 * n + 1024 };
+        let mut st = self.lock();
+        let i = st.free.partition_point(|f| f.v.capacity() < n);
+        if i < st.free.len() && st.free[i].v.capacity() <= limit.max(size_class(n)) {
+            let f = st.free.remove(i);
+            if f.resident {
+                st.idle_resident -= f.bytes();
+            }
+            let mut v = f.v;
             if !keep {
                 v.clear();
             }
             return v;
         }
-        drop(free);
-        Vec::with_capacity(n)
+        // A miss. For a large request, free the largest smaller large
+        // buffer in exchange (the large set does not grow past need).
+        let old = (large && i > 0 && st.free[i - 1].bytes() >= LARGE_BYTES).then(|| {
+            let f = st.free.remove(i - 1);
+            if f.resident {
+                st.idle_resident -= f.bytes();
+            }
+            f
+        });
+        drop(st);
+        drop(old);
+        let v = Vec::with_capacity(size_class(n));
+        if large {
+            hint_huge_pages(&v);
+        }
+        v
     }
 
     fn give(&self, v: Vec<T>) {
         if v.capacity() == 0 {
             return;
         }
-        let mut free = self.lock();
-        let i = free.partition_point(|w| w.capacity() < v.capacity());
-        free.insert(i, v);
+        let bytes = v.capacity() * core::mem::size_of::<T>();
+        let mut st = self.lock();
+        let resident = bytes < LARGE_BYTES || st.idle_resident + bytes <= idle_budget();
+        if resident {
+            st.idle_resident += bytes;
+        } else {
+            release_pages(&v);
+        }
+        let i = st.free.partition_point(|f| f.v.capacity() < v.capacity());
+        st.free.insert(i, Free { v, resident });
     }
 
     fn release(&self) {
-        let mut free = self.lock();
-        *free = Vec::new();
+        let mut st = self.lock();
+        st.free = Vec::new();
+        st.idle_resident = 0;
     }
 
     fn retained_bytes(&self) -> usize {
-        self.lock().iter().map(|v| v.capacity()).sum::<usize>() * core::mem::size_of::<T>()
+        self.lock().free.iter().map(Free::bytes).sum()
+    }
+
+    fn idle_resident_bytes(&self) -> usize {
+        self.lock().idle_resident
     }
 }
 
@@ -114,12 +274,17 @@ impl<T> Pool<T> {
     fn retained_bytes(&self) -> usize {
         0
     }
+
+    fn idle_resident_bytes(&self) -> usize {
+        0
+    }
 }
 
 macro_rules! pooled {
     ($($t:ty => $name:ident),* $(,)?) => {$(
         static $name: Pool<$t> = Pool::new();
-        impl Pooled for $t {
+        // SAFETY: a plain number (or struct of them): all-zero is valid.
+        unsafe impl Pooled for $t {
             fn pool() -> &'static Pool<$t> {
                 &$name
             }
@@ -155,6 +320,16 @@ pub fn retained_bytes() -> usize {
         + bool::pool().retained_bytes()
         + u8::pool().retained_bytes()
         + crate::sample::Level::pool().retained_bytes()
+}
+
+/// Bytes of idle buffers the pools keep resident.
+pub fn idle_resident_bytes() -> usize {
+    f32::pool().idle_resident_bytes()
+        + usize::pool().idle_resident_bytes()
+        + u32::pool().idle_resident_bytes()
+        + bool::pool().idle_resident_bytes()
+        + u8::pool().idle_resident_bytes()
+        + crate::sample::Level::pool().idle_resident_bytes()
 }
 
 /// A `Vec<T>` borrowed from the pool of `T`, given back on drop. Derefs to
@@ -314,7 +489,7 @@ mod tests {
         assert_ne!(c.as_ptr(), p, "a small request does not pin a large buffer");
         pool.give(b);
         pool.give(c);
-        assert_eq!(pool.retained_bytes(), 4 * (5000 + 10));
+        assert_eq!(pool.retained_bytes(), 4 * (size_class(5000) + 10));
         // The 10-element buffer serves a request of 8, the large one 3000.
         assert_eq!(pool.take(8, false).capacity(), 10);
         let big = pool.take(3000, false);
@@ -322,6 +497,60 @@ mod tests {
         pool.give(big);
         pool.release();
         assert_eq!(pool.retained_bytes(), 0);
+    }
+
+    #[cfg(feature = "std")]
+    #[test]
+    fn large_requests_exchange_and_release_pages() {
+        let pool = Pool::<u32>::new();
+        let mb = LARGE_BYTES / 4;
+        // Within 4x for large requests.
+        let a = pool.take(3 * mb, false);
+        let p = a.as_ptr();
+        pool.give(a);
+        let b = pool.take(mb, false);
+        assert_eq!(b.as_ptr(), p, "a large free buffer within 4x is reused");
+        pool.give(b);
+        // A miss exchanges the largest smaller large buffer.
+        let c = pool.take(20 * mb, false);
+        assert_eq!(pool.retained_bytes(), 0, "the 3 MiB buffer was freed");
+        pool.give(c);
+        assert_eq!(pool.retained_bytes(), 20 * LARGE_BYTES);
+        // Over the idle budget: the pages go; the values read as zero.
+        let old = idle_budget();
+        set_idle_budget(0);
+        let mut d = pool.take(20 * mb, false);
+        d.resize(20 * mb, 7);
+        pool.give(d);
+        assert_eq!(pool.idle_resident_bytes(), 0);
+        let e = pool.take(20 * mb, true);
+        assert_eq!(e.len(), 20 * mb);
+        if cfg!(target_os = "linux") {
+            // The page-aligned interior was dropped to zero pages.
+            assert_eq!(e[mb], 0);
+        }
+        pool.give(e);
+        set_idle_budget(usize::MAX);
+        let f = pool.take(20 * mb, false);
+        pool.give(f);
+        assert_eq!(pool.idle_resident_bytes(), 20 * LARGE_BYTES);
+        set_idle_budget(old);
+        pool.release();
+        assert_eq!(pool.idle_resident_bytes(), 0);
+    }
+
+    #[test]
+    fn size_classes_round_up_by_at_most_an_eighth() {
+        assert_eq!(size_class(0), 0);
+        assert_eq!(size_class(64), 64);
+        assert_eq!(size_class(65), 72);
+        assert_eq!(size_class(1000), 1024);
+        assert_eq!(size_class(1025), 1152);
+        for n in [65usize, 97, 1023, 4097, 123_457, 10_000_019] {
+            let c = size_class(n);
+            assert!(c >= n && c - n <= n / 8, "{n} -> {c}");
+            assert_eq!(size_class(c), c, "classes are fixed points");
+        }
     }
 
     #[test]

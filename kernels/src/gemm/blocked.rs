@@ -227,12 +227,18 @@ fn blocks(m: usize, n: usize, k: usize, mr: usize, nr: usize) -> (usize, usize, 
 
 /// Floats of packing scratch [`gemm_seq`] needs for an `m × n × k` product
 /// with micro-kernel `K` (packed B, 8 spare floats to align it, packed A).
+/// The packed-A part is sized for the largest row block (`MC`), whatever
+/// `m`: a layer's products then ask for one size however many rows the
+/// data gives them (active queries vary frame to frame), so the scratch
+/// pool serves them all from one buffer.
 pub(crate) fn scratch_len<K: MicroKernel>(m: usize, n: usize, k: usize) -> usize {
     if m == 0 || n == 0 || k == 0 {
         return 0;
     }
     let (kc_max, mc_max, nc_max) = blocks(m, n, k, K::MR, K::NR);
-    kc_max * nc_max + 8 + kc_max * mc_max
+    let mc_bound = MC.div_ceil(K::MR) * K::MR;
+    debug_assert!(mc_max <= mc_bound);
+    kc_max * nc_max + 8 + kc_max * mc_bound
 }
 
 /// Sequential blocked GEMM on an `m × n` block of C:

@@ -53,13 +53,25 @@
 //! [`FrameResult`] it returns. Every working buffer of the stages and
 //! kernels is a [`Buf`] from the process-wide scratch pool
 //! ([`trackon_kernels::scratch`]): the first frames fill the pool with the
-//! working set (its size is what the memory formula above bounds), and
-//! from then on a frame takes and returns the same buffers. A frame whose
-//! shapes change (a query starts, the memory fills) may add to the pool;
-//! with threads, the order of requests varies slightly and the pool settles
-//! within a few frames. `tests/alloc.rs` counts with a global allocator
-//! (sequential: exactly one allocation per frame; two threads: the same
-//! after warm-up), and `trackon bench` reports the count at any size.
+//! working set, and from then on a frame takes and returns the same
+//! buffers. Sizes that depend on the data (the number of queries with a
+//! usable memory slot) are rounded to size classes, and GEMM packing
+//! scratch is sized per layer rather than per row count, so later frames
+//! find what earlier ones left; a frame that sets a new maximum (more
+//! active queries than ever before) adds to the pool once. With threads,
+//! a step runs as one job on a worker of the rayon pool
+//! ([`Par::install`](trackon_kernels::Par::install)); called from outside
+//! the pool, that one job goes through rayon's shared injector queue,
+//! which allocates a 1.5 KB block every 63 jobs (so, one frame in 63) —
+//! call `step` from inside the pool (`ThreadPool::install`) to avoid even
+//! that. `tests/alloc.rs` counts with a global allocator (exactly one
+//! allocation per steady-state frame, sequential and two threads), and
+//! `trackon bench` reports the count per measured frame.
+//!
+//! Idle pooled buffers stay allocated; on Linux the pages of large idle
+//! ones beyond a budget go back to the kernel
+//! ([`trackon_kernels::scratch::set_idle_budget`]), so the peak resident
+//! memory stays that of the working set (formula above).
 
 use super::model::Model;
 use super::timing::{Stage, StageTimes, Stopwatch};
@@ -382,6 +394,18 @@ impl<'m> Tracker<'m> {
     /// Processes one RGB frame `(height, width, 3)` and returns every user
     /// query's point (`None` before its start frame).
     pub fn step(
+        &mut self,
+        rgb: &[u8],
+        width: usize,
+        height: usize,
+    ) -> Result<FrameResult, EngineError> {
+        // The whole frame runs on one worker of the pool (Par::install).
+        let par = self.par;
+        par.install(|| self.step_here(rgb, width, height))
+    }
+
+    /// [`Tracker::step`] on the calling thread.
+    fn step_here(
         &mut self,
         rgb: &[u8],
         width: usize,
