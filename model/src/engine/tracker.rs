@@ -42,10 +42,11 @@
 //! ```
 //!
 //! e.g. `N = 405`, `Ki = 48`, `P = 12288`, `D = 256`: 193 MiB of model, the
-//! rest ≈ 200 MiB, measured 390 MiB peak (`trackon bench`); 316 MiB with
+//! rest ≈ 200 MiB, measured 385 MiB peak (`trackon bench`); 311 MiB with
 //! f16 weights (112 MiB of model). Memory grows linearly in `N`
 //! (`4·(3·Ki·D + 64·D)` bytes ≈ 0.2 MiB per query at `Ki = 48`, measured
-//! 0.22) and in `N·Ki` (measured 1.4 MiB per slot at `N = 405`).
+//! 0.18 from 100 to 1000 queries) and in `N·Ki` (measured 0.86 MiB per
+//! slot at `N = 405`, K from 12 to 96).
 //!
 //! # Allocations
 //!
