@@ -216,6 +216,8 @@ pub fn bench(a: BenchArgs) -> Result<(), Failure> {
     let opts = TrackerOptions {
         visibility_threshold: None,
         support_grid: a.support_grid,
+        // The memory size was applied when the model was built.
+        memory_size: None,
         par,
     };
     let mut tracker = Tracker::new(&model, opts);

@@ -222,6 +222,8 @@ pub fn eval(a: EvalArgs) -> Result<(), Failure> {
     let opts = TrackerOptions {
         visibility_threshold: Some(visibility_threshold),
         support_grid: Some(support_grid),
+        // The memory size was applied when the model was built.
+        memory_size: None,
         par: Par::Rayon(threads),
     };
 

@@ -211,6 +211,8 @@ fn track(a: TrackArgs) -> Result<(), Failure> {
     let opts = TrackerOptions {
         visibility_threshold: a.visibility_threshold,
         support_grid: Some(support_grid),
+        // The memory size was applied when the model was built.
+        memory_size: None,
         par: Par::Rayon(threads),
     };
     let mut tracker = Tracker::new(&model, opts);

@@ -353,3 +353,42 @@ fn engine_matches_reference_stage_by_stage_and_end_to_end() {
         "only {checked} (frame, query) pairs stable"
     );
 }
+
+/// `TrackerOptions::memory_size` gives what a model built with that memory
+/// size gives (bit for bit), and it takes effect: one tiny model serves a
+/// tracker of 9 slots as a 9-slot model does, unlike its own 6.
+#[test]
+fn tracker_memory_size_option_equals_a_model_built_with_it() {
+    let dir = golden_dir().join("tiny");
+    let w = Weights::from_safetensors_file(&dir.join("weights.safetensors")).expect("weights");
+    let cfg = std::fs::read_to_string(dir.join("config.json")).expect("config");
+    let dims = ModelDims::from_config_json(&cfg).expect("dims");
+    assert_eq!(dims.decoder.context_memory, 6, "tiny config memory size");
+    let model6 = Model::new(&w, dims.clone()).expect("model");
+    let model9 = Model::new(&w, dims.with_memory_size(9)).expect("model");
+    let inputs = load("tiny/inputs.safetensors");
+    let video = &inputs["video"];
+    let (t_len, h, wd) = (video.shape[0], video.shape[1], video.shape[2]);
+    let bytes: Vec<u8> = video.ints.iter().map(|&v| v as u8).collect();
+    let run = |model: &Model, k: Option<usize>| {
+        let mut tr = Tracker::new(
+            model,
+            TrackerOptions {
+                memory_size: k.and_then(std::num::NonZeroUsize::new),
+                ..TrackerOptions::default()
+            },
+        );
+        for q in inputs["queries"].data.chunks_exact(3) {
+            tr.add_query(q[0] as usize, q[1], q[2]).expect("query");
+        }
+        let fb = h * wd * 3;
+        (0..t_len)
+            .map(|t| tr.step(&bytes[t * fb..(t + 1) * fb], wd, h).expect("step"))
+            .collect::<Vec<_>>()
+    };
+    let by_option = run(&model6, Some(9));
+    let by_model = run(&model9, None);
+    let own = run(&model6, None);
+    assert_eq!(by_option, by_model, "memory_size option vs model built with it");
+    assert_ne!(by_option, own, "a 9-slot memory changes the tiny results");
+}

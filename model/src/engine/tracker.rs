@@ -78,9 +78,11 @@ use super::model::Model;
 use super::timing::{Stage, StageTimes, Stopwatch};
 use crate::tracker::correlation::CorrTarget;
 use crate::tracker::levels::Pyramid;
+use crate::tracker::query_decoder::TimeEmbedding;
 use crate::tracker::query_init::{model_to_raw, raw_to_model, support_grid};
 use crate::tracker::rerank::rerank_pyramid;
 use std::fmt;
+use std::num::NonZeroUsize;
 use trackon_kernels::Par;
 use trackon_kernels::activation::sigmoid;
 use trackon_kernels::scratch::Buf;
@@ -98,6 +100,11 @@ pub struct TrackerOptions {
     /// The support queries take part in query self-attention, so changing
     /// this changes the results (the official evaluation uses 20).
     pub support_grid: Option<usize>,
+    /// Memory slots `Ki` of both memories (the inference-time extension of
+    /// the temporal embeddings, interpolated from the trained `K`); `None`:
+    /// the model's (its configuration's, or what it was built with). One
+    /// model serves trackers of different sizes.
+    pub memory_size: Option<NonZeroUsize>,
     /// Threads for the kernels.
     pub par: Par,
 }
@@ -107,6 +114,7 @@ impl Default for TrackerOptions {
         Self {
             visibility_threshold: None,
             support_grid: None,
+            memory_size: None,
             par: Par::Seq,
         }
     }
@@ -272,6 +280,10 @@ pub struct Tracker<'m> {
     /// `(rows, 2)` model-pixel start positions (only for the record).
     spatial: QueryRing,
     context: QueryRing,
+    /// `γc` extended to this tracker's `Kc`.
+    context_time: TimeEmbedding,
+    /// `γs` extended to this tracker's `Ks`.
+    spatial_time: TimeEmbedding,
     next_frame: usize,
     frame_wh: Option<(usize, usize)>,
     record: bool,
@@ -283,7 +295,10 @@ pub struct Tracker<'m> {
 impl<'m> Tracker<'m> {
     /// A tracker over `model` with no query yet.
     pub fn new(model: &'m Model, opts: TrackerOptions) -> Self {
-        let (kc, ks) = model.memory_sizes();
+        let (kc, ks) = match opts.memory_size {
+            Some(k) => (k.get(), k.get()),
+            None => model.memory_sizes(),
+        };
         let d = model.dims.dim();
         Self {
             model,
@@ -298,6 +313,8 @@ impl<'m> Tracker<'m> {
             q_init: Vec::new(),
             spatial: QueryRing::new(kc.max(ks), d),
             context: QueryRing::new(kc.max(ks), d),
+            context_time: model.query_decoder.time_embedding_for(kc),
+            spatial_time: model.spatial_read.time_embedding_for(ks),
             next_frame: 0,
             frame_wh: None,
             record: false,
@@ -487,7 +504,7 @@ impl<'m> Tracker<'m> {
 
         sw.lap(Stage::Backbone);
         let n = self.rows.len();
-        let (kc, ks) = m.memory_sizes();
+        let (kc, ks) = (self.context_time.slots, self.spatial_time.slots);
         // Gather in reference order: (n, D) q_init, then (n, Ks, D) spatial
         // memory + ignore flags for the read (dropped right after it), then
         // (n, Kc, D) context memory + mask for the query decoder.
@@ -515,7 +532,8 @@ impl<'m> Tracker<'m> {
                     ignore[a * ks + j] = mask_s[j] || occ_s[j];
                 }
             }
-            m.spatial_read.forward(&q_init, n, &smem, &ignore, ks, par)
+            m.spatial_read
+                .forward_with(&self.spatial_time, &q_init, n, &smem, &ignore, ks, par)
         };
         sw.lap(Stage::SpatialMemoryRead);
         // (P, D) feature decoder
@@ -535,8 +553,18 @@ impl<'m> Tracker<'m> {
                     &mut occ_c,
                 );
             }
-            m.query_decoder
-                .forward_owned(&q_init_t, n, &f_t, p, cmem, &cmask, kc, None, par)
+            m.query_decoder.forward_owned(
+                &self.context_time,
+                &q_init_t,
+                n,
+                &f_t,
+                p,
+                cmem,
+                &cmask,
+                kc,
+                None,
+                par,
+            )
         };
         sw.lap(Stage::QueryDecoder);
         // Correlation on h_t and re-ranking.

@@ -121,22 +121,48 @@ impl DecoderDims {
     }
 }
 
-/// Loads `{name} (1, K_train + 1, D)` and extends it to `(k + 1, D)`
-/// (past rows linearly interpolated, align_corners=True; "now" row kept).
-pub fn load_time_embedding(
-    w: &Weights,
-    name: &str,
-    dims: &DecoderDims,
-    k: usize,
-) -> Result<Vec<f32>, WeightError> {
-    let kt = dims.memory_train;
-    let te = w.get(name, &[1, kt + 1, dims.dim])?;
-    if k == 0 {
-        return Err(WeightError::Other(format!(
-            "{name}: memory size must be positive"
-        )));
+/// A temporal embedding extended to `slots` memory slots: `(slots + 1, D)`
+/// rows, slot `j` paired with row `j`, the current token with row `slots`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct TimeEmbedding {
+    /// `(slots + 1, D)` rows.
+    pub rows: Vec<f32>,
+    /// Memory slots `K` the rows cover.
+    pub slots: usize,
+}
+
+/// A trained temporal embedding `(K_train + 1, D)`, extensible to any
+/// number of slots at inference.
+#[derive(Clone, Debug)]
+pub struct TrainedTimeEmbedding {
+    /// `(K_train + 1, D)` as stored in the checkpoint.
+    trained: Vec<f32>,
+    /// `K_train`.
+    train_slots: usize,
+    /// Width `D`.
+    dim: usize,
+}
+
+impl TrainedTimeEmbedding {
+    /// Loads `{name} (1, K_train + 1, D)`.
+    pub fn load(w: &Weights, name: &str, dims: &DecoderDims) -> Result<Self, WeightError> {
+        let kt = dims.memory_train;
+        Ok(Self {
+            trained: w.get(name, &[1, kt + 1, dims.dim])?.to_vec(),
+            train_slots: kt,
+            dim: dims.dim,
+        })
     }
-    Ok(extend_time_embedding(te, kt, dims.dim, k))
+
+    /// Extended to `k ≥ 1` slots (past rows linearly interpolated,
+    /// align_corners=True; the "now" row kept).
+    pub fn extend(&self, k: usize) -> TimeEmbedding {
+        assert!(k > 0, "time embedding: memory size must be positive");
+        TimeEmbedding {
+            rows: extend_time_embedding(&self.trained, self.train_slots, self.dim, k),
+            slots: k,
+        }
+    }
 }
 
 /// The context memory handed to the decoder.
@@ -174,15 +200,15 @@ pub struct QueryDecoder {
     query_to_query: Vec<MhaBlock>,
     /// `query_decoder.memory_to_query.{i}`.
     memory_to_query: Vec<MhaBlock>,
-    /// `(Kc + 1, D)` extended `γc`: slot `j` pairs with row `j`, the current
-    /// query with row `Kc`.
-    time_embedding: Vec<f32>,
+    /// `γc (K_train + 1, D)` as trained.
+    trained_time: TrainedTimeEmbedding,
+    /// `γc` extended to the configured `Kc`: slot `j` pairs with row `j`,
+    /// the current query with row `Kc`.
+    time_embedding: TimeEmbedding,
     /// `projection1`: `D → D`.
     projection1: Linear,
     /// Width `D`.
     dim: usize,
-    /// Context slots `Kc`.
-    slots: usize,
 }
 
 impl QueryDecoder {
@@ -197,25 +223,31 @@ impl QueryDecoder {
                 .map(|i| MhaBlock::new(w, &format!("query_decoder.{name}.{i}"), d, h))
                 .collect::<Result<Vec<_>, _>>()
         };
+        let trained = TrainedTimeEmbedding::load(w, "query_decoder.time_embedding", dims)?;
+        if dims.context_memory == 0 {
+            return Err(WeightError::Other(
+                "query_decoder.time_embedding: memory size must be positive".into(),
+            ));
+        }
         Ok(Self {
             token_to_query: blocks("token_to_query")?,
             query_to_query: blocks("query_to_query")?,
             memory_to_query: blocks("memory_to_query")?,
-            time_embedding: load_time_embedding(
-                w,
-                "query_decoder.time_embedding",
-                dims,
-                dims.context_memory,
-            )?,
+            trained_time: trained.clone(),
+            time_embedding: trained.extend(dims.context_memory),
             projection1: Linear::new(w, "projection1", d, d)?,
             dim: d,
-            slots: dims.context_memory,
         })
     }
 
     /// The extended context time embedding `γc (Kc + 1, D)`.
     pub fn time_embedding(&self) -> &[f32] {
-        &self.time_embedding
+        &self.time_embedding.rows
+    }
+
+    /// `γc` extended to `k` context slots instead of the configured `Kc`.
+    pub fn time_embedding_for(&self, k: usize) -> TimeEmbedding {
+        self.trained_time.extend(k)
     }
 
     /// Decodes `n` queries.
@@ -241,6 +273,7 @@ impl QueryDecoder {
         par: Par,
     ) -> QueryDecoderOutput {
         self.forward_impl(
+            &self.time_embedding,
             q_init_t,
             n,
             f_t,
@@ -253,12 +286,15 @@ impl QueryDecoder {
         )
     }
 
-    /// [`QueryDecoder::forward`] taking the context memory by value: when
-    /// every query is active and `m = Kc` it becomes the working copy
-    /// itself (saves one `(n, Kc, D)` buffer).
+    /// [`QueryDecoder::forward`] with the time embedding `time` (its
+    /// `slots` are the `Kc` read; [`QueryDecoder::time_embedding_for`]),
+    /// taking the context memory by value: when every query is active and
+    /// `m = Kc` it becomes the working copy itself (saves one `(n, Kc, D)`
+    /// buffer).
     #[allow(clippy::too_many_arguments)]
     pub fn forward_owned(
         &self,
+        time: &TimeEmbedding,
         q_init_t: &[f32],
         n: usize,
         f_t: &[f32],
@@ -270,6 +306,7 @@ impl QueryDecoder {
         par: Par,
     ) -> QueryDecoderOutput {
         self.forward_impl(
+            time,
             q_init_t,
             n,
             f_t,
@@ -285,6 +322,7 @@ impl QueryDecoder {
     #[allow(clippy::too_many_arguments)]
     fn forward_impl(
         &self,
+        time: &TimeEmbedding,
         q_init_t: &[f32],
         n: usize,
         f_t: &[f32],
@@ -295,8 +333,13 @@ impl QueryDecoder {
         not_started: Option<&[bool]>,
         par: Par,
     ) -> QueryDecoderOutput {
-        let (d, kc) = (self.dim, self.slots);
+        let (d, kc) = (self.dim, time.slots);
         assert!(m >= kc, "query decoder: {m} memory slots, need {kc}");
+        assert_eq!(
+            time.rows.len(),
+            (kc + 1) * d,
+            "query decoder: time embedding"
+        );
         assert!(
             q_init_t.len() >= n * d && f_t.len() >= p * d,
             "query decoder: input shape"
@@ -367,7 +410,7 @@ impl QueryDecoder {
                     }
                     let mut qk = seq.clone();
                     for row in qk.chunks_exact_mut(s * d) {
-                        for (x, g) in row.iter_mut().zip(&self.time_embedding) {
+                        for (x, g) in row.iter_mut().zip(&time.rows) {
                             *x += g;
                         }
                     }

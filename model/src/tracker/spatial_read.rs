@@ -12,7 +12,9 @@
 use crate::layers::linear::Linear;
 use crate::layers::mha::MhaBlock;
 use crate::layers::parallel::{chunk_size, for_each_rows_mut};
-use crate::tracker::query_decoder::{DecoderDims, MEMORY_CHUNK, load_time_embedding};
+use crate::tracker::query_decoder::{
+    DecoderDims, MEMORY_CHUNK, TimeEmbedding, TrainedTimeEmbedding,
+};
 use crate::weights::{WeightError, Weights};
 use trackon_kernels::Par;
 use trackon_kernels::scratch::Buf;
@@ -27,13 +29,13 @@ pub struct SpatialRead {
     query_to_memory: Vec<MhaBlock>,
     /// `sm_query_updater.query_residual`: `D → D`.
     query_residual: Linear,
-    /// `(Ks + 1, D)` extended `γs`: slot `j` pairs with row `j`, the query
-    /// with row `Ks`.
-    time_embedding: Vec<f32>,
+    /// `γs (K_train + 1, D)` as trained.
+    trained_time: TrainedTimeEmbedding,
+    /// `γs` extended to the configured `Ks`: slot `j` pairs with row `j`,
+    /// the query with row `Ks`.
+    time_embedding: TimeEmbedding,
     /// Width `D`.
     dim: usize,
-    /// Spatial slots `Ks`.
-    slots: usize,
 }
 
 impl SpatialRead {
@@ -49,24 +51,30 @@ impl SpatialRead {
                 .map(|i| MhaBlock::new(w, &format!("sm_query_updater.{name}.{i}"), d, h))
                 .collect::<Result<Vec<_>, _>>()
         };
+        let trained = TrainedTimeEmbedding::load(w, "sm_query_updater.time_embedding", dims)?;
+        if dims.spatial_memory == 0 {
+            return Err(WeightError::Other(
+                "sm_query_updater.time_embedding: memory size must be positive".into(),
+            ));
+        }
         Ok(Self {
             memory_to_memory: blocks("memory_to_memory", dims.spatial_self_layers)?,
             query_to_memory: blocks("query_to_memory", dims.spatial_cross_layers)?,
             query_residual: Linear::new(w, "sm_query_updater.query_residual", d, d)?,
-            time_embedding: load_time_embedding(
-                w,
-                "sm_query_updater.time_embedding",
-                dims,
-                dims.spatial_memory,
-            )?,
+            trained_time: trained.clone(),
+            time_embedding: trained.extend(dims.spatial_memory),
             dim: d,
-            slots: dims.spatial_memory,
         })
     }
 
     /// The extended spatial time embedding `γs (Ks + 1, D)`.
     pub fn time_embedding(&self) -> &[f32] {
-        &self.time_embedding
+        &self.time_embedding.rows
+    }
+
+    /// `γs` extended to `k` spatial slots instead of the configured `Ks`.
+    pub fn time_embedding_for(&self, k: usize) -> TimeEmbedding {
+        self.trained_time.extend(k)
     }
 
     /// `q_init (n, D)`, spatial memory `mem (n, m, D)` and
@@ -81,8 +89,29 @@ impl SpatialRead {
         m: usize,
         par: Par,
     ) -> Buf<f32> {
-        let (d, ks) = (self.dim, self.slots);
+        self.forward_with(&self.time_embedding, q_init, n, mem, ignore, m, par)
+    }
+
+    /// [`SpatialRead::forward`] with the time embedding `time` (its `slots`
+    /// are the `Ks` read; [`SpatialRead::time_embedding_for`]).
+    #[allow(clippy::too_many_arguments)]
+    pub fn forward_with(
+        &self,
+        time: &TimeEmbedding,
+        q_init: &[f32],
+        n: usize,
+        mem: &[f32],
+        ignore: &[bool],
+        m: usize,
+        par: Par,
+    ) -> Buf<f32> {
+        let (d, ks) = (self.dim, time.slots);
         assert!(m >= ks, "spatial read: {m} memory slots, need {ks}");
+        assert_eq!(
+            time.rows.len(),
+            (ks + 1) * d,
+            "spatial read: time embedding"
+        );
         assert!(
             q_init.len() >= n * d && mem.len() >= n * m * d && ignore.len() >= n * m,
             "spatial read: input shape"
@@ -96,8 +125,8 @@ impl SpatialRead {
         if u == 0 {
             return out;
         }
-        let now = &self.time_embedding[ks * d..];
-        let past = &self.time_embedding[..ks * d];
+        let now = &time.rows[ks * d..];
+        let past = &time.rows[..ks * d];
         let with_time = |x: &[f32]| -> Buf<f32> {
             let mut y = Buf::from_slice(x);
             for row in y.chunks_exact_mut(ks * d) {
