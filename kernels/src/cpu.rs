@@ -103,3 +103,41 @@ fn detect() -> Isa {
         }
     }
 }
+
+/// Peak-FLOPs probe for the benches: `iters` rounds of 12 independent
+/// 8-lane FMA chains (AVX2+FMA; 192 FLOPs a round), enough to cover the
+/// FMA latency × throughput product; returns their sum (to keep the work
+/// observable), or `None` without AVX2+FMA. Ignores `TRACKON_FORCE_SCALAR`.
+pub fn fma_chains_avx2(iters: u64) -> Option<f32> {
+    #[cfg(all(target_arch = "x86_64", feature = "std"))]
+    if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+        // SAFETY: AVX2 and FMA were detected just above.
+        return Some(unsafe { fma_chains(iters) });
+    }
+    let _ = iters;
+    None
+}
+
+/// # Safety
+/// Requires AVX2 and FMA.
+#[cfg(all(target_arch = "x86_64", feature = "std"))]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn fma_chains(iters: u64) -> f32 {
+    use core::arch::x86_64::*;
+    let a = _mm256_set1_ps(0.999_999);
+    let b = _mm256_set1_ps(1e-7);
+    let mut acc = [_mm256_set1_ps(1.0); 12];
+    for _ in 0..iters {
+        for v in acc.iter_mut() {
+            *v = _mm256_fmadd_ps(*v, a, b);
+        }
+    }
+    let mut s = _mm256_setzero_ps();
+    for v in acc {
+        s = _mm256_add_ps(s, v);
+    }
+    let mut out = [0.0f32; 8];
+    // SAFETY: `out` holds 8 floats.
+    unsafe { _mm256_storeu_ps(out.as_mut_ptr(), s) };
+    out.iter().sum()
+}

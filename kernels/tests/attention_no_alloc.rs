@@ -4,40 +4,12 @@
 //! counts), sequential and, with the `rayon` feature, on two threads. One
 //! `#[test]` only: the pool and the counter are process-wide.
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::sync::atomic::{AtomicUsize, Ordering};
 use trackon_kernels::Par;
+use trackon_kernels::alloc_count::{CountingAlloc, allocations};
 use trackon_kernels::attention::{AttnShape, attention};
 
-struct Counting;
-
-static ALLOCS: AtomicUsize = AtomicUsize::new(0);
-
-// SAFETY: forwards to the system allocator, only counting calls.
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
-        ALLOCS.fetch_add(1, Ordering::Relaxed);
-        // SAFETY: same contract as the caller's.
-        unsafe { System.alloc(l) }
-    }
-    unsafe fn alloc_zeroed(&self, l: Layout) -> *mut u8 {
-        ALLOCS.fetch_add(1, Ordering::Relaxed);
-        // SAFETY: same contract as the caller's.
-        unsafe { System.alloc_zeroed(l) }
-    }
-    unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
-        ALLOCS.fetch_add(1, Ordering::Relaxed);
-        // SAFETY: same contract as the caller's.
-        unsafe { System.realloc(p, l, n) }
-    }
-    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
-        // SAFETY: same contract as the caller's.
-        unsafe { System.dealloc(p, l) }
-    }
-}
-
 #[global_allocator]
-static GLOBAL: Counting = Counting;
+static GLOBAL: CountingAlloc = CountingAlloc;
 
 fn rand_vec(n: usize, seed: u64) -> Vec<f32> {
     let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15).wrapping_add(1);
@@ -94,17 +66,17 @@ fn attention_second_call_allocates_nothing() {
                 ldo: d,
                 scale: 1.0 / (dh as f32).sqrt(),
             };
-            let start = ALLOCS.load(Ordering::SeqCst);
+            let start = allocations().0;
             attention(&q, &k, &v, mask, &s, &mut out, par);
             if !checked_counter {
                 // the pool starts empty: the counter must see the first call
-                assert!(ALLOCS.load(Ordering::SeqCst) > start, "counter inactive");
+                assert!(allocations().0 > start, "counter inactive");
                 checked_counter = true;
             }
             let first = out.clone();
-            let before = ALLOCS.load(Ordering::SeqCst);
+            let before = allocations().0;
             attention(&q, &k, &v, mask, &s, &mut out, par);
-            let n = ALLOCS.load(Ordering::SeqCst) - before;
+            let n = allocations().0 - before;
             assert_eq!(
                 n, 0,
                 "{n} allocations in the second call: b{batch} nq{nq} nk{nk} h{heads} dh{dh} masked={masked} {par:?}"

@@ -3,55 +3,23 @@
 //! multi-threaded paths against the sequential one, and the accuracy of
 //! f16 weight storage against the reference.
 //!
-//! The tests of this file share the allocator counters, so they take a
-//! lock and run one at a time.
+//! The tests of this file share the process-wide allocation counter, so
+//! they take a lock and run one at a time.
 
 mod common;
 
 use common::{golden_dir, load};
-use std::alloc::{GlobalAlloc, Layout, System};
 use std::sync::Mutex;
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use trackon_kernels::Par;
+use trackon_kernels::alloc_count::{CountingAlloc, allocations};
 use trackon_model::Weights;
 use trackon_model::engine::{FrameResult, Model, ModelDims, TrackedPoint, Tracker, TrackerOptions};
 use trackon_model::layers::{Precision, with_weight_precision};
 
-struct Counting;
-
-static ON: AtomicBool = AtomicBool::new(false);
-static ALLOCS: AtomicU64 = AtomicU64::new(0);
-static BYTES: AtomicU64 = AtomicU64::new(0);
-
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
-        if ON.load(Ordering::Relaxed) {
-            ALLOCS.fetch_add(1, Ordering::Relaxed);
-            BYTES.fetch_add(l.size() as u64, Ordering::Relaxed);
-        }
-        unsafe { System.alloc(l) }
-    }
-    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
-        unsafe { System.dealloc(p, l) }
-    }
-    unsafe fn alloc_zeroed(&self, l: Layout) -> *mut u8 {
-        if ON.load(Ordering::Relaxed) {
-            ALLOCS.fetch_add(1, Ordering::Relaxed);
-            BYTES.fetch_add(l.size() as u64, Ordering::Relaxed);
-        }
-        unsafe { System.alloc_zeroed(l) }
-    }
-    unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
-        if ON.load(Ordering::Relaxed) {
-            ALLOCS.fetch_add(1, Ordering::Relaxed);
-            BYTES.fetch_add(n as u64, Ordering::Relaxed);
-        }
-        unsafe { System.realloc(p, l, n) }
-    }
-}
-
+/// The kernels' counting wrapper of the system allocator (no `unsafe`
+/// outside the kernels crate).
 #[global_allocator]
-static GLOBAL: Counting = Counting;
+static GLOBAL: CountingAlloc = CountingAlloc;
 
 static LOCK: Mutex<()> = Mutex::new(());
 
@@ -138,12 +106,10 @@ fn steady_state_frames_allocate_only_their_result() {
             }
             let mut counts = Vec::with_capacity(t.frames.len());
             for f in &t.frames {
-                ALLOCS.store(0, Ordering::SeqCst);
-                BYTES.store(0, Ordering::SeqCst);
-                ON.store(true, Ordering::SeqCst);
+                let (a0, b0) = allocations();
                 let r = tr.step(f, t.wh.0, t.wh.1).expect("step");
-                ON.store(false, Ordering::SeqCst);
-                counts.push((ALLOCS.load(Ordering::SeqCst), BYTES.load(Ordering::SeqCst)));
+                let (a1, b1) = allocations();
+                counts.push((a1 - a0, b1 - b0));
                 drop(r);
             }
             counts

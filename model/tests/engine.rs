@@ -389,6 +389,9 @@ fn tracker_memory_size_option_equals_a_model_built_with_it() {
     let by_option = run(&model6, Some(9));
     let by_model = run(&model9, None);
     let own = run(&model6, None);
-    assert_eq!(by_option, by_model, "memory_size option vs model built with it");
+    assert_eq!(
+        by_option, by_model,
+        "memory_size option vs model built with it"
+    );
     assert_ne!(by_option, own, "a 9-slot memory changes the tiny results");
 }
