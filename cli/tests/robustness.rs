@@ -1163,3 +1163,22 @@ fn a_model_that_produces_nan_is_reported_per_query() {
         }
     }
 }
+
+// ------------------------------------------------------------ environment
+
+/// A malformed `TRACKON_SCRATCH_IDLE_MIB` is a usage error naming the
+/// variable; a valid one (a number or `max`) tracks as usual.
+#[test]
+fn scratch_budget_variable_is_validated() {
+    let mut c = with_queries(track(&tiny("checkpoint.pt")));
+    c.arg("--frames").arg(tiny("frames"));
+    c.env("TRACKON_SCRATCH_IDLE_MIB", "lots");
+    fails(&run(c), 2, &["TRACKON_SCRATCH_IDLE_MIB=lots"]);
+    for ok in ["0", "max"] {
+        let mut c = with_queries(track(&tiny("checkpoint.pt")));
+        c.arg("--frames").arg(tiny("frames"));
+        c.env("TRACKON_SCRATCH_IDLE_MIB", ok);
+        let out = succeeds(&run(c));
+        assert!(!out.is_empty(), "no output with budget {ok}");
+    }
+}
