@@ -1,4 +1,5 @@
-//! Machine FMA peak (AVX2, 12 independent chains), 1 and 2 threads.
+//! Machine FMA peak (AVX2: 12 independent 8-lane chains; AVX-512F where
+//! present: 16 independent 16-lane chains), 1 and 2 threads.
 
 use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
 use std::time::Duration;
@@ -14,6 +15,12 @@ fn bench(c: &mut Criterion) {
         g.bench_function(BenchmarkId::new("avx2_fma", format!("t{t}")), |b| {
             b.iter(|| trackon_benches::peak::fma_peak_gflops(t, iters))
         });
+        if trackon_benches::peak::fma512_peak_gflops(1, 1).is_some() {
+            g.throughput(Throughput::Elements(t as u64 * iters * 16 * 16 * 2));
+            g.bench_function(BenchmarkId::new("avx512_fma", format!("t{t}")), |b| {
+                b.iter(|| trackon_benches::peak::fma512_peak_gflops(t, iters))
+            });
+        }
     }
     g.finish();
 }

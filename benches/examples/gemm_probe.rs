@@ -28,6 +28,12 @@ fn main() {
             .map(|_| trackon_benches::peak::fma_peak_gflops(t, 20_000_000).unwrap_or(0.0))
             .fold(0.0, f64::max);
         println!("peak avx2 fma, {t} thread(s): {p:.1} GFLOP/s");
+        if let Some(p512) = (0..5)
+            .map(|_| trackon_benches::peak::fma512_peak_gflops(t, 20_000_000))
+            .try_fold(0.0f64, |a, x| x.map(|x| a.max(x)))
+        {
+            println!("peak avx-512 fma, {t} thread(s): {p512:.1} GFLOP/s");
+        }
     }
     println!("shape (m x k x n) | threads | ours | dispatched | faer  (GFLOP/s, best of {reps})");
     for (m, k, n) in [

@@ -141,3 +141,36 @@ unsafe fn fma_chains(iters: u64) -> f32 {
     unsafe { _mm256_storeu_ps(out.as_mut_ptr(), s) };
     out.iter().sum()
 }
+
+/// [`fma_chains_avx2`] with 512-bit vectors: 16 chains of 16-lane FMAs
+/// (512 FLOPs a round), or `None` without AVX-512F.
+pub fn fma_chains_avx512(iters: u64) -> Option<f32> {
+    #[cfg(all(target_arch = "x86_64", feature = "std"))]
+    if std::is_x86_feature_detected!("avx512f") {
+        // SAFETY: AVX-512F was detected just above.
+        return Some(unsafe { fma_chains_512(iters) });
+    }
+    let _ = iters;
+    None
+}
+
+/// # Safety
+/// Requires AVX-512F.
+#[cfg(all(target_arch = "x86_64", feature = "std"))]
+#[target_feature(enable = "avx512f")]
+unsafe fn fma_chains_512(iters: u64) -> f32 {
+    use core::arch::x86_64::*;
+    let a = _mm512_set1_ps(0.999_999);
+    let b = _mm512_set1_ps(1e-7);
+    let mut acc = [_mm512_set1_ps(1.0); 16];
+    for _ in 0..iters {
+        for v in acc.iter_mut() {
+            *v = _mm512_fmadd_ps(*v, a, b);
+        }
+    }
+    let mut s = _mm512_setzero_ps();
+    for v in acc {
+        s = _mm512_add_ps(s, v);
+    }
+    _mm512_reduce_add_ps(s)
+}
