@@ -1,14 +1,16 @@
 //! Attention: 405 queries × 12288 keys (256 wide, 8 heads of 32; the query
 //! decoder's cross-attention), 405 sequences of 49 tokens (the rerank
 //! blocks' shape, 8 heads of 32) and the ViT self-attention (973 × 973, 384
-//! wide, 6 heads of 64), ours (flash / AVX2) vs the scalar twin; FLOPs =
+//! wide, 6 heads of 64), ours (flash: AVX-512F where the CPU has it, else
+//! AVX2), the AVX2 path alone (`avx2/t1`, `avx2/t2`, on AVX-512 CPUs) and the scalar
+//! twin; FLOPs =
 //! 4·nq·nk·D per sequence. Filter with e.g. `-- 405x12288` or `-- ours/t1`.
 
 use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
 use std::time::Duration;
 use trackon_benches::rand_vec;
 use trackon_kernels::Par;
-use trackon_kernels::attention::{AttnShape, attention, attention_scalar};
+use trackon_kernels::attention::{AttnShape, attention, attention_avx2, attention_scalar};
 
 fn bench(c: &mut Criterion) {
     let mut g = c.benchmark_group("attention");
@@ -42,6 +44,14 @@ fn bench(c: &mut Criterion) {
             g.bench_function(BenchmarkId::new(format!("ours/{tag}"), name), |b| {
                 b.iter(|| attention(&q, &k, &v, None, &s, &mut out, par))
             });
+        }
+        // the AVX2 path alone (the dispatched one may be AVX-512)
+        if trackon_kernels::cpu::has_avx512f() {
+            for (tag, par) in [("t1", Par::Seq), ("t2", Par::Rayon(2))] {
+                g.bench_function(BenchmarkId::new(format!("avx2/{tag}"), name), |b| {
+                    b.iter(|| attention_avx2(&q, &k, &v, None, &s, &mut out, par))
+                });
+            }
         }
         // the scalar twin on the long case takes seconds per call
         if batch * nq * nk * d <= 405 * 3000 * 256 {

@@ -1,8 +1,9 @@
 //! `attention` makes no heap allocation once the scratch pool holds its
 //! working set: a counting global allocator checks that the second of two
-//! identical calls allocates nothing, on the model's shapes (reduced key
-//! counts), sequential and, with the `rayon` feature, on two threads. One
-//! `#[test]` only: the pool and the counter are process-wide.
+//! identical calls (with threads, the last of a few) allocates nothing, on
+//! the model's shapes (reduced key counts), sequential and, with the `rayon`
+//! feature, on two threads. One `#[test]` only: the pool and the counter
+//! are process-wide.
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -100,6 +101,13 @@ fn attention_second_call_allocates_nothing() {
                 // the pool starts empty: the counter must see the first call
                 assert!(ALLOCS.load(Ordering::SeqCst) > start, "counter inactive");
                 checked_counter = true;
+            }
+            // threads take pool buffers in a varying order: the pool
+            // settles after a few passes (see `trackon_kernels::scratch`)
+            if par != Par::Seq {
+                for _ in 0..4 {
+                    attention(&q, &k, &v, mask, &s, &mut out, par);
+                }
             }
             let first = out.clone();
             let before = ALLOCS.load(Ordering::SeqCst);

@@ -401,7 +401,9 @@ fn layer_norm_matches_scalar() {
     }
 }
 
-use trackon_kernels::attention::{AttnShape, attention, attention_scalar};
+use trackon_kernels::attention::{
+    AttnShape, attention, attention_avx2, attention_avx512, attention_scalar,
+};
 use trackon_kernels::conv::{Conv2d, avg_pool_hwc, conv_transpose2x2_s2, conv2d, conv2d_scalar};
 use trackon_kernels::sample::{
     Level, Padding, grid_sample_hwc, grid_sample_hwc_scalar, msda_sample, msda_sample_scalar,
@@ -452,16 +454,33 @@ fn check_attention(
     };
     let mut want = vec![f32::NAN; batch * nq * d];
     attention_scalar(&q, &k, &v, masked.then_some(&mask[..]), &s, &mut want);
-    let mut got = vec![f32::NAN; batch * nq * d];
-    attention(&q, &k, &v, masked.then_some(&mask[..]), &s, &mut got, par);
-    let e = rel_err(&got, &want);
-    assert!(
-        e < 1e-5,
-        "attention b{batch} nq{nq} nk{nk} h{heads} dh{dh} packed={packed} masked={masked}: {e:e}"
-    );
-    if masked {
-        // the last batch is fully masked → zeros
-        assert!(got[(batch - 1) * nq * d..].iter().all(|&x| x == 0.0));
+    let m = masked.then_some(&mask[..]);
+    // the dispatched path, then each SIMD path that this CPU has
+    type Path = fn(&[f32], &[f32], &[f32], Option<&[bool]>, &AttnShape, &mut [f32], Par) -> bool;
+    let dispatched: Path = |q, k, v, m, s, o, p| {
+        attention(q, k, v, m, s, o, p);
+        true
+    };
+    let paths: [(&str, Path); 3] = [
+        ("dispatched", dispatched),
+        ("avx2", attention_avx2),
+        ("avx512", attention_avx512),
+    ];
+    for (name, path) in paths {
+        let mut got = vec![f32::NAN; batch * nq * d];
+        if !path(&q, &k, &v, m, &s, &mut got, par) {
+            continue;
+        }
+        let e = rel_err(&got, &want);
+        assert!(
+            e < 1e-5,
+            "attention[{name}] b{batch} nq{nq} nk{nk} h{heads} dh{dh} packed={packed} \
+             masked={masked}: {e:e}"
+        );
+        if masked {
+            // the last batch is fully masked → zeros
+            assert!(got[(batch - 1) * nq * d..].iter().all(|&x| x == 0.0));
+        }
     }
 }
 
@@ -482,8 +501,23 @@ fn attention_matches_scalar() {
         (1, 6, 129),
         (1, 12, 24),
         (2, 97, 300),
+        // AVX-512 path: 32-key blocks (last 16 wide), 8-query register tiles
+        (1, 63, 136),
+        (1, 64, 129),
+        (2, 3, 1023),
+        (1, 17, 48),
     ] {
-        for (heads, dh) in [(1, 8), (8, 32), (4, 8), (2, 7), (3, 40), (2, 64), (1, 16)] {
+        for (heads, dh) in [
+            (1, 8),
+            (8, 32),
+            (4, 8),
+            (2, 7),
+            (3, 40),
+            (2, 64),
+            (1, 16),
+            (1, 48),
+            (2, 17),
+        ] {
             for masked in [false, true] {
                 check_attention(batch, nq, nk, heads, dh, false, masked, Par::Seq);
             }

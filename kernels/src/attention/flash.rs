@@ -36,17 +36,19 @@ unsafe impl Sync for OutPtr {}
 /// worker and call, and reused by every (sequence, head, query block) job
 /// the worker runs.
 pub(crate) struct FlashScratch {
-    mx: Buf<f32>,
-    sum: Buf<f32>,
-    acc: Buf<f32>,
-    kt: Buf<f32>,
-    vp: Buf<f32>,
+    pub(super) mx: Buf<f32>,
+    pub(super) sum: Buf<f32>,
+    pub(super) acc: Buf<f32>,
+    pub(super) kt: Buf<f32>,
+    pub(super) vp: Buf<f32>,
 }
 
 impl FlashScratch {
     /// Scratch for query blocks of up to `qb` rows of head width `dh`.
+    /// (Accumulator and V rows are padded to 16 columns, enough for both the
+    /// AVX2 path and the AVX-512 one in `flash512`.)
     pub(crate) fn new(qb: usize, dh: usize) -> Self {
-        let dhp = dh.next_multiple_of(8);
+        let dhp = dh.next_multiple_of(16);
         Self {
             mx: Buf::zeros(qb),
             sum: Buf::zeros(qb),
@@ -60,7 +62,14 @@ impl FlashScratch {
 /// Width (16 or 8) of the block starting at `j0` of `n` (a multiple of 8).
 #[inline]
 fn block_w(n: usize, j0: usize) -> usize {
-    if n - j0 >= 16 { 16 } else { 8 }
+    block_w_of::<16>(n, j0)
+}
+
+/// Width (`BW` or `BW / 2`) of the block starting at `j0` of `n` (a multiple
+/// of `BW / 2`).
+#[inline]
+pub(super) fn block_w_of<const BW: usize>(n: usize, j0: usize) -> usize {
+    if n - j0 >= BW { BW } else { BW / 2 }
 }
 
 /// Attention of queries `[i0, i1)` of batch `b`, head `h`, written to
@@ -120,8 +129,8 @@ pub(crate) unsafe fn head_block(
         let vrow = |j: usize| live[j].then(|| &v[(b * s.nk + t0 + j) * s.ldv + c0..][..dh]);
         // SAFETY: AVX2 (this function's contract); kt holds KB·dh, vp KB·dhp.
         unsafe {
-            pack_k(kt, kbp, dh, &krow);
-            pack_v(vp, kb, dh, dhp, &vrow);
+            pack_k::<16>(kt, kbp, dh, &krow);
+            pack_v::<16>(vp, kb, dh, dhp, &vrow);
         }
         let t = Tile {
             kt,
@@ -226,15 +235,16 @@ pub(crate) unsafe fn head_block(
     }
 }
 
-/// Packs keys `0..kbp` of a tile into `kt`: blocks of 16 keys (the last one
-/// 8 wide, see [`block_w`]) laid out `(dh, w)`; `row(j)` is key `j`'s `dh`
-/// values, or `None` (masked, padding) for zeros.
+/// Packs keys `0..kbp` of a tile into `kt`: blocks of `BW` keys (the last
+/// one `BW / 2` wide, see [`block_w_of`]) laid out `(dh, w)`; `row(j)` is
+/// key `j`'s `dh` values, or `None` (masked, padding) for zeros.
 ///
 /// # Safety
-/// AVX2 must be available; `kt.len() ≥ kbp·dh`, `kbp` a multiple of 8.
+/// AVX2 must be available; `kt.len() ≥ kbp·dh`, `kbp` a multiple of
+/// `BW / 2`, which is a multiple of 8.
 #[inline]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn pack_k<'a>(
+pub(super) unsafe fn pack_k<'a, const BW: usize>(
     kt: &mut [f32],
     kbp: usize,
     dh: usize,
@@ -242,7 +252,7 @@ unsafe fn pack_k<'a>(
 ) {
     let mut j0 = 0;
     while j0 < kbp {
-        let w = block_w(kbp, j0);
+        let w = block_w_of::<BW>(kbp, j0);
         let blk = &mut kt[j0 * dh..(j0 + w) * dh];
         for l0 in (0..w).step_by(8) {
             let rows: [Option<&[f32]>; 8] = core::array::from_fn(|l| row(j0 + l0 + l));
@@ -272,15 +282,16 @@ unsafe fn pack_k<'a>(
     }
 }
 
-/// Packs the V rows of keys `0..kb` into `vp`: column blocks of 16 (last
-/// 8) at `cb·KB`, laid out `(key, w)`; columns `dh..dhp` and keys with
-/// `row(j) == None` are zeros.
+/// Packs the V rows of keys `0..kb` into `vp`: column blocks of `BW` (last
+/// `BW / 2`) at `cb·KB`, laid out `(key, w)`; columns `dh..dhp` and keys
+/// with `row(j) == None` are zeros.
 ///
 /// # Safety
-/// AVX2 must be available; `vp.len() ≥ KB·dhp`, `kb ≤ KB`.
+/// AVX2 must be available; `vp.len() ≥ KB·dhp`, `kb ≤ KB`, `dhp` a
+/// multiple of `BW / 2`, which is a multiple of 8.
 #[inline]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn pack_v<'a>(
+pub(super) unsafe fn pack_v<'a, const BW: usize>(
     vp: &mut [f32],
     kb: usize,
     dh: usize,
@@ -291,7 +302,7 @@ unsafe fn pack_v<'a>(
         let r = row(j);
         let mut cb = 0;
         while cb < dhp {
-            let w = block_w(dhp, cb);
+            let w = block_w_of::<BW>(dhp, cb);
             let dst = &mut vp[cb * KB + j * w..][..w];
             match r {
                 Some(r) if cb + w <= dh => {
@@ -350,7 +361,7 @@ fn transpose8(r: [__m256; 8]) -> [__m256; 8] {
 /// Hints the cache lines of `x[at..at + n]` into L2 (addresses past the end
 /// of `x` are not touched).
 #[inline]
-fn prefetch_row(x: &[f32], at: usize, n: usize) {
+pub(super) fn prefetch_row(x: &[f32], at: usize, n: usize) {
     let end = (at + n).min(x.len());
     let mut i = at;
     while i < end {
