@@ -47,49 +47,55 @@ fn attention_second_call_allocates_nothing() {
         if par != Par::Seq {
             rayon::broadcast(|_| ());
         }
-        for (batch, nq, nk, heads, dh, masked) in cases {
-            let d = heads * dh;
-            let q = rand_vec(batch * nq * d, 1);
-            let k = rand_vec(batch * nk * d, 2);
-            let v = rand_vec(batch * nk * d, 3);
-            let mask: Vec<bool> = (0..batch * nk).map(|i| i % 5 == 2).collect();
-            let mask = masked.then_some(&mask[..]);
-            let mut out = vec![0.0f32; batch * nq * d];
-            let s = AttnShape {
-                batch,
-                nq,
-                nk,
-                heads,
-                dh,
-                ldq: d,
-                ldk: d,
-                ldv: d,
-                ldo: d,
-                scale: 1.0 / (dh as f32).sqrt(),
-            };
-            let start = allocations().0;
-            attention(&q, &k, &v, mask, &s, &mut out, par);
-            if !checked_counter {
-                // the pool starts empty: the counter must see the first call
-                assert!(allocations().0 > start, "counter inactive");
-                checked_counter = true;
-            }
-            // threads take pool buffers in a varying order: the pool
-            // settles after a few passes (see `trackon_kernels::scratch`)
-            if par != Par::Seq {
-                for _ in 0..4 {
-                    attention(&q, &k, &v, mask, &s, &mut out, par);
+        // Run inside the pool (as the engine's `Par::install` does): a
+        // threaded call from outside queues its jobs on rayon's shared
+        // injector, which allocates a block every 63 jobs.
+        let checked = &mut checked_counter;
+        par.install(|| {
+            for (batch, nq, nk, heads, dh, masked) in cases {
+                let d = heads * dh;
+                let q = rand_vec(batch * nq * d, 1);
+                let k = rand_vec(batch * nk * d, 2);
+                let v = rand_vec(batch * nk * d, 3);
+                let mask: Vec<bool> = (0..batch * nk).map(|i| i % 5 == 2).collect();
+                let mask = masked.then_some(&mask[..]);
+                let mut out = vec![0.0f32; batch * nq * d];
+                let s = AttnShape {
+                    batch,
+                    nq,
+                    nk,
+                    heads,
+                    dh,
+                    ldq: d,
+                    ldk: d,
+                    ldv: d,
+                    ldo: d,
+                    scale: 1.0 / (dh as f32).sqrt(),
+                };
+                let start = allocations().0;
+                attention(&q, &k, &v, mask, &s, &mut out, par);
+                if !*checked {
+                    // the pool starts empty: the counter must see the first call
+                    assert!(allocations().0 > start, "counter inactive");
+                    *checked = true;
                 }
+                // threads take pool buffers in a varying order: the pool
+                // settles after a few passes (see `trackon_kernels::scratch`)
+                if par != Par::Seq {
+                    for _ in 0..4 {
+                        attention(&q, &k, &v, mask, &s, &mut out, par);
+                    }
+                }
+                let first = out.clone();
+                let before = allocations().0;
+                attention(&q, &k, &v, mask, &s, &mut out, par);
+                let n = allocations().0 - before;
+                assert_eq!(
+                    n, 0,
+                    "{n} allocations in the second call: b{batch} nq{nq} nk{nk} h{heads} dh{dh} masked={masked} {par:?}"
+                );
+                assert_eq!(out, first, "repeated call differs");
             }
-            let first = out.clone();
-            let before = allocations().0;
-            attention(&q, &k, &v, mask, &s, &mut out, par);
-            let n = allocations().0 - before;
-            assert_eq!(
-                n, 0,
-                "{n} allocations in the second call: b{batch} nq{nq} nk{nk} h{heads} dh{dh} masked={masked} {par:?}"
-            );
-            assert_eq!(out, first, "repeated call differs");
-        }
+        });
     }
 }
