@@ -10,12 +10,16 @@
 //! without); `TRACKON_FORCE_SCALAR=1` forces every kernel onto its scalar
 //! path. AVX2+FMA paths: the GEMM 6×16 tile ([`gemm`]; large products go to
 //! faer on AVX-512 CPUs, where its kernels are faster), tiled online-softmax
-//! [`attention`], [`sample::msda_sample`], the `axpy` of
+//! [`attention`] (with an AVX-512F path chosen on CPUs that have it), [`sample::msda_sample`], the `axpy` of
 //! [`sample::grid_sample_hwc`] and [`conv::avg_pool_hwc`], depthwise and
 //! im2col [`conv::conv2d`], [`norm::layer_norm`], [`activation::softmax_rows`],
 //! [`activation::gelu`] (libm's `erff` algorithm, vectorised) and
 //! [`activation::relu`]. Scalar twins are public (`*_scalar`) and tested
 //! against the vector paths in `tests/simd_twins.rs`.
+//!
+//! Scratch: working buffers come from the recycled pool of [`scratch`], so
+//! repeated calls with the same shapes do not allocate ([`alloc_count`]
+//! counts, under `std`).
 //!
 //! Layout conventions: matrices and token lists are row-major; feature maps
 //! are either channel-major `(C, H, W)` ("chw") or channel-last `(H, W, C)`
