@@ -7,8 +7,10 @@
 //! back when it is dropped. A request for `n` elements is served by the
 //! smallest free buffer whose capacity is at least `n` and at most
 //! `2n + 1024` (at most `4n` for large requests, of 1 MiB or more), so that
-//! a small request never pins a large buffer. Otherwise a buffer of
-//! exactly `n` is allocated and joins the pool when dropped; for a large
+//! a small request never pins a large buffer. Otherwise a buffer of `n`
+//! rounded up to its [`size_class`] (8 classes per octave, so that sizes
+//! varying a little with the data share buffers) is allocated and joins
+//! the pool when dropped; for a large
 //! request, the largest smaller large free buffer is freed in exchange, so
 //! that the large buffers stay as few as the most that were alive at once.
 //! Repeating the same requests therefore stops allocating after a pass or
