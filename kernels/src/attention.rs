@@ -67,12 +67,9 @@ pub fn attention(
     out: &mut [f32],
     par: Par,
 ) {
-    #[cfg(target_arch = "x86_64")]
-    if crate::cpu::avx2() {
-        return attention_flash(q, k, v, key_mask, s, out, par, crate::cpu::has_avx512f());
+    if !attention_path(q, k, v, key_mask, s, out, par, crate::cpu::has_avx512f()) {
+        attention_scalar(q, k, v, key_mask, s, out);
     }
-    let _ = par;
-    attention_scalar(q, k, v, key_mask, s, out);
 }
 
 /// The AVX2+FMA path of [`attention`] (same contract), for tests and
@@ -88,13 +85,7 @@ pub fn attention_avx2(
     out: &mut [f32],
     par: Par,
 ) -> bool {
-    #[cfg(target_arch = "x86_64")]
-    if crate::cpu::avx2() {
-        attention_flash(q, k, v, key_mask, s, out, par, false);
-        return true;
-    }
-    let _ = (q, k, v, key_mask, s, out, par);
-    false
+    attention_path(q, k, v, key_mask, s, out, par, false)
 }
 
 /// The AVX-512F path of [`attention`] (same contract), for tests and
@@ -110,12 +101,29 @@ pub fn attention_avx512(
     out: &mut [f32],
     par: Par,
 ) -> bool {
+    attention_path(q, k, v, key_mask, s, out, par, true)
+}
+
+/// One tiled path of [`attention`], if the CPU has it: AVX-512F when
+/// `wide` (which implies AVX2+FMA, see [`crate::cpu::has_avx512f`]), else
+/// AVX2+FMA. Returns whether it ran.
+#[allow(clippy::too_many_arguments)]
+fn attention_path(
+    q: &[f32],
+    k: &[f32],
+    v: &[f32],
+    key_mask: Option<&[bool]>,
+    s: &AttnShape,
+    out: &mut [f32],
+    par: Par,
+    wide: bool,
+) -> bool {
     #[cfg(target_arch = "x86_64")]
-    if crate::cpu::has_avx512f() {
-        attention_flash(q, k, v, key_mask, s, out, par, true);
+    if crate::cpu::avx2() && (!wide || crate::cpu::has_avx512f()) {
+        attention_flash(q, k, v, key_mask, s, out, par, wide);
         return true;
     }
-    let _ = (q, k, v, key_mask, s, out, par);
+    let _ = (q, k, v, key_mask, s, out, par, wide);
     false
 }
 
