@@ -7,7 +7,7 @@
 use crate::layers::linear::Linear;
 use crate::layers::msda::Msda;
 use crate::layers::norm::LayerNorm;
-use crate::layers::parallel::{chunk_size, for_each_rows_mut, opt_enabled};
+use crate::layers::parallel::map_query_chunks;
 use crate::weights::{WeightError, Weights};
 use trackon_kernels::Par;
 use trackon_kernels::gemm::Act;
@@ -95,34 +95,19 @@ impl DeformBlock {
         ref_levels: usize,
         par: Par,
     ) -> Buf<f32> {
-        let d = self.dim();
-        let chunk = chunk_size(par, nq, 16, 256);
-        if par.threads() == 1 || nq <= chunk || !opt_enabled("chunks") {
-            return self
-                .forward_projected_seq(q, nq, value_proj, levels, ref_points, ref_levels, par);
-        }
-        assert_eq!(q.len(), nq * d, "deformable block: query shape");
-        assert_eq!(
-            ref_points.len(),
-            nq * ref_levels * 2,
-            "deformable block: reference shape"
-        );
-        let mut out = Buf::<f32>::zeros(nq * d);
-        let rl = ref_levels * 2;
-        for_each_rows_mut(par, &mut out, d, chunk, |r0, piece, inner| {
-            let c = piece.len() / d;
-            let y = self.forward_projected_seq(
-                &q[r0 * d..(r0 + c) * d],
-                c,
-                value_proj,
-                levels,
-                &ref_points[r0 * rl..(r0 + c) * rl],
-                ref_levels,
-                inner,
-            );
-            piece.copy_from_slice(&y);
-        });
-        out
+        map_query_chunks(
+            par,
+            q,
+            nq,
+            self.dim(),
+            ref_points,
+            ref_levels * 2,
+            (16, 256),
+            "deformable block",
+            |q, refs, c, inner| {
+                self.forward_projected_seq(q, c, value_proj, levels, refs, ref_levels, inner)
+            },
+        )
     }
 
     /// [`DeformBlock::forward_projected`] on the calling thread's chunking

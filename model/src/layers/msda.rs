@@ -8,7 +8,7 @@
 //! back: the module returns `output_proj(attn) + query`.
 
 use crate::layers::linear::Linear;
-use crate::layers::parallel::{chunk_size, for_each_rows_mut, opt_enabled};
+use crate::layers::parallel::map_query_chunks;
 use crate::weights::{WeightError, Weights};
 use trackon_kernels::Par;
 use trackon_kernels::activation::softmax_rows;
@@ -112,34 +112,19 @@ impl Msda {
         ref_levels: usize,
         par: Par,
     ) -> Buf<f32> {
-        let d = self.dim;
-        let chunk = chunk_size(par, nq, 32, 512);
-        if par.threads() == 1 || nq <= chunk || !opt_enabled("chunks") {
-            return self
-                .forward_projected_seq(query, nq, value_proj, levels, ref_points, ref_levels, par);
-        }
-        assert_eq!(query.len(), nq * d, "MSDA: query shape");
-        assert_eq!(
-            ref_points.len(),
-            nq * ref_levels * 2,
-            "MSDA: reference shape"
-        );
-        let rl = ref_levels * 2;
-        let mut out = Buf::<f32>::zeros(nq * d);
-        for_each_rows_mut(par, &mut out, d, chunk, |r0, piece, inner| {
-            let c = piece.len() / d;
-            let y = self.forward_projected_seq(
-                &query[r0 * d..(r0 + c) * d],
-                c,
-                value_proj,
-                levels,
-                &ref_points[r0 * rl..(r0 + c) * rl],
-                ref_levels,
-                inner,
-            );
-            piece.copy_from_slice(&y);
-        });
-        out
+        map_query_chunks(
+            par,
+            query,
+            nq,
+            self.dim,
+            ref_points,
+            ref_levels * 2,
+            (32, 512),
+            "MSDA",
+            |q, refs, c, inner| {
+                self.forward_projected_seq(q, c, value_proj, levels, refs, ref_levels, inner)
+            },
+        )
     }
 
     /// [`Msda::forward_projected`] without query chunking.

@@ -3,6 +3,7 @@
 
 use std::sync::OnceLock;
 use trackon_kernels::Par;
+use trackon_kernels::scratch::Buf;
 
 /// Whether the optimisation `name` is on: all are, unless the environment
 /// variable `TRACKON_NO_OPT` lists it (comma-separated, or `all`). For
@@ -53,6 +54,44 @@ pub fn map_chunks<T: Send>(
             f(a, b, par)
         })
         .collect()
+}
+
+/// Runs `f(q, refs, c, inner)` over chunks of the `nq` queries `q (nq, d)`
+/// with their reference points `refs (nq, rl)`, returning the `(nq, d)`
+/// rows it gives, chunk after chunk. With one thread, or `nq` within one
+/// chunk (of `chunk_size(par, nq, min, max)`), or chunking switched off,
+/// `f` runs once on everything with `par`; otherwise chunks run in
+/// parallel, each with `Par::Seq`. `name` prefixes the shape panics.
+#[allow(clippy::too_many_arguments)]
+pub fn map_query_chunks(
+    par: Par,
+    q: &[f32],
+    nq: usize,
+    d: usize,
+    refs: &[f32],
+    rl: usize,
+    (min, max): (usize, usize),
+    name: &str,
+    f: impl Fn(&[f32], &[f32], usize, Par) -> Buf<f32> + Sync + Send,
+) -> Buf<f32> {
+    let chunk = chunk_size(par, nq, min, max);
+    if par.threads() == 1 || nq <= chunk || !opt_enabled("chunks") {
+        return f(q, refs, nq, par);
+    }
+    assert_eq!(q.len(), nq * d, "{name}: query shape");
+    assert_eq!(refs.len(), nq * rl, "{name}: reference shape");
+    let mut out = Buf::<f32>::zeros(nq * d);
+    for_each_rows_mut(par, &mut out, d, chunk, |r0, piece, inner| {
+        let c = piece.len() / d;
+        let y = f(
+            &q[r0 * d..(r0 + c) * d],
+            &refs[r0 * rl..(r0 + c) * rl],
+            c,
+            inner,
+        );
+        piece.copy_from_slice(&y);
+    });
+    out
 }
 
 /// The chunk size that splits `n` items into about `4·threads` pieces of at
