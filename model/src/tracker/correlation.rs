@@ -87,23 +87,9 @@ impl Correlation {
         let d = target.pyramid.dim;
         let p = target.h * target.w;
         assert_eq!(q.len(), n * d, "correlation: query shape");
-        let chunk = chunk_size(par, n, 8, 64);
-        // (n, k), filled chunk by chunk from a (chunk, P) scratch map
-        let mut idx = Buf::<usize>::zeros(n * k);
-        for_each_rows_mut(par, &mut idx, k, chunk, |a0, idx, inner| {
-            let c = idx.len() / k.max(1);
-            let a1 = a0 + c;
-            let mut out = Buf::<f32>::zeros(c * p);
-            self.block(&q[a0 * d..a1 * d], c, target, &mut out, inner);
-            for (row, o) in out.chunks_exact(p).zip(idx.chunks_exact_mut(k)) {
-                if k == 1 {
-                    o[0] = argmax(row);
-                } else {
-                    topk_desc(row, o);
-                }
-            }
-        });
-        idx
+        topk_by_chunks(par, n, p, k, |a0, c, out, inner| {
+            self.block(&q[a0 * d..(a0 + c) * d], c, target, out, inner)
+        })
     }
 
     /// The fused target `G (P, D) = Σ_l w_l · up_l(F̂_l)`: bilinear
@@ -189,23 +175,9 @@ impl Correlation {
     pub fn topk_fused(&self, q: &[f32], n: usize, g: &[f32], k: usize, par: Par) -> Buf<usize> {
         let d = self.fused_dim(q, n, g);
         let p = g.len() / d;
-        let chunk = chunk_size(par, n, 8, 64);
-        // (n, k), filled chunk by chunk from a (chunk, P) scratch map
-        let mut idx = Buf::<usize>::zeros(n * k);
-        for_each_rows_mut(par, &mut idx, k, chunk, |a0, idx, inner| {
-            let c = idx.len() / k.max(1);
-            let a1 = a0 + c;
-            let mut out = Buf::<f32>::zeros(c * p);
-            Self::fused_block(&q[a0 * d..a1 * d], c, d, g, &mut out, inner);
-            for (row, o) in out.chunks_exact(p).zip(idx.chunks_exact_mut(k)) {
-                if k == 1 {
-                    o[0] = argmax(row);
-                } else {
-                    topk_desc(row, o);
-                }
-            }
-        });
-        idx
+        topk_by_chunks(par, n, p, k, |a0, c, out, inner| {
+            Self::fused_block(&q[a0 * d..(a0 + c) * d], c, d, g, out, inner)
+        })
     }
 
     fn fused_dim(&self, q: &[f32], n: usize, g: &[f32]) -> usize {
@@ -275,4 +247,33 @@ impl Correlation {
             }
         }
     }
+}
+
+/// `(n, k)` indices of the `k` best of each of `n` rows of `P` scores
+/// (descending, as [`topk_desc`]; `k = 1` is the argmax), with the rows
+/// written chunk by chunk by `rows(a0, c, out (c, P), inner)` into a
+/// `(chunk, P)` scratch map that is reduced at once: the `(n, P)` map is
+/// never held.
+fn topk_by_chunks(
+    par: Par,
+    n: usize,
+    p: usize,
+    k: usize,
+    rows: impl Fn(usize, usize, &mut [f32], Par) + Sync + Send,
+) -> Buf<usize> {
+    let chunk = chunk_size(par, n, 8, 64);
+    let mut idx = Buf::<usize>::zeros(n * k);
+    for_each_rows_mut(par, &mut idx, k, chunk, |a0, idx, inner| {
+        let c = idx.len() / k.max(1);
+        let mut out = Buf::<f32>::zeros(c * p);
+        rows(a0, c, &mut out, inner);
+        for (row, o) in out.chunks_exact(p).zip(idx.chunks_exact_mut(k)) {
+            if k == 1 {
+                o[0] = argmax(row);
+            } else {
+                topk_desc(row, o);
+            }
+        }
+    });
+    idx
 }
