@@ -2,7 +2,7 @@
 //! with the reference protocol (see `trackon_model::eval`).
 
 use crate::frames::{MAX_PIXELS, MAX_SIDE};
-use crate::run::{Failure, bytes_per_query};
+use crate::run::{Failure, check_query_memory};
 use std::io::{IsTerminal, Write};
 use std::path::PathBuf;
 use std::time::Instant;
@@ -146,17 +146,6 @@ pub fn table(avg: &TapVidMetrics, n: usize) -> String {
     s
 }
 
-fn mem_available() -> u64 {
-    std::fs::read_to_string("/proc/meminfo")
-        .ok()
-        .and_then(|s| {
-            s.lines()
-                .find(|l| l.starts_with("MemAvailable:"))
-                .and_then(|l| l.split_whitespace().nth(1)?.parse::<u64>().ok())
-        })
-        .map_or(8 << 30, |kb| kb * 1024)
-}
-
 fn json_number(x: f64) -> serde_json::Value {
     serde_json::Number::from_f64(x).map_or(serde_json::Value::Null, serde_json::Value::Number)
 }
@@ -273,15 +262,7 @@ pub fn eval(a: EvalArgs) -> Result<(), Failure> {
             .map_err(|e| what(e.to_string()))?;
         drop(rgb);
         let total_queries = (prepared.queries.len() + support_grid * support_grid) as u64;
-        let need = total_queries.saturating_mul(bytes_per_query(&model.dims));
-        let have = mem_available();
-        if need > have / 2 {
-            return Err(what(format!(
-                "{total_queries} queries would need about {} MiB of working memory; {} MiB is available",
-                need >> 20,
-                have >> 20
-            )));
-        }
+        check_query_memory(total_queries, &model.dims).map_err(&what)?;
         let mut on_frame = |t: usize, n: usize| {
             if progress {
                 eprint!("\rvideo {}/{total} frame {t}/{n} ", vi + 1);

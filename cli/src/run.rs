@@ -102,6 +102,23 @@ pub fn bytes_per_query(dims: &ModelDims) -> u64 {
     4 * (2 * k * d + 2 * p + top * 6 * d + 8 * k * d)
 }
 
+/// Refuses `total_queries` whose working memory (`bytes_per_query` each)
+/// exceeds half of the available memory, with a message naming the sizes.
+pub fn check_query_memory(total_queries: u64, dims: &ModelDims) -> Result<(), String> {
+    let each = bytes_per_query(dims);
+    let need = total_queries.saturating_mul(each);
+    let have = mem_available();
+    if need > have / 2 {
+        return Err(format!(
+            "{total_queries} queries would need about {} MiB of working memory ({} KiB each); {} MiB is available",
+            need >> 20,
+            each >> 10,
+            have >> 20
+        ));
+    }
+    Ok(())
+}
+
 fn mem_available() -> u64 {
     std::fs::read_to_string("/proc/meminfo")
         .ok()
@@ -161,16 +178,7 @@ fn track(a: TrackArgs) -> Result<(), Failure> {
     let total_queries = (queries.len() as u64)
         .saturating_add(a.grid.map_or(0, squared))
         .saturating_add(squared(support_grid));
-    let need = total_queries.saturating_mul(bytes_per_query(&dims));
-    let have = mem_available();
-    if need > have / 2 {
-        return Err(Failure::Input(format!(
-            "{total_queries} queries would need about {} MiB of working memory ({} KiB each); {} MiB is available",
-            need >> 20,
-            bytes_per_query(&dims) >> 10,
-            have >> 20
-        )));
-    }
+    check_query_memory(total_queries, &dims).map_err(Failure::Input)?;
     let model = trackon_model::layers::linear::with_weight_precision(a.precision, || {
         Model::new(&resolved.checkpoint.weights, dims)
     })
