@@ -282,16 +282,40 @@ impl<T> Pool<T> {
     }
 }
 
+/// The type-erased pool operations [`release`] and the byte counts run
+/// over every pool.
+trait AnyPool: Sync {
+    fn release(&self);
+    fn retained_bytes(&self) -> usize;
+    fn idle_resident_bytes(&self) -> usize;
+}
+
+impl<T: Send + Sync> AnyPool for Pool<T> {
+    fn release(&self) {
+        Pool::release(self)
+    }
+    fn retained_bytes(&self) -> usize {
+        Pool::retained_bytes(self)
+    }
+    fn idle_resident_bytes(&self) -> usize {
+        Pool::idle_resident_bytes(self)
+    }
+}
+
 macro_rules! pooled {
-    ($($t:ty => $name:ident),* $(,)?) => {$(
-        static $name: Pool<$t> = Pool::new();
-        // SAFETY: a plain number (or struct of them): all-zero is valid.
-        unsafe impl Pooled for $t {
-            fn pool() -> &'static Pool<$t> {
-                &$name
+    ($($t:ty => $name:ident),* $(,)?) => {
+        $(
+            static $name: Pool<$t> = Pool::new();
+            // SAFETY: a plain number (or struct of them): all-zero is valid.
+            unsafe impl Pooled for $t {
+                fn pool() -> &'static Pool<$t> {
+                    &$name
+                }
             }
-        }
-    )*};
+        )*
+        /// Every pool, for the functions over all of them.
+        static ALL_POOLS: &[&dyn AnyPool] = &[$(&$name),*];
+    };
 }
 
 pooled!(
@@ -306,32 +330,17 @@ pooled!(
 /// Frees every buffer the pools hold (buffers in use are unaffected and
 /// return to the pool when dropped).
 pub fn release() {
-    f32::pool().release();
-    usize::pool().release();
-    u32::pool().release();
-    bool::pool().release();
-    u8::pool().release();
-    crate::sample::Level::pool().release();
+    ALL_POOLS.iter().for_each(|p| p.release());
 }
 
 /// Bytes the pools hold in free buffers.
 pub fn retained_bytes() -> usize {
-    f32::pool().retained_bytes()
-        + usize::pool().retained_bytes()
-        + u32::pool().retained_bytes()
-        + bool::pool().retained_bytes()
-        + u8::pool().retained_bytes()
-        + crate::sample::Level::pool().retained_bytes()
+    ALL_POOLS.iter().map(|p| p.retained_bytes()).sum()
 }
 
 /// Bytes of idle buffers the pools keep resident.
 pub fn idle_resident_bytes() -> usize {
-    f32::pool().idle_resident_bytes()
-        + usize::pool().idle_resident_bytes()
-        + u32::pool().idle_resident_bytes()
-        + bool::pool().idle_resident_bytes()
-        + u8::pool().idle_resident_bytes()
-        + crate::sample::Level::pool().idle_resident_bytes()
+    ALL_POOLS.iter().map(|p| p.idle_resident_bytes()).sum()
 }
 
 /// A `Vec<T>` borrowed from the pool of `T`, given back on drop. Derefs to
