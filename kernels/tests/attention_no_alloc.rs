@@ -5,24 +5,15 @@
 //! feature, on two threads. One `#[test]` only: the pool and the counter
 //! are process-wide.
 
+mod common;
+
+use common::rand_vec;
 use trackon_kernels::Par;
 use trackon_kernels::alloc_count::{CountingAlloc, allocations};
 use trackon_kernels::attention::{AttnShape, attention};
 
 #[global_allocator]
 static GLOBAL: CountingAlloc = CountingAlloc;
-
-fn rand_vec(n: usize, seed: u64) -> Vec<f32> {
-    let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15).wrapping_add(1);
-    (0..n)
-        .map(|_| {
-            s ^= s << 13;
-            s ^= s >> 7;
-            s ^= s << 17;
-            ((s >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
-        })
-        .collect()
-}
 
 #[test]
 fn attention_second_call_allocates_nothing() {

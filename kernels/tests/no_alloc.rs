@@ -16,6 +16,9 @@
 //! worker first runs one faer-sized product, since faer's x86 kernels
 //! allocate a per-thread packing buffer on a thread's first call.
 
+mod common;
+
+use common::rand_vec;
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
@@ -96,19 +99,6 @@ fn check(name: &str, warm: usize, mut f: impl FnMut()) -> Option<String> {
             .collect();
         format!("{name}: {n} allocations (bytes: {sizes:?}, ...)")
     })
-}
-
-/// Deterministic pseudo-random values in [-1, 1).
-fn rand_vec(n: usize, seed: u64) -> Vec<f32> {
-    let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15).wrapping_add(1);
-    (0..n)
-        .map(|_| {
-            s ^= s << 13;
-            s ^= s >> 7;
-            s ^= s << 17;
-            ((s >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
-        })
-        .collect()
 }
 
 #[test]

@@ -6,7 +6,7 @@
 
 mod common;
 
-use common::rel_err;
+use common::{rand_vec, rel_err};
 use trackon_kernels::Par;
 use trackon_kernels::activation::{
     gelu, gelu_slice_scalar, relu, relu_scalar, softmax_rows, softmax_rows_scalar,
@@ -15,19 +15,6 @@ use trackon_kernels::gemm::{
     Act, MatMut, MatRef, gemm, gemm_blocked, gemm_faer, gemm_scalar, linear,
 };
 use trackon_kernels::norm::{layer_norm, layer_norm_scalar, layer_norm_to};
-
-/// Deterministic pseudo-random values in [-1, 1).
-pub fn rand_vec(n: usize, seed: u64) -> Vec<f32> {
-    let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15).wrapping_add(1);
-    (0..n)
-        .map(|_| {
-            s ^= s << 13;
-            s ^= s >> 7;
-            s ^= s << 17;
-            ((s >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
-        })
-        .collect()
-}
 
 const SIZES: [usize; 9] = [1, 3, 7, 16, 63, 64, 65, 97, 1023];
 

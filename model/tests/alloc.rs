@@ -55,7 +55,8 @@ fn tiny(precision: Precision) -> Tiny {
     }
 }
 
-fn run(t: &Tiny, par: Par) -> Vec<FrameResult> {
+/// A tracker over the tiny model with the golden queries added.
+fn tracker(t: &Tiny, par: Par) -> Tracker<'_> {
     let mut tr = Tracker::new(
         &t.model,
         TrackerOptions {
@@ -66,6 +67,11 @@ fn run(t: &Tiny, par: Par) -> Vec<FrameResult> {
     for q in &t.queries {
         tr.add_query(q[0] as usize, q[1], q[2]).expect("query");
     }
+    tr
+}
+
+fn run(t: &Tiny, par: Par) -> Vec<FrameResult> {
+    let mut tr = tracker(t, par);
     t.frames
         .iter()
         .map(|f| tr.step(f, t.wh.0, t.wh.1).expect("step"))
@@ -84,16 +90,7 @@ fn steady_state_frames_allocate_only_their_result() {
     let _g = LOCK.lock().unwrap_or_else(|e| e.into_inner());
     let t = tiny(Precision::F32);
     for par in [Par::Seq, Par::Rayon(2)] {
-        let mut tr = Tracker::new(
-            &t.model,
-            TrackerOptions {
-                par,
-                ..TrackerOptions::default()
-            },
-        );
-        for q in &t.queries {
-            tr.add_query(q[0] as usize, q[1], q[2]).expect("query");
-        }
+        let mut tr = tracker(&t, par);
         // The loop runs inside the pool (as `Par::install` would put each
         // step): a step called from outside is one job on rayon's shared
         // injector queue, which allocates a block every 63 jobs.
