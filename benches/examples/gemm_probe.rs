@@ -1,21 +1,21 @@
-//! Best-of-N timing of our blocked GEMM, the dispatched `linear` and faer at
-//! the model's shapes, beside the FMA peak probe: a quick, contention-robust
-//! check (`cargo run --release -p trackon-benches --example gemm_probe`).
+//! Best-of-N timing of our blocked GEMM (widest tile, and the AVX2 tile),
+//! the dispatched `linear` and faer at the model's shapes, beside the FMA
+//! peak probe: a quick, contention-robust check
+//! (`cargo run --release -p trackon-benches --example gemm_probe [reps]`).
+//! The variants run interleaved, one call each per round, so that a burst
+//! of contention on the shared host slows all of them alike.
 
 use std::time::Instant;
 use trackon_benches::rand_vec;
 use trackon_kernels::Par;
-use trackon_kernels::gemm::{Act, MatMut, MatRef, gemm_blocked, gemm_faer, linear};
+use trackon_kernels::gemm::{
+    Act, MatMut, MatRef, gemm_blocked, gemm_blocked_avx2, gemm_faer, linear,
+};
 
-fn best<F: FnMut()>(reps: usize, mut f: F) -> f64 {
+fn time<F: FnOnce()>(f: F) -> f64 {
+    let t = Instant::now();
     f();
-    (0..reps)
-        .map(|_| {
-            let t = Instant::now();
-            f();
-            t.elapsed().as_secs_f64()
-        })
-        .fold(f64::INFINITY, f64::min)
+    t.elapsed().as_secs_f64()
 }
 
 fn main() {
@@ -35,7 +35,9 @@ fn main() {
             println!("peak avx-512 fma, {t} thread(s): {p512:.1} GFLOP/s");
         }
     }
-    println!("shape (m x k x n) | threads | ours | dispatched | faer  (GFLOP/s, best of {reps})");
+    println!(
+        "shape (m x k x n) | threads | ours | ours avx2 | dispatched | faer  (GFLOP/s, best of {reps})"
+    );
     for (m, k, n) in [
         (12288, 384, 256),
         (973, 384, 1152),
@@ -51,20 +53,26 @@ fn main() {
         for (t, par) in [(1, Par::Seq), (2, Par::Rayon(2))] {
             let a = MatRef::row_major(&x, m, k);
             let b = MatRef::row_major(&w, n, k).t();
-            let ours = best(reps, || {
-                gemm_blocked(1.0, a, b, 0.0, MatMut::row_major(&mut y, m, n), par)
-            });
-            let disp = best(reps, || {
-                linear(&x, m, k, &w, n, None, Act::None, &mut y, par)
-            });
-            let fa = best(reps, || {
-                gemm_faer(1.0, a, b, 0.0, MatMut::row_major(&mut y, m, n), par)
-            });
+            let mut best = [f64::INFINITY; 4];
+            for _ in 0..=reps {
+                let times = [
+                    time(|| gemm_blocked(1.0, a, b, 0.0, MatMut::row_major(&mut y, m, n), par)),
+                    time(|| {
+                        gemm_blocked_avx2(1.0, a, b, 0.0, MatMut::row_major(&mut y, m, n), par)
+                    }),
+                    time(|| linear(&x, m, k, &w, n, None, Act::None, &mut y, par)),
+                    time(|| gemm_faer(1.0, a, b, 0.0, MatMut::row_major(&mut y, m, n), par)),
+                ];
+                for (b, t) in best.iter_mut().zip(times) {
+                    *b = b.min(t);
+                }
+            }
             println!(
-                "{m}x{k}x{n} | {t} | {:.1} | {:.1} | {:.1}",
-                fl / ours,
-                fl / disp,
-                fl / fa
+                "{m}x{k}x{n} | {t} | {:.1} | {:.1} | {:.1} | {:.1}",
+                fl / best[0],
+                fl / best[1],
+                fl / best[2],
+                fl / best[3]
             );
         }
     }

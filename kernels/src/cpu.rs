@@ -62,9 +62,8 @@ pub fn forced_scalar() -> bool {
 static WIDE: AtomicU8 = AtomicU8::new(UNKNOWN);
 
 /// Whether the CPU has AVX-512F, and AVX2+FMA with it (run-time, `std`
-/// only; false when scalar is forced). The attention kernel has an AVX-512F
-/// path; faer's GEMM uses AVX-512 when it is there, so the GEMM dispatch
-/// hands large products to faer on such CPUs.
+/// only; false when scalar is forced). The attention kernel and the GEMM
+/// have AVX-512F paths (a 12×32 register tile for the GEMM).
 pub fn has_avx512f() -> bool {
     match WIDE.load(Ordering::Relaxed) {
         SCALAR => false,

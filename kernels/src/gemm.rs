@@ -1,10 +1,11 @@
 //! f32 GEMM `C = alpha·A·B + beta·C` with strides, and the `linear` layer
 //! built on it.
 //!
-//! Paths: a cache-blocked driver (`blocked`) around an AVX2+FMA 6×16
-//! register tile (chosen at run time) or a portable 4×8 tile (the scalar
-//! path, also under `TRACKON_FORCE_SCALAR=1`); large products on AVX-512
-//! CPUs go to faer's sequential matmul instead. Under [`Par::Rayon`] threads
+//! Paths: a cache-blocked driver (`blocked`) around a register tile chosen
+//! at run time: AVX-512F 12×32, AVX2+FMA 6×16, or a portable 4×8 tile (the
+//! scalar path, also under `TRACKON_FORCE_SCALAR=1`). Products whose C is
+//! far larger than any cache go to faer's sequential matmul on AVX-512
+//! CPUs, where it measured faster (see `prefer_faer`). Under [`Par::Rayon`] threads
 //! split C into column or row bands, each computed sequentially, for both
 //! (so that a repeated call allocates nothing: packing scratch comes from
 //! [`crate::scratch`], and faer's own threading, which allocates, is not
@@ -13,6 +14,8 @@
 
 #[cfg(target_arch = "x86_64")]
 mod avx2;
+#[cfg(target_arch = "x86_64")]
+mod avx512;
 mod blocked;
 
 use crate::Par;
@@ -101,10 +104,46 @@ pub fn gemm(alpha: f32, a: MatRef<'_>, b: MatRef<'_>, beta: f32, c: MatMut<'_>, 
     gemm_epilogue(alpha, &a, &b, beta, c, &Epilogue::NONE, par);
 }
 
-/// The same contract as [`gemm`], always on our blocked driver (AVX2+FMA
-/// tile or portable tile, never faer): for tests and benchmarks of the
-/// micro-kernel itself.
+/// The same contract as [`gemm`], always on our blocked driver with the
+/// widest tile the CPU has (AVX-512F, AVX2+FMA, or portable; never faer):
+/// for tests and benchmarks of the micro-kernels themselves.
 pub fn gemm_blocked(alpha: f32, a: MatRef<'_>, b: MatRef<'_>, beta: f32, c: MatMut<'_>, par: Par) {
+    gemm_tile(alpha, a, b, beta, c, par, Tile::Best);
+}
+
+/// [`gemm_blocked`] on the AVX2+FMA 6×16 tile even where AVX-512F is
+/// present (the portable tile without AVX2+FMA): lets the tests compare
+/// that path with its scalar twin on an AVX-512 machine.
+#[doc(hidden)]
+pub fn gemm_blocked_avx2(
+    alpha: f32,
+    a: MatRef<'_>,
+    b: MatRef<'_>,
+    beta: f32,
+    c: MatMut<'_>,
+    par: Par,
+) {
+    gemm_tile(alpha, a, b, beta, c, par, Tile::Avx2);
+}
+
+/// Which register tile [`gemm_tile`] may use.
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum Tile {
+    /// The widest the CPU supports.
+    Best,
+    /// At most the AVX2+FMA tile.
+    Avx2,
+}
+
+fn gemm_tile(
+    alpha: f32,
+    a: MatRef<'_>,
+    b: MatRef<'_>,
+    beta: f32,
+    c: MatMut<'_>,
+    par: Par,
+    tile: Tile,
+) {
     check_shapes(&a, &b, &c);
     let (m, n, k) = (c.rows, c.cols, a.cols);
     if m == 0 || n == 0 {
@@ -120,23 +159,7 @@ pub fn gemm_blocked(alpha: f32, a: MatRef<'_>, b: MatRef<'_>, beta: f32, c: MatM
     } else {
         1
     };
-    #[cfg(target_arch = "x86_64")]
-    if crate::cpu::avx2() {
-        return split_run(
-            &Blocked(avx2::Avx2Kernel),
-            alpha,
-            &a,
-            &b,
-            beta,
-            cp,
-            m,
-            n,
-            &Epilogue::NONE,
-            threads,
-        );
-    }
-    split_run(
-        &Blocked(blocked::Portable),
+    run_blocked(
         alpha,
         &a,
         &b,
@@ -145,6 +168,67 @@ pub fn gemm_blocked(alpha: f32, a: MatRef<'_>, b: MatRef<'_>, beta: f32, c: MatM
         m,
         n,
         &Epilogue::NONE,
+        threads,
+        tile,
+    );
+}
+
+/// Our blocked driver on the widest tile `tile` allows.
+#[allow(clippy::too_many_arguments)]
+fn run_blocked(
+    alpha: f32,
+    a: &MatRef<'_>,
+    b: &MatRef<'_>,
+    beta: f32,
+    c: CPtr,
+    m: usize,
+    n: usize,
+    epi: &Epilogue<'_>,
+    threads: usize,
+    tile: Tile,
+) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if tile == Tile::Best && crate::cpu::has_avx512f() {
+            return split_run(
+                &Blocked(avx512::Avx512Kernel),
+                alpha,
+                a,
+                b,
+                beta,
+                c,
+                m,
+                n,
+                epi,
+                threads,
+            );
+        }
+        if crate::cpu::avx2() {
+            return split_run(
+                &Blocked(avx2::Avx2Kernel),
+                alpha,
+                a,
+                b,
+                beta,
+                c,
+                m,
+                n,
+                epi,
+                threads,
+            );
+        }
+    }
+    let _ = tile;
+    split_run(
+        &Blocked(blocked::Portable),
+        alpha,
+        a,
+        b,
+        beta,
+        c,
+        m,
+        n,
+        epi,
         threads,
     );
 }
@@ -215,44 +299,23 @@ fn gemm_epilogue(
     if prefer_faer(m, n, k) {
         return split_run(&FaerSeq, alpha, a, b, beta, cp, m, n, epi, threads);
     }
-    #[cfg(target_arch = "x86_64")]
-    if crate::cpu::avx2() {
-        return split_run(
-            &Blocked(avx2::Avx2Kernel),
-            alpha,
-            a,
-            b,
-            beta,
-            cp,
-            m,
-            n,
-            epi,
-            threads,
-        );
-    }
-    split_run(
-        &Blocked(blocked::Portable),
-        alpha,
-        a,
-        b,
-        beta,
-        cp,
-        m,
-        n,
-        epi,
-        threads,
-    );
+    run_blocked(alpha, a, b, beta, cp, m, n, epi, threads, Tile::Best);
 }
 
-/// Whether faer's matmul beats ours at this size on this CPU: with AVX-512
-/// faer's kernels have twice our AVX2 tile's peak (measured: 150 vs 95
-/// GFLOP/s single-thread at 4032×384×384, see `benches/README.md`); small
-/// products stay with ours (no packing set-up cost, fused epilogue).
+/// Whether faer's matmul beats ours at this size on this CPU. Measured
+/// (`benches/README.md`, `gemm_ab`): with AVX-512F our 12×32 tile is at
+/// least as fast as faer's kernels except where C is far larger than any
+/// cache (19845×256×1024: C is 81 MB), which faer streams better; without
+/// AVX-512F, faer's AVX2 kernels were not measured against ours on a quiet
+/// AVX2-only CPU, so ours stays (it matches the AVX2 peak to 70–92 %).
 fn prefer_faer(m: usize, n: usize, k: usize) -> bool {
-    m * n * k >= FAER_MIN_FLOPS && crate::cpu::has_avx512f()
+    crate::cpu::has_avx512f() && m * n >= FAER_MIN_C && m * n * k >= FAER_MIN_FLOPS
 }
 
-/// Minimum `m·n·k` handed to faer on AVX-512 CPUs.
+/// Minimum `m·n` (elements of C) handed to faer on AVX-512 CPUs: 64 MiB of
+/// C, beyond any cache.
+const FAER_MIN_C: usize = 1 << 24;
+/// Minimum `m·n·k` handed to faer.
 const FAER_MIN_FLOPS: usize = 1 << 18;
 
 /// Bias and activation applied to an `m × n` block of C after a GEMM that
@@ -609,4 +672,42 @@ pub fn linear(
         assert!(bias.len() >= n, "linear: bias shorter than n");
     }
     gemm_epilogue(1.0, &a, &b, 0.0, c, &Epilogue { bias, act }, par);
+}
+
+/// Register-tile probe for the benches: runs the AVX-512F 12×32 micro-kernel
+/// `reps` times over L1-resident panels of depth `kc` (`24·kc` FMAs of 16
+/// lanes per run, no packing, C kept in L1), returning one element of C to
+/// keep the work observable, or `None` without AVX-512F. Measures the
+/// tile's own ceiling, beside the FMA peak of [`crate::cpu::fma_chains_avx512`].
+#[doc(hidden)]
+pub fn avx512_tile_probe(kc: usize, reps: usize) -> Option<f32> {
+    #[cfg(target_arch = "x86_64")]
+    if crate::cpu::has_avx512f() {
+        use alloc::vec;
+        let a = vec![0.5f32; 12 * kc];
+        // 16 spare floats: the panel starts on a cache line, as in the driver.
+        let b = vec![0.25f32; 32 * kc + 16];
+        let boff = ((b.as_ptr() as usize).wrapping_neg() & 63) / 4;
+        let mut c = vec![0.0f32; 12 * 32];
+        for _ in 0..reps {
+            // SAFETY: AVX-512F was detected; `a` holds 12·kc floats, `b`
+            // from `boff` 32·kc floats, `c` a 12×32 block of row stride 32.
+            unsafe {
+                avx512::Avx512Kernel.run(
+                    kc,
+                    a.as_ptr(),
+                    b.as_ptr().add(boff),
+                    c.as_mut_ptr(),
+                    32,
+                    1.0,
+                    1.0,
+                    core::ptr::null(),
+                    false,
+                )
+            };
+        }
+        return Some(c[5]);
+    }
+    let _ = (kc, reps);
+    None
 }

@@ -12,7 +12,7 @@ use trackon_kernels::activation::{
     gelu, gelu_slice_scalar, relu, relu_scalar, softmax_rows, softmax_rows_scalar,
 };
 use trackon_kernels::gemm::{
-    Act, MatMut, MatRef, gemm, gemm_blocked, gemm_faer, gemm_scalar, linear,
+    Act, MatMut, MatRef, gemm, gemm_blocked, gemm_blocked_avx2, gemm_faer, gemm_scalar, linear,
 };
 use trackon_kernels::norm::{layer_norm, layer_norm_scalar, layer_norm_to};
 
@@ -88,26 +88,35 @@ fn check_gemm(m: usize, n: usize, k: usize, trans_a: bool, trans_b: bool, beta: 
         e < 1e-5,
         "gemm {m}x{n}x{k} ta={trans_a} tb={trans_b} beta={beta} {par:?}: rel err {e:e}"
     );
-    let mut got = c_in;
-    gemm_blocked(
-        1.5,
-        av,
-        bv,
-        beta,
-        MatMut {
-            data: &mut got,
-            rows: m,
-            cols: n,
-            rs: ldc,
-            cs: 1,
-        },
-        par,
-    );
-    let e = rel_err(&got, &want);
-    assert!(
-        e < 1e-5,
-        "gemm_blocked {m}x{n}x{k} ta={trans_a} tb={trans_b} beta={beta} {par:?}: rel err {e:e}"
-    );
+    // The widest tile (AVX-512F where present), then the AVX2 tile, which
+    // the dispatch skips on an AVX-512 CPU.
+    type Blocked = fn(f32, MatRef<'_>, MatRef<'_>, f32, MatMut<'_>, Par);
+    let paths: [(&str, Blocked); 2] = [
+        ("gemm_blocked", gemm_blocked),
+        ("gemm_blocked_avx2", gemm_blocked_avx2),
+    ];
+    for (name, f) in paths {
+        let mut got = c_in.clone();
+        f(
+            1.5,
+            av,
+            bv,
+            beta,
+            MatMut {
+                data: &mut got,
+                rows: m,
+                cols: n,
+                rs: ldc,
+                cs: 1,
+            },
+            par,
+        );
+        let e = rel_err(&got, &want);
+        assert!(
+            e < 1e-5,
+            "{name} {m}x{n}x{k} ta={trans_a} tb={trans_b} beta={beta} {par:?}: rel err {e:e}"
+        );
+    }
 }
 
 #[test]
@@ -119,6 +128,18 @@ fn gemm_matches_scalar_awkward_shapes() {
             }
         }
     }
+    // Around the AVX-512 tile (12 × 32) and its packers (8 columns at a
+    // time, depth blocks of up to 256): rows 11-13 and 25, columns 31-33,
+    // depths with a packing tail (9, 257) and several depth blocks (600).
+    for m in [11usize, 12, 13, 25] {
+        for n in [31usize, 32, 33, 96] {
+            for k in [9usize, 257, 600] {
+                check_gemm(m, n, k, false, true, 0.0, Par::Seq);
+            }
+        }
+    }
+    check_gemm(37, 97, 600, false, true, 1.0, Par::Seq);
+    check_gemm(37, 97, 600, true, false, -0.5, Par::Seq);
     check_gemm(1023, 65, 63, false, false, 0.0, Par::Seq);
     check_gemm(63, 1023, 7, true, false, 1.0, Par::Seq);
     check_gemm(65, 97, 300, true, true, 0.5, Par::Seq);
@@ -262,6 +283,8 @@ fn linear_fused_epilogue_matches_scalar() {
         (405, 256, 1024),
         (13, 300, 16),
         (64, 1023, 3),
+        (25, 257, 33),
+        (37, 600, 97),
     ] {
         let x = rand_vec(m * k, 3);
         let w = rand_vec(n * k, 4);

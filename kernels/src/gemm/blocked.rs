@@ -42,7 +42,7 @@ pub(crate) trait MicroKernel: Sync {
     /// Runs the kernel.
     ///
     /// # Safety
-    /// `a` must address `kc·MR` floats and `b` `kc·NR` floats (b 32-byte
+    /// `a` must address `kc·MR` floats and `b` `kc·NR` floats (b 64-byte
     /// aligned for SIMD kernels); `c` must address an `MR × NR` block with row
     /// stride `rs_c` (column stride 1), valid for reads unless `beta == 0`
     /// and for writes; `bias` is null or addresses `NR` floats. The CPU must
@@ -62,6 +62,25 @@ pub(crate) trait MicroKernel: Sync {
     );
     /// Exact GELU over a contiguous run (used for the GELU epilogue).
     fn gelu(&self, x: &mut [f32]);
+    /// Depth of one packed block for this tile (B micro-panel `KC × NR`
+    /// and A micro-panel `MR × KC` share L1).
+    const KC: usize = KC;
+    /// Rows of A packed per block for this tile (L2 resident).
+    const MC: usize = MC;
+    /// Packs one full panel of a row-major A: `dst[p·MR + i] = src[i·rs + p]`
+    /// for `i < MR`, `p < kc`. Returns false when the kernel has no packer
+    /// of its own (the generic one is used instead).
+    fn pack_a_panel(&self, src: &[f32], rs: usize, kc: usize, dst: &mut [f32]) -> bool {
+        let _ = (src, rs, kc, dst);
+        false
+    }
+    /// Packs one full panel of a B whose columns are contiguous (`Wᵀ` of a
+    /// linear layer's weight): `dst[p·NR + j] = src[j·cs + p]` for `j < NR`,
+    /// `p < kc`. Returns false when the kernel has no packer of its own.
+    fn pack_b_panel(&self, src: &[f32], cs: usize, kc: usize, dst: &mut [f32]) -> bool {
+        let _ = (src, cs, kc, dst);
+        false
+    }
 }
 
 /// Raw destination of a GEMM: element `(i, j)` at `ptr + i·rs + j·cs`.
@@ -99,7 +118,43 @@ impl CPtr {
 
 /// Packs `a[i0.., p0..]` (`mc × kc`) into MR-row panels `[panel][p][i]`,
 /// zero-padding the last panel.
-fn pack_a(a: &MatRef<'_>, i0: usize, mc: usize, p0: usize, kc: usize, mr: usize, dst: &mut [f32]) {
+fn pack_a<K: MicroKernel>(
+    kern: &K,
+    a: &MatRef<'_>,
+    i0: usize,
+    mc: usize,
+    p0: usize,
+    kc: usize,
+    dst: &mut [f32],
+) {
+    let mr = K::MR;
+    let full = mc / mr;
+    if a.cs == 1 && full > 0 {
+        let base = i0 * a.rs + p0;
+        let mut done = 0;
+        for pi in 0..full {
+            let src = &a.data[base + pi * mr * a.rs..];
+            if !kern.pack_a_panel(src, a.rs, kc, &mut dst[pi * mr * kc..(pi + 1) * mr * kc]) {
+                break;
+            }
+            done = pi + 1;
+        }
+        if done == full {
+            if full * mr < mc {
+                let off = full * mr * kc;
+                pack_a_any(
+                    a,
+                    i0 + full * mr,
+                    mc - full * mr,
+                    p0,
+                    kc,
+                    mr,
+                    &mut dst[off..],
+                );
+            }
+            return;
+        }
+    }
     match mr {
         6 => pack_a_fixed::<6>(a, i0, mc, p0, kc, dst),
         4 => pack_a_fixed::<4>(a, i0, mc, p0, kc, dst),
@@ -182,11 +237,27 @@ fn pack_a_any(
 
 /// Packs `b[p0.., j0..]` (`kc × nc`) into NR-column panels `[panel][p][j]`,
 /// zero-padding the last panel.
-fn pack_b(b: &MatRef<'_>, p0: usize, kc: usize, j0: usize, nc: usize, nr: usize, dst: &mut [f32]) {
+#[allow(clippy::too_many_arguments)]
+fn pack_b<K: MicroKernel>(
+    kern: &K,
+    b: &MatRef<'_>,
+    p0: usize,
+    kc: usize,
+    j0: usize,
+    nc: usize,
+    dst: &mut [f32],
+) {
+    let nr = K::NR;
     let panels = nc.div_ceil(nr);
     for pj in 0..panels {
         let cols = (nc - pj * nr).min(nr);
         let d = &mut dst[pj * nr * kc..(pj + 1) * nr * kc];
+        if cols == nr && b.cs != 1 && b.rs == 1 {
+            let src = &b.data[(j0 + pj * nr) * b.cs + p0..];
+            if kern.pack_b_panel(src, b.cs, kc, d) {
+                continue;
+            }
+        }
         if cols < nr {
             d.fill(0.0);
         }
@@ -215,30 +286,46 @@ fn pack_b(b: &MatRef<'_>, p0: usize, kc: usize, j0: usize, nc: usize, nr: usize,
     }
 }
 
-/// Block sizes of an `m × n × k` product with an `mr × nr` tile:
+/// Floats of packed B one column block may hold (4 MiB): all of `k` is
+/// packed for `nc` columns at once, `k · nc ≤ B_BLOCK`.
+const B_BLOCK: usize = 1 << 20;
+/// Floats of C one row block should span (512 KiB, L2 resident while the
+/// `k` loop runs over it): `mc · nc ≤ C_BLOCK` where the tile allows and
+/// `k` takes more than one depth block.
+const C_BLOCK: usize = 1 << 17;
+
+/// Block sizes of an `m × n × k` product with micro-kernel `K`:
 /// `(kc_max, mc_max, nc_max)`, balanced (k = 384 runs as 2 × 192 rather
 /// than 256 + 128).
-fn blocks(m: usize, n: usize, k: usize, mr: usize, nr: usize) -> (usize, usize, usize) {
-    let kc_max = k.div_ceil(k.div_ceil(KC));
-    let nc_max = n.div_ceil(n.div_ceil(NC)).div_ceil(nr) * nr;
-    let mc_max = m.div_ceil(m.div_ceil(MC)).div_ceil(mr) * mr;
+fn blocks<K: MicroKernel>(m: usize, n: usize, k: usize) -> (usize, usize, usize) {
+    let (mr, nr) = (K::MR, K::NR);
+    let kc_max = k.div_ceil(k.div_ceil(K::KC));
+    let nc_cap = (B_BLOCK / k.max(1)).clamp(nr, NC) / nr * nr;
+    let nc_max = n.div_ceil(n.div_ceil(nc_cap)).div_ceil(nr) * nr;
+    // With one depth block C is touched once: no need to keep it in L2.
+    let mc_cap = if kc_max >= k {
+        K::MC
+    } else {
+        (C_BLOCK / nc_max).clamp(mr, K::MC)
+    };
+    let mc_max = m.div_ceil(m.div_ceil(mc_cap)).div_ceil(mr) * mr;
     (kc_max, mc_max, nc_max)
 }
 
 /// Floats of packing scratch [`gemm_seq`] needs for an `m × n × k` product
-/// with micro-kernel `K` (packed B, 8 spare floats to align it, packed A).
-/// The packed-A part is sized for the largest row block (`MC`), whatever
-/// `m`: a layer's products then ask for one size however many rows the
-/// data gives them (active queries vary frame to frame), so the scratch
-/// pool serves them all from one buffer.
+/// with micro-kernel `K` (packed B for all of `k`, 16 spare floats to align
+/// it, packed A). The packed-A part is sized for the largest row block
+/// (`K::MC`), whatever `m`: a layer's products then ask for one size however
+/// many rows the data gives them (active queries vary frame to frame), so
+/// the scratch pool serves them all from one buffer.
 pub(crate) fn scratch_len<K: MicroKernel>(m: usize, n: usize, k: usize) -> usize {
     if m == 0 || n == 0 || k == 0 {
         return 0;
     }
-    let (kc_max, mc_max, nc_max) = blocks(m, n, k, K::MR, K::NR);
-    let mc_bound = MC.div_ceil(K::MR) * K::MR;
+    let (kc_max, mc_max, nc_max) = blocks::<K>(m, n, k);
+    let mc_bound = K::MC.div_ceil(K::MR) * K::MR;
     debug_assert!(mc_max <= mc_bound);
-    kc_max * nc_max + 8 + kc_max * mc_bound
+    k * nc_max + 16 + kc_max * mc_bound
 }
 
 /// Sequential blocked GEMM on an `m × n` block of C:
@@ -246,6 +333,11 @@ pub(crate) fn scratch_len<K: MicroKernel>(m: usize, n: usize, k: usize) -> usize
 /// If `beta == 0`, C is not read. `scratch` holds at least
 /// [`scratch_len`]`::<K>(m, n, k)` floats of any value (the packed panels;
 /// taken by the caller, so that threads do not race for pool buffers).
+///
+/// Loop order: for each column block (`nc` columns, B packed for all of
+/// `k`), for each row block (`mc` rows), for each depth block (`kc`): pack
+/// that `mc × kc` piece of A, then run the micro-kernel over every tile of
+/// the `mc × nc` block of C, which stays in L2 across the depth blocks.
 ///
 /// # Safety
 /// `c` must address every `(i, j)`, `i < m`, `j < n`, for reads and writes,
@@ -265,7 +357,7 @@ pub(crate) unsafe fn gemm_seq<K: MicroKernel>(
     scratch: &mut [f32],
 ) {
     let k = a.cols;
-    let (mr, nr) = (K::MR, K::NR);
+    let nr = K::NR;
     if m == 0 || n == 0 {
         return;
     }
@@ -282,114 +374,179 @@ pub(crate) unsafe fn gemm_seq<K: MicroKernel>(
         }
         return;
     }
-    let (kc_max, mc_max, nc_max) = blocks(m, n, k, mr, nr);
+    let (kc_max, mc_max, nc_max) = blocks::<K>(m, n, k);
     // Packing scratch, contents stale: pack_a / pack_b write every element
-    // the micro-kernel then reads. B panels start 32-byte aligned: 8 spare
-    // floats let the packed block start at the first aligned one.
-    let blen = kc_max * nc_max;
+    // the micro-kernel then reads. The packed B block starts 64-byte (cache
+    // line) aligned, so that no 512-bit load of B straddles two lines: 16
+    // spare floats let it start at the first aligned one.
+    let blen = k * nc_max;
     assert!(
-        scratch.len() >= blen + 8 + kc_max * mc_max,
+        scratch.len() >= blen + 16 + kc_max * mc_max,
         "gemm: scratch too short"
     );
-    let (bbuf, apack) = scratch.split_at_mut(blen + 8);
-    let boff = ((bbuf.as_ptr() as usize).wrapping_neg() & 31) / 4;
+    let (bbuf, apack) = scratch.split_at_mut(blen + 16);
+    let boff = ((bbuf.as_ptr() as usize).wrapping_neg() & 63) / 4;
     let bpack = &mut bbuf[boff..boff + blen];
-    let mut tmp = [0.0f32; 128];
-    debug_assert!(mr * nr <= tmp.len());
-    let gelu = epi.act == Act::Gelu;
-    let relu = epi.act == Act::Relu;
 
     for jc in (0..n).step_by(nc_max) {
         let nc = (n - jc).min(nc_max);
+        // B[.., jc..jc+nc] as depth blocks: block pc at offset pc·ncp holds
+        // its kc × ncp panels (ncp = nc rounded up to whole panels).
+        let ncp = nc.div_ceil(nr) * nr;
         for pc in (0..k).step_by(kc_max) {
             let kc = (k - pc).min(kc_max);
-            let first = pc == 0;
-            let last = pc + kc == k;
-            let beta_eff = if first { beta } else { 1.0 };
-            pack_b(b, pc, kc, jc, nc, nr, bpack);
-            // 32-byte aligned (boff above); panels are nr·kc floats, nr a
-            // multiple of 8, so each panel starts aligned too.
-            let bptr = bpack.as_ptr();
-            for ic in (0..m).step_by(mc_max) {
-                let mc = (m - ic).min(mc_max);
-                pack_a(a, ic, mc, pc, kc, mr, apack);
-                for jr in (0..nc).step_by(nr) {
-                    let cols = (nc - jr).min(nr);
-                    let j = jc + jr;
-                    // SAFETY: panel jr/nr of the packed block holds kc·nr floats.
-                    let bp = unsafe { bptr.add((jr / nr) * nr * kc) };
-                    let bias_ptr = match (last, epi.bias) {
-                        (true, Some(bias)) if cols == nr => bias[j..j + nr].as_ptr(),
-                        _ => core::ptr::null(),
-                    };
-                    for ir in (0..mc).step_by(mr) {
-                        let rows = (mc - ir).min(mr);
-                        let i = ic + ir;
-                        let ap = apack[(ir / mr) * mr * kc..].as_ptr();
-                        if rows == mr && cols == nr && c.cs == 1 {
-                            // SAFETY: full tile inside the caller's block, unit
-                            // column stride; packed panels sized as required.
+            pack_b(
+                kern,
+                b,
+                pc,
+                kc,
+                jc,
+                nc,
+                &mut bpack[pc * ncp..(pc + kc) * ncp],
+            );
+        }
+        for ic in (0..m).step_by(mc_max) {
+            let mc = (m - ic).min(mc_max);
+            for pc in (0..k).step_by(kc_max) {
+                let kc = (k - pc).min(kc_max);
+                pack_a(kern, a, ic, mc, pc, kc, apack);
+                let blk = Block {
+                    ic,
+                    mc,
+                    jc,
+                    nc,
+                    kc,
+                    first: pc == 0,
+                    last: pc + kc == k,
+                };
+                // SAFETY: forwarded contract; the packed panels of this
+                // block were written just above.
+                unsafe { block_tiles(kern, &blk, apack, &bpack[pc * ncp..], alpha, beta, c, epi) };
+            }
+        }
+    }
+}
+
+/// One `mc × nc` block of C at depth block `kc` (the first and/or last
+/// along `k`).
+struct Block {
+    ic: usize,
+    mc: usize,
+    jc: usize,
+    nc: usize,
+    kc: usize,
+    first: bool,
+    last: bool,
+}
+
+/// Runs the micro-kernel over every `MR × NR` tile of block `blk` with the
+/// packed panels `apack` (`mc × kc`) and `bpack` (`kc × nc`): full tiles in
+/// place, edge tiles through a stack buffer. The epilogue is applied on the
+/// last depth block.
+///
+/// # Safety
+/// As [`gemm_seq`], for the block's elements of C.
+#[allow(clippy::too_many_arguments)]
+unsafe fn block_tiles<K: MicroKernel>(
+    kern: &K,
+    blk: &Block,
+    apack: &[f32],
+    bpack: &[f32],
+    alpha: f32,
+    beta: f32,
+    c: CPtr,
+    epi: &Epilogue<'_>,
+) {
+    let (mr, nr) = (K::MR, K::NR);
+    let Block {
+        ic,
+        mc,
+        jc,
+        nc,
+        kc,
+        first,
+        last,
+    } = *blk;
+    let beta_eff = if first { beta } else { 1.0 };
+    let gelu = epi.act == Act::Gelu;
+    let relu = epi.act == Act::Relu;
+    let mut tmp = [0.0f32; 384];
+    debug_assert!(mr * nr <= tmp.len());
+    // 64-byte aligned (gemm_seq's boff); panels are nr·kc floats, nr a
+    // multiple of 16 for the SIMD tiles, so each panel starts aligned too.
+    let bptr = bpack.as_ptr();
+    for jr in (0..nc).step_by(nr) {
+        let cols = (nc - jr).min(nr);
+        let j = jc + jr;
+        // SAFETY: panel jr/nr of the packed block holds kc·nr floats.
+        let bp = unsafe { bptr.add((jr / nr) * nr * kc) };
+        let bias_ptr = match (last, epi.bias) {
+            (true, Some(bias)) if cols == nr => bias[j..j + nr].as_ptr(),
+            _ => core::ptr::null(),
+        };
+        for ir in (0..mc).step_by(mr) {
+            let rows = (mc - ir).min(mr);
+            let i = ic + ir;
+            let ap = apack[(ir / mr) * mr * kc..].as_ptr();
+            if rows == mr && cols == nr && c.cs == 1 {
+                // SAFETY: full tile inside the caller's block, unit
+                // column stride; packed panels sized as required.
+                unsafe {
+                    kern.run(
+                        kc,
+                        ap,
+                        bp,
+                        c.at(i, j),
+                        c.rs,
+                        alpha,
+                        beta_eff,
+                        bias_ptr,
+                        last && relu,
+                    );
+                }
+                if last && gelu {
+                    for r in 0..mr {
+                        // SAFETY: row r of the tile, nr contiguous
+                        // elements we exclusively own.
+                        let row = unsafe { core::slice::from_raw_parts_mut(c.at(i + r, j), nr) };
+                        kern.gelu(row);
+                    }
+                }
+            } else {
+                // SAFETY: tmp holds mr·nr ≥ tile floats, row stride nr.
+                unsafe {
+                    kern.run(
+                        kc,
+                        ap,
+                        bp,
+                        tmp.as_mut_ptr(),
+                        nr,
+                        1.0,
+                        0.0,
+                        core::ptr::null(),
+                        false,
+                    );
+                }
+                for r in 0..rows {
+                    for cc in 0..cols {
+                        let p = c.at(i + r, j + cc);
+                        // SAFETY: (i+r, j+cc) is inside the block.
+                        unsafe {
+                            let old = if beta_eff == 0.0 { 0.0 } else { beta_eff * *p };
+                            let v = alpha * tmp[r * nr + cc] + old;
+                            *p = if last {
+                                finish_no_gelu(v, j + cc, epi)
+                            } else {
+                                v
+                            };
+                        }
+                    }
+                    if last && gelu {
+                        for cc in 0..cols {
+                            // SAFETY: as above.
                             unsafe {
-                                kern.run(
-                                    kc,
-                                    ap,
-                                    bp,
-                                    c.at(i, j),
-                                    c.rs,
-                                    alpha,
-                                    beta_eff,
-                                    bias_ptr,
-                                    last && relu,
-                                );
-                            }
-                            if last && gelu {
-                                for r in 0..mr {
-                                    // SAFETY: row r of the tile, nr contiguous
-                                    // elements we exclusively own.
-                                    let row = unsafe {
-                                        core::slice::from_raw_parts_mut(c.at(i + r, j), nr)
-                                    };
-                                    kern.gelu(row);
-                                }
-                            }
-                        } else {
-                            // SAFETY: tmp holds mr·nr ≥ tile floats, row stride nr.
-                            unsafe {
-                                kern.run(
-                                    kc,
-                                    ap,
-                                    bp,
-                                    tmp.as_mut_ptr(),
-                                    nr,
-                                    1.0,
-                                    0.0,
-                                    core::ptr::null(),
-                                    false,
-                                );
-                            }
-                            for r in 0..rows {
-                                for cc in 0..cols {
-                                    let p = c.at(i + r, j + cc);
-                                    // SAFETY: (i+r, j+cc) is inside the block.
-                                    unsafe {
-                                        let old = if beta_eff == 0.0 { 0.0 } else { beta_eff * *p };
-                                        let v = alpha * tmp[r * nr + cc] + old;
-                                        *p = if last {
-                                            finish_no_gelu(v, j + cc, epi)
-                                        } else {
-                                            v
-                                        };
-                                    }
-                                }
-                                if last && gelu {
-                                    for cc in 0..cols {
-                                        // SAFETY: as above.
-                                        unsafe {
-                                            let p = c.at(i + r, j + cc);
-                                            *p = crate::activation::gelu_scalar(*p);
-                                        }
-                                    }
-                                }
+                                let p = c.at(i + r, j + cc);
+                                *p = crate::activation::gelu_scalar(*p);
                             }
                         }
                     }
