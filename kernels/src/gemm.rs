@@ -3,14 +3,15 @@
 //!
 //! Paths: a cache-blocked driver (`blocked`) around a register tile chosen
 //! at run time: AVX-512F 12×32, AVX2+FMA 6×16, or a portable 4×8 tile (the
-//! scalar path, also under `TRACKON_FORCE_SCALAR=1`). Products whose C is
-//! far larger than any cache go to faer's sequential matmul on AVX-512
-//! CPUs, where it measured faster (see `prefer_faer`). Under [`Par::Rayon`] threads
-//! split C into column or row bands, each computed sequentially, for both
-//! (so that a repeated call allocates nothing: packing scratch comes from
-//! [`crate::scratch`], and faer's own threading, which allocates, is not
-//! used). [`gemm_faer`] is plain faer with its own threading (the benchmark
-//! baseline); [`gemm_scalar`] is the naive reference.
+//! scalar path, also under `TRACKON_FORCE_SCALAR=1`). On this project's
+//! machine the AVX-512 tile measured at least as fast as faer's own matmul
+//! at every model shape (`benches/README.md`), so faer is not dispatched to;
+//! the AVX2 tile reaches 85–94 % of the AVX2 FMA peak there. Under
+//! [`Par::Rayon`] threads split C into column or row bands, each computed
+//! sequentially (so that a repeated call allocates nothing: packing scratch
+//! comes from [`crate::scratch`]). [`gemm_faer`] is plain faer with its own
+//! threading (the benchmark baseline); [`gemm_scalar`] is the naive
+//! reference.
 
 #[cfg(target_arch = "x86_64")]
 mod avx2;
@@ -191,7 +192,7 @@ fn run_blocked(
     {
         if tile == Tile::Best && crate::cpu::has_avx512f() {
             return split_run(
-                &Blocked(avx512::Avx512Kernel),
+                &avx512::Avx512Kernel,
                 alpha,
                 a,
                 b,
@@ -204,33 +205,11 @@ fn run_blocked(
             );
         }
         if crate::cpu::avx2() {
-            return split_run(
-                &Blocked(avx2::Avx2Kernel),
-                alpha,
-                a,
-                b,
-                beta,
-                c,
-                m,
-                n,
-                epi,
-                threads,
-            );
+            return split_run(&avx2::Avx2Kernel, alpha, a, b, beta, c, m, n, epi, threads);
         }
     }
     let _ = tile;
-    split_run(
-        &Blocked(blocked::Portable),
-        alpha,
-        a,
-        b,
-        beta,
-        c,
-        m,
-        n,
-        epi,
-        threads,
-    );
+    split_run(&blocked::Portable, alpha, a, b, beta, c, m, n, epi, threads);
 }
 
 fn check_shapes(a: &MatRef<'_>, b: &MatRef<'_>, c: &MatMut<'_>) {
@@ -296,164 +275,17 @@ fn gemm_epilogue(
     } else {
         1
     };
-    if prefer_faer(m, n, k) {
-        return split_run(&FaerSeq, alpha, a, b, beta, cp, m, n, epi, threads);
-    }
     run_blocked(alpha, a, b, beta, cp, m, n, epi, threads, Tile::Best);
 }
 
-/// Whether faer's matmul beats ours at this size on this CPU. Measured
-/// (`benches/README.md`, `gemm_ab`): with AVX-512F our 12×32 tile is at
-/// least as fast as faer's kernels except where C is far larger than any
-/// cache (19845×256×1024: C is 81 MB), which faer streams better; without
-/// AVX-512F, faer's AVX2 kernels were not measured against ours on a quiet
-/// AVX2-only CPU, so ours stays (it matches the AVX2 peak to 70–92 %).
-fn prefer_faer(m: usize, n: usize, k: usize) -> bool {
-    crate::cpu::has_avx512f() && m * n >= FAER_MIN_C && m * n * k >= FAER_MIN_FLOPS
-}
-
-/// Minimum `m·n` (elements of C) handed to faer on AVX-512 CPUs: 64 MiB of
-/// C, beyond any cache.
-const FAER_MIN_C: usize = 1 << 24;
-/// Minimum `m·n·k` handed to faer.
-const FAER_MIN_FLOPS: usize = 1 << 18;
-
-/// Bias and activation applied to an `m × n` block of C after a GEMM that
-/// had no fused epilogue.
-///
-/// # Safety
-/// As [`blocked::gemm_seq`]: `c` addresses every `(i, j)` of the block for
-/// reads and writes, with no other live access; `epi.bias` holds `n` values.
-unsafe fn apply_epilogue(c: CPtr, m: usize, n: usize, epi: &Epilogue<'_>) {
-    if epi.bias.is_none() && epi.act == Act::None {
-        return;
-    }
-    for i in 0..m {
-        if c.cs == 1 {
-            // SAFETY: row i of the block, n contiguous elements (unit column
-            // stride) that only we access.
-            let row = unsafe { core::slice::from_raw_parts_mut(c.offset(i * c.rs).ptr, n) };
-            if let Some(b) = epi.bias {
-                for (v, bb) in row.iter_mut().zip(b) {
-                    *v += bb;
-                }
-            }
-            match epi.act {
-                Act::None => {}
-                Act::Relu => crate::activation::relu(row),
-                Act::Gelu => crate::activation::gelu(row),
-            }
-        } else {
-            for j in 0..n {
-                // SAFETY: (i, j) is inside the block, accessed only by us.
-                let v = unsafe { &mut *c.offset(i * c.rs + j * c.cs).ptr };
-                if let Some(b) = epi.bias {
-                    *v += b[j];
-                }
-                *v = match epi.act {
-                    Act::None => *v,
-                    Act::Relu => v.max(0.0),
-                    Act::Gelu => crate::activation::gelu_scalar(*v),
-                };
-            }
-        }
-    }
-}
-
-/// A sequential GEMM on one band of C, run by [`split_run`] on each band.
-trait BandGemm: Sync {
-    /// Row bands start at multiples of this many rows.
-    const MR: usize;
-    /// Column bands start at multiples of this many columns.
-    const NR: usize;
-    /// Floats of scratch [`BandGemm::run`] needs for an `m × n × k` band.
-    fn scratch_len(&self, m: usize, n: usize, k: usize) -> usize;
-    /// `C = alpha·A·B + beta·C` then the epilogue, on an `m × n` block
-    /// (`A` is `m × k`, `B` `k × n`); if `beta == 0`, C is not read.
-    /// `scratch` holds at least `scratch_len(m, n, k)` floats of any value.
-    ///
-    /// # Safety
-    /// As [`blocked::gemm_seq`].
-    #[allow(clippy::too_many_arguments)]
-    unsafe fn run(
-        &self,
-        alpha: f32,
-        a: &MatRef<'_>,
-        b: &MatRef<'_>,
-        beta: f32,
-        c: CPtr,
-        m: usize,
-        n: usize,
-        epi: &Epilogue<'_>,
-        scratch: &mut [f32],
-    );
-}
-
-/// Our blocked driver around micro-kernel `K`.
-struct Blocked<K>(K);
-
-impl<K: MicroKernel> BandGemm for Blocked<K> {
-    const MR: usize = K::MR;
-    const NR: usize = K::NR;
-    fn scratch_len(&self, m: usize, n: usize, k: usize) -> usize {
-        blocked::scratch_len::<K>(m, n, k)
-    }
-    unsafe fn run(
-        &self,
-        alpha: f32,
-        a: &MatRef<'_>,
-        b: &MatRef<'_>,
-        beta: f32,
-        c: CPtr,
-        m: usize,
-        n: usize,
-        epi: &Epilogue<'_>,
-        scratch: &mut [f32],
-    ) {
-        // SAFETY: forwarded contract; `K` is only built where its
-        // instruction set was detected.
-        unsafe { blocked::gemm_seq(&self.0, alpha, a, b, beta, c, m, n, epi, scratch) }
-    }
-}
-
-/// faer's sequential matmul, then the epilogue (faer's own threading
-/// allocates per call; bands are split by [`split_run`] instead).
-struct FaerSeq;
-
-impl BandGemm for FaerSeq {
-    const MR: usize = 16;
-    const NR: usize = 16;
-    fn scratch_len(&self, _m: usize, _n: usize, _k: usize) -> usize {
-        0
-    }
-    unsafe fn run(
-        &self,
-        alpha: f32,
-        a: &MatRef<'_>,
-        b: &MatRef<'_>,
-        beta: f32,
-        c: CPtr,
-        m: usize,
-        n: usize,
-        epi: &Epilogue<'_>,
-        _scratch: &mut [f32],
-    ) {
-        // SAFETY: forwarded contract.
-        unsafe {
-            faer_raw(alpha, a, b, beta, c, m, n, faer::Par::Seq);
-            apply_epilogue(c, m, n, epi);
-        }
-    }
-}
-
-/// Runs `g` on `threads` bands of C (columns when C is at least as wide as
+/// Runs our blocked driver with micro-kernel `kern` on `threads` bands of C (columns when C is at least as wide as
 /// tall, rows otherwise), each band sequentially, fanned out with
 /// [`crate::par::run_chunks_mut`] (no heap allocation). The bands' scratch
 /// is one pooled buffer taken here, on the calling thread, so that the
 /// pool sees the same request whatever the threads' timing.
 #[allow(clippy::too_many_arguments)]
-fn split_run<G: BandGemm>(
-    g: &G,
+fn split_run<K: MicroKernel>(
+    kern: &K,
     alpha: f32,
     a: &MatRef<'_>,
     b: &MatRef<'_>,
@@ -465,15 +297,15 @@ fn split_run<G: BandGemm>(
     threads: usize,
 ) {
     let by_cols = n >= m;
-    let (len, unit) = if by_cols { (n, G::NR) } else { (m, G::MR) };
+    let (len, unit) = if by_cols { (n, K::NR) } else { (m, K::MR) };
     let units = len.div_ceil(unit);
     let k = a.cols;
     let t = threads.min(units).max(1);
     if t == 1 {
-        let mut scratch = Buf::<f32>::scratch(g.scratch_len(m, n, k));
+        let mut scratch = Buf::<f32>::scratch(blocked::scratch_len::<K>(m, n, k));
         // SAFETY: the caller checked that C addresses all m×n elements and
         // holds the only access to them (exclusive borrow of `c.data`).
-        unsafe { g.run(alpha, a, b, beta, c, m, n, epi, &mut scratch) };
+        unsafe { blocked::gemm_seq(kern, alpha, a, b, beta, c, m, n, epi, &mut scratch) };
         return;
     }
     let band = |idx: usize| -> (usize, usize) {
@@ -486,9 +318,9 @@ fn split_run<G: BandGemm>(
             let (lo, hi) = band(idx);
             let w = hi.saturating_sub(lo);
             if by_cols {
-                g.scratch_len(m, w, k)
+                blocked::scratch_len::<K>(m, w, k)
             } else {
-                g.scratch_len(w, n, k)
+                blocked::scratch_len::<K>(w, n, k)
             }
         })
         .max()
@@ -514,7 +346,7 @@ fn split_run<G: BandGemm>(
             };
             // SAFETY: columns [lo, hi) of C; bands are disjoint and C does not
             // overlap itself (checked), so no other job touches them.
-            unsafe { g.run(alpha, a, &bs, beta, cs, m, hi - lo, &e, scratch) };
+            unsafe { blocked::gemm_seq(kern, alpha, a, &bs, beta, cs, m, hi - lo, &e, scratch) };
         } else {
             let asub = MatRef {
                 data: &a.data[lo * a.rs..],
@@ -525,7 +357,7 @@ fn split_run<G: BandGemm>(
             };
             let cs = c.offset(lo * c.rs);
             // SAFETY: rows [lo, hi) of C; disjoint as above.
-            unsafe { g.run(alpha, &asub, b, beta, cs, hi - lo, n, epi, scratch) };
+            unsafe { blocked::gemm_seq(kern, alpha, &asub, b, beta, cs, hi - lo, n, epi, scratch) };
         }
     };
     crate::par::run_chunks_mut(t, &mut scratch, per, &job);

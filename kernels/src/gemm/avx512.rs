@@ -23,11 +23,11 @@ impl MicroKernel for Avx512Kernel {
     const MR: usize = MR;
     const NR: usize = NR;
     // A depth of 256 keeps k = 256 products in one pass over C (measured
-    // 30 % faster at 19845×256×1024 than 2 × 128); the B micro-panel
-    // (256·32·4 = 32 KiB) stays in the 48 KiB L1 while A streams from L2. A
-    // taller A block (L2 is 2 MiB) reloads each B micro-panel less often.
+    // 30 % faster at 19845×256×1024 than 2 × 128); the A panel (12 KiB)
+    // stays in the 48 KiB L1 while the B panels stream from L2 (2 MiB).
     const KC: usize = 256;
     const MC: usize = 288;
+    const A_PANEL_OUTER: bool = true;
     #[inline]
     unsafe fn run(
         &self,

@@ -1,15 +1,17 @@
-//! Cache-blocked GEMM driver (BLIS loop order) around a register-tile
-//! micro-kernel: B is packed into `KC × NR` panels, A into `MR × KC` panels,
-//! and each `MR × NR` tile of C is computed by one micro-kernel call.
+//! Cache-blocked GEMM driver around a register-tile micro-kernel: B is
+//! packed into `KC × NR` panels (all of `k` for a column block, L2
+//! resident), A into one `MR × KC` panel at a time (L1 resident), and each
+//! `MR × NR` tile of C is computed by one micro-kernel call (see
+//! [`gemm_seq`] for the loop order).
 //!
 //! The driver is written once; the micro-kernel is a type parameter
 //! ([`MicroKernel`]): an AVX2+FMA 6×16 tile or a portable 4×8 tile.
 
 use super::{Act, MatRef};
 
-/// Depth of one packed block (the `k` extent held in L1 per panel).
+/// Depth of one packed block (the `k` extent of one A panel in L1).
 pub(crate) const KC: usize = 256;
-/// Rows of A packed per block (L2 resident).
+/// Rows of C per row block at most.
 pub(crate) const MC: usize = 144;
 /// Columns of B packed per block.
 pub(crate) const NC: usize = 3072;
@@ -62,11 +64,17 @@ pub(crate) trait MicroKernel: Sync {
     );
     /// Exact GELU over a contiguous run (used for the GELU epilogue).
     fn gelu(&self, x: &mut [f32]);
-    /// Depth of one packed block for this tile (B micro-panel `KC × NR`
-    /// and A micro-panel `MR × KC` share L1).
+    /// Depth of one packed block for this tile (its `MR × KC` A panel stays
+    /// in L1 while `KC × NR` B panels stream past it).
     const KC: usize = KC;
-    /// Rows of A packed per block for this tile (L2 resident).
+    /// Rows of C per row block at most for this tile.
     const MC: usize = MC;
+    /// Whether [`gemm_seq`] keeps one A panel in L1 and streams the B panels
+    /// past it (true), or keeps one B panel in L1 and streams the A panels
+    /// (false, the BLIS order). Measured per tile: the AVX-512 tile's
+    /// 32 KiB B panels crowd L1 (its A-outer order was 2–14 % faster at the
+    /// model's shapes); the AVX2 tile was 3–5 % faster B-outer.
+    const A_PANEL_OUTER: bool = false;
     /// Packs one full panel of a row-major A: `dst[p·MR + i] = src[i·rs + p]`
     /// for `i < MR`, `p < kc`. Returns false when the kernel has no packer
     /// of its own (the generic one is used instead).
@@ -117,7 +125,7 @@ impl CPtr {
 }
 
 /// Packs `a[i0.., p0..]` (`mc × kc`) into MR-row panels `[panel][p][i]`,
-/// zero-padding the last panel.
+/// zero-padding the last panel (`mc ≤ MR` packs one panel).
 fn pack_a<K: MicroKernel>(
     kern: &K,
     a: &MatRef<'_>,
@@ -313,19 +321,28 @@ fn blocks<K: MicroKernel>(m: usize, n: usize, k: usize) -> (usize, usize, usize)
 }
 
 /// Floats of packing scratch [`gemm_seq`] needs for an `m × n × k` product
-/// with micro-kernel `K` (packed B for all of `k`, 16 spare floats to align
-/// it, packed A). The packed-A part is sized for the largest row block
-/// (`K::MC`), whatever `m`: a layer's products then ask for one size however
-/// many rows the data gives them (active queries vary frame to frame), so
-/// the scratch pool serves them all from one buffer.
+/// with micro-kernel `K`: packed B for all of `k`, 16 spare floats to align
+/// it, and packed A (one `MR × kc` panel, or a row block of `MC` rows for
+/// kernels that hold B panels in L1). None of it depends on `m`, so a
+/// layer's products ask for one size however many rows the data gives them
+/// (active queries vary frame to frame) and the scratch pool serves them
+/// all from one buffer.
 pub(crate) fn scratch_len<K: MicroKernel>(m: usize, n: usize, k: usize) -> usize {
     if m == 0 || n == 0 || k == 0 {
         return 0;
     }
-    let (kc_max, mc_max, nc_max) = blocks::<K>(m, n, k);
-    let mc_bound = K::MC.div_ceil(K::MR) * K::MR;
-    debug_assert!(mc_max <= mc_bound);
-    k * nc_max + 16 + kc_max * mc_bound
+    let (kc_max, _, nc_max) = blocks::<K>(m, n, k);
+    k * nc_max + 16 + a_rows::<K>() * kc_max
+}
+
+/// Rows of packed A [`gemm_seq`] holds at once: one panel when the kernel
+/// packs A panel by panel, else the largest row block.
+fn a_rows<K: MicroKernel>() -> usize {
+    if K::A_PANEL_OUTER {
+        K::MR
+    } else {
+        K::MC.div_ceil(K::MR) * K::MR
+    }
 }
 
 /// Sequential blocked GEMM on an `m × n` block of C:
@@ -335,9 +352,14 @@ pub(crate) fn scratch_len<K: MicroKernel>(m: usize, n: usize, k: usize) -> usize
 /// taken by the caller, so that threads do not race for pool buffers).
 ///
 /// Loop order: for each column block (`nc` columns, B packed for all of
-/// `k`), for each row block (`mc` rows), for each depth block (`kc`): pack
-/// that `mc × kc` piece of A, then run the micro-kernel over every tile of
-/// the `mc × nc` block of C, which stays in L2 across the depth blocks.
+/// `k`), for each row block (`mc` rows, so that its `mc × nc` block of C
+/// stays in L2 across the depth blocks), for each depth block (`kc`): with
+/// [`MicroKernel::A_PANEL_OUTER`], for each row panel (`MR` rows) pack that
+/// `MR × kc` panel of A (it then stays in L1) and run the micro-kernel along
+/// the row, streaming the packed `kc × nc` B block from L2 in order;
+/// otherwise pack the `mc × kc` block of A and run B panel by B panel (each
+/// `kc × NR` panel stays in L1 while the A panels stream from L2: the BLIS
+/// order).
 ///
 /// # Safety
 /// `c` must address every `(i, j)`, `i < m`, `j < n`, for reads and writes,
@@ -381,7 +403,7 @@ pub(crate) unsafe fn gemm_seq<K: MicroKernel>(
     // spare floats let it start at the first aligned one.
     let blen = k * nc_max;
     assert!(
-        scratch.len() >= blen + 16 + kc_max * mc_max,
+        scratch.len() >= blen + 16 + a_rows::<K>() * kc_max,
         "gemm: scratch too short"
     );
     let (bbuf, apack) = scratch.split_at_mut(blen + 16);
@@ -409,7 +431,9 @@ pub(crate) unsafe fn gemm_seq<K: MicroKernel>(
             let mc = (m - ic).min(mc_max);
             for pc in (0..k).step_by(kc_max) {
                 let kc = (k - pc).min(kc_max);
-                pack_a(kern, a, ic, mc, pc, kc, apack);
+                if !K::A_PANEL_OUTER {
+                    pack_a(kern, a, ic, mc, pc, kc, apack);
+                }
                 let blk = Block {
                     ic,
                     mc,
@@ -419,9 +443,23 @@ pub(crate) unsafe fn gemm_seq<K: MicroKernel>(
                     first: pc == 0,
                     last: pc + kc == k,
                 };
-                // SAFETY: forwarded contract; the packed panels of this
-                // block were written just above.
-                unsafe { block_tiles(kern, &blk, apack, &bpack[pc * ncp..], alpha, beta, c, epi) };
+                // SAFETY: forwarded contract; the packed B block (and the
+                // A block, unless block_tiles packs A panel by panel) was
+                // written above.
+                unsafe {
+                    block_tiles(
+                        kern,
+                        &blk,
+                        a,
+                        pc,
+                        apack,
+                        &bpack[pc * ncp..],
+                        alpha,
+                        beta,
+                        c,
+                        epi,
+                    )
+                };
             }
         }
     }
@@ -440,9 +478,11 @@ struct Block {
 }
 
 /// Runs the micro-kernel over every `MR × NR` tile of block `blk` with the
-/// packed panels `apack` (`mc × kc`) and `bpack` (`kc × nc`): full tiles in
-/// place, edge tiles through a stack buffer. The epilogue is applied on the
-/// last depth block.
+/// packed B block `bpack` (`kc × nc`). With [`MicroKernel::A_PANEL_OUTER`]
+/// it goes row panel by row panel, packing each `MR × kc` panel of `a`
+/// (from column `pc`) into `apack` just before its row of tiles; otherwise
+/// `apack` already holds the whole packed `mc × kc` block and it goes B
+/// panel by B panel. The epilogue is applied on the last depth block.
 ///
 /// # Safety
 /// As [`gemm_seq`], for the block's elements of C.
@@ -450,7 +490,9 @@ struct Block {
 unsafe fn block_tiles<K: MicroKernel>(
     kern: &K,
     blk: &Block,
-    apack: &[f32],
+    a: &MatRef<'_>,
+    pc: usize,
+    apack: &mut [f32],
     bpack: &[f32],
     alpha: f32,
     beta: f32,
@@ -459,97 +501,164 @@ unsafe fn block_tiles<K: MicroKernel>(
 ) {
     let (mr, nr) = (K::MR, K::NR);
     let Block {
-        ic,
-        mc,
-        jc,
-        nc,
-        kc,
-        first,
-        last,
+        ic, mc, jc, nc, kc, ..
     } = *blk;
-    let beta_eff = if first { beta } else { 1.0 };
-    let gelu = epi.act == Act::Gelu;
-    let relu = epi.act == Act::Relu;
-    let mut tmp = [0.0f32; 384];
-    debug_assert!(mr * nr <= tmp.len());
     // 64-byte aligned (gemm_seq's boff); panels are nr·kc floats, nr a
     // multiple of 16 for the SIMD tiles, so each panel starts aligned too.
     let bptr = bpack.as_ptr();
-    for jr in (0..nc).step_by(nr) {
-        let cols = (nc - jr).min(nr);
-        let j = jc + jr;
-        // SAFETY: panel jr/nr of the packed block holds kc·nr floats.
-        let bp = unsafe { bptr.add((jr / nr) * nr * kc) };
-        let bias_ptr = match (last, epi.bias) {
-            (true, Some(bias)) if cols == nr => bias[j..j + nr].as_ptr(),
-            _ => core::ptr::null(),
-        };
+    if K::A_PANEL_OUTER {
         for ir in (0..mc).step_by(mr) {
             let rows = (mc - ir).min(mr);
-            let i = ic + ir;
-            let ap = apack[(ir / mr) * mr * kc..].as_ptr();
-            if rows == mr && cols == nr && c.cs == 1 {
-                // SAFETY: full tile inside the caller's block, unit
-                // column stride; packed panels sized as required.
+            pack_a(kern, a, ic + ir, rows, pc, kc, &mut apack[..mr * kc]);
+            for jr in (0..nc).step_by(nr) {
+                let cols = (nc - jr).min(nr);
+                // SAFETY: B panel jr/nr of the packed block holds kc·nr floats.
+                let bp = unsafe { bptr.add((jr / nr) * nr * kc) };
+                // SAFETY: the tile lies inside the caller's block; the
+                // packed A panel holds kc·mr floats.
                 unsafe {
-                    kern.run(
-                        kc,
-                        ap,
+                    tile(
+                        kern,
+                        blk,
+                        apack.as_ptr(),
                         bp,
-                        c.at(i, j),
-                        c.rs,
+                        ic + ir,
+                        rows,
+                        jc + jr,
+                        cols,
                         alpha,
-                        beta_eff,
-                        bias_ptr,
-                        last && relu,
-                    );
-                }
-                if last && gelu {
-                    for r in 0..mr {
-                        // SAFETY: row r of the tile, nr contiguous
-                        // elements we exclusively own.
-                        let row = unsafe { core::slice::from_raw_parts_mut(c.at(i + r, j), nr) };
-                        kern.gelu(row);
-                    }
-                }
-            } else {
-                // SAFETY: tmp holds mr·nr ≥ tile floats, row stride nr.
+                        beta,
+                        c,
+                        epi,
+                    )
+                };
+            }
+        }
+    } else {
+        for jr in (0..nc).step_by(nr) {
+            let cols = (nc - jr).min(nr);
+            // SAFETY: B panel jr/nr of the packed block holds kc·nr floats.
+            let bp = unsafe { bptr.add((jr / nr) * nr * kc) };
+            for ir in (0..mc).step_by(mr) {
+                let rows = (mc - ir).min(mr);
+                let ap = apack[(ir / mr) * mr * kc..].as_ptr();
+                // SAFETY: the tile lies inside the caller's block; A panel
+                // ir/mr of the packed block holds kc·mr floats.
                 unsafe {
-                    kern.run(
-                        kc,
+                    tile(
+                        kern,
+                        blk,
                         ap,
                         bp,
-                        tmp.as_mut_ptr(),
-                        nr,
-                        1.0,
-                        0.0,
-                        core::ptr::null(),
-                        false,
-                    );
-                }
-                for r in 0..rows {
-                    for cc in 0..cols {
-                        let p = c.at(i + r, j + cc);
-                        // SAFETY: (i+r, j+cc) is inside the block.
-                        unsafe {
-                            let old = if beta_eff == 0.0 { 0.0 } else { beta_eff * *p };
-                            let v = alpha * tmp[r * nr + cc] + old;
-                            *p = if last {
-                                finish_no_gelu(v, j + cc, epi)
-                            } else {
-                                v
-                            };
-                        }
-                    }
-                    if last && gelu {
-                        for cc in 0..cols {
-                            // SAFETY: as above.
-                            unsafe {
-                                let p = c.at(i + r, j + cc);
-                                *p = crate::activation::gelu_scalar(*p);
-                            }
-                        }
-                    }
+                        ic + ir,
+                        rows,
+                        jc + jr,
+                        cols,
+                        alpha,
+                        beta,
+                        c,
+                        epi,
+                    )
+                };
+            }
+        }
+    }
+}
+
+/// One `rows × cols` tile of C at `(i, j)` from packed panels `ap`
+/// (`MR × kc`) and `bp` (`kc × NR`): a full tile in place, an edge tile
+/// through a stack buffer; the epilogue on the block's last depth block.
+///
+/// # Safety
+/// As [`gemm_seq`], for the tile's elements of C; `ap`/`bp` address
+/// `MR·kc` / `NR·kc` floats.
+#[allow(clippy::too_many_arguments)]
+#[inline]
+unsafe fn tile<K: MicroKernel>(
+    kern: &K,
+    blk: &Block,
+    ap: *const f32,
+    bp: *const f32,
+    i: usize,
+    rows: usize,
+    j: usize,
+    cols: usize,
+    alpha: f32,
+    beta: f32,
+    c: CPtr,
+    epi: &Epilogue<'_>,
+) {
+    let (mr, nr) = (K::MR, K::NR);
+    let (kc, last) = (blk.kc, blk.last);
+    let beta_eff = if blk.first { beta } else { 1.0 };
+    let gelu = epi.act == Act::Gelu;
+    let relu = epi.act == Act::Relu;
+    if rows == mr && cols == nr && c.cs == 1 {
+        let bias_ptr = match (last, epi.bias) {
+            (true, Some(bias)) => bias[j..j + nr].as_ptr(),
+            _ => core::ptr::null(),
+        };
+        // SAFETY: full tile inside the caller's block, unit column stride;
+        // packed panels sized as required.
+        unsafe {
+            kern.run(
+                kc,
+                ap,
+                bp,
+                c.at(i, j),
+                c.rs,
+                alpha,
+                beta_eff,
+                bias_ptr,
+                last && relu,
+            );
+        }
+        if last && gelu {
+            for r in 0..mr {
+                // SAFETY: row r of the tile, nr contiguous elements we
+                // exclusively own.
+                let row = unsafe { core::slice::from_raw_parts_mut(c.at(i + r, j), nr) };
+                kern.gelu(row);
+            }
+        }
+        return;
+    }
+    let mut tmp = [0.0f32; 384];
+    debug_assert!(mr * nr <= tmp.len());
+    // SAFETY: tmp holds mr·nr ≥ tile floats, row stride nr.
+    unsafe {
+        kern.run(
+            kc,
+            ap,
+            bp,
+            tmp.as_mut_ptr(),
+            nr,
+            1.0,
+            0.0,
+            core::ptr::null(),
+            false,
+        );
+    }
+    for r in 0..rows {
+        for cc in 0..cols {
+            let p = c.at(i + r, j + cc);
+            // SAFETY: (i+r, j+cc) is inside the block.
+            unsafe {
+                let old = if beta_eff == 0.0 { 0.0 } else { beta_eff * *p };
+                let v = alpha * tmp[r * nr + cc] + old;
+                *p = if last {
+                    finish_no_gelu(v, j + cc, epi)
+                } else {
+                    v
+                };
+            }
+        }
+        if last && gelu {
+            for cc in 0..cols {
+                // SAFETY: as above.
+                unsafe {
+                    let p = c.at(i + r, j + cc);
+                    *p = crate::activation::gelu_scalar(*p);
                 }
             }
         }
