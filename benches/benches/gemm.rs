@@ -1,13 +1,16 @@
-//! GEMM (as `linear`: `y = x·Wᵀ`) at the model's shapes `m × k × n`, ours
-//! our blocked AVX2 kernel (`gemm_blocked`), the dispatched `linear` (which
-//! hands large products to faer on AVX-512 CPUs) and plain faer, 1 and 2
-//! threads; throughput in FLOPs (2·m·n·k).
+//! GEMM (as `linear`: `y = x·Wᵀ`) at the model's shapes `m × k × n`: our
+//! blocked driver with the widest tile the CPU has (`gemm_blocked`: the
+//! AVX-512F 12×32 tile where present), with the AVX2+FMA 6×16 tile
+//! (`gemm_blocked_avx2`, what an AVX2-only CPU runs), the dispatched
+//! `linear`, and plain faer, 1 and 2 threads; throughput in FLOPs (2·m·n·k).
 
 use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
 use std::time::Duration;
 use trackon_benches::rand_vec;
 use trackon_kernels::Par;
-use trackon_kernels::gemm::{Act, MatMut, MatRef, gemm_blocked, gemm_faer, linear};
+use trackon_kernels::gemm::{
+    Act, MatMut, MatRef, gemm_blocked, gemm_blocked_avx2, gemm_faer, linear,
+};
 
 /// (m, k, n): token projection, ViT qkv, ViT fc2, adapter tokens,
 /// rerank FFN, query decoder projection.
@@ -35,6 +38,18 @@ fn bench(c: &mut Criterion) {
             g.bench_function(BenchmarkId::new(format!("ours/{tag}"), &name), |bch| {
                 bch.iter(|| {
                     gemm_blocked(
+                        1.0,
+                        MatRef::row_major(&x, m, k),
+                        MatRef::row_major(&w, n, k).t(),
+                        0.0,
+                        MatMut::row_major(&mut y, m, n),
+                        par,
+                    )
+                })
+            });
+            g.bench_function(BenchmarkId::new(format!("ours_avx2/{tag}"), &name), |bch| {
+                bch.iter(|| {
+                    gemm_blocked_avx2(
                         1.0,
                         MatRef::row_major(&x, m, k),
                         MatRef::row_major(&w, n, k).t(),

@@ -8,9 +8,9 @@
 //! Dispatch ([`cpu`]): the instruction set is probed once and cached
 //! (`is_x86_feature_detected!` under `std`, `cfg!(target_feature)`
 //! without); `TRACKON_FORCE_SCALAR=1` forces every kernel onto its scalar
-//! path. AVX2+FMA paths: the GEMM 6×16 tile ([`gemm`]; large products go to
-//! faer on AVX-512 CPUs, where its kernels are faster), tiled online-softmax
-//! [`attention`] (with an AVX-512F path chosen on CPUs that have it), [`sample::msda_sample`], the `axpy` of
+//! path. AVX2+FMA paths: the GEMM 6×16 tile ([`gemm`], with an AVX-512F
+//! 12×32 tile chosen on CPUs that have it), tiled online-softmax
+//! [`attention`] (with an AVX-512F path likewise), [`sample::msda_sample`], the `axpy` of
 //! [`sample::grid_sample_hwc`] and [`conv::avg_pool_hwc`], depthwise and
 //! im2col [`conv::conv2d`], [`norm::layer_norm`], [`activation::softmax_rows`],
 //! [`activation::gelu`] (libm's `erff` algorithm, vectorised) and

@@ -131,6 +131,9 @@ unsafe fn kernel_12x32(
     }
 }
 
+/// How far ahead (floats: 16 depth steps) [`fma_step`] prefetches B.
+const B_AHEAD: usize = 16 * NR;
+
 /// One depth step of the tile: `acc[i] += a[i] · b[0..32]`.
 ///
 /// # Safety
@@ -138,6 +141,12 @@ unsafe fn kernel_12x32(
 #[target_feature(enable = "avx512f,avx2,fma")]
 #[inline]
 unsafe fn fma_step(acc: &mut [[__m512; 2]; MR], a: *const f32, b: *const f32) {
+    // The B panels stream from L2: fetch the two lines 16 steps ahead
+    // (measured 4-8 % faster than leaving it to the hardware prefetcher).
+    // Past the panel's end they are the next panel's first lines, which the
+    // next tile reads. Prefetch never faults.
+    _mm_prefetch::<_MM_HINT_T0>(b.wrapping_add(B_AHEAD) as *const i8);
+    _mm_prefetch::<_MM_HINT_T0>(b.wrapping_add(B_AHEAD + 16) as *const i8);
     // SAFETY: as the caller promised.
     unsafe {
         let b0 = _mm512_loadu_ps(b);
