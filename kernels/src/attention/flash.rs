@@ -49,14 +49,32 @@ impl FlashScratch {
     /// AVX2 path and the AVX-512 one in `flash512`.)
     pub(crate) fn new(qb: usize, dh: usize) -> Self {
         let dhp = dh.next_multiple_of(16);
+        // 16 spare floats each: the vector-loaded buffers are used from
+        // their first 64-byte boundary (`lines`), so that no vector load
+        // straddles two cache lines.
         Self {
             mx: Buf::zeros(qb),
             sum: Buf::zeros(qb),
-            acc: Buf::zeros(qb * dhp),
-            kt: Buf::zeros(KB * dh),
-            vp: Buf::zeros(KB * dhp),
+            acc: Buf::zeros(qb * dhp + LINE),
+            kt: Buf::zeros(KB * dh + LINE),
+            vp: Buf::zeros(KB * dhp + LINE),
         }
     }
+}
+
+/// A value starting on a 64-byte boundary (stack arrays that are loaded
+/// as vectors).
+#[repr(C, align(64))]
+pub(super) struct Lines<T>(pub(super) T);
+
+/// Floats in a 64-byte cache line.
+const LINE: usize = 16;
+
+/// `x` from its first 64-byte aligned element on, `len` floats (`x` must
+/// hold `len + 15`).
+pub(super) fn lines(x: &mut [f32], len: usize) -> &mut [f32] {
+    let off = ((x.as_ptr() as usize).wrapping_neg() & 63) / 4;
+    &mut x[off..off + len]
 }
 
 /// Width (16 or 8) of the block starting at `j0` of `n` (a multiple of 8).
@@ -104,13 +122,13 @@ pub(crate) unsafe fn head_block(
     mx.fill(f32::NEG_INFINITY);
     let sum = &mut scratch.sum[..nqb];
     sum.fill(0.0);
-    let acc = &mut scratch.acc[..nqb * dhp]; // (nqb, dhp) running numerators
+    let acc = lines(&mut scratch.acc, nqb * dhp); // (nqb, dhp) running numerators
     acc.fill(0.0);
-    let kt = &mut scratch.kt[..KB * dh];
-    let vp = &mut scratch.vp[..KB * dhp];
-    let mut bias = [0.0f32; KB]; // 0 or −inf per key of the tile
+    let kt = lines(&mut scratch.kt, KB * dh);
+    let vp = lines(&mut scratch.vp, KB * dhp);
+    let mut bias = Lines([0.0f32; KB]); // 0 or −inf per key of the tile
     let mut live = [false; KB];
-    let mut p = [[0.0f32; KB]; QB]; // scores, then probabilities
+    let mut p = Lines([[0.0f32; KB]; QB]); // scores, then probabilities
     let c = s.scale * core::f32::consts::LOG2_E;
     for t0 in (0..s.nk).step_by(KB) {
         let kb = (s.nk - t0).min(KB);
@@ -119,7 +137,7 @@ pub(crate) unsafe fn head_block(
         for j in 0..kbp {
             let l = j < kb && !mask.is_some_and(|m| m[b * s.nk + t0 + j]);
             live[j] = l;
-            bias[j] = if l { 0.0 } else { f32::NEG_INFINITY };
+            bias.0[j] = if l { 0.0 } else { f32::NEG_INFINITY };
             nlive += usize::from(l);
         }
         if nlive == 0 {
@@ -135,7 +153,7 @@ pub(crate) unsafe fn head_block(
         let t = Tile {
             kt,
             vp,
-            bias: &bias,
+            bias: &bias.0,
             kb,
             kbp,
             dh,
@@ -186,27 +204,27 @@ pub(crate) unsafe fn head_block(
                 match n {
                     6 => {
                         let qs = core::array::from_fn(|x| qrow(qi + x).as_ptr());
-                        tile_step::<6>(&t, qs, &mut p, m, su, a)
+                        tile_step::<6>(&t, qs, &mut p.0, m, su, a)
                     }
                     5 => {
                         let qs = core::array::from_fn(|x| qrow(qi + x).as_ptr());
-                        tile_step::<5>(&t, qs, &mut p, m, su, a)
+                        tile_step::<5>(&t, qs, &mut p.0, m, su, a)
                     }
                     4 => {
                         let qs = core::array::from_fn(|x| qrow(qi + x).as_ptr());
-                        tile_step::<4>(&t, qs, &mut p, m, su, a)
+                        tile_step::<4>(&t, qs, &mut p.0, m, su, a)
                     }
                     3 => {
                         let qs = core::array::from_fn(|x| qrow(qi + x).as_ptr());
-                        tile_step::<3>(&t, qs, &mut p, m, su, a)
+                        tile_step::<3>(&t, qs, &mut p.0, m, su, a)
                     }
                     2 => {
                         let qs = core::array::from_fn(|x| qrow(qi + x).as_ptr());
-                        tile_step::<2>(&t, qs, &mut p, m, su, a)
+                        tile_step::<2>(&t, qs, &mut p.0, m, su, a)
                     }
                     _ => {
                         let qs = [qrow(qi).as_ptr()];
-                        tile_step::<1>(&t, qs, &mut p, m, su, a)
+                        tile_step::<1>(&t, qs, &mut p.0, m, su, a)
                     }
                 }
             }

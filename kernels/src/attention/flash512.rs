@@ -13,7 +13,9 @@
 //! `acc = acc·2^(max_old − max) + P·V`. Memory is `O(nq·dh + KB·dh)`.
 
 use super::AttnShape;
-use super::flash::{FlashScratch, KB, OutPtr, block_w_of, pack_k, pack_v, prefetch_row};
+use super::flash::{
+    FlashScratch, KB, Lines, OutPtr, block_w_of, lines, pack_k, pack_v, prefetch_row,
+};
 use core::arch::x86_64::*;
 
 /// Queries per register tile.
@@ -52,13 +54,13 @@ pub(crate) unsafe fn head_block(
     mx.fill(f32::NEG_INFINITY);
     let sum = &mut scratch.sum[..nqb];
     sum.fill(0.0);
-    let acc = &mut scratch.acc[..nqb * dhp];
+    let acc = lines(&mut scratch.acc, nqb * dhp);
     acc.fill(0.0);
-    let kt = &mut scratch.kt[..KB * dh];
-    let vp = &mut scratch.vp[..KB * dhp];
-    let mut bias = [0.0f32; KB];
+    let kt = lines(&mut scratch.kt, KB * dh);
+    let vp = lines(&mut scratch.vp, KB * dhp);
+    let mut bias = Lines([0.0f32; KB]);
     let mut live = [false; KB];
-    let mut p = [[0.0f32; KB]; QB];
+    let mut p = Lines([[0.0f32; KB]; QB]);
     let c = s.scale * core::f32::consts::LOG2_E;
     for t0 in (0..s.nk).step_by(KB) {
         let kb = (s.nk - t0).min(KB);
@@ -67,7 +69,7 @@ pub(crate) unsafe fn head_block(
         for j in 0..kbp {
             let l = j < kb && !mask.is_some_and(|m| m[b * s.nk + t0 + j]);
             live[j] = l;
-            bias[j] = if l { 0.0 } else { f32::NEG_INFINITY };
+            bias.0[j] = if l { 0.0 } else { f32::NEG_INFINITY };
             nlive += usize::from(l);
         }
         if nlive == 0 {
@@ -84,7 +86,7 @@ pub(crate) unsafe fn head_block(
         let t = Tile {
             kt,
             vp,
-            bias: &bias,
+            bias: &bias.0,
             kb,
             kbp,
             dh,
@@ -131,7 +133,7 @@ pub(crate) unsafe fn head_block(
             macro_rules! step {
                 ($n:literal) => {{
                     let qs: [*const f32; $n] = core::array::from_fn(|x| qrow(qi + x).as_ptr());
-                    tile_step::<$n>(&t, qs, &mut p, m, su, a)
+                    tile_step::<$n>(&t, qs, &mut p.0, m, su, a)
                 }};
             }
             // SAFETY: AVX-512F+FMA (this function's contract); every query
