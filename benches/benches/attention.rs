@@ -8,38 +8,26 @@
 
 use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
 use std::time::Duration;
-use trackon_benches::rand_vec;
+use trackon_benches::{ATTENTION_SHAPES, AttnCase};
 use trackon_kernels::Par;
-use trackon_kernels::attention::{AttnShape, attention, attention_avx2, attention_scalar};
+use trackon_kernels::attention::{attention, attention_avx2, attention_scalar};
 
 fn bench(c: &mut Criterion) {
     let mut g = c.benchmark_group("attention");
     g.sample_size(10)
         .warm_up_time(Duration::from_millis(500))
         .measurement_time(Duration::from_secs(3));
-    for (name, batch, nq, nk, heads, dh) in [
-        ("405x12288", 1usize, 405usize, 12288usize, 8usize, 32usize),
-        ("405x(49x49)", 405, 49, 49, 8, 32),
-        ("vit973x973", 1, 973, 973, 6, 64),
-    ] {
+    for (name, batch, nq, nk, heads, dh) in ATTENTION_SHAPES {
+        let AttnCase {
+            q,
+            k,
+            v,
+            mut out,
+            shape: s,
+            flops,
+        } = AttnCase::new(batch, nq, nk, heads, dh);
         let d = heads * dh;
-        let q = rand_vec(batch * nq * d, 1);
-        let k = rand_vec(batch * nk * d, 2);
-        let v = rand_vec(batch * nk * d, 3);
-        let mut out = vec![0.0f32; batch * nq * d];
-        let s = AttnShape {
-            batch,
-            nq,
-            nk,
-            heads,
-            dh,
-            ldq: d,
-            ldk: d,
-            ldv: d,
-            ldo: d,
-            scale: 1.0 / (dh as f32).sqrt(),
-        };
-        g.throughput(Throughput::Elements((4 * batch * nq * nk * d) as u64));
+        g.throughput(Throughput::Elements(flops as u64));
         for (tag, par) in [("t1", Par::Seq), ("t2", Par::Rayon(2))] {
             g.bench_function(BenchmarkId::new(format!("ours/{tag}"), name), |b| {
                 b.iter(|| attention(&q, &k, &v, None, &s, &mut out, par))

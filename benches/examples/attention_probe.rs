@@ -3,17 +3,10 @@
 //! counted twice), variants interleaved call by call:
 //! `cargo run --release -p trackon-benches --example attention_probe [reps]`.
 
-use std::time::Instant;
-use trackon_benches::rand_vec;
+use trackon_benches::{ATTENTION_SHAPES, AttnCase, time};
 use trackon_kernels::Par;
-use trackon_kernels::attention::{AttnShape, attention, attention_avx2};
+use trackon_kernels::attention::{attention, attention_avx2};
 use trackon_kernels::gemm::{Act, linear};
-
-fn time<F: FnOnce()>(f: F) -> f64 {
-    let t = Instant::now();
-    f();
-    t.elapsed().as_secs_f64()
-}
 
 fn main() {
     let reps: usize = std::env::args()
@@ -21,32 +14,20 @@ fn main() {
         .and_then(|s| s.parse().ok())
         .unwrap_or(7);
     println!("shape | threads | ours | avx2 | gemm of the same FLOPs  (GFLOP/s, best of {reps})");
-    for (name, batch, nq, nk, heads, dh) in [
-        ("405x12288", 1usize, 405usize, 12288usize, 8usize, 32usize),
-        ("405x(49x49)", 405, 49, 49, 8, 32),
-        ("vit973x973", 1, 973, 973, 6, 64),
-    ] {
+    for (name, batch, nq, nk, heads, dh) in ATTENTION_SHAPES {
+        let AttnCase {
+            q,
+            k,
+            v,
+            mut out,
+            shape: s,
+            flops,
+        } = AttnCase::new(batch, nq, nk, heads, dh);
         let d = heads * dh;
-        let q = rand_vec(batch * nq * d, 1);
-        let k = rand_vec(batch * nk * d, 2);
-        let v = rand_vec(batch * nk * d, 3);
-        let mut out = vec![0.0f32; batch * nq * d];
-        let s = AttnShape {
-            batch,
-            nq,
-            nk,
-            heads,
-            dh,
-            ldq: d,
-            ldk: d,
-            ldv: d,
-            ldo: d,
-            scale: 1.0 / (dh as f32).sqrt(),
-        };
         // the same FLOPs as one GEMM: (batch·nq) × d times d × nk, twice
         let (gm, gk, gn) = (batch * nq, d, nk);
         let mut scores = vec![0.0f32; gm * gn];
-        let fl = 4.0 * (batch * nq * nk * d) as f64 / 1e9;
+        let fl = flops / 1e9;
         for (t, par) in [(1, Par::Seq), (2, Par::Rayon(2))] {
             let mut best = [f64::INFINITY; 3];
             for _ in 0..=reps {

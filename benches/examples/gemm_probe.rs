@@ -5,18 +5,11 @@
 //! The variants run interleaved, one call each per round, so that a burst
 //! of contention on the shared host slows all of them alike.
 
-use std::time::Instant;
-use trackon_benches::rand_vec;
+use trackon_benches::{rand_vec, time};
 use trackon_kernels::Par;
 use trackon_kernels::gemm::{
     Act, MatMut, MatRef, gemm_blocked, gemm_blocked_avx2, gemm_faer, linear,
 };
-
-fn time<F: FnOnce()>(f: F) -> f64 {
-    let t = Instant::now();
-    f();
-    t.elapsed().as_secs_f64()
-}
 
 fn main() {
     let reps: usize = std::env::args()

@@ -102,7 +102,7 @@ impl<'a> MatMut<'a> {
 /// alias.
 pub fn gemm(alpha: f32, a: MatRef<'_>, b: MatRef<'_>, beta: f32, c: MatMut<'_>, par: Par) {
     check_shapes(&a, &b, &c);
-    gemm_epilogue(alpha, &a, &b, beta, c, &Epilogue::NONE, par);
+    gemm_epilogue(alpha, &a, &b, beta, c, &Epilogue::NONE, par, Tile::Best);
 }
 
 /// The same contract as [`gemm`], always on our blocked driver with the
@@ -136,6 +136,7 @@ enum Tile {
     Avx2,
 }
 
+/// [`gemm`] on the widest tile `tile` allows.
 fn gemm_tile(
     alpha: f32,
     a: MatRef<'_>,
@@ -146,32 +147,7 @@ fn gemm_tile(
     tile: Tile,
 ) {
     check_shapes(&a, &b, &c);
-    let (m, n, k) = (c.rows, c.cols, a.cols);
-    if m == 0 || n == 0 {
-        return;
-    }
-    let cp = CPtr {
-        ptr: c.data.as_mut_ptr(),
-        rs: c.rs,
-        cs: c.cs,
-    };
-    let threads = if m * n * k.max(1) >= PAR_MIN_FLOPS && no_self_overlap(m, n, c.rs, c.cs) {
-        par.threads()
-    } else {
-        1
-    };
-    run_blocked(
-        alpha,
-        &a,
-        &b,
-        beta,
-        cp,
-        m,
-        n,
-        &Epilogue::NONE,
-        threads,
-        tile,
-    );
+    gemm_epilogue(alpha, &a, &b, beta, c, &Epilogue::NONE, par, tile);
 }
 
 /// Our blocked driver on the widest tile `tile` allows.
@@ -248,7 +224,9 @@ fn no_self_overlap(rows: usize, cols: usize, rs: usize, cs: usize) -> bool {
 /// Minimum `m·n·k` for which a GEMM is split over threads.
 const PAR_MIN_FLOPS: usize = 1 << 21;
 
-/// The dispatched GEMM with a fused epilogue (shapes already checked).
+/// The GEMM with a fused epilogue on the widest tile `tile` allows (shapes
+/// already checked).
+#[allow(clippy::too_many_arguments)]
 fn gemm_epilogue(
     alpha: f32,
     a: &MatRef<'_>,
@@ -257,6 +235,7 @@ fn gemm_epilogue(
     c: MatMut<'_>,
     epi: &Epilogue<'_>,
     par: Par,
+    tile: Tile,
 ) {
     let (m, n, k) = (c.rows, c.cols, a.cols);
     if m == 0 || n == 0 {
@@ -275,7 +254,7 @@ fn gemm_epilogue(
     } else {
         1
     };
-    run_blocked(alpha, a, b, beta, cp, m, n, epi, threads, Tile::Best);
+    run_blocked(alpha, a, b, beta, cp, m, n, epi, threads, tile);
 }
 
 /// Runs our blocked driver with micro-kernel `kern` on `threads` bands of C (columns when C is at least as wide as
@@ -503,7 +482,16 @@ pub fn linear(
     if let Some(bias) = bias {
         assert!(bias.len() >= n, "linear: bias shorter than n");
     }
-    gemm_epilogue(1.0, &a, &b, 0.0, c, &Epilogue { bias, act }, par);
+    gemm_epilogue(
+        1.0,
+        &a,
+        &b,
+        0.0,
+        c,
+        &Epilogue { bias, act },
+        par,
+        Tile::Best,
+    );
 }
 
 /// Register-tile probe for the benches: runs the AVX-512F 12×32 micro-kernel

@@ -8,6 +8,7 @@
 //! scattering one float at a time, and prefetch the next panel's rows.
 
 use super::blocked::MicroKernel;
+use crate::simd::avx2::{transpose4x8, transpose8};
 use core::arch::x86_64::*;
 
 /// The 12×32 AVX-512F tile. Only constructed after AVX-512F (with AVX2+FMA)
@@ -224,58 +225,4 @@ pub(super) unsafe fn pack_rows<const R: usize>(
             dst[p * R + i] = src[i * stride + p];
         }
     }
-}
-
-/// Transposes eight 8-float rows: output `q` holds element `q` of each row.
-#[target_feature(enable = "avx2,fma")]
-fn transpose8(r: &[__m256]) -> [__m256; 8] {
-    let t0 = _mm256_unpacklo_ps(r[0], r[1]);
-    let t1 = _mm256_unpackhi_ps(r[0], r[1]);
-    let t2 = _mm256_unpacklo_ps(r[2], r[3]);
-    let t3 = _mm256_unpackhi_ps(r[2], r[3]);
-    let t4 = _mm256_unpacklo_ps(r[4], r[5]);
-    let t5 = _mm256_unpackhi_ps(r[4], r[5]);
-    let t6 = _mm256_unpacklo_ps(r[6], r[7]);
-    let t7 = _mm256_unpackhi_ps(r[6], r[7]);
-    let s0 = _mm256_shuffle_ps::<0x44>(t0, t2);
-    let s1 = _mm256_shuffle_ps::<0xEE>(t0, t2);
-    let s2 = _mm256_shuffle_ps::<0x44>(t1, t3);
-    let s3 = _mm256_shuffle_ps::<0xEE>(t1, t3);
-    let s4 = _mm256_shuffle_ps::<0x44>(t4, t6);
-    let s5 = _mm256_shuffle_ps::<0xEE>(t4, t6);
-    let s6 = _mm256_shuffle_ps::<0x44>(t5, t7);
-    let s7 = _mm256_shuffle_ps::<0xEE>(t5, t7);
-    [
-        _mm256_permute2f128_ps::<0x20>(s0, s4),
-        _mm256_permute2f128_ps::<0x20>(s1, s5),
-        _mm256_permute2f128_ps::<0x20>(s2, s6),
-        _mm256_permute2f128_ps::<0x20>(s3, s7),
-        _mm256_permute2f128_ps::<0x31>(s0, s4),
-        _mm256_permute2f128_ps::<0x31>(s1, s5),
-        _mm256_permute2f128_ps::<0x31>(s2, s6),
-        _mm256_permute2f128_ps::<0x31>(s3, s7),
-    ]
-}
-
-/// Transposes four 8-float rows: output `q` holds element `q` of each row.
-#[target_feature(enable = "avx2,fma")]
-fn transpose4x8(r: &[__m256]) -> [__m128; 8] {
-    let t0 = _mm256_unpacklo_ps(r[0], r[1]);
-    let t1 = _mm256_unpackhi_ps(r[0], r[1]);
-    let t2 = _mm256_unpacklo_ps(r[2], r[3]);
-    let t3 = _mm256_unpackhi_ps(r[2], r[3]);
-    let s0 = _mm256_shuffle_ps::<0x44>(t0, t2);
-    let s1 = _mm256_shuffle_ps::<0xEE>(t0, t2);
-    let s2 = _mm256_shuffle_ps::<0x44>(t1, t3);
-    let s3 = _mm256_shuffle_ps::<0xEE>(t1, t3);
-    [
-        _mm256_castps256_ps128(s0),
-        _mm256_castps256_ps128(s1),
-        _mm256_castps256_ps128(s2),
-        _mm256_castps256_ps128(s3),
-        _mm256_extractf128_ps::<1>(s0),
-        _mm256_extractf128_ps::<1>(s1),
-        _mm256_extractf128_ps::<1>(s2),
-        _mm256_extractf128_ps::<1>(s3),
-    ]
 }

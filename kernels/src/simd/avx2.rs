@@ -450,3 +450,61 @@ pub(crate) fn layer_norm_inplace(x: &mut [f32], d: usize, gamma: &[f32], beta: &
         unsafe { layer_norm_row(p, p, d, g, b, eps) };
     }
 }
+
+/// 8×8 transpose of eight 8-float rows: lane `j` of output `i` is lane `i`
+/// of input `j` (`r` holds at least 8 rows).
+#[inline]
+#[target_feature(enable = "avx2,fma")]
+pub(crate) fn transpose8(r: &[__m256]) -> [__m256; 8] {
+    let t0 = _mm256_unpacklo_ps(r[0], r[1]);
+    let t1 = _mm256_unpackhi_ps(r[0], r[1]);
+    let t2 = _mm256_unpacklo_ps(r[2], r[3]);
+    let t3 = _mm256_unpackhi_ps(r[2], r[3]);
+    let t4 = _mm256_unpacklo_ps(r[4], r[5]);
+    let t5 = _mm256_unpackhi_ps(r[4], r[5]);
+    let t6 = _mm256_unpacklo_ps(r[6], r[7]);
+    let t7 = _mm256_unpackhi_ps(r[6], r[7]);
+    let u0 = _mm256_shuffle_ps::<0x44>(t0, t2);
+    let u1 = _mm256_shuffle_ps::<0xEE>(t0, t2);
+    let u2 = _mm256_shuffle_ps::<0x44>(t1, t3);
+    let u3 = _mm256_shuffle_ps::<0xEE>(t1, t3);
+    let u4 = _mm256_shuffle_ps::<0x44>(t4, t6);
+    let u5 = _mm256_shuffle_ps::<0xEE>(t4, t6);
+    let u6 = _mm256_shuffle_ps::<0x44>(t5, t7);
+    let u7 = _mm256_shuffle_ps::<0xEE>(t5, t7);
+    [
+        _mm256_permute2f128_ps::<0x20>(u0, u4),
+        _mm256_permute2f128_ps::<0x20>(u1, u5),
+        _mm256_permute2f128_ps::<0x20>(u2, u6),
+        _mm256_permute2f128_ps::<0x20>(u3, u7),
+        _mm256_permute2f128_ps::<0x31>(u0, u4),
+        _mm256_permute2f128_ps::<0x31>(u1, u5),
+        _mm256_permute2f128_ps::<0x31>(u2, u6),
+        _mm256_permute2f128_ps::<0x31>(u3, u7),
+    ]
+}
+
+/// Transpose of four 8-float rows: output `q` holds lane `q` of each row
+/// (`r` holds at least 4 rows).
+#[inline]
+#[target_feature(enable = "avx2,fma")]
+pub(crate) fn transpose4x8(r: &[__m256]) -> [__m128; 8] {
+    let t0 = _mm256_unpacklo_ps(r[0], r[1]);
+    let t1 = _mm256_unpackhi_ps(r[0], r[1]);
+    let t2 = _mm256_unpacklo_ps(r[2], r[3]);
+    let t3 = _mm256_unpackhi_ps(r[2], r[3]);
+    let s0 = _mm256_shuffle_ps::<0x44>(t0, t2);
+    let s1 = _mm256_shuffle_ps::<0xEE>(t0, t2);
+    let s2 = _mm256_shuffle_ps::<0x44>(t1, t3);
+    let s3 = _mm256_shuffle_ps::<0xEE>(t1, t3);
+    [
+        _mm256_castps256_ps128(s0),
+        _mm256_castps256_ps128(s1),
+        _mm256_castps256_ps128(s2),
+        _mm256_castps256_ps128(s3),
+        _mm256_extractf128_ps::<1>(s0),
+        _mm256_extractf128_ps::<1>(s1),
+        _mm256_extractf128_ps::<1>(s2),
+        _mm256_extractf128_ps::<1>(s3),
+    ]
+}
