@@ -101,8 +101,7 @@ impl<'a> MatMut<'a> {
 /// `beta == 0`, `C` is not read (NaN in `C` is overwritten). Views must not
 /// alias.
 pub fn gemm(alpha: f32, a: MatRef<'_>, b: MatRef<'_>, beta: f32, c: MatMut<'_>, par: Par) {
-    check_shapes(&a, &b, &c);
-    gemm_epilogue(alpha, &a, &b, beta, c, &Epilogue::NONE, par, Tile::Best);
+    gemm_tile(alpha, a, b, beta, c, par, Tile::Best);
 }
 
 /// The same contract as [`gemm`], always on our blocked driver with the
@@ -150,44 +149,6 @@ fn gemm_tile(
     gemm_epilogue(alpha, &a, &b, beta, c, &Epilogue::NONE, par, tile);
 }
 
-/// Our blocked driver on the widest tile `tile` allows.
-#[allow(clippy::too_many_arguments)]
-fn run_blocked(
-    alpha: f32,
-    a: &MatRef<'_>,
-    b: &MatRef<'_>,
-    beta: f32,
-    c: CPtr,
-    m: usize,
-    n: usize,
-    epi: &Epilogue<'_>,
-    threads: usize,
-    tile: Tile,
-) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if tile == Tile::Best && crate::cpu::has_avx512f() {
-            return split_run(
-                &avx512::Avx512Kernel,
-                alpha,
-                a,
-                b,
-                beta,
-                c,
-                m,
-                n,
-                epi,
-                threads,
-            );
-        }
-        if crate::cpu::avx2() {
-            return split_run(&avx2::Avx2Kernel, alpha, a, b, beta, c, m, n, epi, threads);
-        }
-    }
-    let _ = tile;
-    split_run(&blocked::Portable, alpha, a, b, beta, c, m, n, epi, threads);
-}
-
 fn check_shapes(a: &MatRef<'_>, b: &MatRef<'_>, c: &MatMut<'_>) {
     assert_eq!(a.rows, c.rows, "gemm: A rows != C rows");
     assert_eq!(a.cols, b.rows, "gemm: A cols != B rows");
@@ -224,8 +185,8 @@ fn no_self_overlap(rows: usize, cols: usize, rs: usize, cs: usize) -> bool {
 /// Minimum `m·n·k` for which a GEMM is split over threads.
 const PAR_MIN_FLOPS: usize = 1 << 21;
 
-/// The GEMM with a fused epilogue on the widest tile `tile` allows (shapes
-/// already checked).
+/// The GEMM with a fused epilogue on our blocked driver, with the widest
+/// register tile `tile` allows (shapes already checked).
 #[allow(clippy::too_many_arguments)]
 fn gemm_epilogue(
     alpha: f32,
@@ -254,11 +215,44 @@ fn gemm_epilogue(
     } else {
         1
     };
-    run_blocked(alpha, a, b, beta, cp, m, n, epi, threads, tile);
+    #[cfg(target_arch = "x86_64")]
+    {
+        if tile == Tile::Best && crate::cpu::has_avx512f() {
+            return split_run(
+                &avx512::Avx512Kernel,
+                alpha,
+                a,
+                b,
+                beta,
+                cp,
+                m,
+                n,
+                epi,
+                threads,
+            );
+        }
+        if crate::cpu::avx2() {
+            return split_run(&avx2::Avx2Kernel, alpha, a, b, beta, cp, m, n, epi, threads);
+        }
+    }
+    let _ = tile;
+    split_run(
+        &blocked::Portable,
+        alpha,
+        a,
+        b,
+        beta,
+        cp,
+        m,
+        n,
+        epi,
+        threads,
+    );
 }
 
-/// Runs our blocked driver with micro-kernel `kern` on `threads` bands of C (columns when C is at least as wide as
-/// tall, rows otherwise), each band sequentially, fanned out with
+/// Runs our blocked driver with micro-kernel `kern` on `threads` bands of
+/// C (columns when C is at least as wide as tall, rows otherwise), each
+/// band sequentially, fanned out with
 /// [`crate::par::run_chunks_mut`] (no heap allocation). The bands' scratch
 /// is one pooled buffer taken here, on the calling thread, so that the
 /// pool sees the same request whatever the threads' timing.

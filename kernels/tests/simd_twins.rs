@@ -68,30 +68,12 @@ fn check_gemm(m: usize, n: usize, k: usize, trans_a: bool, trans_b: bool, beta: 
             got[i * ldc + n..(i + 1) * ldc].copy_from_slice(&c0[i * ldc + n..(i + 1) * ldc]);
         }
     }
-    let c_in = got.clone();
-    gemm(
-        1.5,
-        av,
-        bv,
-        beta,
-        MatMut {
-            data: &mut got,
-            rows: m,
-            cols: n,
-            rs: ldc,
-            cs: 1,
-        },
-        par,
-    );
-    let e = rel_err(&got, &want);
-    assert!(
-        e < 1e-5,
-        "gemm {m}x{n}x{k} ta={trans_a} tb={trans_b} beta={beta} {par:?}: rel err {e:e}"
-    );
-    // The widest tile (AVX-512F where present), then the AVX2 tile, which
-    // the dispatch skips on an AVX-512 CPU.
-    type Blocked = fn(f32, MatRef<'_>, MatRef<'_>, f32, MatMut<'_>, Par);
-    let paths: [(&str, Blocked); 2] = [
+    let c_in = got;
+    // The dispatched path, the widest tile (AVX-512F where present), then
+    // the AVX2 tile, which the dispatch skips on an AVX-512 CPU.
+    type Gemm = fn(f32, MatRef<'_>, MatRef<'_>, f32, MatMut<'_>, Par);
+    let paths: [(&str, Gemm); 3] = [
+        ("gemm", gemm),
         ("gemm_blocked", gemm_blocked),
         ("gemm_blocked_avx2", gemm_blocked_avx2),
     ];

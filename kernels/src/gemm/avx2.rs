@@ -30,6 +30,10 @@ impl MicroKernel for Avx2Kernel {
     fn gelu(&self, x: &mut [f32]) {
         crate::simd::gelu_slice(x);
     }
+    #[inline]
+    fn pack_a_panel(&self, src: &[f32], rs: usize, kc: usize, dst: &mut [f32]) {
+        super::blocked::pack_rows_fixed::<6>(src, rs, kc, dst);
+    }
 }
 
 /// The micro-kernel body.

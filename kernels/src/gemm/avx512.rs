@@ -50,16 +50,14 @@ impl MicroKernel for Avx512Kernel {
         crate::simd::gelu_slice(x);
     }
     #[inline]
-    fn pack_a_panel(&self, src: &[f32], rs: usize, kc: usize, dst: &mut [f32]) -> bool {
+    fn pack_a_panel(&self, src: &[f32], rs: usize, kc: usize, dst: &mut [f32]) {
         // SAFETY: AVX2 is present (implied by the constructor's check).
-        unsafe { pack_rows::<MR>(src, rs, kc, dst) };
-        true
+        unsafe { pack_rows_simd::<MR>(src, rs, kc, dst) };
     }
     #[inline]
-    fn pack_b_panel(&self, src: &[f32], cs: usize, kc: usize, dst: &mut [f32]) -> bool {
+    fn pack_b_panel(&self, src: &[f32], cs: usize, kc: usize, dst: &mut [f32]) {
         // SAFETY: AVX2 is present (implied by the constructor's check).
-        unsafe { pack_rows::<NR>(src, cs, kc, dst) };
-        true
+        unsafe { pack_rows_simd::<NR>(src, cs, kc, dst) };
     }
 }
 
@@ -170,7 +168,7 @@ unsafe fn fma_step(acc: &mut [[__m512; 2]; MR], a: *const f32, b: *const f32) {
 /// # Safety
 /// AVX2 must be available.
 #[target_feature(enable = "avx2,fma")]
-pub(super) unsafe fn pack_rows<const R: usize>(
+pub(super) unsafe fn pack_rows_simd<const R: usize>(
     src: &[f32],
     stride: usize,
     kc: usize,
@@ -179,7 +177,7 @@ pub(super) unsafe fn pack_rows<const R: usize>(
     const { assert!(R.is_multiple_of(4) && R <= 32) };
     assert!(
         kc == 0 || ((R - 1) * stride + kc <= src.len() && dst.len() >= R * kc),
-        "pack_rows: panel shape"
+        "pack_rows_simd: panel shape"
     );
     let next = src.as_ptr().wrapping_add(R * stride);
     let full = kc / 8 * 8;

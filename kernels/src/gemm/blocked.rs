@@ -76,18 +76,15 @@ pub(crate) trait MicroKernel: Sync {
     /// model's shapes); the AVX2 tile was 3–5 % faster B-outer.
     const A_PANEL_OUTER: bool = false;
     /// Packs one full panel of a row-major A: `dst[p·MR + i] = src[i·rs + p]`
-    /// for `i < MR`, `p < kc`. Returns false when the kernel has no packer
-    /// of its own (the generic one is used instead).
-    fn pack_a_panel(&self, src: &[f32], rs: usize, kc: usize, dst: &mut [f32]) -> bool {
-        let _ = (src, rs, kc, dst);
-        false
+    /// for `i < MR`, `p < kc` (by default [`pack_rows`]).
+    fn pack_a_panel(&self, src: &[f32], rs: usize, kc: usize, dst: &mut [f32]) {
+        pack_rows(src, rs, Self::MR, Self::MR, kc, dst);
     }
     /// Packs one full panel of a B whose columns are contiguous (`Wᵀ` of a
     /// linear layer's weight): `dst[p·NR + j] = src[j·cs + p]` for `j < NR`,
-    /// `p < kc`. Returns false when the kernel has no packer of its own.
-    fn pack_b_panel(&self, src: &[f32], cs: usize, kc: usize, dst: &mut [f32]) -> bool {
-        let _ = (src, cs, kc, dst);
-        false
+    /// `p < kc` (by default [`pack_rows`]).
+    fn pack_b_panel(&self, src: &[f32], cs: usize, kc: usize, dst: &mut [f32]) {
+        pack_rows(src, cs, Self::NR, Self::NR, kc, dst);
     }
 }
 
@@ -136,77 +133,59 @@ fn pack_a<K: MicroKernel>(
     dst: &mut [f32],
 ) {
     let mr = K::MR;
-    let full = mc / mr;
-    if a.cs == 1 && full > 0 {
-        let base = i0 * a.rs + p0;
-        let mut done = 0;
-        for pi in 0..full {
-            let src = &a.data[base + pi * mr * a.rs..];
-            if !kern.pack_a_panel(src, a.rs, kc, &mut dst[pi * mr * kc..(pi + 1) * mr * kc]) {
-                break;
-            }
-            done = pi + 1;
-        }
-        if done == full {
-            if full * mr < mc {
-                let off = full * mr * kc;
-                pack_a_any(
-                    a,
-                    i0 + full * mr,
-                    mc - full * mr,
-                    p0,
-                    kc,
-                    mr,
-                    &mut dst[off..],
-                );
-            }
-            return;
-        }
+    if a.cs != 1 {
+        return pack_a_any(a, i0, mc, p0, kc, mr, dst);
     }
-    match mr {
-        6 => pack_a_fixed::<6>(a, i0, mc, p0, kc, dst),
-        4 => pack_a_fixed::<4>(a, i0, mc, p0, kc, dst),
-        _ => pack_a_any(a, i0, mc, p0, kc, mr, dst),
+    let full = mc / mr;
+    for pi in 0..full {
+        let src = &a.data[(i0 + pi * mr) * a.rs + p0..];
+        kern.pack_a_panel(src, a.rs, kc, &mut dst[pi * mr * kc..(pi + 1) * mr * kc]);
+    }
+    if full * mr < mc {
+        let off = full * mr * kc;
+        pack_a_any(
+            a,
+            i0 + full * mr,
+            mc - full * mr,
+            p0,
+            kc,
+            mr,
+            &mut dst[off..],
+        );
     }
 }
 
-/// [`pack_a`] for a compile-time panel height: full panels of a row-major
-/// A read `MR` rows side by side and write the panel contiguously.
-fn pack_a_fixed<const MR: usize>(
-    a: &MatRef<'_>,
-    i0: usize,
-    mc: usize,
-    p0: usize,
+/// `dst[p·w + i] = src[i·stride + p]` for `i < rows ≤ w`, `p < kc`: `rows`
+/// strided runs of `kc` floats side by side, one run at a time.
+pub(crate) fn pack_rows(
+    src: &[f32],
+    stride: usize,
+    rows: usize,
+    w: usize,
     kc: usize,
     dst: &mut [f32],
 ) {
-    let full = mc / MR;
-    if a.cs != 1 {
-        return pack_a_any(a, i0, mc, p0, kc, MR, dst);
-    }
-    for pi in 0..full {
-        let rows: [&[f32]; MR] = core::array::from_fn(|i| {
-            let base = (i0 + pi * MR + i) * a.rs + p0;
-            &a.data[base..base + kc]
-        });
-        let d = &mut dst[pi * MR * kc..(pi + 1) * MR * kc];
-        for (p, col) in d.chunks_exact_mut(MR).enumerate() {
-            for (c, r) in col.iter_mut().zip(&rows) {
-                *c = r[p];
-            }
+    for i in 0..rows {
+        let run = &src[i * stride..i * stride + kc];
+        for (p, &v) in run.iter().enumerate() {
+            dst[p * w + i] = v;
         }
     }
-    if full * MR < mc {
-        let off = full * MR * kc;
-        pack_a_any(
-            a,
-            i0 + full * MR,
-            mc - full * MR,
-            p0,
-            kc,
-            MR,
-            &mut dst[off..],
-        );
+}
+
+/// [`pack_rows`] of a full panel for a compile-time panel height: the `R`
+/// runs are read side by side and the panel written contiguously.
+pub(crate) fn pack_rows_fixed<const R: usize>(
+    src: &[f32],
+    stride: usize,
+    kc: usize,
+    dst: &mut [f32],
+) {
+    let rows: [&[f32]; R] = core::array::from_fn(|i| &src[i * stride..i * stride + kc]);
+    for (p, col) in dst[..R * kc].chunks_exact_mut(R).enumerate() {
+        for (c, r) in col.iter_mut().zip(&rows) {
+            *c = r[p];
+        }
     }
 }
 
@@ -227,17 +206,15 @@ fn pack_a_any(
         if rows < mr {
             d.fill(0.0);
         }
+        if a.cs == 1 {
+            let src = &a.data[(i0 + pi * mr) * a.rs + p0..];
+            pack_rows(src, a.rs, rows, mr, kc, d);
+            continue;
+        }
         for i in 0..rows {
             let base = (i0 + pi * mr + i) * a.rs + p0 * a.cs;
-            if a.cs == 1 {
-                let src = &a.data[base..base + kc];
-                for (p, &v) in src.iter().enumerate() {
-                    d[p * mr + i] = v;
-                }
-            } else {
-                for p in 0..kc {
-                    d[p * mr + i] = a.data[base + p * a.cs];
-                }
+            for p in 0..kc {
+                d[p * mr + i] = a.data[base + p * a.cs];
             }
         }
     }
@@ -262,9 +239,8 @@ fn pack_b<K: MicroKernel>(
         let d = &mut dst[pj * nr * kc..(pj + 1) * nr * kc];
         if cols == nr && b.cs != 1 && b.rs == 1 {
             let src = &b.data[(j0 + pj * nr) * b.cs + p0..];
-            if kern.pack_b_panel(src, b.cs, kc, d) {
-                continue;
-            }
+            kern.pack_b_panel(src, b.cs, kc, d);
+            continue;
         }
         if cols < nr {
             d.fill(0.0);
@@ -277,13 +253,8 @@ fn pack_b<K: MicroKernel>(
             }
         } else if b.rs == 1 {
             // columns of B contiguous (e.g. Wᵀ of a PyTorch linear weight)
-            for j in 0..cols {
-                let base = (j0 + pj * nr + j) * b.cs + p0;
-                let src = &b.data[base..base + kc];
-                for (p, &v) in src.iter().enumerate() {
-                    d[p * nr + j] = v;
-                }
-            }
+            let src = &b.data[(j0 + pj * nr) * b.cs + p0..];
+            pack_rows(src, b.cs, cols, nr, kc, d);
         } else {
             for p in 0..kc {
                 for j in 0..cols {
@@ -738,5 +709,8 @@ impl MicroKernel for Portable {
     }
     fn gelu(&self, x: &mut [f32]) {
         crate::activation::gelu_slice_scalar(x);
+    }
+    fn pack_a_panel(&self, src: &[f32], rs: usize, kc: usize, dst: &mut [f32]) {
+        pack_rows_fixed::<4>(src, rs, kc, dst);
     }
 }
