@@ -7,7 +7,7 @@ use std::io::{IsTerminal, Write};
 use std::path::PathBuf;
 use std::time::Instant;
 use trackon_kernels::Par;
-use trackon_model::engine::{Model, ModelDims, TrackerOptions, resolve_checkpoint};
+use trackon_model::engine::{AnyModel, Model, ModelDims, TrackerOptions, resolve_checkpoint};
 use trackon_model::eval::{
     DatasetKind, Filter, QueryMode, TapVidMetrics, VideoReport, load_dataset, prepare_video,
     score_video, track_video,
@@ -205,8 +205,9 @@ pub fn eval(a: EvalArgs) -> Result<(), Failure> {
         support_grid,
         resize_filter: a.resize_filter,
     };
-    let model = Model::new(&resolved.checkpoint.weights, dims)
-        .map_err(|e| Failure::Input(format!("checkpoint {}: {e}", a.checkpoint.display())))?;
+    let model: AnyModel = Model::new(&resolved.checkpoint.weights, dims)
+        .map_err(|e| Failure::Input(format!("checkpoint {}: {e}", a.checkpoint.display())))?
+        .into();
     drop(resolved);
     let opts = TrackerOptions {
         visibility_threshold: Some(visibility_threshold),
@@ -262,7 +263,7 @@ pub fn eval(a: EvalArgs) -> Result<(), Failure> {
             .map_err(|e| what(e.to_string()))?;
         drop(rgb);
         let total_queries = (prepared.queries.len() + support_grid * support_grid) as u64;
-        check_query_memory(total_queries, &model.dims).map_err(&what)?;
+        check_query_memory(total_queries, model.bytes_per_query()).map_err(&what)?;
         let mut on_frame = |t: usize, n: usize| {
             if progress {
                 eprint!("\rvideo {}/{total} frame {t}/{n} ", vi + 1);

@@ -12,7 +12,7 @@ use trackon_model::checkpoint::safetensors::{StoreDtype as SafeStore, write_file
 use trackon_model::config::summary::summarize;
 use trackon_model::config::{ModelConfig, layout};
 use trackon_model::engine::{
-    Model, ModelDims, Tracker, TrackerOptions, load_checkpoint, resolve_checkpoint,
+    AnyModel, Model, ModelDims, TrackerOptions, load_checkpoint, resolve_checkpoint,
 };
 
 /// How a command failed.
@@ -90,22 +90,10 @@ pub fn run(cli: Cli) -> Result<(), Failure> {
     }
 }
 
-/// Bytes of working memory per started query for a model, an upper-bound
-/// estimate: both rings (`2·K·D`), the correlation maps (`2·P`), the
-/// re-ranking tokens (`top_k·6·D`) and the memory-attention working set
-/// (`8·K·D`), in f32.
-pub fn bytes_per_query(dims: &ModelDims) -> u64 {
-    let d = dims.dim() as u64;
-    let k = dims.decoder.context_memory.max(dims.decoder.spatial_memory) as u64;
-    let p = (dims.heads.h_prime() * dims.heads.w_prime()) as u64;
-    let top = dims.heads.top_k as u64;
-    4 * (2 * k * d + 2 * p + top * 6 * d + 8 * k * d)
-}
-
-/// Refuses `total_queries` whose working memory (`bytes_per_query` each)
-/// exceeds half of the available memory, with a message naming the sizes.
-pub fn check_query_memory(total_queries: u64, dims: &ModelDims) -> Result<(), String> {
-    let each = bytes_per_query(dims);
+/// Refuses `total_queries` whose working memory (`each` bytes per query,
+/// [`AnyModel::bytes_per_query`] / [`ModelDims::bytes_per_query`]) exceeds
+/// half of the available memory, with a message naming the sizes.
+pub fn check_query_memory(total_queries: u64, each: u64) -> Result<(), String> {
     let need = total_queries.saturating_mul(each);
     let have = mem_available();
     if need > have / 2 {
@@ -178,11 +166,12 @@ fn track(a: TrackArgs) -> Result<(), Failure> {
     let total_queries = (queries.len() as u64)
         .saturating_add(a.grid.map_or(0, squared))
         .saturating_add(squared(support_grid));
-    check_query_memory(total_queries, &dims).map_err(Failure::Input)?;
-    let model = trackon_model::layers::linear::with_weight_precision(a.precision, || {
+    check_query_memory(total_queries, dims.bytes_per_query()).map_err(Failure::Input)?;
+    let model: AnyModel = trackon_model::layers::linear::with_weight_precision(a.precision, || {
         Model::new(&resolved.checkpoint.weights, dims)
     })
-    .map_err(|e| Failure::Input(format!("checkpoint {}: {e}", a.checkpoint.display())))?;
+    .map_err(|e| Failure::Input(format!("checkpoint {}: {e}", a.checkpoint.display())))?
+    .into();
     drop(resolved);
 
     // Frames.
@@ -223,7 +212,7 @@ fn track(a: TrackArgs) -> Result<(), Failure> {
         memory_size: None,
         par: Par::Rayon(threads),
     };
-    let mut tracker = Tracker::new(&model, opts);
+    let mut tracker = model.tracker(opts);
     let mut overlay: Option<Overlay> = None;
     let start = Instant::now();
     let mut t = 0usize;

@@ -8,7 +8,7 @@ use common::{G, golden_dir, load};
 use std::collections::HashMap;
 use trackon_model::Weights;
 use trackon_model::checkpoint::{DType, NdArray, Value};
-use trackon_model::engine::{Model, ModelDims, Tracker, TrackerOptions};
+use trackon_model::engine::{AnyModel, Model, ModelDims, Tracker, TrackerOptions};
 use trackon_model::eval::metrics::{squared_distance_f32, squared_distance_f64};
 use trackon_model::eval::resize::resize_u8;
 use trackon_model::eval::{
@@ -546,7 +546,8 @@ fn independent_metrics(
 
 #[test]
 fn protocol_on_the_tiny_model() {
-    let model = tiny_model();
+    let model = std::sync::Arc::new(tiny_model());
+    let any = AnyModel::TrackOn(model.clone());
     let contents = load("metrics/tapvid_davis_tiny_contents.safetensors");
     let opts = TrackerOptions {
         visibility_threshold: Some(0.8),
@@ -606,7 +607,7 @@ fn protocol_on_the_tiny_model() {
 
             // Track, and re-run an independent tracker over the same frames.
             let mut frames_seen = 0;
-            let pred = track_video(&model, opts, &p, &mut |f, total| {
+            let pred = track_video(&any, opts, &p, &mut |f, total| {
                 assert_eq!(total, t);
                 frames_seen = f;
             })

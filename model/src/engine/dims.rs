@@ -23,6 +23,18 @@ pub struct ModelDims {
 }
 
 impl ModelDims {
+    /// Bytes of working memory per started query, an upper-bound estimate:
+    /// both rings (`2·K·D`), the correlation maps (`2·P`), the re-ranking
+    /// tokens (`top_k·6·D`) and the memory-attention working set (`8·K·D`),
+    /// in f32.
+    pub fn bytes_per_query(&self) -> u64 {
+        let d = self.dim() as u64;
+        let k = self.decoder.context_memory.max(self.decoder.spatial_memory) as u64;
+        let p = (self.heads.h_prime() * self.heads.w_prime()) as u64;
+        let top = self.heads.top_k as u64;
+        4 * (2 * k * d + 2 * p + top * 6 * d + 8 * k * d)
+    }
+
     /// The official Track-On v1 model run with `memory` slots.
     pub fn official(memory: usize) -> Self {
         Self {

@@ -15,6 +15,7 @@
 
 mod dims;
 mod load;
+mod method;
 mod model;
 mod random_weights;
 mod timing;
@@ -22,6 +23,7 @@ mod tracker;
 
 pub use dims::ModelDims;
 pub use load::{LoadedCheckpoint, ResolvedCheckpoint, load_checkpoint, resolve_checkpoint};
+pub use method::{AnyModel, Method, PointTracker};
 pub use model::Model;
 pub use random_weights::random_weights;
 pub use timing::{NUM_STAGES, STAGE_NAMES, Stage, StageTimes};

@@ -83,6 +83,7 @@ use crate::tracker::query_init::{model_to_raw, raw_to_model, support_grid};
 use crate::tracker::rerank::rerank_pyramid;
 use std::fmt;
 use std::num::NonZeroUsize;
+use std::sync::Arc;
 use trackon_kernels::Par;
 use trackon_kernels::activation::sigmoid;
 use trackon_kernels::scratch::Buf;
@@ -247,6 +248,23 @@ pub struct FrameInternals {
     pub q_aug: Vec<f32>,
 }
 
+/// How a [`Tracker`] holds its model: borrowed, or shared.
+#[derive(Clone)]
+enum ModelRef<'m> {
+    Borrowed(&'m Model),
+    Shared(Arc<Model>),
+}
+
+impl std::ops::Deref for ModelRef<'_> {
+    type Target = Model;
+    fn deref(&self) -> &Model {
+        match self {
+            ModelRef::Borrowed(m) => m,
+            ModelRef::Shared(m) => m,
+        }
+    }
+}
+
 /// Who a started query is.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord)]
 enum Owner {
@@ -266,7 +284,7 @@ struct UserQuery {
 /// frame. Memory is fixed per started query: the rings hold
 /// `max(Kc, Ks)` slots of `D` floats.
 pub struct Tracker<'m> {
-    model: &'m Model,
+    model: ModelRef<'m>,
     par: Par,
     threshold: f32,
     grid: usize,
@@ -295,26 +313,40 @@ pub struct Tracker<'m> {
 impl<'m> Tracker<'m> {
     /// A tracker over `model` with no query yet.
     pub fn new(model: &'m Model, opts: TrackerOptions) -> Self {
+        Self::with_model(ModelRef::Borrowed(model), opts)
+    }
+
+    /// A tracker that shares ownership of `model` (for trackers that must
+    /// outlive the caller's borrow: boxed trait objects, Python objects).
+    pub fn new_shared(model: Arc<Model>, opts: TrackerOptions) -> Tracker<'static> {
+        Tracker::with_model(ModelRef::Shared(model), opts)
+    }
+
+    fn with_model(model: ModelRef<'m>, opts: TrackerOptions) -> Self {
         let (kc, ks) = match opts.memory_size {
             Some(k) => (k.get(), k.get()),
             None => model.memory_sizes(),
         };
         let d = model.dims.dim();
+        let threshold = opts
+            .visibility_threshold
+            .unwrap_or(model.dims.visibility_threshold);
+        let grid = opts.support_grid.unwrap_or(model.dims.support_grid);
+        let context_time = model.query_decoder.time_embedding_for(kc);
+        let spatial_time = model.spatial_read.time_embedding_for(ks);
         Self {
             model,
             par: opts.par,
-            threshold: opts
-                .visibility_threshold
-                .unwrap_or(model.dims.visibility_threshold),
-            grid: opts.support_grid.unwrap_or(model.dims.support_grid),
+            threshold,
+            grid,
             users: Vec::new(),
             rows: Vec::new(),
             order: Vec::new(),
             q_init: Vec::new(),
             spatial: QueryRing::new(kc.max(ks), d),
             context: QueryRing::new(kc.max(ks), d),
-            context_time: model.query_decoder.time_embedding_for(kc),
-            spatial_time: model.spatial_read.time_embedding_for(ks),
+            context_time,
+            spatial_time,
             next_frame: 0,
             frame_wh: None,
             record: false,
@@ -461,7 +493,10 @@ impl<'m> Tracker<'m> {
                 points: vec![None; self.users.len()],
             });
         }
-        let m = self.model;
+        // A copy of the handle (a reference or an `Arc` clone, no
+        // allocation) so that `m` does not borrow `self`.
+        let model = self.model.clone();
+        let m: &Model = &model;
         let (d, par) = (m.dims.dim(), self.par);
         let raw_hw = (height, width);
         let input_hw = m.dims.input_hw();

@@ -24,7 +24,7 @@
 use super::dataset::{RgbVideo, TapVidVideo};
 use super::metrics::{MetricCounts, MetricInputs, QueryMode, TapVidMetrics, count_tapvid_metrics};
 use super::resize::{Filter, resize_u8};
-use crate::engine::{EngineError, Model, Tracker, TrackerOptions};
+use crate::engine::{AnyModel, EngineError, TrackerOptions};
 use std::fmt;
 
 /// The side of the square raster the protocol evaluates in.
@@ -227,14 +227,14 @@ pub struct Predictions {
 /// added up front at its start frame. `on_frame(t, T)` is called after
 /// each frame (for progress reports).
 pub fn track_video(
-    model: &Model,
+    model: &AnyModel,
     opts: TrackerOptions,
     video: &PreparedVideo,
     on_frame: &mut dyn FnMut(usize, usize),
 ) -> Result<Predictions, ProtocolError> {
     let t_len = video.num_frames();
     let nq = video.queries.len();
-    let mut tracker = Tracker::new(model, opts);
+    let mut tracker = model.tracker(opts);
     for q in &video.queries {
         tracker.add_query(q.t, q.x, q.y)?;
     }
