@@ -7,11 +7,12 @@ use std::io::{IsTerminal, Write};
 use std::path::PathBuf;
 use std::time::Instant;
 use trackon_kernels::Par;
-use trackon_model::engine::{AnyModel, Model, ModelDims, TrackerOptions, resolve_checkpoint};
+use trackon_model::engine::{AnyModel, LoadOptions, MethodChoice, TrackerOptions};
 use trackon_model::eval::{
     DatasetKind, Filter, QueryMode, TapVidMetrics, VideoReport, load_dataset, prepare_video,
     score_video, track_video,
 };
+use trackon_model::layers::linear::Precision;
 
 /// `trackon eval`.
 #[derive(clap::Args, Debug)]
@@ -191,12 +192,18 @@ pub fn eval(a: EvalArgs) -> Result<(), Failure> {
             a.checkpoint.display()
         )));
     }
-    let resolved =
-        resolve_checkpoint(&a.checkpoint, a.config.as_deref()).map_err(Failure::Input)?;
-    let dims =
-        ModelDims::from_config(&resolved.config).map_err(|e| Failure::Input(e.to_string()))?;
-    let dims = dims.with_memory_size(memory_size);
-    let support_grid = a.support_grid.unwrap_or(dims.support_grid);
+    let model = AnyModel::load(&LoadOptions {
+        checkpoint: a.checkpoint.clone(),
+        config: a.config.clone(),
+        memory_size: Some(memory_size),
+        precision: Precision::F32,
+        method: MethodChoice::Auto,
+    })
+    .map_err(Failure::Input)?;
+    let support_grid = a
+        .support_grid
+        .or(model.defaults().support_grid)
+        .unwrap_or(0);
     let settings = EvalSettings {
         kind,
         query_mode: a.query_mode,
@@ -205,10 +212,6 @@ pub fn eval(a: EvalArgs) -> Result<(), Failure> {
         support_grid,
         resize_filter: a.resize_filter,
     };
-    let model: AnyModel = Model::new(&resolved.checkpoint.weights, dims)
-        .map_err(|e| Failure::Input(format!("checkpoint {}: {e}", a.checkpoint.display())))?
-        .into();
-    drop(resolved);
     let opts = TrackerOptions {
         visibility_threshold: Some(visibility_threshold),
         support_grid: Some(support_grid),

@@ -11,9 +11,7 @@ use trackon_kernels::Par;
 use trackon_model::checkpoint::safetensors::{StoreDtype as SafeStore, write_file};
 use trackon_model::config::summary::summarize;
 use trackon_model::config::{ModelConfig, layout};
-use trackon_model::engine::{
-    AnyModel, Model, ModelDims, TrackerOptions, load_checkpoint, resolve_checkpoint,
-};
+use trackon_model::engine::{AnyModel, LoadOptions, MethodChoice, TrackerOptions, load_checkpoint};
 
 /// How a command failed.
 #[derive(Debug)]
@@ -150,29 +148,28 @@ fn track(a: TrackArgs) -> Result<(), Failure> {
 
     // Configuration (defaults ← checkpoint args ← shapes ← --config) and
     // validation of every tensor, before any compute.
-    let resolved =
-        resolve_checkpoint(&a.checkpoint, a.config.as_deref()).map_err(Failure::Input)?;
-    let dims =
-        ModelDims::from_config(&resolved.config).map_err(|e| Failure::Input(e.to_string()))?;
-    // Precedence: the flag, then the configuration, then the default (48).
-    let dims = match a.memory_size {
-        Some(0) => return Err(Failure::Usage("--memory-size needs K ≥ 1".into())),
-        Some(k) => dims.with_memory_size(k),
-        None => dims,
-    };
-    let support_grid = a.support_grid.unwrap_or(dims.support_grid);
+    if a.memory_size == Some(0) {
+        return Err(Failure::Usage("--memory-size needs K ≥ 1".into()));
+    }
+    let model = AnyModel::load(&LoadOptions {
+        checkpoint: a.checkpoint.clone(),
+        config: a.config.clone(),
+        // Precedence: the flag, then the configuration, then the default (48).
+        memory_size: a.memory_size,
+        precision: a.precision,
+        method: MethodChoice::Auto,
+    })
+    .map_err(Failure::Input)?;
+    let support_grid = a
+        .support_grid
+        .or(model.defaults().support_grid)
+        .unwrap_or(0);
     // Saturating: `--grid 5000000000` must be refused, not overflow.
     let squared = |n: usize| (n as u64).saturating_mul(n as u64);
     let total_queries = (queries.len() as u64)
         .saturating_add(a.grid.map_or(0, squared))
         .saturating_add(squared(support_grid));
-    check_query_memory(total_queries, dims.bytes_per_query()).map_err(Failure::Input)?;
-    let model: AnyModel = trackon_model::layers::linear::with_weight_precision(a.precision, || {
-        Model::new(&resolved.checkpoint.weights, dims)
-    })
-    .map_err(|e| Failure::Input(format!("checkpoint {}: {e}", a.checkpoint.display())))?
-    .into();
-    drop(resolved);
+    check_query_memory(total_queries, model.bytes_per_query()).map_err(Failure::Input)?;
 
     // Frames.
     let mut source: Box<dyn FrameSource> = match (&a.frames, a.stdin, a.size) {

@@ -132,3 +132,95 @@ impl From<Model> for AnyModel {
         AnyModel::TrackOn(Arc::new(m))
     }
 }
+
+/// Which method to load a checkpoint as.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum MethodChoice {
+    /// Recognised from the checkpoint's keys (said on stderr by the CLI).
+    #[default]
+    Auto,
+    /// This method, whatever the keys suggest (a mismatch is an error).
+    Force(Method),
+}
+
+/// Everything needed to load a model of any method: the one loader behind
+/// the CLI (`track`, `eval`, `bench`), the Python package and the batch
+/// runner.
+#[derive(Clone, Debug)]
+pub struct LoadOptions {
+    /// The checkpoint (`.pt`, `.pth` or `.safetensors`).
+    pub checkpoint: std::path::PathBuf,
+    /// Optional configuration JSON (Track-On: the golden `config.json` layout).
+    pub config: Option<std::path::PathBuf>,
+    /// Memory slots (`None`: the configuration's).
+    pub memory_size: Option<usize>,
+    /// Storage precision of the linear layers' weights.
+    pub precision: crate::layers::linear::Precision,
+    /// The method.
+    pub method: MethodChoice,
+}
+
+impl LoadOptions {
+    /// Options for `checkpoint` with every other setting at its default.
+    pub fn new(checkpoint: impl Into<std::path::PathBuf>) -> Self {
+        Self {
+            checkpoint: checkpoint.into(),
+            config: None,
+            memory_size: None,
+            precision: crate::layers::linear::Precision::F32,
+            method: MethodChoice::Auto,
+        }
+    }
+}
+
+impl AnyModel {
+    /// Opens, configures, validates (every tensor, before any compute) and
+    /// builds the model `opts` names. Errors name the file and the problem.
+    pub fn load(opts: &LoadOptions) -> Result<AnyModel, String> {
+        if opts.memory_size == Some(0) {
+            return Err("--memory-size needs K ≥ 1".into());
+        }
+        let path = &opts.checkpoint;
+        let resolved = super::resolve_checkpoint(path, opts.config.as_deref())?;
+        let mut dims =
+            super::ModelDims::from_config(&resolved.config).map_err(|e| e.to_string())?;
+        if let Some(k) = opts.memory_size {
+            dims = dims.with_memory_size(k);
+        }
+        let model = crate::layers::linear::with_weight_precision(opts.precision, || {
+            Model::new(&resolved.checkpoint.weights, dims)
+        })
+        .map_err(|e| format!("checkpoint {}: {e}", path.display()))?;
+        Ok(model.into())
+    }
+
+    /// The Track-On v1 model, when this is one.
+    pub fn as_trackon(&self) -> Option<&Model> {
+        match self {
+            AnyModel::TrackOn(m) => Some(m),
+        }
+    }
+
+    /// Default visibility threshold, support-grid side and memory slots of
+    /// this model, for reports (`None` where the method has no such setting).
+    pub fn defaults(&self) -> ModelDefaults {
+        match self {
+            AnyModel::TrackOn(m) => ModelDefaults {
+                visibility_threshold: Some(m.dims.visibility_threshold),
+                support_grid: Some(m.dims.support_grid),
+                memory_size: Some(m.memory_sizes().0),
+            },
+        }
+    }
+}
+
+/// The settings a loaded model runs with unless a tracker overrides them.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ModelDefaults {
+    /// Visibility threshold τ.
+    pub visibility_threshold: Option<f32>,
+    /// Support-grid side.
+    pub support_grid: Option<usize>,
+    /// Memory slots.
+    pub memory_size: Option<usize>,
+}

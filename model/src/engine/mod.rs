@@ -23,7 +23,7 @@ mod tracker;
 
 pub use dims::ModelDims;
 pub use load::{LoadedCheckpoint, ResolvedCheckpoint, load_checkpoint, resolve_checkpoint};
-pub use method::{AnyModel, Method, PointTracker};
+pub use method::{AnyModel, LoadOptions, Method, MethodChoice, ModelDefaults, PointTracker};
 pub use model::Model;
 pub use random_weights::random_weights;
 pub use timing::{NUM_STAGES, STAGE_NAMES, Stage, StageTimes};
