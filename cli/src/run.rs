@@ -48,7 +48,7 @@ pub fn setup_threads(requested: Option<usize>) -> Result<usize, Failure> {
 }
 
 /// `TRACKON_SCRATCH_IDLE_MIB=M`: idle scratch kept resident per pool
-/// (`trackon_kernels::scratch::set_idle_budget`; default 32 MiB; `max`
+/// (`trackon_kernels::scratch::set_idle_budget`; default 16 MiB above the working set, `scratch::default_idle_budget`; `max`
 /// keeps every idle buffer).
 fn scratch_budget_from_env() -> Result<(), Failure> {
     let Ok(v) = std::env::var("TRACKON_SCRATCH_IDLE_MIB") else {

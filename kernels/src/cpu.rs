@@ -174,3 +174,23 @@ unsafe fn fma_chains_512(iters: u64) -> f32 {
     }
     _mm512_reduce_add_ps(s)
 }
+
+/// Whether the optimisation `name` is on: all are, unless the environment
+/// variable `TRACKON_NO_OPT` lists it (comma-separated, or `all`; read
+/// once; without `std` every optimisation is on). For before/after
+/// measurements only: every setting gives the reference's results within
+/// the parity tolerances. Names: `pool_peak` ([`crate::scratch`]'s
+/// peak-bounded residency), and the model's (`trackon_model::layers::parallel`).
+pub fn opt_enabled(name: &str) -> bool {
+    #[cfg(feature = "std")]
+    {
+        static OFF: std::sync::OnceLock<std::string::String> = std::sync::OnceLock::new();
+        let off = OFF.get_or_init(|| std::env::var("TRACKON_NO_OPT").unwrap_or_default());
+        !(off == "all" || off.split(',').any(|s| s.trim() == name))
+    }
+    #[cfg(not(feature = "std"))]
+    {
+        let _ = name;
+        true
+    }
+}

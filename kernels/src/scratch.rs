@@ -20,13 +20,24 @@
 //!
 //! Resident memory: a free buffer keeps its pages, which is what makes
 //! reuse cheap, but a pool that held every idle buffer resident would add
-//! the idle set to the process's peak. On Linux, a large free buffer that
-//! would take the idle resident bytes of its pool above
-//! [`idle_budget`] (default 32 MiB, [`set_idle_budget`]) gives its pages
-//! back to the kernel (`madvise(MADV_DONTNEED)`): it stays allocated, and
-//! its next user page-faults fresh zero pages in, as it would with a newly
-//! mapped allocation. Large buffers also ask for transparent huge pages
-//! (`MADV_HUGEPAGE`), which makes those faults and the TLB cheaper.
+//! the idle set to the process's peak. Each pool therefore counts the
+//! bytes of its large buffers in use and their high-water mark (the
+//! working set), and keeps the resident large buffers, in use and idle
+//! together, within that mark plus [`idle_budget`] ([`default_idle_budget`],
+//! [`set_idle_budget`]). A buffer given back stays resident (the total does
+//! not change); when a request grows the total past the bound (a new
+//! allocation, or a buffer whose pages were given back), the largest idle
+//! buffers give their pages back to the kernel (Linux,
+//! `madvise(MADV_DONTNEED)`) until it fits: they stay allocated, and
+//! their next user page-faults fresh zero pages in. So the peak stays that
+//! of the working set plus the budget, while the buffers of one stage stay
+//! resident for the next stage and the next frame wherever the working set
+//! leaves room, and a frame repeated with the same shapes page-faults
+//! little. `TRACKON_NO_OPT=pool_peak` ([`crate::cpu::opt_enabled`],
+//! [`peak_policy`]) restores the earlier rule (a buffer given back over
+//! the budget of idle bytes released at once). Large buffers also ask for
+//! transparent huge pages (`MADV_HUGEPAGE`), which makes faults and the
+//! TLB cheaper.
 //!
 //! Without the `std` feature there is no pool: a `Buf` allocates and frees
 //! like a `Vec`.
@@ -60,6 +71,13 @@ struct PoolState<T> {
     free: Vec<Free<T>>,
     /// Bytes of the free buffers whose pages are resident.
     idle_resident: usize,
+    /// Bytes of large buffers taken and not yet given back.
+    in_use: usize,
+    /// High-water mark of `in_use`.
+    peak_in_use: usize,
+    /// [`peak_policy`] and [`idle_budget`] for this pool (`None`: the
+    /// process's; tests set them).
+    rule: Option<(bool, usize)>,
 }
 
 /// A free buffer and whether its pages are (assumed) resident.
@@ -67,6 +85,43 @@ struct PoolState<T> {
 struct Free<T> {
     v: Vec<T>,
     resident: bool,
+}
+
+#[cfg(feature = "std")]
+impl<T> PoolState<T> {
+    /// Whether this pool bounds residency by the in-use peak.
+    fn peak_rule(&self) -> bool {
+        self.rule.map_or_else(peak_policy, |r| r.0)
+    }
+
+    /// This pool's [`idle_budget`].
+    fn budget(&self) -> usize {
+        self.rule.map_or_else(idle_budget, |r| r.1)
+    }
+
+    /// A large buffer of `bytes` goes into use; `grows` when its pages are
+    /// not resident yet (a new allocation, or pages given back), so the
+    /// resident total grows. Under [`peak_policy`], idle buffers then give
+    /// their pages back, largest first, until the resident large bytes fit
+    /// within the in-use peak plus the budget.
+    fn note_taken(&mut self, bytes: usize, grows: bool) {
+        self.in_use += bytes;
+        self.peak_in_use = self.peak_in_use.max(self.in_use);
+        if !grows || !self.peak_rule() {
+            return;
+        }
+        let bound = self.peak_in_use.saturating_add(self.budget());
+        let mut k = self.free.len();
+        while self.in_use + self.idle_resident > bound && k > 0 {
+            k -= 1;
+            let f = &mut self.free[k];
+            if f.resident && f.bytes() >= LARGE_BYTES {
+                release_pages(&f.v);
+                f.resident = false;
+                self.idle_resident -= f.bytes();
+            }
+        }
+    }
 }
 
 #[cfg(feature = "std")]
@@ -84,6 +139,9 @@ impl<T> Pool<T> {
             state: std::sync::Mutex::new(PoolState {
                 free: Vec::new(),
                 idle_resident: 0,
+                in_use: 0,
+                peak_in_use: 0,
+                rule: None,
             }),
             #[cfg(not(feature = "std"))]
             _t: core::marker::PhantomData,
@@ -95,15 +153,32 @@ impl<T> Pool<T> {
 /// exchanged on a miss, and their idle pages can go back to the kernel.
 pub const LARGE_BYTES: usize = 1 << 20;
 
+/// [`IDLE_BUDGET`] before [`set_idle_budget`] is called: the default.
+#[cfg(feature = "std")]
+const BUDGET_UNSET: usize = usize::MAX - 1;
+
 #[cfg(feature = "std")]
 static IDLE_BUDGET: core::sync::atomic::AtomicUsize =
-    core::sync::atomic::AtomicUsize::new(32 << 20);
+    core::sync::atomic::AtomicUsize::new(BUDGET_UNSET);
 
-/// Bytes of idle large buffers each pool keeps resident (default 32 MiB).
+/// The default [`idle_budget`]: 16 MiB of slack above the working set's
+/// peak under [`peak_policy`] (measured at the official configuration: no
+/// more than 6 k page faults a frame, peak RSS 374 MiB; 32 MiB there went
+/// over 400 MiB), 32 MiB of idle bytes under the earlier rule.
+pub fn default_idle_budget() -> usize {
+    if peak_policy() { 16 << 20 } else { 32 << 20 }
+}
+
+/// Bytes of resident slack each pool keeps: above the peak of its large
+/// buffers in use under [`peak_policy`] (the default), else of idle large
+/// buffers ([`default_idle_budget`] until [`set_idle_budget`]).
 pub fn idle_budget() -> usize {
     #[cfg(feature = "std")]
     {
-        IDLE_BUDGET.load(core::sync::atomic::Ordering::Relaxed)
+        match IDLE_BUDGET.load(core::sync::atomic::Ordering::Relaxed) {
+            BUDGET_UNSET => default_idle_budget(),
+            b => b,
+        }
     }
     #[cfg(not(feature = "std"))]
     {
@@ -119,6 +194,13 @@ pub fn set_idle_budget(bytes: usize) {
     IDLE_BUDGET.store(bytes, core::sync::atomic::Ordering::Relaxed);
     #[cfg(not(feature = "std"))]
     let _ = bytes;
+}
+
+/// Whether the pool bounds its resident bytes by the working set's peak
+/// plus the budget (the default) rather than bounding the idle bytes alone:
+/// off when `TRACKON_NO_OPT` names `pool_peak` (or is `all`).
+pub fn peak_policy() -> bool {
+    crate::cpu::opt_enabled("pool_peak")
 }
 
 /// `n` rounded up to its size class: 8 classes per octave above 64
@@ -203,8 +285,12 @@ impl<T> Pool<T> {
         let i = st.free.partition_point(|f| f.v.capacity() < n);
         if i < st.free.len() && st.free[i].v.capacity() <= limit.max(size_class(n)) {
             let f = st.free.remove(i);
+            let bytes = f.bytes();
             if f.resident {
-                st.idle_resident -= f.bytes();
+                st.idle_resident -= bytes;
+            }
+            if bytes >= LARGE_BYTES {
+                st.note_taken(bytes, !f.resident);
             }
             let mut v = f.v;
             if !keep {
@@ -221,9 +307,13 @@ impl<T> Pool<T> {
             }
             f
         });
+        let v = Vec::<T>::with_capacity(size_class(n));
+        let bytes = v.capacity() * size;
+        if bytes >= LARGE_BYTES {
+            st.note_taken(bytes, true);
+        }
         drop(st);
         drop(old);
-        let v = Vec::with_capacity(size_class(n));
         if large {
             hint_huge_pages(&v);
         }
@@ -236,7 +326,16 @@ impl<T> Pool<T> {
         }
         let bytes = v.capacity() * core::mem::size_of::<T>();
         let mut st = self.lock();
-        let resident = bytes < LARGE_BYTES || st.idle_resident + bytes <= idle_budget();
+        let resident = if bytes < LARGE_BYTES {
+            true
+        } else if st.peak_rule() {
+            // It was resident while in use: keeping it changes no total.
+            st.in_use = st.in_use.saturating_sub(bytes);
+            true
+        } else {
+            st.in_use = st.in_use.saturating_sub(bytes);
+            st.idle_resident + bytes <= st.budget()
+        };
         if resident {
             st.idle_resident += bytes;
         } else {
@@ -246,10 +345,28 @@ impl<T> Pool<T> {
         st.free.insert(i, Free { v, resident });
     }
 
+    /// A private pool under the given residency rule (tests).
+    #[cfg(test)]
+    fn with_rule(peak: bool, budget: usize) -> Self {
+        let p = Self::new();
+        p.lock().rule = Some((peak, budget));
+        p
+    }
+
+    /// A large buffer of `bytes` leaves the pool for good ([`Buf::into_vec`]).
+    fn forget(&self, bytes: usize) {
+        if bytes >= LARGE_BYTES {
+            let mut st = self.lock();
+            st.in_use = st.in_use.saturating_sub(bytes);
+        }
+    }
+
     fn release(&self) {
         let mut st = self.lock();
         st.free = Vec::new();
         st.idle_resident = 0;
+        // The buffers in use stay counted; the mark restarts from them.
+        st.peak_in_use = st.in_use;
     }
 
     fn retained_bytes(&self) -> usize {
@@ -270,6 +387,8 @@ impl<T> Pool<T> {
     fn give(&self, v: Vec<T>) {
         drop(v);
     }
+
+    fn forget(&self, _bytes: usize) {}
 
     fn release(&self) {}
 
@@ -399,7 +518,9 @@ impl<T: Pooled> Buf<T> {
 
     /// Takes the vector out; it is not given back to the pool.
     pub fn into_vec(mut self) -> Vec<T> {
-        core::mem::take(&mut self.v)
+        let v = core::mem::take(&mut self.v);
+        T::pool().forget(v.capacity() * core::mem::size_of::<T>());
+        v
     }
 }
 
@@ -513,7 +634,9 @@ mod tests {
     #[cfg(feature = "std")]
     #[test]
     fn large_requests_exchange_and_release_pages() {
-        let pool = Pool::<u32>::new();
+        // The earlier rule: a buffer given back over the idle budget
+        // releases its pages at once.
+        let pool = Pool::<u32>::with_rule(false, 32 << 20);
         let mb = LARGE_BYTES / 4;
         // Within 4x for large requests.
         let a = pool.take(3 * mb, false);
@@ -528,8 +651,7 @@ mod tests {
         pool.give(c);
         assert_eq!(pool.retained_bytes(), 20 * LARGE_BYTES);
         // Over the idle budget: the pages go; the values read as zero.
-        let old = idle_budget();
-        set_idle_budget(0);
+        pool.lock().rule = Some((false, 0));
         let mut d = pool.take(20 * mb, false);
         d.resize(20 * mb, 7);
         pool.give(d);
@@ -541,13 +663,56 @@ mod tests {
             assert_eq!(e[mb], 0);
         }
         pool.give(e);
-        set_idle_budget(usize::MAX);
+        pool.lock().rule = Some((false, usize::MAX));
         let f = pool.take(20 * mb, false);
         pool.give(f);
         assert_eq!(pool.idle_resident_bytes(), 20 * LARGE_BYTES);
-        set_idle_budget(old);
         pool.release();
         assert_eq!(pool.idle_resident_bytes(), 0);
+    }
+
+    #[cfg(feature = "std")]
+    #[test]
+    fn peak_rule_keeps_idle_buffers_within_the_working_set() {
+        let budget = 16 << 20;
+        let pool = Pool::<u32>::with_rule(true, budget);
+        let mb = LARGE_BYTES / 4;
+        // Working set: two buffers of 8 budgets each at once.
+        let n = 8 * budget / 4;
+        let a = pool.take(n, false);
+        let b = pool.take(n, false);
+        let one = a.capacity() * 4;
+        pool.give(a);
+        pool.give(b);
+        assert_eq!(pool.idle_resident_bytes(), 2 * one, "given back resident");
+        // The same working set again: served resident, nothing released.
+        let a = pool.take(n, true);
+        let b = pool.take(n, true);
+        assert_eq!(pool.idle_resident_bytes(), 0);
+        pool.give(a);
+        pool.give(b);
+        assert_eq!(pool.idle_resident_bytes(), 2 * one);
+        // A new, larger buffer in use alone: the peak grows to it, and idle
+        // buffers give their pages back, largest first, until the resident
+        // total fits within the peak plus the budget.
+        let c = pool.take(5 * n / 2, false);
+        let big = c.capacity() * 4;
+        let st = pool.lock();
+        assert!(st.in_use + st.idle_resident <= st.peak_in_use + budget);
+        assert_eq!(st.peak_in_use, big.max(2 * one));
+        drop(st);
+        assert!(
+            pool.idle_resident_bytes() < 2 * one,
+            "some pages were released"
+        );
+        pool.give(c);
+        // Leaving the pool for good is no longer counted as in use.
+        let d = pool.take(mb, false);
+        pool.forget(d.capacity() * 4);
+        drop(d);
+        assert_eq!(pool.lock().in_use, 0);
+        pool.release();
+        assert_eq!(pool.retained_bytes(), 0);
     }
 
     #[test]

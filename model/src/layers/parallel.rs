@@ -1,23 +1,16 @@
 //! Parallelism across independent queries, where the kernels themselves
 //! would only split one small GEMM at a time.
 
-use std::sync::OnceLock;
 use trackon_kernels::Par;
 use trackon_kernels::scratch::Buf;
 
-/// Whether the optimisation `name` is on: all are, unless the environment
-/// variable `TRACKON_NO_OPT` lists it (comma-separated, or `all`). For
-/// before/after measurements only; every setting gives the reference's
-/// results within the parity tolerances. Names: `chunks` (query-chunked
-/// parallel memory attention, deformable blocks, MSDA and correlation),
-/// `last_layer` (only the current token through the last memory block of
-/// the query decoder), `pyr_proj` (value projection of pyramid level 0
-/// only, pooled for the others).
-pub fn opt_enabled(name: &str) -> bool {
-    static OFF: OnceLock<String> = OnceLock::new();
-    let off = OFF.get_or_init(|| std::env::var("TRACKON_NO_OPT").unwrap_or_default());
-    !(off == "all" || off.split(',').any(|s| s.trim() == name))
-}
+/// Whether the optimisation `name` is on ([`trackon_kernels::cpu::opt_enabled`]:
+/// off when `TRACKON_NO_OPT` lists it). The model's names: `chunks`
+/// (query-chunked parallel memory attention, deformable blocks, MSDA and
+/// correlation), `last_layer` (only the current token through the last
+/// memory block of the query decoder), `pyr_proj` (value projection of
+/// pyramid level 0 only, pooled for the others).
+pub use trackon_kernels::cpu::opt_enabled;
 
 /// Calls `f(start, end, inner)` for consecutive ranges of at most `chunk`
 /// of `0..n` and returns the results in range order; the ranges run on up
