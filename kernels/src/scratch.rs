@@ -489,6 +489,18 @@ impl<T: Pooled> Buf<T> {
         Self { v }
     }
 
+    /// `n` elements for an output the caller overwrites in full before
+    /// reading it (a GEMM with `beta = 0`, a kernel that writes every
+    /// element): [`Buf::scratch`], which skips the zero fill of a recycled
+    /// buffer, or [`Buf::zeros`] when `TRACKON_NO_OPT` names `overwrite`.
+    pub fn for_overwrite(n: usize) -> Self {
+        if crate::cpu::opt_enabled("overwrite") {
+            Self::scratch(n)
+        } else {
+            Self::zeros(n)
+        }
+    }
+
     /// `n` copies of `T::default()` (zeros).
     pub fn zeros(n: usize) -> Self {
         Self::filled(n, T::default())

@@ -62,7 +62,7 @@ impl ConvFfn {
             let rows = &mut h[start * hid..(start + g.len()) * hid];
             // (hidden, gh, gw) map of this level, zero-padded on its own
             let chw = transpose(rows, g.len(), hid);
-            let mut out = Buf::<f32>::zeros(hid * g.len());
+            let mut out = Buf::<f32>::for_overwrite(hid * g.len());
             conv2d(
                 &chw,
                 g.h,

@@ -59,7 +59,7 @@ impl ConvBnRelu {
     /// `x (cin, h, w)` → `(cout, ho, wo)` and its `(ho, wo)`.
     pub fn forward(&self, x: &[f32], h: usize, w: usize, par: Par) -> (Buf<f32>, usize, usize) {
         let (ho, wo) = self.conv.out_size(h, w);
-        let mut out = Buf::<f32>::zeros(self.conv.cout * ho * wo);
+        let mut out = Buf::<f32>::for_overwrite(self.conv.cout * ho * wo);
         crate::layers::flops::gemm(self.conv.cout, ho * wo, self.conv.cin * 9);
         conv2d(
             x,
@@ -193,7 +193,7 @@ impl Spm {
 /// 1x1 convolution of a channel-major map `x (cin, hw)` to channel-last
 /// tokens `(hw, cout)`.
 pub fn conv1x1_tokens(fc: &Linear, x: &[f32], hw: usize, par: Par) -> Buf<f32> {
-    let mut y = Buf::<f32>::zeros(hw * fc.d_out);
+    let mut y = Buf::<f32>::for_overwrite(hw * fc.d_out);
     // (hw, cin) view of the (cin, hw) map times Wᵀ (cin, cout)
     let a = MatRef {
         data: x,
@@ -219,7 +219,7 @@ pub fn conv1x1_tokens(fc: &Linear, x: &[f32], hw: usize, par: Par) -> Buf<f32> {
 
 /// 1x1 convolution of a channel-major map `x (cin, hw)` to `(cout, hw)`.
 pub fn conv1x1_chw(fc: &Linear, x: &[f32], hw: usize, par: Par) -> Buf<f32> {
-    let mut y = Buf::<f32>::zeros(fc.d_out * hw);
+    let mut y = Buf::<f32>::for_overwrite(fc.d_out * hw);
     crate::layers::flops::gemm(fc.d_out, hw, fc.d_in);
     fc.with_weight(|w| {
         let a = MatRef::row_major(w, fc.d_out, fc.d_in);

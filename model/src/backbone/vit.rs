@@ -128,7 +128,7 @@ impl VitBlock {
         // (n, 3C) packed q | k | v
         let qkv = self.qkv.apply(&y, n, par);
         // (n, C) attention, heads concatenated
-        let mut att = Buf::<f32>::zeros(n * c);
+        let mut att = Buf::<f32>::for_overwrite(n * c);
         let shape = AttnShape {
             batch: 1,
             nq: n,
@@ -148,7 +148,7 @@ impl VitBlock {
         add_scaled(x, &o, &self.ls1);
         // (n, ratio·C) MLP hidden
         let y = self.norm2.apply(x);
-        let mut hdn = Buf::<f32>::zeros(n * self.fc1.d_out);
+        let mut hdn = Buf::<f32>::for_overwrite(n * self.fc1.d_out);
         self.fc1.forward_act(&y, n, Act::Gelu, &mut hdn, par);
         let o = self.fc2.apply(&hdn, n, par);
         add_scaled(x, &o, &self.ls2);

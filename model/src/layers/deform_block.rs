@@ -155,7 +155,7 @@ impl DeformBlock {
     /// `x = LN2(x + W2·relu(W1·x))` on `x (m, D)`, in place.
     fn ffn_inplace(&self, x: &mut [f32], m: usize, par: Par) {
         // (m, hidden)
-        let mut h = Buf::<f32>::zeros(m * self.linear1.d_out);
+        let mut h = Buf::<f32>::for_overwrite(m * self.linear1.d_out);
         self.linear1.forward_act(x, m, Act::Relu, &mut h, par);
         // (m, D)
         let y = self.linear2.apply(&h, m, par);

@@ -222,7 +222,7 @@ impl Linear {
 
     /// Allocating form of [`Linear::forward`].
     pub fn apply(&self, x: &[f32], m: usize, par: Par) -> Buf<f32> {
-        let mut y = Buf::<f32>::zeros(m * self.d_out);
+        let mut y = Buf::<f32>::for_overwrite(m * self.d_out);
         self.forward(x, m, &mut y, par);
         y
     }

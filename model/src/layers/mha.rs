@@ -75,7 +75,7 @@ impl MultiheadAttention {
     fn project(&self, x: &[f32], m: usize, r0: usize, r1: usize, par: Par) -> Buf<f32> {
         let d = self.dim;
         let n = (r1 - r0) * d;
-        let mut y = Buf::<f32>::zeros(m * n);
+        let mut y = Buf::<f32>::for_overwrite(m * n);
         self.in_proj
             .forward_rows(x, m, r0 * d, r1 * d, Act::None, &mut y, par);
         y
@@ -132,7 +132,7 @@ impl MultiheadAttention {
             scale: 1.0 / ((d / self.heads) as f32).sqrt(),
         };
         // (batch·nq, D) per-head attention outputs, heads concatenated
-        let mut attn = Buf::<f32>::zeros(mq * d);
+        let mut attn = Buf::<f32>::for_overwrite(mq * d);
         let mask = key_padding_mask.map(|m| &m[..mk]);
         crate::layers::flops::attention(batch, nq, nk, d);
         let shared_qk = std::ptr::eq(q, k) && nq == nk;
@@ -232,7 +232,7 @@ impl MhaBlock {
         }
         self.norm1.forward_inplace(&mut x);
         // (m, 4D) hidden
-        let mut h = Buf::<f32>::zeros(m * self.linear1.d_out);
+        let mut h = Buf::<f32>::for_overwrite(m * self.linear1.d_out);
         self.linear1.forward_act(&x, m, Act::Relu, &mut h, par);
         // (m, D) feed-forward output
         let y = self.linear2.apply(&h, m, par);

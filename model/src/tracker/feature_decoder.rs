@@ -43,7 +43,7 @@ impl FeatureDecoder {
         );
         // (p, D) running activation
         let mut a = Buf::from_slice(&f[..p * d]);
-        let mut y = Buf::<f32>::zeros(p * d);
+        let mut y = Buf::<f32>::for_overwrite(p * d);
         for l in &self.residual {
             l.forward(&a, p, &mut y, par);
             for (yi, ai) in y.iter_mut().zip(&a) {
