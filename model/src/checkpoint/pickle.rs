@@ -3,7 +3,8 @@
 //!
 //! The reader is a stack machine over an object arena. It never imports or
 //! calls anything: the globals it recognises (torch tensor rebuilding, numpy
-//! arrays, `OrderedDict`, `argparse.Namespace`, ...) are decoded into data by
+//! arrays (numeric, `S<n>` / `U<n>` strings, objects; protocol 5's
+//! `_frombuffer`), `OrderedDict`, `argparse.Namespace`, ...) are decoded into data by
 //! [`known`]; every other global stays an inert [`Value::Global`] and calling
 //! it an inert [`Value::Call`].
 //!
@@ -14,6 +15,7 @@
 
 mod arena;
 mod known;
+mod numpy;
 mod op;
 mod resolve;
 
@@ -605,8 +607,11 @@ impl<'a> Machine<'a> {
                     return self.err("extension-registry opcodes (EXT1/2/4) are not supported");
                 }
                 0x97 | 0x98 => {
-                    return self
-                        .err("out-of-band buffers (protocol 5 NEXT_BUFFER) are not supported");
+                    return self.err(
+                        "out-of-band buffer (protocol 5 NEXT_BUFFER / READONLY_BUFFER): the data \
+                         was handed to a buffer_callback and is not in this file; pickle it \
+                         without buffer_callback to keep the data in-band",
+                    );
                 }
                 other => return self.err(format!("unknown opcode 0x{other:02x}")),
             }

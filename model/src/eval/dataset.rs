@@ -7,15 +7,20 @@
 //!   (x, y), 'occluded': bool (N, T)}`; videos in sorted name order.
 //! - **RGB-Stacking** (`tapvid_rgb_stacking.pkl`): a list of such dicts (a
 //!   dict is accepted too), in file order.
-//! - **Kinetics** (`*_of_0010.pkl`): each file a list (or dict) of such
-//!   dicts whose `video` may be a list of JPEG-encoded frames; the files are
-//!   concatenated.
+//! - **Kinetics** (`*_of_0010.pkl`, as tapnet's `generate_tapvid.py` writes
+//!   them): each file a list of such dicts (a dict in some copies: its
+//!   values are taken) whose `video` is `np.array(tuple_of_jpeg_bytes)`, a
+//!   fixed-width `S<n>` array; the files are concatenated in sorted name
+//!   order.
 //! - **RoboTAP** (`robotap_split*.pkl`): each file a dict whose values are
 //!   such dicts; the files are concatenated.
 //!
 //! A `video` may be a uint8 array `(T, H, W, 3)`, a list of uint8 arrays
-//! `(H, W, 3)`, or a list of encoded images (`bytes`); encoded frames are
-//! kept as they are and decoded by the caller (see [`Frames::decode`]).
+//! `(H, W, 3)`, or encoded images (`bytes`): an `S<n>` array (the pickle
+//! reader strips each element's zero padding, as numpy does), an object
+//! array or a list of them. Encoded frames are kept as they are and decoded
+//! by the caller (see [`Frames::decode`]; the CLI's decoder is bit-identical
+//! to Pillow's for JPEG).
 
 use crate::checkpoint::{CheckpointError, DType, NdArray, Value, load_pickle_file};
 use std::fmt;

@@ -96,6 +96,8 @@ pub(super) enum Obj {
     },
     /// `ndarray._reconstruct(...)` waiting for its `BUILD` state.
     PendingArray,
+    /// A 0-d string or object array: its one element.
+    Element(Item),
     /// A finished array; `data` is shared with the bytes item it came from
     /// when no conversion was needed.
     Array {
@@ -134,7 +136,7 @@ impl Obj {
                 kwargs.iter().for_each(&mut push);
                 state.iter().for_each(&mut push);
             }
-            Obj::PersId(p) => push(p),
+            Obj::PersId(p) | Obj::Element(p) => push(p),
             _ => {}
         }
     }
@@ -155,6 +157,7 @@ impl Obj {
             Obj::Tensor(_) => "tensor",
             Obj::NpDtype { .. } => "numpy dtype",
             Obj::PendingArray => "ndarray (no state yet)",
+            Obj::Element(_) => "0-d ndarray",
             Obj::Array { .. } => "ndarray",
         }
     }

@@ -1,6 +1,6 @@
 //! The globals the reader understands, decoded into data without importing
 //! anything: torch tensor rebuilding and storages, numpy arrays / dtypes /
-//! scalars, `OrderedDict`, `defaultdict`, `argparse.Namespace`, `set`,
+//! scalars (decoded in [`super::numpy`]), `OrderedDict`, `defaultdict`, `argparse.Namespace`, `set`,
 //! `bytearray`, `_codecs.encode`. Anything else becomes an inert call.
 
 use std::collections::HashMap;
@@ -24,7 +24,7 @@ impl Machine<'_> {
 
     /// A copy of a tuple's / list's items, charged to the budget (so that
     /// re-using one huge tuple many times cannot cost unbounded work).
-    fn copy_seq(&mut self, it: &Item) -> Result<Option<Vec<Item>>, PickleError> {
+    pub(super) fn copy_seq(&mut self, it: &Item) -> Result<Option<Vec<Item>>, PickleError> {
         let Some(xs) = self.arena.seq(it) else {
             return Ok(None);
         };
@@ -141,6 +141,10 @@ impl Machine<'_> {
             ("numpy.core.multiarray", "scalar") | ("numpy._core.multiarray", "scalar") => {
                 self.numpy_scalar(&argv)
             }
+            // Protocol 5: `_frombuffer(buffer, dtype, shape, order)`.
+            ("numpy.core.numeric", "_frombuffer") | ("numpy._core.numeric", "_frombuffer") => {
+                self.numpy_frombuffer(&argv)
+            }
             ("_codecs", "encode") => match argv.as_slice() {
                 [Item::Str(s), Item::Str(enc)]
                     if matches!(&**enc, "latin1" | "latin-1" | "iso-8859-1") =>
@@ -256,7 +260,7 @@ impl Machine<'_> {
         Ok(())
     }
 
-    fn uint(&self, it: &Item, what: &str) -> Result<usize, PickleError> {
+    pub(super) fn uint(&self, it: &Item, what: &str) -> Result<usize, PickleError> {
         match it {
             Item::Int(v) if *v >= 0 => match usize::try_from(*v) {
                 Ok(v) => Ok(v),
@@ -267,7 +271,7 @@ impl Machine<'_> {
         }
     }
 
-    fn dims(&self, it: &Item, what: &str) -> Result<Vec<usize>, PickleError> {
+    pub(super) fn dims(&self, it: &Item, what: &str) -> Result<Vec<usize>, PickleError> {
         let Some(xs) = self.arena.seq(it) else {
             return self.err(format!("{what} is not a tuple"));
         };
@@ -391,146 +395,5 @@ impl Machine<'_> {
             }),
             self.op_at,
         )
-    }
-
-    fn np_dtype(&self, it: &Item) -> Result<(DType, bool), PickleError> {
-        let (code, byteorder) = match self.arena.get(it) {
-            Some(Obj::NpDtype { code, byteorder }) => (code.clone(), *byteorder),
-            _ => return self.err("numpy array state without a dtype"),
-        };
-        let (prefix, bare) = match code.chars().next() {
-            Some(c @ ('<' | '>' | '|' | '=')) => (Some(c), &code[1..]),
-            _ => (None, &*code),
-        };
-        let Some(dt) = DType::from_numpy_code(bare) else {
-            return self.err(format!("unsupported numpy dtype '{code}' (object, string, complex and datetime arrays are not decoded)"));
-        };
-        let big = prefix.unwrap_or(byteorder) == '>';
-        Ok((dt, big))
-    }
-
-    /// The `BUILD` state of an ndarray: `(version, shape, dtype, is_fortran, rawdata)`
-    /// (or the same without `version`).
-    fn numpy_array(&mut self, state: &Item) -> Result<Obj, PickleError> {
-        let Some(st) = self.copy_seq(state)? else {
-            return self.err("ndarray state is not a tuple");
-        };
-        let st = match st.len() {
-            5 => &st[1..],
-            4 => &st[..],
-            n => return self.err(format!("ndarray state has {n} items, expected 4 or 5")),
-        };
-        let shape = self.dims(&st[0], "ndarray shape")?;
-        let (dtype, big) = self.np_dtype(&st[1])?;
-        let fortran = matches!(st[2], Item::Bool(true) | Item::Int(1));
-        let raw = match &st[3] {
-            Item::Bytes(b) => b.clone(),
-            Item::Str(s) => {
-                // Python 2 `str` decoded as latin-1 by the writer.
-                let mut out = Vec::with_capacity(s.len());
-                for c in s.chars() {
-                    match u8::try_from(c as u32) {
-                        Ok(b) => out.push(b),
-                        Err(_) => return self.err("ndarray raw data string beyond latin-1"),
-                    }
-                }
-                Rc::new(out)
-            }
-            _ => {
-                return self.err("ndarray data is not raw bytes (object arrays are not supported)");
-            }
-        };
-        let numel = shape
-            .iter()
-            .try_fold(1usize, |a, &n| a.checked_mul(n))
-            .and_then(|n| n.checked_mul(dtype.size()).map(|b| (n, b)));
-        let Some((_, nbytes)) = numel else {
-            return self.err(format!("ndarray shape {shape:?} overflows"));
-        };
-        if nbytes != raw.len() {
-            return self.err(format!(
-                "ndarray of shape {shape:?} and dtype {dtype} needs {nbytes} bytes, data has {}",
-                raw.len()
-            ));
-        }
-        let data = if big || (fortran && shape.len() > 1) {
-            self.arena.budget.charge(raw.len(), self.op_at)?;
-            let mut v = raw.to_vec();
-            if big {
-                for e in v.chunks_exact_mut(dtype.size()) {
-                    e.reverse();
-                }
-            }
-            if fortran && shape.len() > 1 {
-                v = fortran_to_c(&v, &shape, dtype.size());
-            }
-            Rc::new(v)
-        } else {
-            raw
-        };
-        Ok(Obj::Array { dtype, shape, data })
-    }
-
-    /// `numpy.core.multiarray.scalar(dtype, bytes)`.
-    fn numpy_scalar(&mut self, argv: &[Item]) -> Result<Item, PickleError> {
-        let [d, raw, ..] = argv else {
-            return self.err("numpy scalar needs (dtype, data)");
-        };
-        let (dtype, big) = self.np_dtype(d)?;
-        let Item::Bytes(b) = raw else {
-            return self.err("numpy scalar data is not bytes");
-        };
-        if b.len() != dtype.size() {
-            return self.err(format!("numpy {dtype} scalar with {} bytes", b.len()));
-        }
-        let mut v = b.to_vec();
-        if big {
-            v.reverse();
-        }
-        self.arena.alloc(
-            Obj::Array {
-                dtype,
-                shape: Vec::new(),
-                data: Rc::new(v),
-            },
-            self.op_at,
-        )
-    }
-}
-
-/// Reorders a Fortran-ordered (column-major) buffer into C order.
-fn fortran_to_c(src: &[u8], shape: &[usize], esize: usize) -> Vec<u8> {
-    let n: usize = shape.iter().product();
-    let mut out = vec![0u8; src.len()];
-    // Fortran strides (in elements): 1, d0, d0*d1, ...
-    let mut fstride = vec![1usize; shape.len()];
-    for k in 1..shape.len() {
-        fstride[k] = fstride[k - 1] * shape[k - 1];
-    }
-    let mut idx = vec![0usize; shape.len()];
-    for c in 0..n {
-        let f: usize = idx.iter().zip(&fstride).map(|(i, s)| i * s).sum();
-        out[c * esize..(c + 1) * esize].copy_from_slice(&src[f * esize..(f + 1) * esize]);
-        // Advance the C-order multi-index (last dimension fastest).
-        for k in (0..shape.len()).rev() {
-            idx[k] += 1;
-            if idx[k] < shape[k] {
-                break;
-            }
-            idx[k] = 0;
-        }
-    }
-    out
-}
-
-#[cfg(test)]
-mod tests {
-    use super::fortran_to_c;
-
-    #[test]
-    fn fortran_reorder() {
-        // 2x3 matrix [[0,1,2],[3,4,5]] stored column-major: 0,3,1,4,2,5.
-        let f = [0u8, 3, 1, 4, 2, 5];
-        assert_eq!(fortran_to_c(&f, &[2, 3], 1), vec![0, 1, 2, 3, 4, 5]);
     }
 }

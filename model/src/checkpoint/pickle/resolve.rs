@@ -170,6 +170,7 @@ impl Resolver {
                 kwargs: None,
                 state: Some(Box::new(Value::Str(byteorder.to_string()))),
             },
+            Obj::Element(it) => self.value(it, depth + 1)?,
             Obj::PendingArray => return self.err("ndarray without its BUILD state"),
             Obj::Array { dtype, shape, data } => Value::Array(NdArray {
                 dtype,

@@ -376,8 +376,141 @@ fn numpy_arrays() {
         &le,
     ));
     assert!(e.contains("overflows"), "{e}");
-    let e = err_of(&ndarray(&[2], "O8", "|", false, &le));
+    let e = err_of(&ndarray(&[2], "c16", "<", false, &le));
     assert!(e.contains("unsupported numpy dtype"), "{e}");
+    // An object array's data is the list of its elements, not raw bytes.
+    let e = err_of(&ndarray(&[2], "O8", "|", false, &le));
+    assert!(e.contains("not a list"), "{e}");
+}
+
+fn bytes_list(xs: &[&[u8]]) -> Vec<Value> {
+    xs.iter().map(|b| Value::Bytes(b.to_vec())).collect()
+}
+
+#[test]
+fn numpy_fixed_width_strings() {
+    // np.array([b"ab", b"c\0d", b""]) is S4: zero-padded, trailing NULs
+    // stripped on read, inner NULs kept.
+    let raw = b"ab\0\0c\0d\0\0\0\0\0";
+    let v = load(&ndarray(&[3], "S4", "|", false, raw)).unwrap();
+    assert_eq!(
+        v,
+        Value::List(bytes_list(&[b"ab", b"c\0d", b""]))
+    );
+    // 2-D in Fortran order: [[a, b, c], [d, e, f]] stored column-major.
+    let v = load(&ndarray(&[2, 3], "S1", "|", true, b"adbecf")).unwrap();
+    assert_eq!(
+        v,
+        Value::List(vec![
+            Value::List(bytes_list(&[b"a", b"b", b"c"])),
+            Value::List(bytes_list(&[b"d", b"e", b"f"])),
+        ])
+    );
+    // U2, little- and big-endian UCS-4; trailing NUL characters stripped.
+    let mut le = Vec::new();
+    for c in ['h', '\u{e9}', '\u{2713}', '\0'] {
+        le.extend((c as u32).to_le_bytes());
+    }
+    let v = load(&ndarray(&[2], "U2", "<", false, &le)).unwrap();
+    assert_eq!(
+        v,
+        Value::List(vec![Value::Str("h\u{e9}".into()), Value::Str("\u{2713}".into())])
+    );
+    let be: Vec<u8> = le.chunks(4).flat_map(|c| [c[3], c[2], c[1], c[0]]).collect();
+    let v2 = load(&ndarray(&[2], ">U2", ">", false, &be)).unwrap();
+    assert_eq!(v2, v);
+    let e = err_of(&ndarray(&[1], "U1", "<", false, &0xd800u32.to_le_bytes()));
+    assert!(e.contains("invalid code point"), "{e}");
+    let e = err_of(&ndarray(&[3], "S4", "|", false, b"short"));
+    assert!(e.contains("needs 12 bytes"), "{e}");
+    // A 0-d string array is its element.
+    let v = load(&ndarray(&[], "S3", "|", false, b"xy\0")).unwrap();
+    assert_eq!(v, Value::Bytes(b"xy".to_vec()));
+}
+
+#[test]
+fn numpy_object_array_of_bytes() {
+    // np.array([b"\xff\xd8", b"x\0"], dtype=object): the state's data is the
+    // list of elements, kept as they are (no NUL stripping for objects).
+    let head = ndarray(&[2], "O8", "|", false, b"");
+    // Replace the trailing `B <len=0>` `t b .` with a list of two bytes.
+    let cut = head.len() - 1 - 2 - 5;
+    let mut b = head[..cut].to_vec();
+    b.extend(b"](C\x02\xff\xd8C\x02x\x00etb.");
+    let v = load(&b).unwrap();
+    assert_eq!(v, Value::List(bytes_list(&[b"\xff\xd8", b"x\0"])));
+    // Element count must match the shape.
+    let mut b = ndarray(&[3], "O8", "|", false, b"")[..cut].to_vec();
+    b.extend(b"](C\x01aetb.");
+    assert!(err_of(&b).contains("holds 1 elements, expected 3"));
+}
+
+/// `_frombuffer(BYTEARRAY8 data, dtype(code), shape, order)` as protocol 5
+/// writes it, under `module`.
+fn frombuffer(module: &str, code: &str, order_ch: &str, shape: &[i32], order: &str, data: &[u8]) -> Vec<u8> {
+    let mut p = P(vec![0x80, 5])
+        .global(module, "_frombuffer")
+        .op(b'(')
+        .op(0x96)
+        .raw(&(data.len() as u64).to_le_bytes())
+        .raw(data)
+        .global("numpy", "dtype")
+        .s(code)
+        .op(0x89)
+        .op(0x88)
+        .op(0x87)
+        .op(b'R')
+        .op(b'(')
+        .i(3)
+        .s(order_ch)
+        .op(b'N')
+        .op(b'N')
+        .op(b'N')
+        .i(-1)
+        .i(-1)
+        .i(0)
+        .op(b't')
+        .op(b'b')
+        .op(b'(');
+    for &d in shape {
+        p = p.i(d);
+    }
+    p.op(b't').s(order).op(b't').op(b'R').stop()
+}
+
+#[test]
+fn numpy_protocol5_frombuffer() {
+    let data: Vec<u8> = (0u8..6).collect();
+    for module in ["numpy.core.numeric", "numpy._core.numeric"] {
+        let v = load(&frombuffer(module, "u1", "|", &[2, 3], "C", &data)).unwrap();
+        let a = v.as_array().unwrap();
+        assert_eq!((a.dtype, a.shape.clone()), (DType::U8, vec![2, 3]));
+        assert_eq!(a.data, data);
+        // Fortran order: the buffer is column-major.
+        let v = load(&frombuffer(module, "u1", "|", &[2, 3], "F", &[0, 3, 1, 4, 2, 5])).unwrap();
+        assert_eq!(v.as_array().unwrap().data, data);
+        let v = load(&frombuffer(module, "S3", "|", &[2], "C", b"ab\0cde")).unwrap();
+        assert_eq!(v, Value::List(bytes_list(&[b"ab", b"cde"])));
+        let be: Vec<u8> = [1.5f32, -2.0].iter().flat_map(|x| x.to_be_bytes()).collect();
+        let v = load(&frombuffer(module, "f4", ">", &[2], "C", &be)).unwrap();
+        assert_eq!(v.as_array().unwrap().to_f32(), vec![1.5, -2.0]);
+    }
+    let e = err_of(&frombuffer("numpy._core.numeric", "u1", "|", &[4], "C", &data));
+    assert!(e.contains("needs 4 bytes"), "{e}");
+    let e = err_of(&frombuffer("numpy._core.numeric", "u1", "|", &[6], "K", &data));
+    assert!(e.contains("order"), "{e}");
+    // An unknown module of the same name stays an inert call.
+    let v = load(&frombuffer("evil.numeric", "u1", "|", &[6], "C", &data)).unwrap();
+    assert!(matches!(v, Value::Call { .. }));
+    // Out-of-band buffers: NEXT_BUFFER (+ READONLY_BUFFER) are refused.
+    let b = P(vec![0x80, 5])
+        .global("numpy._core.numeric", "_frombuffer")
+        .op(b'(')
+        .op(0x97)
+        .op(0x98)
+        .stop();
+    let e = err_of(&b);
+    assert!(e.contains("out-of-band") && e.contains("buffer_callback"), "{e}");
 }
 
 #[test]
