@@ -1,7 +1,6 @@
 //! `trackon eval`: the TAP-Vid metrics of a checkpoint on a benchmark file,
 //! with the reference protocol (see `trackon_model::eval`).
 
-use crate::frames::{MAX_PIXELS, MAX_SIDE};
 use crate::run::{Failure, check_query_memory};
 use std::io::{IsTerminal, Write};
 use std::path::PathBuf;
@@ -79,20 +78,12 @@ fn parse_filter(s: &str) -> Result<Filter, String> {
     s.parse()
 }
 
-/// Decodes one encoded frame (JPEG, PNG, ...) to RGB with the `image`
-/// crate: `(rgb, width, height)`. Grey or RGBA images become RGB.
+/// Decodes one encoded frame of a dataset (JPEG, PNG, PPM) to RGB with the
+/// frame loader's [`decode_image`](crate::frames::decode_image) (JPEG
+/// bit-identical to Pillow's): `(rgb, width, height)`.
 pub fn decode_frame(bytes: &[u8]) -> Result<(Vec<u8>, usize, usize), String> {
-    let mut reader = image::ImageReader::new(std::io::Cursor::new(bytes))
-        .with_guessed_format()
-        .map_err(|e| e.to_string())?;
-    let mut limits = image::Limits::default();
-    limits.max_image_width = Some(MAX_SIDE as u32);
-    limits.max_image_height = Some(MAX_SIDE as u32);
-    limits.max_alloc = Some((MAX_PIXELS * 4) as u64);
-    reader.limits(limits);
-    let img = reader.decode().map_err(|e| e.to_string())?.to_rgb8();
-    let (w, h) = (img.width() as usize, img.height() as usize);
-    Ok((img.into_raw(), w, h))
+    let f = crate::frames::decode_image(bytes)?;
+    Ok((f.rgb, f.width, f.height))
 }
 
 /// The settings an evaluation runs with, after presets and flags.

@@ -1,5 +1,6 @@
 //! Frame sources: a directory of images, raw `rgb24` frames on a reader,
-//! or a stream of binary PPM (P6) images.
+//! or a stream of binary PPM (P6) images; and [`decode_image`], the one
+//! decoder of encoded frames (JPEG bit-identical to Pillow's).
 
 use std::fmt;
 use std::io::Read;
@@ -121,7 +122,8 @@ impl<R: Read> RawSource<R> {
     }
 }
 
-fn check_size(width: usize, height: usize) -> Result<(), String> {
+/// Refuses empty frames and frames beyond [`MAX_SIDE`] / [`MAX_PIXELS`].
+pub fn check_size(width: usize, height: usize) -> Result<(), String> {
     if width == 0 || height == 0 {
         return Err(format!("frame size {width}x{height} is empty"));
     }
@@ -365,17 +367,12 @@ impl FrameSource for DirSource {
             frame,
             why: format!("{}: {e}", path.display()),
         };
-        let mut reader = image::ImageReader::open(path).map_err(|e| bad(&e))?;
-        // Refuse absurd dimensions from the header, before the pixels are
-        // allocated (the area limit is checked again on the decoded size).
-        let mut limits = image::Limits::default();
-        limits.max_image_width = Some(MAX_SIDE as u32);
-        limits.max_image_height = Some(MAX_SIDE as u32);
-        limits.max_alloc = Some((MAX_PIXELS * 4) as u64);
-        reader.limits(limits);
-        let img = reader.decode().map_err(|e| bad(&e))?.to_rgb8();
-        let (w, h) = (img.width() as usize, img.height() as usize);
-        check_size(w, h).map_err(|e| bad(&e))?;
+        let bytes = std::fs::read(path).map_err(|e| bad(&e))?;
+        let Frame {
+            width: w,
+            height: h,
+            rgb,
+        } = decode_image(&bytes).map_err(|e| bad(&e))?;
         match self.size {
             None => self.size = Some((w, h)),
             Some((w0, h0)) if (w0, h0) != (w, h) => {
@@ -393,13 +390,42 @@ impl FrameSource for DirSource {
         Ok(Some(Frame {
             width: w,
             height: h,
-            rgb: img.into_raw(),
+            rgb,
         }))
     }
 
     fn len_hint(&self) -> Option<usize> {
         Some(self.files.len())
     }
+}
+
+/// Decodes one image file (JPEG, PNG or PPM, told apart by content) to RGB:
+/// the one decoder of frame directories, encoded dataset frames and the
+/// library. JPEG goes through libjpeg-turbo's decoder, bit-identical to
+/// Pillow's (see [`crate::jpeg`]); grey, grey+alpha and RGBA images become
+/// RGB (alpha dropped, grey replicated, as Pillow's `convert("RGB")`).
+pub fn decode_image(bytes: &[u8]) -> Result<Frame, String> {
+    if crate::jpeg::is_jpeg(bytes) {
+        return crate::jpeg::decode_jpeg(bytes);
+    }
+    let mut reader = image::ImageReader::new(std::io::Cursor::new(bytes))
+        .with_guessed_format()
+        .map_err(|e| e.to_string())?;
+    // Refuse absurd dimensions from the header, before the pixels are
+    // allocated (the area limit is checked again on the decoded size).
+    let mut limits = image::Limits::default();
+    limits.max_image_width = Some(MAX_SIDE as u32);
+    limits.max_image_height = Some(MAX_SIDE as u32);
+    limits.max_alloc = Some((MAX_PIXELS * 4) as u64);
+    reader.limits(limits);
+    let img = reader.decode().map_err(|e| e.to_string())?.to_rgb8();
+    let (width, height) = (img.width() as usize, img.height() as usize);
+    check_size(width, height)?;
+    Ok(Frame {
+        width,
+        height,
+        rgb: img.into_raw(),
+    })
 }
 
 /// Natural string order: digit runs compare by numeric value.

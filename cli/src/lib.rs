@@ -5,6 +5,7 @@ pub mod args;
 pub mod bench;
 pub mod eval;
 pub mod frames;
+pub mod jpeg;
 pub mod output;
 pub mod overlay;
 pub mod queries;
