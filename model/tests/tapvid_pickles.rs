@@ -86,14 +86,44 @@ fn check(videos: &[TapVidVideo], want: &[(&str, usize)], jpeg: bool, what: &str)
 fn every_layout_numpy_version_and_protocol() {
     let cases: [(&str, DatasetKind, &[(&str, usize)], bool); 6] = [
         // DAVIS: name order, not file order.
-        ("davis", DatasetKind::Davis, &[("apple", 1), ("zebra", 0)], false),
-        ("rgb_stacking", DatasetKind::RgbStacking, &[("0", 0), ("1", 1)], false),
+        (
+            "davis",
+            DatasetKind::Davis,
+            &[("apple", 1), ("zebra", 0)],
+            false,
+        ),
+        (
+            "rgb_stacking",
+            DatasetKind::RgbStacking,
+            &[("0", 0), ("1", 1)],
+            false,
+        ),
         // generate_tapvid.py: S<n> arrays of JPEG bytes, zero-padded.
-        ("kinetics", DatasetKind::Kinetics, &[("0", 0), ("1", 1)], true),
-        ("kinetics_dict", DatasetKind::Kinetics, &[("a", 0), ("b", 1)], true),
+        (
+            "kinetics",
+            DatasetKind::Kinetics,
+            &[("0", 0), ("1", 1)],
+            true,
+        ),
+        (
+            "kinetics_dict",
+            DatasetKind::Kinetics,
+            &[("a", 0), ("b", 1)],
+            true,
+        ),
         // np.array(list_of_bytes, dtype=object).
-        ("kinetics_object", DatasetKind::Kinetics, &[("0", 0), ("1", 1)], true),
-        ("robotap", DatasetKind::RoboTap, &[("ep_b", 0), ("ep_a", 1)], false),
+        (
+            "kinetics_object",
+            DatasetKind::Kinetics,
+            &[("0", 0), ("1", 1)],
+            true,
+        ),
+        (
+            "robotap",
+            DatasetKind::RoboTap,
+            &[("ep_b", 0), ("ep_a", 1)],
+            false,
+        ),
     ];
     let mut n = 0;
     for (layout, kind, want, jpeg) in cases {
@@ -139,7 +169,10 @@ fn strings_unicode_and_fortran_arrays() {
             );
             assert_eq!(v.get("scalar"), Some(&b(b"xy")), "{name}");
             let f = v.get("fortran").and_then(Value::as_array).unwrap();
-            assert_eq!((f.shape.clone(), f.data.clone()), (vec![2, 3], vec![0, 1, 2, 3, 4, 5]));
+            assert_eq!(
+                (f.shape.clone(), f.data.clone()),
+                (vec![2, 3], vec![0, 1, 2, 3, 4, 5])
+            );
         }
     }
 }
@@ -150,18 +183,31 @@ fn kinetics_directory_reads_shards_in_sorted_order() {
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
     // Written in reverse; a file outside the glob is ignored.
-    std::fs::copy(fixture("kinetics_dict_np2_p5.pkl"), dir.join("0001_of_0010.pkl")).unwrap();
+    std::fs::copy(
+        fixture("kinetics_dict_np2_p5.pkl"),
+        dir.join("0001_of_0010.pkl"),
+    )
+    .unwrap();
     std::fs::copy(fixture("kinetics_np1_p4.pkl"), dir.join("0000_of_0010.pkl")).unwrap();
     std::fs::copy(fixture("davis_np2_p4.pkl"), dir.join("notes.pkl")).unwrap();
     let videos = load_dataset(&dir, DatasetKind::Kinetics).unwrap();
     let _ = std::fs::remove_dir_all(&dir);
     // Shard 0 (a list), then shard 1 (a dict: its values), renamed by index.
-    check(&videos, &[("0", 0), ("1", 1), ("2", 0), ("3", 1)], true, "directory");
+    check(
+        &videos,
+        &[("0", 0), ("1", 1), ("2", 0), ("3", 1)],
+        true,
+        "directory",
+    );
 }
 
 #[test]
 fn truncated_fixtures_are_errors_not_panics() {
-    for name in ["kinetics_np2_p5.pkl", "kinetics_object_np1_p2.pkl", "strings_np2_p4.pkl"] {
+    for name in [
+        "kinetics_np2_p5.pkl",
+        "kinetics_object_np1_p2.pkl",
+        "strings_np2_p4.pkl",
+    ] {
         let bytes = std::fs::read(fixture(name)).unwrap();
         for cut in (1..bytes.len()).step_by(7) {
             let r = trackon_model::checkpoint::pickle::load(&bytes[..cut]);

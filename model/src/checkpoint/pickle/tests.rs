@@ -393,10 +393,7 @@ fn numpy_fixed_width_strings() {
     // stripped on read, inner NULs kept.
     let raw = b"ab\0\0c\0d\0\0\0\0\0";
     let v = load(&ndarray(&[3], "S4", "|", false, raw)).unwrap();
-    assert_eq!(
-        v,
-        Value::List(bytes_list(&[b"ab", b"c\0d", b""]))
-    );
+    assert_eq!(v, Value::List(bytes_list(&[b"ab", b"c\0d", b""])));
     // 2-D in Fortran order: [[a, b, c], [d, e, f]] stored column-major.
     let v = load(&ndarray(&[2, 3], "S1", "|", true, b"adbecf")).unwrap();
     assert_eq!(
@@ -414,9 +411,15 @@ fn numpy_fixed_width_strings() {
     let v = load(&ndarray(&[2], "U2", "<", false, &le)).unwrap();
     assert_eq!(
         v,
-        Value::List(vec![Value::Str("h\u{e9}".into()), Value::Str("\u{2713}".into())])
+        Value::List(vec![
+            Value::Str("h\u{e9}".into()),
+            Value::Str("\u{2713}".into())
+        ])
     );
-    let be: Vec<u8> = le.chunks(4).flat_map(|c| [c[3], c[2], c[1], c[0]]).collect();
+    let be: Vec<u8> = le
+        .chunks(4)
+        .flat_map(|c| [c[3], c[2], c[1], c[0]])
+        .collect();
     let v2 = load(&ndarray(&[2], ">U2", ">", false, &be)).unwrap();
     assert_eq!(v2, v);
     let e = err_of(&ndarray(&[1], "U1", "<", false, &0xd800u32.to_le_bytes()));
@@ -447,7 +450,14 @@ fn numpy_object_array_of_bytes() {
 
 /// `_frombuffer(BYTEARRAY8 data, dtype(code), shape, order)` as protocol 5
 /// writes it, under `module`.
-fn frombuffer(module: &str, code: &str, order_ch: &str, shape: &[i32], order: &str, data: &[u8]) -> Vec<u8> {
+fn frombuffer(
+    module: &str,
+    code: &str,
+    order_ch: &str,
+    shape: &[i32],
+    order: &str,
+    data: &[u8],
+) -> Vec<u8> {
     let mut p = P(vec![0x80, 5])
         .global(module, "_frombuffer")
         .op(b'(')
@@ -487,17 +497,42 @@ fn numpy_protocol5_frombuffer() {
         assert_eq!((a.dtype, a.shape.clone()), (DType::U8, vec![2, 3]));
         assert_eq!(a.data, data);
         // Fortran order: the buffer is column-major.
-        let v = load(&frombuffer(module, "u1", "|", &[2, 3], "F", &[0, 3, 1, 4, 2, 5])).unwrap();
+        let v = load(&frombuffer(
+            module,
+            "u1",
+            "|",
+            &[2, 3],
+            "F",
+            &[0, 3, 1, 4, 2, 5],
+        ))
+        .unwrap();
         assert_eq!(v.as_array().unwrap().data, data);
         let v = load(&frombuffer(module, "S3", "|", &[2], "C", b"ab\0cde")).unwrap();
         assert_eq!(v, Value::List(bytes_list(&[b"ab", b"cde"])));
-        let be: Vec<u8> = [1.5f32, -2.0].iter().flat_map(|x| x.to_be_bytes()).collect();
+        let be: Vec<u8> = [1.5f32, -2.0]
+            .iter()
+            .flat_map(|x| x.to_be_bytes())
+            .collect();
         let v = load(&frombuffer(module, "f4", ">", &[2], "C", &be)).unwrap();
         assert_eq!(v.as_array().unwrap().to_f32(), vec![1.5, -2.0]);
     }
-    let e = err_of(&frombuffer("numpy._core.numeric", "u1", "|", &[4], "C", &data));
+    let e = err_of(&frombuffer(
+        "numpy._core.numeric",
+        "u1",
+        "|",
+        &[4],
+        "C",
+        &data,
+    ));
     assert!(e.contains("needs 4 bytes"), "{e}");
-    let e = err_of(&frombuffer("numpy._core.numeric", "u1", "|", &[6], "K", &data));
+    let e = err_of(&frombuffer(
+        "numpy._core.numeric",
+        "u1",
+        "|",
+        &[6],
+        "K",
+        &data,
+    ));
     assert!(e.contains("order"), "{e}");
     // An unknown module of the same name stays an inert call.
     let v = load(&frombuffer("evil.numeric", "u1", "|", &[6], "C", &data)).unwrap();
@@ -510,7 +545,10 @@ fn numpy_protocol5_frombuffer() {
         .op(0x98)
         .stop();
     let e = err_of(&b);
-    assert!(e.contains("out-of-band") && e.contains("buffer_callback"), "{e}");
+    assert!(
+        e.contains("out-of-band") && e.contains("buffer_callback"),
+        "{e}"
+    );
 }
 
 #[test]
