@@ -47,7 +47,7 @@ fn points(v: usize) -> Vec<[f32; 2]> {
 
 fn occluded(v: usize) -> Vec<bool> {
     (0..N)
-        .flat_map(|n| (0..T).map(move |t| (v + n + t) % 3 == 0))
+        .flat_map(|n| (0..T).map(move |t| (v + n + t).is_multiple_of(3)))
         .collect()
 }
 
@@ -82,9 +82,18 @@ fn check(videos: &[TapVidVideo], want: &[(&str, usize)], jpeg: bool, what: &str)
     }
 }
 
+/// File stem, kind, the videos expected (name, content index) in order, and
+/// whether the frames are encoded.
+type Case = (
+    &'static str,
+    DatasetKind,
+    &'static [(&'static str, usize)],
+    bool,
+);
+
 #[test]
 fn every_layout_numpy_version_and_protocol() {
-    let cases: [(&str, DatasetKind, &[(&str, usize)], bool); 6] = [
+    let cases: [Case; 6] = [
         // DAVIS: name order, not file order.
         (
             "davis",
