@@ -6,8 +6,17 @@
 //! data is absent it gets `None` (and one line on stderr naming what was
 //! skipped and why) and returns early. With `TRACKON_REQUIRE_GOLDEN=1` (CI)
 //! absence is a failure instead, so a run can never pass by skipping.
+//!
+//! Every skip is also appended to a log in the target directory (one line,
+//! tagged with the id of the `cargo` process that ran the test binary); the
+//! last test binary of `cargo test --workspace`, `testkit/tests/zz_skip_summary.rs`,
+//! prints the run's skips and their count and clears the log.
+//!
+//! The small model and video of `testdata/tiny/` are in the repository;
+//! [`testdata`] finds them without any condition.
 #![forbid(unsafe_code)]
 
+use std::io::Write;
 use std::path::{Path, PathBuf};
 
 /// The repository root (the workspace directory).
@@ -16,6 +25,13 @@ pub fn repo_root() -> PathBuf {
         .parent()
         .expect("testkit lives one level below the repository root")
         .to_path_buf()
+}
+
+/// `testdata/<rel>` in the repository (always present: committed files).
+pub fn testdata(rel: &str) -> PathBuf {
+    let p = repo_root().join("testdata").join(rel);
+    assert!(p.exists(), "testdata {rel} missing at {}", p.display());
+    p
 }
 
 /// The golden-data root: `$TRACKON_GOLDEN`, else `<repo>/../shared/golden`
@@ -52,7 +68,45 @@ pub fn golden(rel: &str) -> Option<PathBuf> {
         panic!("TRACKON_REQUIRE_GOLDEN=1 and {test} {why}");
     }
     eprintln!("trackon-testkit: skipped {test}: {why}");
+    record_skip(&test, rel);
     None
+}
+
+/// The file where skips are logged: `<target>/<profile>/trackon-golden-skips.log`
+/// (beside the test binary's `deps/` folder), or `None` when the running
+/// executable is not in a cargo target directory.
+pub fn skip_log() -> Option<PathBuf> {
+    let exe = std::env::current_exe().ok()?;
+    let deps = exe.parent()?;
+    if deps.file_name()? != "deps" {
+        return None;
+    }
+    Some(deps.parent()?.join("trackon-golden-skips.log"))
+}
+
+/// The id of the process that started this one (`cargo` under `cargo test`):
+/// one `cargo test` run's test binaries share it.
+pub fn run_id() -> u32 {
+    #[cfg(unix)]
+    return std::os::unix::process::parent_id();
+    #[cfg(not(unix))]
+    return 0;
+}
+
+/// Appends `<run id>\t<binary>\t<test>\t<rel>` to [`skip_log`]. Best effort:
+/// a log that cannot be written loses the line, never the test.
+fn record_skip(test: &str, rel: &str) {
+    let Some(log) = skip_log() else { return };
+    let binary = std::env::current_exe()
+        .ok()
+        .and_then(|e| e.file_stem().map(|s| s.to_string_lossy().into_owned()))
+        .unwrap_or_default();
+    // Test binaries are named `<name>-<hash>`; the hash says nothing to a reader.
+    let binary = binary.rsplit_once('-').map_or(binary.as_str(), |(n, _)| n).to_string();
+    if let Ok(mut f) = std::fs::OpenOptions::new().create(true).append(true).open(&log) {
+        // One write per line: appends of this size are atomic between processes.
+        let _ = f.write_all(format!("{}\t{binary}\t{test}\t{rel}\n", run_id()).as_bytes());
+    }
 }
 
 /// Like [`golden`], for tests that cannot run at all without the data:
