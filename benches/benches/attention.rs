@@ -5,6 +5,7 @@
 //! AVX2), the AVX2 path alone (`avx2/t1`, `avx2/t2`, on AVX-512 CPUs) and the scalar
 //! twin; FLOPs =
 //! 4·nq·nk·D per sequence. Filter with e.g. `-- 405x12288` or `-- ours/t1`.
+#![forbid(unsafe_code)]
 
 use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
 use std::time::Duration;

@@ -1,6 +1,7 @@
 //! 3x3 convolution 64→64, stride 1, pad 1 at 192×256 (the spatial prior
 //! module's second and third convs at 384×512 input), ours (im2col + GEMM)
 //! vs the naive scalar twin; FLOPs = 2·cout·cin·9·H·W.
+#![forbid(unsafe_code)]
 
 use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
 use std::time::Duration;

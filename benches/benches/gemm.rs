@@ -3,6 +3,7 @@
 //! AVX-512F 12×32 tile where present), with the AVX2+FMA 6×16 tile
 //! (`gemm_blocked_avx2`, what an AVX2-only CPU runs), the dispatched
 //! `linear`, and plain faer, 1 and 2 threads; throughput in FLOPs (2·m·n·k).
+#![forbid(unsafe_code)]
 
 use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
 use std::time::Duration;

@@ -1,5 +1,6 @@
 //! Machine FMA peak (AVX2: 12 independent 8-lane chains; AVX-512F where
 //! present: 16 independent 16-lane chains), 1 and 2 threads.
+#![forbid(unsafe_code)]
 
 use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
 use std::time::Duration;

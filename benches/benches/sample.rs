@@ -2,6 +2,7 @@
 //! 4 levels × 4 points over the four levels of a 96×128 map (D = 256),
 //! ours vs the scalar twin; throughput in gathered bytes (4 taps × dh floats
 //! per (query, head, level, point)) beside a memcpy of the value pyramid.
+#![forbid(unsafe_code)]
 
 use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
 use std::time::Duration;

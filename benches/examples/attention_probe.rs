@@ -2,6 +2,7 @@
 //! the same FLOPs (`q·Kᵀ` of 405×12288 as one `linear`, 405×256 · 256×12288,
 //! counted twice), variants interleaved call by call:
 //! `cargo run --release -p trackon-benches --example attention_probe [reps]`.
+#![forbid(unsafe_code)]
 
 use trackon_benches::{ATTENTION_SHAPES, AttnCase, time};
 use trackon_kernels::Par;

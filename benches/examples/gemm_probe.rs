@@ -4,6 +4,7 @@
 //! (`cargo run --release -p trackon-benches --example gemm_probe [reps]`).
 //! The variants run interleaved, one call each per round, so that a burst
 //! of contention on the shared host slows all of them alike.
+#![forbid(unsafe_code)]
 
 use trackon_benches::{rand_vec, time};
 use trackon_kernels::Par;

@@ -1,6 +1,7 @@
 //! The AVX-512F 12×32 register tile's own ceiling (L1-resident panels, no
 //! packing) beside the AVX-512 FMA peak, best of N, single thread:
 //! `cargo run --release -p trackon-benches --example tile_probe [reps]`.
+#![forbid(unsafe_code)]
 
 use std::time::Instant;
 

@@ -1,6 +1,7 @@
 //! Shared helpers of the trackon criterion benchmarks (`benches/*.rs`) and
 //! probes (`examples/*.rs`): deterministic inputs, the attention cases, a
 //! one-call timer and the machine's FMA peak probe.
+#![forbid(unsafe_code)]
 
 pub mod peak;
 

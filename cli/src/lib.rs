@@ -1,5 +1,6 @@
 //! The `trackon` command line: frame sources, query parsing, track writers,
 //! overlays. The binary in `main.rs` wires them to the engine.
+#![forbid(unsafe_code)]
 
 pub mod args;
 pub mod bench;

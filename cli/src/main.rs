@@ -1,4 +1,5 @@
 //! `trackon`: online point tracking from the command line.
+#![forbid(unsafe_code)]
 
 use clap::Parser;
 use std::process::ExitCode;

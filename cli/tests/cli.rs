@@ -1,17 +1,31 @@
-//! End-to-end runs of the `trackon` binary on the golden tiny case and on
-//! bad input.
+//! End-to-end runs of the `trackon` binary on the tiny case: on the
+//! repository's `testdata/tiny` (checkpoint, config, frames) always, and
+//! against the reference's outputs when the golden data is present.
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};
 
-fn golden() -> PathBuf {
-    PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../../shared/golden"))
+/// A file of the tiny case in the repository (`testdata/tiny`).
+fn tiny(name: &str) -> PathBuf {
+    trackon_testkit::testdata(&format!("tiny/{name}"))
 }
 
-fn tiny(name: &str) -> PathBuf {
-    golden().join("tiny").join(name)
+/// A golden file of the tiny case, or `None` (skip; see `trackon_testkit`).
+fn golden_tiny(name: &str) -> Option<PathBuf> {
+    trackon_testkit::golden(&format!("tiny/{name}"))
 }
+
+/// Six queries inside the 160×120 tiny frames, starting at frames 0, 0, 0,
+/// 2, 3 and 5 as the golden case's do.
+const QUERIES: [[f32; 3]; 6] = [
+    [0.0, 80.0, 60.0],
+    [0.0, 20.5, 30.0],
+    [0.0, 150.0, 100.0],
+    [2.0, 40.0, 90.0],
+    [3.0, 100.0, 20.0],
+    [5.0, 60.0, 110.0],
+];
 
 fn bin() -> Command {
     Command::new(env!("CARGO_BIN_EXE_trackon"))
@@ -25,9 +39,9 @@ fn scratch(name: &str) -> PathBuf {
     d
 }
 
-/// The golden user queries as a `t,x,y` file.
-fn query_file(dir: &Path) -> PathBuf {
-    let bytes = std::fs::read(tiny("inputs.safetensors")).unwrap();
+/// The golden user queries (`inputs.safetensors`), `(t, x, y)`.
+fn golden_queries(inputs: &Path) -> Vec<[f32; 3]> {
+    let bytes = std::fs::read(inputs).unwrap();
     let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
     let q = st.tensor("queries").unwrap();
     let v: Vec<f32> = q
@@ -35,8 +49,13 @@ fn query_file(dir: &Path) -> PathBuf {
         .chunks_exact(4)
         .map(|b| f32::from_le_bytes(b.try_into().unwrap()))
         .collect();
+    v.chunks_exact(3).map(|r| [r[0], r[1], r[2]]).collect()
+}
+
+/// `queries` as a `t,x,y` file in `dir`.
+fn query_file(dir: &Path, queries: &[[f32; 3]]) -> PathBuf {
     let mut s = String::from("t,x,y\n");
-    for r in v.chunks_exact(3) {
+    for r in queries {
         s.push_str(&format!("{},{},{}\n", r[0], r[1], r[2]));
     }
     let p = dir.join("queries.csv");
@@ -44,13 +63,17 @@ fn query_file(dir: &Path) -> PathBuf {
     p
 }
 
-/// The golden video as raw rgb24 bytes, (T, H, W, 3).
+/// The tiny video (its lossless PNG frames) as raw rgb24 bytes, (T, H, W, 3).
 fn video() -> (Vec<u8>, usize, usize, usize) {
-    let bytes = std::fs::read(tiny("inputs.safetensors")).unwrap();
-    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
-    let v = st.tensor("video").unwrap();
-    let s = v.shape();
-    (v.data().to_vec(), s[0], s[1], s[2])
+    let (mut bytes, mut hw) = (Vec::new(), (0, 0));
+    for t in 0..10 {
+        let img = image::open(tiny(&format!("frames/{t:06}.png")))
+            .unwrap()
+            .to_rgb8();
+        hw = (img.height() as usize, img.width() as usize);
+        bytes.extend_from_slice(img.as_raw());
+    }
+    (bytes, 10, hw.0, hw.1)
 }
 
 fn run_with_stdin(mut cmd: Command, input: &[u8]) -> Output {
@@ -92,15 +115,18 @@ fn ok(out: &Output) -> String {
 
 #[test]
 fn dir_raw_and_ppm_inputs_and_both_checkpoint_formats_agree_with_the_reference() {
+    let Some(outputs) = golden_tiny("outputs.safetensors") else {
+        return;
+    };
     let dir = scratch("agree");
-    let q = query_file(&dir);
+    let q = query_file(&dir, &golden_queries(&golden_tiny("inputs.safetensors").unwrap()));
     let mut c = bin();
     track_args(&mut c, &tiny("checkpoint.pt"), &q);
     c.arg("--frames").arg(tiny("frames"));
     let from_dir = ok(&c.output().unwrap());
 
     let mut c = bin();
-    track_args(&mut c, &tiny("weights.safetensors"), &q);
+    track_args(&mut c, &golden_tiny("weights.safetensors").unwrap(), &q);
     c.arg("--frames").arg(tiny("frames"));
     assert_eq!(
         ok(&c.output().unwrap()),
@@ -133,7 +159,7 @@ fn dir_raw_and_ppm_inputs_and_both_checkpoint_formats_agree_with_the_reference()
     );
 
     // Against the reference's outputs, where its margins are stable.
-    let ob = std::fs::read(tiny("outputs.safetensors")).unwrap();
+    let ob = std::fs::read(&outputs).unwrap();
     let o = safetensors::SafeTensors::deserialize(&ob).unwrap();
     let f32s = |n: &str| -> Vec<f32> {
         o.tensor(n)
@@ -151,7 +177,7 @@ fn dir_raw_and_ppm_inputs_and_both_checkpoint_formats_agree_with_the_reference()
         .iter()
         .map(|&b| b != 0)
         .collect();
-    let ib = std::fs::read(tiny("internals.safetensors")).unwrap();
+    let ib = std::fs::read(golden_tiny("internals.safetensors").unwrap()).unwrap();
     let i = safetensors::SafeTensors::deserialize(&ib).unwrap();
     let m = |n: &str| -> Vec<f32> {
         i.tensor(n)
@@ -203,7 +229,7 @@ fn dir_raw_and_ppm_inputs_and_both_checkpoint_formats_agree_with_the_reference()
 #[test]
 fn converted_checkpoints_track_like_the_original_and_inspect_validates() {
     let dir = scratch("convert");
-    let q = query_file(&dir);
+    let q = query_file(&dir, &QUERIES);
     let st = dir.join("converted.safetensors");
     let out = bin()
         .arg("convert")
@@ -329,4 +355,153 @@ fn bench_json_reports_stages_and_no_steady_state_allocation() {
             "{threads} thread(s): allocations per steady-state frame {allocs:?}"
         );
     }
+}
+
+/// The points of every JSONL line: `[frame][query]` → `Some((x, y, visible))`
+/// or `None` before the query's start; asserts the line layout.
+fn jsonl_points(out: &str, n_queries: usize) -> Vec<Vec<Option<(f64, f64, bool)>>> {
+    out.lines()
+        .enumerate()
+        .map(|(t, l)| {
+            let v: serde_json::Value = serde_json::from_str(l).expect("JSON line");
+            assert_eq!(v["frame"], t, "frame index of line {t}");
+            let pts = v["points"].as_array().expect("points");
+            assert_eq!(pts.len(), n_queries, "frame {t}: one entry per query");
+            pts.iter()
+                .map(|p| {
+                    if p.is_null() {
+                        return None;
+                    }
+                    let (x, y) = (p[0].as_f64().expect("x"), p[1].as_f64().expect("y"));
+                    assert!(x.is_finite() && y.is_finite(), "frame {t}: {p}");
+                    Some((x, y, p[2].as_bool().expect("visible")))
+                })
+                .collect()
+        })
+        .collect()
+}
+
+/// `trackon track` on the repository's tiny case with [`QUERIES`] from the
+/// frames directory, plus `extra` arguments; returns the output.
+fn track_testdata(dir: &Path, extra: &[&str]) -> Output {
+    let q = query_file(dir, &QUERIES);
+    let mut c = bin();
+    track_args(&mut c, &tiny("checkpoint.pt"), &q);
+    c.arg("--frames").arg(tiny("frames")).args(extra);
+    c.output().unwrap()
+}
+
+/// Without any golden data: the repository's tiny checkpoint tracks its
+/// frames from a directory, a raw rgb24 stream and a PPM stream alike, one
+/// line per frame, `null` exactly before each query's start frame.
+#[test]
+fn testdata_tracks_alike_from_dir_raw_and_ppm() {
+    let dir = scratch("testdata");
+    let from_dir = ok(&track_testdata(&dir, &[]));
+    let pts = jsonl_points(&from_dir, QUERIES.len());
+    assert_eq!(pts.len(), 10, "one line per frame");
+    for (t, frame) in pts.iter().enumerate() {
+        for (q, p) in frame.iter().enumerate() {
+            assert_eq!(p.is_some(), t >= QUERIES[q][0] as usize, "frame {t} query {q}");
+        }
+    }
+    let q = query_file(&dir, &QUERIES);
+    let (raw, t, h, w) = video();
+    assert_eq!((t, h, w), (10, 120, 160));
+    let mut c = bin();
+    track_args(&mut c, &tiny("checkpoint.pt"), &q);
+    c.args(["--stdin", "--size", &format!("{w}x{h}")]);
+    assert_eq!(ok(&run_with_stdin(c, &raw)), from_dir, "raw rgb24 differs");
+    let mut ppm = Vec::new();
+    for f in raw.chunks_exact(h * w * 3) {
+        ppm.extend_from_slice(format!("P6\n{w} {h}\n255\n").as_bytes());
+        ppm.extend_from_slice(f);
+    }
+    let mut c = bin();
+    track_args(&mut c, &tiny("checkpoint.pt"), &q);
+    c.arg("--stdin");
+    assert_eq!(ok(&run_with_stdin(c, &ppm)), from_dir, "PPM stream differs");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// `--overlay DIR` writes one PNG per frame, of the frame's size, with the
+/// tracks drawn on it (it differs from the input frame), and the tracks on
+/// stdout are those of a run without it.
+#[test]
+fn overlay_writes_one_drawn_png_per_frame() {
+    let dir = scratch("overlay");
+    let plain = ok(&track_testdata(&dir, &[]));
+    let ov = dir.join("overlay");
+    let out = track_testdata(&dir, &["--overlay", ov.to_str().unwrap()]);
+    assert_eq!(ok(&out), plain, "--overlay changed the tracks");
+    let mut names: Vec<_> = std::fs::read_dir(&ov)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().into_string().unwrap())
+        .collect();
+    names.sort();
+    assert_eq!(names.len(), 10, "one overlay per frame: {names:?}");
+    for (t, name) in names.iter().enumerate() {
+        assert!(name.ends_with(".png"), "{name}");
+        let drawn = image::open(ov.join(name)).expect("overlay PNG").to_rgb8();
+        let input = image::open(tiny(&format!("frames/{t:06}.png")))
+            .unwrap()
+            .to_rgb8();
+        assert_eq!(drawn.dimensions(), input.dimensions(), "{name}");
+        let changed = drawn
+            .as_raw()
+            .chunks_exact(3)
+            .zip(input.as_raw().chunks_exact(3))
+            .filter(|(a, b)| a != b)
+            .count();
+        assert!(changed > 0, "{name}: nothing drawn on frame {t}");
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// `--progress` (even though stderr is not a terminal here) reports every
+/// frame on stderr, ending at `frame 10/10`, and leaves stdout untouched.
+#[test]
+fn progress_reports_on_stderr_only() {
+    let dir = scratch("progress");
+    let plain = track_testdata(&dir, &[]);
+    assert!(plain.stderr.is_empty(), "--no-progress printed: {:?}", plain.stderr);
+    let out = track_testdata(&dir, &["--progress"]);
+    assert_eq!(ok(&out), ok(&plain), "--progress changed stdout");
+    let err = String::from_utf8(out.stderr).unwrap();
+    for t in 1..=10 {
+        assert!(err.contains(&format!("frame {t}/10 ")), "frame {t} not reported: {err:?}");
+    }
+    assert!(err.trim_end().ends_with("frames/s"), "{err:?}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// `--precision f16` through the CLI: it tracks (one finite line per
+/// frame), its tracks differ from f32's (a silent fall-back to f32 storage
+/// would give the same bytes; `model/tests/alloc.rs` checks the memory
+/// kept), and they stay close to f32's for most points.
+#[test]
+fn precision_f16_tracks_close_to_f32() {
+    let dir = scratch("f16");
+    let f32_out = ok(&track_testdata(&dir, &["--precision", "f32"]));
+    let f16_out = ok(&track_testdata(&dir, &["--precision", "f16"]));
+    assert_ne!(f16_out, f32_out, "f16 storage gave f32's output");
+    let (a, b) = (
+        jsonl_points(&f32_out, QUERIES.len()),
+        jsonl_points(&f16_out, QUERIES.len()),
+    );
+    assert_eq!((a.len(), b.len()), (10, 10));
+    let mut d: Vec<f64> = Vec::new();
+    for (fa, fb) in a.iter().zip(&b) {
+        for (pa, pb) in fa.iter().zip(fb) {
+            assert_eq!(pa.is_some(), pb.is_some());
+            if let (Some(pa), Some(pb)) = (pa, pb) {
+                d.push(((pa.0 - pb.0).powi(2) + (pa.1 - pb.1).powi(2)).sqrt());
+            }
+        }
+    }
+    assert_eq!(d.len(), 50);
+    d.sort_by(f64::total_cmp);
+    eprintln!("f16 vs f32 through the CLI: median {:.4} px, max {:.3} px", d[25], d[49]);
+    assert!(d[25] < 0.1, "f16 median distance to f32 {} px", d[25]);
+    std::fs::remove_dir_all(&dir).unwrap();
 }

@@ -1,6 +1,7 @@
-//! `trackon eval` end to end on the tiny model: the TAP-Vid DAVIS layout
-//! from the golden pickle, a Kinetics-layout pickle of JPEG frames written
-//! here, presets and flags, errors. The metrics in the JSON are checked
+//! `trackon eval` end to end on the tiny model (`testdata/tiny`): the
+//! TAP-Vid DAVIS layout from the golden pickle (when the golden data is
+//! present), a Kinetics-layout pickle of JPEG frames written here, presets
+//! and flags, errors. The metrics in the JSON are checked
 //! against an independent computation on the tracker outputs it records.
 
 use clap::Parser;
@@ -10,12 +11,14 @@ use std::process::Command;
 use trackon_cli::eval::{EvalArgs, decode_frame, eval};
 use trackon_cli::run::Failure;
 
-fn golden() -> PathBuf {
-    PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../../shared/golden"))
+/// The golden TAP-Vid DAVIS-layout pickle, or `None` (skip; see `trackon_testkit`).
+fn tiny_pkl() -> Option<PathBuf> {
+    trackon_testkit::golden("metrics/tapvid_davis_tiny.pkl")
 }
 
-fn tiny_pkl() -> PathBuf {
-    golden().join("metrics/tapvid_davis_tiny.pkl")
+/// A file of the tiny case in the repository (`testdata/tiny`).
+fn tiny(name: &str) -> PathBuf {
+    trackon_testkit::testdata(&format!("tiny/{name}"))
 }
 
 fn scratch(name: &str) -> PathBuf {
@@ -33,13 +36,12 @@ struct Wrap {
 
 /// `eval` with the tiny checkpoint and configuration plus `extra` flags.
 fn run_eval(dataset: &Path, extra: &[&str]) -> Result<(), Failure> {
-    let tiny = golden().join("tiny");
     let mut argv: Vec<String> = vec![
         "eval".into(),
         "--checkpoint".into(),
-        tiny.join("weights.safetensors").display().to_string(),
+        tiny("checkpoint.pt").display().to_string(),
         "--config".into(),
-        tiny.join("config.json").display().to_string(),
+        tiny("config.json").display().to_string(),
         "--dataset".into(),
         dataset.display().to_string(),
         "--no-progress".into(),
@@ -56,8 +58,10 @@ fn read_json(p: &Path) -> serde_json::Value {
 /// The golden arrays of the tiny DAVIS pickle, per video:
 /// (points (N, T, 2), occluded (N, T), N, T).
 fn contents() -> HashMap<String, (Vec<f32>, Vec<bool>, usize, usize)> {
-    let bytes =
-        std::fs::read(golden().join("metrics/tapvid_davis_tiny_contents.safetensors")).unwrap();
+    let bytes = std::fs::read(trackon_testkit::golden_or_panic(
+        "metrics/tapvid_davis_tiny_contents.safetensors",
+    ))
+    .unwrap();
     let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
     let mut out = HashMap::new();
     for name in ["bear", "car"] {
@@ -210,11 +214,14 @@ fn check_against_recomputation(doc: &serde_json::Value, strided: bool) {
 
 #[test]
 fn davis_first_and_strided() {
+    let Some(pkl) = tiny_pkl() else {
+        return;
+    };
     let dir = scratch("davis");
     for (mode, strided) in [("first", false), ("strided", true)] {
         let out = dir.join(format!("{mode}.json"));
         run_eval(
-            &tiny_pkl(),
+            &pkl,
             &[
                 "--query-mode",
                 mode,
@@ -248,11 +255,14 @@ fn davis_first_and_strided() {
 
 #[test]
 fn presets_flags_and_max_videos() {
+    let Some(pkl) = tiny_pkl() else {
+        return;
+    };
     let dir = scratch("presets");
     let out = dir.join("a.json");
     let o = out.to_str().unwrap();
     run_eval(
-        &tiny_pkl(),
+        &pkl,
         &[
             "--kind",
             "rgb_stacking",
@@ -275,7 +285,7 @@ fn presets_flags_and_max_videos() {
     assert_eq!(doc["videos"][0]["name"], "bear");
     assert!(doc["videos"][0].get("pred_tracks_xy").is_none());
     run_eval(
-        &tiny_pkl(),
+        &pkl,
         &[
             "--kind",
             "kinetics",
@@ -328,6 +338,11 @@ fn bad_input_is_refused() {
         ),
         other => panic!("{other:?}"),
     }
+    // Flag checks on the golden dataset.
+    let Some(pkl) = tiny_pkl() else {
+        let _ = std::fs::remove_dir_all(&dir);
+        return;
+    };
     for (flags, what) in [
         (&["--memory-size", "0"][..], "--memory-size"),
         (&["--max-videos", "0"][..], "--max-videos"),
@@ -337,7 +352,7 @@ fn bad_input_is_refused() {
         ),
         (&["--threads", "0"][..], "--threads"),
     ] {
-        match run_eval(&tiny_pkl(), flags) {
+        match run_eval(&pkl, flags) {
             Err(Failure::Usage(m)) => assert!(m.contains(what), "{m}"),
             other => panic!("{flags:?}: {other:?}"),
         }
@@ -348,7 +363,7 @@ fn bad_input_is_refused() {
         &["--resize-filter", "nearest"][..],
     ] {
         assert!(
-            matches!(run_eval(&tiny_pkl(), flags), Err(Failure::Usage(_))),
+            matches!(run_eval(&pkl, flags), Err(Failure::Usage(_))),
             "{flags:?}"
         );
     }
@@ -567,19 +582,32 @@ fn kinetics_layout_with_jpeg_frames() {
 fn binary_runs_eval_when_wired() {
     let bin = env!("CARGO_BIN_EXE_trackon");
     let help = Command::new(bin).args(["eval", "--help"]).output().unwrap();
-    if !help.status.success() {
-        eprintln!("`trackon eval` is not wired into the binary yet; library path tested above");
+    assert!(
+        help.status.success(),
+        "`trackon eval --help` failed: {}",
+        String::from_utf8_lossy(&help.stderr)
+    );
+    assert!(String::from_utf8_lossy(&help.stdout).contains("--dataset"));
+    let bad = Command::new(bin)
+        .arg("eval")
+        .arg("--checkpoint")
+        .arg(tiny("checkpoint.pt"))
+        .args(["--dataset", "/nonexistent/tapvid_davis.pkl"])
+        .output()
+        .unwrap();
+    assert_eq!(bad.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("tapvid_davis.pkl"));
+    let Some(pkl) = tiny_pkl() else {
         return;
-    }
-    let tiny = golden().join("tiny");
+    };
     let out = Command::new(bin)
         .arg("eval")
         .arg("--checkpoint")
-        .arg(tiny.join("weights.safetensors"))
+        .arg(tiny("checkpoint.pt"))
         .arg("--config")
-        .arg(tiny.join("config.json"))
+        .arg(tiny("config.json"))
         .arg("--dataset")
-        .arg(tiny_pkl())
+        .arg(&pkl)
         .args(["--support-grid", "0", "--threads", "2"])
         .output()
         .unwrap();
@@ -592,13 +620,4 @@ fn binary_runs_eval_when_wired() {
     assert!(stdout.lines().any(|l| l.starts_with("bear ")), "{stdout}");
     assert!(stdout.lines().any(|l| l.starts_with("car ")), "{stdout}");
     assert!(stdout.contains("average_jaccard"), "{stdout}");
-    let bad = Command::new(bin)
-        .arg("eval")
-        .arg("--checkpoint")
-        .arg(tiny.join("weights.safetensors"))
-        .args(["--dataset", "/nonexistent/tapvid_davis.pkl"])
-        .output()
-        .unwrap();
-    assert_eq!(bad.status.code(), Some(1));
-    assert!(String::from_utf8_lossy(&bad.stderr).contains("tapvid_davis.pkl"));
 }

@@ -4,9 +4,11 @@
 //! the fault — that every earlier frame's output is byte-identical to a clean
 //! run's.
 //!
-//! Bad files are built here from bytes (nothing under `../shared` is
-//! modified): truncated copies of the golden checkpoint, zips written by a
-//! tiny stored-zip writer, hand-assembled pickles, re-packed safetensors.
+//! Bad files are built here from bytes (nothing in `testdata/` is
+//! modified): truncated copies of the tiny checkpoint (`testdata/tiny`, a
+//! byte copy of the golden one), zips written by a tiny stored-zip writer,
+//! hand-assembled pickles, re-packed safetensors. Nothing here needs the
+//! golden data outside the repository.
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -15,15 +17,13 @@ use std::sync::OnceLock;
 
 use trackon_cli::output::{Format, PointOut, TrackWriter};
 use trackon_cli::queries::QuerySpec;
+use trackon_model::checkpoint::Value;
 
 // ---------------------------------------------------------------- helpers
 
+/// A file of the tiny case in the repository (`testdata/tiny`).
 fn tiny(name: &str) -> PathBuf {
-    PathBuf::from(concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/../../shared/golden/tiny"
-    ))
-    .join(name)
+    trackon_testkit::testdata(&format!("tiny/{name}"))
 }
 
 /// A scratch directory unique to this test.
@@ -148,14 +148,19 @@ fn first_frames_intact(out: &Output, n: usize) {
     }
 }
 
-/// The golden video as raw rgb24 bytes and its frame size `(w, h)`.
+/// The tiny video (its 10 lossless PNG frames) as raw rgb24 bytes and its
+/// frame size `(w, h)`.
 fn raw_video() -> (Vec<u8>, usize, usize) {
-    let bytes = std::fs::read(tiny("inputs.safetensors")).unwrap();
-    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
-    let v = st.tensor("video").unwrap();
-    let s = v.shape();
-    assert_eq!(s.len(), 4);
-    (v.data().to_vec(), s[2], s[1])
+    let (mut bytes, mut wh) = (Vec::new(), (0, 0));
+    for t in 0..10 {
+        let img = image::open(tiny(&format!("frames/{t:06}.png")))
+            .unwrap()
+            .to_rgb8();
+        wh = (img.width() as usize, img.height() as usize);
+        bytes.extend_from_slice(img.as_raw());
+    }
+    assert_eq!(bytes.len(), 10 * wh.0 * wh.1 * 3);
+    (bytes, wh.0, wh.1)
 }
 
 fn ppm(frame: &[u8], w: usize, h: usize) -> Vec<u8> {
@@ -287,9 +292,13 @@ fn pickle_call_in_state_dict(call: &[u8]) -> Vec<u8> {
     p
 }
 
-/// The golden safetensors as `(name, dtype, shape, bytes)`, in file order.
+/// The tiny weights as safetensors (the repository's `checkpoint.pt`
+/// written the way `trackon convert` writes it) as `(name, dtype, shape,
+/// bytes)`, in file order.
 fn golden_tensors() -> Vec<(String, String, Vec<usize>, Vec<u8>)> {
-    let bytes = std::fs::read(tiny("weights.safetensors")).unwrap();
+    use trackon_model::checkpoint::safetensors::{StoreDtype, write_bytes};
+    let w = trackon_model::Weights::from_file(&tiny("checkpoint.pt")).unwrap();
+    let bytes = write_bytes(&w, StoreDtype::F32, None).unwrap();
     let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
     let header: serde_json::Map<String, serde_json::Value> =
         serde_json::from_slice(&bytes[8..8 + n]).unwrap();
@@ -449,6 +458,57 @@ fn zip_whose_pickle_is_truncated() {
     assert_eq!(succeeds(&track_frames_with(&p)).lines().count(), 10);
 }
 
+/// Every absolute path named by a string in `v` (tokens of `Str`/`Bytes`
+/// values that start with `/`, split at blanks, quotes, brackets and commas),
+/// however deep: what a hostile payload would touch if it ran.
+fn absolute_paths(v: &Value, out: &mut Vec<String>) {
+    let mut text = |s: &str| {
+        for t in s.split(|c: char| c.is_whitespace() || "'\"(),".contains(c)) {
+            if t.starts_with('/') {
+                out.push(t.to_string());
+            }
+        }
+    };
+    match v {
+        Value::Str(s) => text(s),
+        Value::Bytes(b) => text(&String::from_utf8_lossy(b)),
+        Value::List(xs) | Value::Tuple(xs) | Value::Set(xs) => {
+            xs.iter().for_each(|x| absolute_paths(x, out))
+        }
+        Value::Dict(kv) => kv.iter().for_each(|(k, x)| {
+            absolute_paths(k, out);
+            absolute_paths(x, out)
+        }),
+        Value::Namespace(kv) => kv.iter().for_each(|(_, x)| absolute_paths(x, out)),
+        Value::Call {
+            func,
+            args,
+            kwargs,
+            state,
+        } => {
+            absolute_paths(func, out);
+            absolute_paths(args, out);
+            kwargs.iter().chain(state).for_each(|x| absolute_paths(x, out));
+        }
+        Value::PersistentId(x) => absolute_paths(x, out),
+        _ => {}
+    }
+}
+
+/// Asserts that the hostile payload `v` names `marker` and no other path,
+/// so that "the marker does not exist" really means "its code did not run".
+#[track_caller]
+fn names_only_the_marker(what: &str, v: &Value, marker: &Path) {
+    let mut paths = Vec::new();
+    absolute_paths(v, &mut paths);
+    let m = marker.display().to_string();
+    assert!(!paths.is_empty(), "{what}: the payload names no path");
+    assert!(
+        paths.iter().all(|p| *p == m),
+        "{what}: the payload names {paths:?}, the test watches only {m}"
+    );
+}
+
 #[test]
 fn pickles_that_call_os_system_or_exec_are_never_run() {
     let d = scratch("ckpt-evil");
@@ -494,6 +554,17 @@ fn pickles_that_call_os_system_or_exec_are_never_run() {
         }
     }
     for (name, bytes, global, kind) in &cases {
+        // The pickle (the file, or the zip's stored data.pkl) names exactly
+        // the marker this test watches.
+        let pkl = if name.ends_with("-zip.pt") {
+            let z = trackon_model::checkpoint::zip::ZipArchive::new(bytes).unwrap();
+            let e = z.entries().iter().find(|e| e.name.ends_with("data.pkl")).unwrap();
+            z.read(e).unwrap().to_vec()
+        } else {
+            bytes.clone()
+        };
+        let v = trackon_model::checkpoint::pickle::load(&pkl).unwrap();
+        names_only_the_marker(name, &v, &marker);
         let p = write(&d, name, bytes);
         let o = track_frames_with(&p);
         let e = fails(&o, 1, &[name]);
@@ -1181,4 +1252,34 @@ fn scratch_budget_variable_is_validated() {
         let out = succeeds(&run(c));
         assert!(!out.is_empty(), "no output with budget {ok}");
     }
+}
+
+/// Every committed `query_file` fuzz seed, the `regress_*` reproducers of
+/// fixed crashes included, goes through the query parser under the fuzz
+/// target's invariants: `Ok` with finite, bounded queries or a clean `Err`;
+/// each `regress_*` seed is refused with a message.
+#[test]
+fn query_file_fuzz_seeds_parse_or_fail_cleanly() {
+    let dir = trackon_testkit::repo_root().join("fuzz/corpus/query_file");
+    let mut regress = 0;
+    for e in std::fs::read_dir(&dir).unwrap() {
+        let p = e.unwrap().path();
+        let name = p.file_name().unwrap().to_string_lossy().into_owned();
+        if name.starts_with('.') {
+            continue;
+        }
+        let text = String::from_utf8_lossy(&std::fs::read(&p).unwrap()).into_owned();
+        match trackon_cli::queries::parse_queries(&text, &name) {
+            Ok(qs) => {
+                assert!(!name.starts_with("regress_"), "{name}: accepted {qs:?}");
+                assert!(!qs.is_empty(), "{name}: Ok with no query");
+                for q in &qs {
+                    assert!(q.x.is_finite() && q.y.is_finite() && q.t <= 1_000_000_000, "{name}: {q:?}");
+                }
+            }
+            Err(m) => assert!(!m.to_string().is_empty(), "{name}: empty message"),
+        }
+        regress += usize::from(name.starts_with("regress_"));
+    }
+    assert!(regress >= 1, "no regression seed in {}", dir.display());
 }

@@ -1,5 +1,5 @@
 //! Issue #7 soak: a long stream of raw rgb24 frames piped through
-//! `trackon track` on the golden tiny model keeps resident memory flat and
+//! `trackon track` on the tiny model (`testdata/tiny`) keeps resident memory flat and
 //! writes exactly one complete, finite line per frame.
 //!
 //! Memory is read from `/proc/<pid>/status` while the binary runs: the peak
@@ -20,12 +20,9 @@ use std::process::{Command, Stdio};
 const W: usize = 160;
 const H: usize = 120;
 
+/// A file of the tiny case in the repository (`testdata/tiny`).
 fn tiny(name: &str) -> PathBuf {
-    PathBuf::from(concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/../../shared/golden/tiny"
-    ))
-    .join(name)
+    trackon_testkit::testdata(&format!("tiny/{name}"))
 }
 
 /// Frame `t` of a synthetic video: a smooth texture drifting by a pixel

@@ -1,6 +1,6 @@
-//! A global allocator that counts: the system allocator plus two relaxed
+//! A global allocator that counts: the system allocator plus relaxed
 //! atomic counters (allocations and bytes requested, reallocations
-//! included). A binary opts in with
+//! included; bytes freed, for [`live_bytes`]). A binary opts in with
 //! `#[global_allocator] static A: CountingAlloc = CountingAlloc;` and reads
 //! [`allocations`] around the work it measures (`trackon bench` reports
 //! heap allocations per frame this way).
@@ -10,6 +10,7 @@ use std::alloc::{GlobalAlloc, Layout, System};
 
 static ALLOCS: AtomicU64 = AtomicU64::new(0);
 static BYTES: AtomicU64 = AtomicU64::new(0);
+static FREED: AtomicU64 = AtomicU64::new(0);
 
 /// The counting wrapper around [`System`].
 pub struct CountingAlloc;
@@ -17,6 +18,10 @@ pub struct CountingAlloc;
 fn count(bytes: usize) {
     ALLOCS.fetch_add(1, Ordering::Relaxed);
     BYTES.fetch_add(bytes as u64, Ordering::Relaxed);
+}
+
+fn count_free(bytes: usize) {
+    FREED.fetch_add(bytes as u64, Ordering::Relaxed);
 }
 
 // SAFETY: every method forwards its arguments unchanged to `System`, which
@@ -29,6 +34,7 @@ unsafe impl GlobalAlloc for CountingAlloc {
     }
 
     unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        count_free(layout.size());
         // SAFETY: `ptr` came from this allocator, i.e. from `System`.
         unsafe { System.dealloc(ptr, layout) }
     }
@@ -41,6 +47,7 @@ unsafe impl GlobalAlloc for CountingAlloc {
 
     unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
         count(new_size);
+        count_free(layout.size());
         // SAFETY: `ptr` came from `System`; the caller's contract is passed on.
         unsafe { System.realloc(ptr, layout, new_size) }
     }
@@ -53,4 +60,11 @@ pub fn allocations() -> (u64, u64) {
         ALLOCS.load(Ordering::Relaxed),
         BYTES.load(Ordering::Relaxed),
     )
+}
+
+/// Bytes allocated through [`CountingAlloc`] and not yet freed (a
+/// reallocation counts as a free of the old block and an allocation of the
+/// new one). Differences around a piece of work give the heap it keeps.
+pub fn live_bytes() -> i64 {
+    BYTES.load(Ordering::Relaxed) as i64 - FREED.load(Ordering::Relaxed) as i64
 }

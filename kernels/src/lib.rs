@@ -38,6 +38,8 @@ pub mod alloc_count;
 pub mod attention;
 pub mod conv;
 pub mod cpu;
+#[cfg(feature = "std")]
+pub mod file_map;
 pub mod gemm;
 pub mod norm;
 pub mod par;

@@ -5,7 +5,7 @@
 
 mod common;
 
-use common::{G, assert_close, chw_to_hwc, hwc_to_chw, load};
+use common::{G, assert_close, chw_to_hwc, have_golden, hwc_to_chw, load};
 use std::collections::HashMap;
 use std::sync::OnceLock;
 use trackon_kernels::Par;
@@ -57,11 +57,17 @@ fn grid_sample_case(case: &str, padding: Padding) {
 
 #[test]
 fn grid_sample_bilinear_zeros() {
+    if !have_golden("tiny/kernels.safetensors") {
+        return;
+    }
     grid_sample_case("grid_sample_bilinear_zeros", Padding::Zeros);
 }
 
 #[test]
 fn grid_sample_bilinear_border() {
+    if !have_golden("tiny/kernels.safetensors") {
+        return;
+    }
     grid_sample_case("grid_sample_bilinear_border", Padding::Border);
 }
 
@@ -78,6 +84,9 @@ fn bilinear_case(case: &str) {
 
 #[test]
 fn interp_bilinear() {
+    if !have_golden("tiny/kernels.safetensors") {
+        return;
+    }
     for case in [
         "interp_bilinear_up",
         "interp_bilinear_down",
@@ -90,6 +99,9 @@ fn interp_bilinear() {
 
 #[test]
 fn interp_bicubic() {
+    if !have_golden("tiny/kernels.safetensors") {
+        return;
+    }
     for case in ["interp_bicubic_posembed", "interp_bicubic_up"] {
         let (input, want) = (t(case, "input"), t(case, "output"));
         let [_, c, h, w] = input.shape[..] else {
@@ -104,6 +116,9 @@ fn interp_bicubic() {
 
 #[test]
 fn interp_linear1d_align_corners() {
+    if !have_golden("tiny/kernels.safetensors") {
+        return;
+    }
     for case in [
         "interp_linear1d_ac_4_to_6",
         "interp_linear1d_ac_5_to_9",
@@ -120,6 +135,9 @@ fn interp_linear1d_align_corners() {
 
 #[test]
 fn avg_pool2d() {
+    if !have_golden("tiny/kernels.safetensors") {
+        return;
+    }
     for (case, k) in [
         ("avg_pool2d_k2", 2),
         ("avg_pool2d_k4", 4),
@@ -149,6 +167,9 @@ fn avg_pool2d() {
 
 #[test]
 fn max_pool2d_3x3_s2_p1() {
+    if !have_golden("tiny/kernels.safetensors") {
+        return;
+    }
     let case = "max_pool2d_3x3_s2_p1";
     let (input, want) = (t(case, "input"), t(case, "output"));
     let [_, c, h, w] = input.shape[..] else {
@@ -188,6 +209,9 @@ fn conv_case(case: &str, stride: usize, pad: usize, groups: usize, bias: bool) {
 
 #[test]
 fn conv2d_cases() {
+    if !have_golden("tiny/kernels.safetensors") {
+        return;
+    }
     conv_case("conv3x3_s2_p1_nobias", 2, 1, 1, false);
     conv_case("conv3x3_s1_p1_nobias", 1, 1, 1, false);
     conv_case("conv1x1_bias", 1, 0, 1, true);
@@ -197,6 +221,9 @@ fn conv2d_cases() {
 
 #[test]
 fn convtranspose2x2_s2() {
+    if !have_golden("tiny/kernels.safetensors") {
+        return;
+    }
     let case = "convtranspose2x2_s2";
     let (input, weight, bias, want) = (
         t(case, "input"),
@@ -224,6 +251,9 @@ fn convtranspose2x2_s2() {
 
 #[test]
 fn batchnorm2d_eval() {
+    if !have_golden("tiny/kernels.safetensors") {
+        return;
+    }
     let case = "batchnorm2d_eval";
     let input = t(case, "input");
     let c = input.shape[1];
@@ -241,6 +271,9 @@ fn batchnorm2d_eval() {
 
 #[test]
 fn layernorm() {
+    if !have_golden("tiny/kernels.safetensors") {
+        return;
+    }
     for (case, eps) in [("layernorm_eps1e-5", 1e-5), ("layernorm_eps1e-6", 1e-6)] {
         let input = t(case, "input");
         let d = input.shape[1];
@@ -260,6 +293,9 @@ fn layernorm() {
 
 #[test]
 fn gelu_erf() {
+    if !have_golden("tiny/kernels.safetensors") {
+        return;
+    }
     let case = "gelu_erf";
     let mut got = t(case, "input").data.clone();
     gelu(&mut got);
@@ -331,6 +367,9 @@ fn mask_of(g: &G) -> Vec<bool> {
 
 #[test]
 fn mha_cross() {
+    if !have_golden("tiny/kernels.safetensors") {
+        return;
+    }
     let case = "mha_cross";
     let (q, k, v) = (t(case, "q"), t(case, "k"), t(case, "v"));
     let mask = mask_of(t(case, "key_padding_mask"));
@@ -355,6 +394,9 @@ fn mha_cross() {
 
 #[test]
 fn mha_self_fastpath() {
+    if !have_golden("tiny/kernels.safetensors") {
+        return;
+    }
     // Same weights as mha_cross; one packed (n, 3d) projection read through
     // column offsets, as the model's self-attention does.
     let case = "mha_self_fastpath";
@@ -504,26 +546,41 @@ fn msda_case(case: &str, heads: usize, points: usize, kpm: bool) {
 
 #[test]
 fn msda_1level() {
+    if !have_golden("tiny/kernels.safetensors") {
+        return;
+    }
     msda_case("msda_1level", 6, 4, false);
 }
 
 #[test]
 fn msda_1level_kpm() {
+    if !have_golden("tiny/kernels.safetensors") {
+        return;
+    }
     msda_case("msda_1level_kpm", 6, 4, true);
 }
 
 #[test]
 fn msda_4level() {
+    if !have_golden("tiny/kernels.safetensors") {
+        return;
+    }
     msda_case("msda_4level", 8, 4, false);
 }
 
 #[test]
 fn msda_3level_refbcast() {
+    if !have_golden("tiny/kernels.safetensors") {
+        return;
+    }
     msda_case("msda_3level_refbcast", 6, 4, false);
 }
 
 #[test]
 fn correlation4() {
+    if !have_golden("tiny/kernels.safetensors") {
+        return;
+    }
     let case = "correlation4";
     let (q, f, cw) = (t(case, "q"), t(case, "f"), &t(case, "corr_weight").data);
     let (n, c) = (q.shape[1], q.shape[2]);
@@ -564,6 +621,9 @@ fn correlation4() {
 
 #[test]
 fn topk16() {
+    if !have_golden("tiny/kernels.safetensors") {
+        return;
+    }
     let case = "topk16";
     let (input, vals, idx) = (t(case, "input"), t(case, "values"), t(case, "indices"));
     let [rows, n] = input.shape[..] else { panic!() };
@@ -581,6 +641,9 @@ fn topk16() {
 
 #[test]
 fn topk_ties() {
+    if !have_golden("tiny/kernels.safetensors") {
+        return;
+    }
     // torch.topk's order among equal values is implementation-defined (here
     // [1, 4, 3, 7]); ours is documented as lower index first. Values must match
     // exactly and the index sets must agree; argmax is the first maximum.

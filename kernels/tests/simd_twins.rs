@@ -681,3 +681,27 @@ fn conv_transpose_and_avg_pool_match_naive() {
         }
     }
 }
+
+/// The comparison every twin test relies on must see unwritten (NaN) outputs.
+mod rel_err_tests {
+    use super::common::rel_err;
+
+    #[test]
+    fn rel_err_fails_on_non_finite_values() {
+        assert_eq!(rel_err(&[1.0, 2.0, 3.0, 4.0], &[1.0, 2.0, 3.0, 4.0]), 0.0);
+        assert!((rel_err(&[1.0, 2.0, 3.0, 4.5], &[1.0, 2.0, 3.0, 4.0]) - 0.125).abs() < 1e-7);
+        // NaN where the kernel never wrote: must not compare as close.
+        let nan = rel_err(&[1.0, 2.0, f32::NAN, f32::NAN], &[1.0, 2.0, 3.0, 4.0]);
+        assert!(!(nan < 1e-3), "NaN output compared as close: {nan}");
+        for bad in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY] {
+            assert!(!(rel_err(&[bad, 1.0], &[1.0, 1.0]) < 1e30), "got {bad}");
+            assert!(!(rel_err(&[1.0, 1.0], &[bad, 1.0]) < 1e30), "want {bad}");
+        }
+    }
+
+    #[test]
+    #[should_panic(expected = "lengths differ")]
+    fn rel_err_refuses_different_lengths() {
+        rel_err(&[1.0], &[1.0, 2.0]);
+    }
+}

@@ -10,6 +10,7 @@
 //! creation (per query) and never grows with the stream length.
 #![no_std]
 #![warn(missing_docs)]
+#![forbid(unsafe_code)]
 
 extern crate alloc;
 

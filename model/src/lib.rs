@@ -1,4 +1,5 @@
 //! Track-On v1 online point tracker: weights, configuration and the model graph.
+#![forbid(unsafe_code)]
 
 pub mod backbone;
 pub mod checkpoint;

@@ -1,17 +1,19 @@
-//! Steady-state behaviour of `Tracker::step` on the golden tiny case:
-//! heap allocations per frame (a counting global allocator), the
-//! multi-threaded paths against the sequential one, and the accuracy of
-//! f16 weight storage against the reference.
+//! Steady-state behaviour of `Tracker::step` on the tiny case
+//! (`testdata/tiny`, in the repository): heap allocations per frame (a
+//! counting global allocator), the multi-threaded paths against the
+//! sequential one, that f16 storage really holds the weights in half
+//! precision, and (with golden data) the accuracy of f32 and f16 storage
+//! against the reference.
 //!
 //! The tests of this file share the process-wide allocation counter, so
 //! they take a lock and run one at a time.
 
 mod common;
 
-use common::{golden_dir, load};
+use common::{have_golden, load, tiny};
 use std::sync::Mutex;
 use trackon_kernels::Par;
-use trackon_kernels::alloc_count::{CountingAlloc, allocations};
+use trackon_kernels::alloc_count::{CountingAlloc, allocations, live_bytes};
 use trackon_model::Weights;
 use trackon_model::engine::{FrameResult, Model, ModelDims, TrackedPoint, Tracker, TrackerOptions};
 use trackon_model::layers::{Precision, with_weight_precision};
@@ -30,29 +32,58 @@ struct Tiny {
     queries: Vec<[f32; 3]>,
 }
 
-fn tiny(precision: Precision) -> Tiny {
-    let dir = golden_dir().join("tiny");
-    let w = Weights::from_safetensors_file(&dir.join("weights.safetensors")).expect("weights");
-    let cfg = std::fs::read_to_string(dir.join("config.json")).expect("config");
+/// Six queries inside the 160×120 tiny frames, starting at frames 0, 0, 0,
+/// 2, 3 and 5 as the golden case's do (any in-frame queries serve the
+/// allocation and thread tests; the accuracy test uses the golden ones).
+const QUERIES: [[f32; 3]; 6] = [
+    [0.0, 80.0, 60.0],
+    [0.0, 20.5, 30.0],
+    [0.0, 150.0, 100.0],
+    [2.0, 40.0, 90.0],
+    [3.0, 100.0, 20.0],
+    [5.0, 60.0, 110.0],
+];
+
+/// The tiny frames of `testdata/tiny/frames` as RGB bytes, and `(w, h)`.
+fn tiny_frames() -> (Vec<Vec<u8>>, (usize, usize)) {
+    let mut wh = (0, 0);
+    let frames = (0..10)
+        .map(|t| {
+            let img = image::open(tiny(&format!("frames/{t:06}.png")))
+                .expect("tiny frame")
+                .to_rgb8();
+            wh = (img.width() as usize, img.height() as usize);
+            img.into_raw()
+        })
+        .collect();
+    (frames, wh)
+}
+
+/// The tiny model (the repository's `checkpoint.pt`) stored in `precision`.
+fn tiny_model(precision: Precision) -> Model {
+    let w = Weights::from_file(&tiny("checkpoint.pt")).expect("weights");
+    let cfg = std::fs::read_to_string(tiny("config.json")).expect("config");
     let dims = ModelDims::from_config_json(&cfg).expect("dims");
-    let model = with_weight_precision(precision, || Model::new(&w, dims)).expect("model");
-    let inputs = load("tiny/inputs.safetensors");
-    let video = &inputs["video"];
-    let (t_len, h, wd) = (video.shape[0], video.shape[1], video.shape[2]);
-    let bytes: Vec<u8> = video.ints.iter().map(|&v| v as u8).collect();
-    let fb = h * wd * 3;
+    with_weight_precision(precision, || Model::new(&w, dims)).expect("model")
+}
+
+fn tiny_case(precision: Precision, queries: Vec<[f32; 3]>) -> Tiny {
+    let (frames, wh) = tiny_frames();
     Tiny {
-        model,
-        frames: (0..t_len)
-            .map(|t| bytes[t * fb..(t + 1) * fb].to_vec())
-            .collect(),
-        wh: (wd, h),
-        queries: inputs["queries"]
-            .data
-            .chunks_exact(3)
-            .map(|q| [q[0], q[1], q[2]])
-            .collect(),
+        model: tiny_model(precision),
+        frames,
+        wh,
+        queries,
     }
+}
+
+/// The golden user queries (`tiny/inputs.safetensors`), `(t, x, y)`.
+fn golden_queries() -> Vec<[f32; 3]> {
+    load("tiny/inputs.safetensors")["queries"]
+        .data
+        .chunks_exact(3)
+        .map(|q| [q[0], q[1], q[2]])
+        .collect()
 }
 
 /// A tracker over the tiny model with the golden queries added.
@@ -88,7 +119,7 @@ fn run(t: &Tiny, par: Par) -> Vec<FrameResult> {
 #[test]
 fn steady_state_frames_allocate_only_their_result() {
     let _g = LOCK.lock().unwrap_or_else(|e| e.into_inner());
-    let t = tiny(Precision::F32);
+    let t = tiny_case(Precision::F32, QUERIES.to_vec());
     for par in [Par::Seq, Par::Rayon(2)] {
         let mut tr = tracker(&t, par);
         // The loop runs inside the pool (as `Par::install` would put each
@@ -132,15 +163,24 @@ fn steady_state_frames_allocate_only_their_result() {
 #[test]
 fn threads_match_sequential() {
     let _g = LOCK.lock().unwrap_or_else(|e| e.into_inner());
-    let t = tiny(Precision::F32);
+    let t = tiny_case(Precision::F32, QUERIES.to_vec());
     let a = run(&t, Par::Seq);
     let b = run(&t, Par::Rayon(2));
+    assert_eq!(a.len(), t.frames.len());
+    assert_eq!(b.len(), a.len());
     let mut worst = 0.0f32;
+    let mut compared = 0;
     for (fa, fb) in a.iter().zip(&b) {
+        assert_eq!(fa.points.len(), t.queries.len());
+        assert_eq!(fb.points.len(), fa.points.len());
         for (pa, pb) in fa.points.iter().zip(&fb.points) {
             match (pa, pb) {
                 (Some(x), Some(y)) => {
+                    for v in [x.x, x.y, y.x, y.y, x.vis_logit, y.vis_logit] {
+                        assert!(v.is_finite(), "non-finite output {v}");
+                    }
                     worst = worst.max((x.x - y.x).abs()).max((x.y - y.y).abs());
+                    compared += 1;
                     assert_eq!(x.visible, y.visible, "visibility differs with threads");
                     assert!((x.vis_logit - y.vis_logit).abs() < 1e-3);
                 }
@@ -149,50 +189,110 @@ fn threads_match_sequential() {
             }
         }
     }
+    // 6 queries started at 0, 0, 0, 2, 3, 5 over 10 frames.
+    assert_eq!(compared, 3 * 10 + 8 + 7 + 5, "started points compared");
     assert!(worst < 1e-2, "threads move points by {worst} px");
 }
 
-/// f16 weight storage against the reference outputs: prints the max point
-/// error (raw pixels) and the visibility flips over all frames and user
-/// queries; asserts only loose bounds (the figures are documented).
+/// f16 storage really stores half precision: the linear weights are the
+/// bulk of the tiny model, so the heap an f16 model keeps must be well
+/// under the f32 model's (a silent fall-back to f32 keeps the same), and
+/// its outputs must differ from f32's (they would be bit-identical).
+#[test]
+fn f16_storage_holds_half_precision_weights() {
+    let _g = LOCK.lock().unwrap_or_else(|e| e.into_inner());
+    let w = Weights::from_file(&tiny("checkpoint.pt")).expect("weights");
+    let cfg = std::fs::read_to_string(tiny("config.json")).expect("config");
+    let dims = ModelDims::from_config_json(&cfg).expect("dims");
+    let kept = |p: Precision| {
+        let before = live_bytes();
+        let m = with_weight_precision(p, || Model::new(&w, dims.clone())).expect("model");
+        let kept = live_bytes() - before;
+        drop(m);
+        kept
+    };
+    let (k32, k16) = (kept(Precision::F32), kept(Precision::F16));
+    eprintln!("tiny model heap: f32 storage {k32} bytes, f16 storage {k16} bytes");
+    assert!(k32 > 0 && k16 > 0);
+    assert!(
+        (k16 as f64) < 0.65 * k32 as f64,
+        "f16 storage keeps {k16} bytes, f32 {k32}: weights not stored as f16"
+    );
+    let (frames, wh) = tiny_frames();
+    let mk = |p| Tiny {
+        model: tiny_model(p),
+        frames: frames.clone(),
+        wh,
+        queries: QUERIES.to_vec(),
+    };
+    let (a, b) = (run(&mk(Precision::F32), Par::Seq), run(&mk(Precision::F16), Par::Seq));
+    let differs = a.iter().zip(&b).any(|(fa, fb)| {
+        fa.points.iter().zip(&fb.points).any(|(pa, pb)| match (pa, pb) {
+            (Some(x), Some(y)) => x.x != y.x || x.y != y.y || x.vis_logit != y.vis_logit,
+            _ => false,
+        })
+    });
+    assert!(differs, "f16 storage gives bit-identical results to f32");
+}
+
+/// f32 and f16 weight storage against the reference outputs (golden user
+/// queries, every frame): prints the max, mean and median point error (raw
+/// pixels) and the visibility flips, and asserts the figures the READMEs
+/// state (`benches/README.md`, f16 weight storage).
 #[test]
 fn f16_weights_accuracy_on_tiny() {
+    if !have_golden("tiny/outputs.safetensors") {
+        return;
+    }
     let _g = LOCK.lock().unwrap_or_else(|e| e.into_inner());
     let out = load("tiny/outputs.safetensors");
     let gp = &out["points"];
     let gv = &out["visibility"];
     let nu = gp.shape[1];
+    let queries = golden_queries();
+    assert_eq!(queries.len(), nu);
     for (name, prec) in [("f32", Precision::F32), ("f16", Precision::F16)] {
-        let t = tiny(prec);
+        let t = tiny_case(prec, queries.clone());
         let r = run(&t, Par::Seq);
-        let (mut worst, mut sum, mut cnt, mut flips, mut total) =
-            (0.0f32, 0.0f64, 0usize, 0usize, 0usize);
+        assert_eq!(r.len(), gp.shape[0], "{name}: frames");
+        let (mut worst, mut sum, mut flips) = (0.0f32, 0.0f64, 0usize);
         let mut errs = Vec::new();
         for (ti, fr) in r.iter().enumerate() {
+            assert_eq!(fr.points.len(), nu, "{name}: points per frame");
             for (q, p) in fr.points.iter().enumerate() {
                 let Some(p) = p else { continue };
                 let i = ti * nu + q;
                 let e =
                     ((p.x - gp.data[2 * i]).powi(2) + (p.y - gp.data[2 * i + 1]).powi(2)).sqrt();
+                assert!(e.is_finite(), "{name}: frame {ti} query {q}: non-finite point {p:?}");
                 worst = worst.max(e);
                 sum += e as f64;
-                cnt += 1;
                 errs.push(e);
-                total += 1;
                 if p.visible != (gv.data[i] > 0.5) {
                     flips += 1;
                 }
             }
         }
+        let total = errs.len();
+        // 6 queries started at 0, 0, 0, 2, 3, 5 over 10 frames.
+        assert_eq!(total, 50, "{name}: started points");
         errs.sort_by(|a, b| a.total_cmp(b));
+        let (mean, median) = (sum / total as f64, errs[total / 2]);
         eprintln!(
-            "{name} weights vs reference: point error max {worst:.4} px, mean {:.4} px, median {:.4} px; visibility flips {flips} of {total}",
-            sum / cnt.max(1) as f64,
-            errs.get(errs.len() / 2).copied().unwrap_or(0.0)
+            "{name} weights vs reference: point error max {worst:.3e} px, mean {mean:.4} px, median {median:.4} px; visibility flips {flips} of {total}"
         );
-        assert!(worst.is_finite());
-        if prec == Precision::F32 {
-            assert!(worst < 2e-2 && flips == 0, "f32 must match the reference");
+        match prec {
+            // benches/README.md: "f32 storage, same test: max < 1e-4 px, 0 flips".
+            Precision::F32 => assert!(
+                worst < 1e-4 && flips == 0,
+                "f32 must match the reference: max {worst:e} px, {flips} flips"
+            ),
+            // benches/README.md: median 0.067 px, mean 12.9 px, max 155 px,
+            // 3 of 50 flips: bounds a little above the figures.
+            Precision::F16 => assert!(
+                median < 0.1 && mean < 15.0 && worst < 160.0 && flips <= 3,
+                "f16 accuracy: median {median} px, mean {mean} px, max {worst} px, {flips} flips"
+            ),
         }
     }
 }

@@ -1,18 +1,27 @@
 //! Checkpoint loading against the golden files, and hostile inputs.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use trackon_model::Weights;
 use trackon_model::checkpoint::{self, DType, Value};
 
-fn golden(rel: &str) -> PathBuf {
-    PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../../shared/golden")).join(rel)
+/// Golden file `rel`, or `None` (skip; see `trackon_testkit`).
+fn golden(rel: &str) -> Option<PathBuf> {
+    trackon_testkit::golden(rel)
+}
+
+/// A file of the tiny case the repository holds (`testdata/tiny`).
+fn tiny(rel: &str) -> PathBuf {
+    trackon_testkit::testdata(&format!("tiny/{rel}"))
 }
 
 #[test]
 fn tiny_pt_and_safetensors_are_bit_identical() {
-    let st = Weights::from_safetensors_file(&golden("tiny/weights.safetensors")).unwrap();
-    let ck = checkpoint::load_pt_file(&golden("tiny/checkpoint.pt")).unwrap();
+    let Some(st_path) = golden("tiny/weights.safetensors") else {
+        return;
+    };
+    let st = Weights::from_safetensors_file(&st_path).unwrap();
+    let ck = checkpoint::load_pt_file(&tiny("checkpoint.pt")).unwrap();
     let pt = &ck.weights;
     assert_eq!(st.len(), 641);
     assert_eq!(pt.len(), st.len());
@@ -45,14 +54,20 @@ fn tiny_pt_and_safetensors_are_bit_identical() {
         ]
     );
     // from_file dispatches on content.
-    let any = Weights::from_file(&golden("tiny/checkpoint.pt")).unwrap();
+    let any = Weights::from_file(&tiny("checkpoint.pt")).unwrap();
     assert_eq!(any.len(), 641);
 }
 
 #[test]
 fn tapvid_pickle_matches_contents() {
-    let v = checkpoint::load_pickle_file(&golden("metrics/tapvid_davis_tiny.pkl")).unwrap();
-    let bytes = std::fs::read(golden("metrics/tapvid_davis_tiny_contents.safetensors")).unwrap();
+    let Some(pkl) = golden("metrics/tapvid_davis_tiny.pkl") else {
+        return;
+    };
+    let Some(contents) = golden("metrics/tapvid_davis_tiny_contents.safetensors") else {
+        return;
+    };
+    let v = checkpoint::load_pickle_file(&pkl).unwrap();
+    let bytes = std::fs::read(contents).unwrap();
     let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
     let Value::Dict(videos) = &v else {
         panic!("{}", v.kind())
@@ -201,6 +216,57 @@ fn fake_torch_zip_and_legacy_formats() {
     );
 }
 
+/// Every absolute path named by a string in `v` (tokens of `Str`/`Bytes`
+/// values that start with `/`, split at blanks, quotes, brackets and commas),
+/// however deep: what a hostile payload would touch if it ran.
+fn absolute_paths(v: &Value, out: &mut Vec<String>) {
+    let mut text = |s: &str| {
+        for t in s.split(|c: char| c.is_whitespace() || "'\"(),".contains(c)) {
+            if t.starts_with('/') {
+                out.push(t.to_string());
+            }
+        }
+    };
+    match v {
+        Value::Str(s) => text(s),
+        Value::Bytes(b) => text(&String::from_utf8_lossy(b)),
+        Value::List(xs) | Value::Tuple(xs) | Value::Set(xs) => {
+            xs.iter().for_each(|x| absolute_paths(x, out))
+        }
+        Value::Dict(kv) => kv.iter().for_each(|(k, x)| {
+            absolute_paths(k, out);
+            absolute_paths(x, out)
+        }),
+        Value::Namespace(kv) => kv.iter().for_each(|(_, x)| absolute_paths(x, out)),
+        Value::Call {
+            func,
+            args,
+            kwargs,
+            state,
+        } => {
+            absolute_paths(func, out);
+            absolute_paths(args, out);
+            kwargs.iter().chain(state).for_each(|x| absolute_paths(x, out));
+        }
+        Value::PersistentId(x) => absolute_paths(x, out),
+        _ => {}
+    }
+}
+
+/// Asserts that the hostile payload `v` names `marker` and no other path,
+/// so that "the marker does not exist" really means "its code did not run".
+#[track_caller]
+fn names_only_the_marker(what: &str, v: &Value, marker: &Path) {
+    let mut paths = Vec::new();
+    absolute_paths(v, &mut paths);
+    let m = marker.display().to_string();
+    assert!(!paths.is_empty(), "{what}: the payload names no path");
+    assert!(
+        paths.iter().all(|p| *p == m),
+        "{what}: the payload names {paths:?}, the test watches only {m}"
+    );
+}
+
 fn marker(name: &str) -> PathBuf {
     PathBuf::from(format!("/tmp/trackon_pickle_marker_{name}"))
 }
@@ -223,6 +289,7 @@ fn malicious_fixture_pickles_stay_inert() {
         let Some(Value::Call { func, .. }) = v.get("x") else {
             panic!("{file}: not an inert call")
         };
+        names_only_the_marker(file, &v, &marker(tag));
         assert_eq!(func.kind(), "global");
         // As a checkpoint it fails cleanly: no tensors.
         let bytes = std::fs::read(fixture(file)).unwrap();
@@ -377,7 +444,7 @@ fn hand_built_zip_checkpoint_loads() {
 
 #[test]
 fn truncated_and_corrupt_zips_fail_cleanly() {
-    let bytes = std::fs::read(golden("tiny/checkpoint.pt")).unwrap();
+    let bytes = std::fs::read(tiny("checkpoint.pt")).unwrap();
     let n = bytes.len();
     for cut in [
         0,
@@ -541,6 +608,7 @@ fn reduce_of_dangerous_globals_never_runs() {
             matches!(v.get("model"), Some(Value::Call { .. })),
             "case {i}: {v:?}"
         );
+        names_only_the_marker(&format!("case {i}"), &v, &m);
         let e = checkpoint::load_pt_bytes(&zip(&[("ck/data.pkl", &as_state, 0)]))
             .unwrap_err()
             .to_string();
@@ -554,8 +622,8 @@ fn reduce_of_dangerous_globals_never_runs() {
 
 use trackon_model::config::{self, ModelConfig};
 
-fn manifest(rel: &str) -> serde_json::Value {
-    serde_json::from_str(&std::fs::read_to_string(golden(rel)).unwrap()).unwrap()
+fn manifest(path: &std::path::Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
 }
 
 /// `(name, shape, dtype)` of a manifest's `state_dict` (official) or `weights.safetensors` (tiny).
@@ -573,7 +641,10 @@ fn manifest_shapes(m: &serde_json::Value, section: &str) -> Vec<(String, Vec<usi
 
 #[test]
 fn official_manifest_validates_against_defaults() {
-    let m = manifest("official/manifest.json");
+    let Some(official) = golden("official/manifest.json") else {
+        return;
+    };
+    let m = manifest(&official);
     let found = manifest_shapes(&m, "state_dict");
     let cfg = ModelConfig::default();
     config::validate_shapes(
@@ -584,7 +655,7 @@ fn official_manifest_validates_against_defaults() {
     // Same names, shapes and dtypes, in the file's (state-dict) order.
     let specs = config::expected_tensors(&cfg);
     assert_eq!(specs.len(), m["n_tensors"].as_u64().unwrap() as usize);
-    let raw = std::fs::read_to_string(golden("official/manifest.json")).unwrap();
+    let raw = std::fs::read_to_string(&official).unwrap();
     let start = raw.find("\"state_dict\"").unwrap();
     let mut last = start;
     for spec in &specs {
@@ -627,7 +698,7 @@ fn official_manifest_validates_against_defaults() {
 }
 
 fn tiny_config() -> ModelConfig {
-    ModelConfig::from_json_file(&golden("tiny/config.json")).unwrap()
+    ModelConfig::from_json_file(&tiny("config.json")).unwrap()
 }
 
 #[test]
@@ -641,11 +712,13 @@ fn tiny_config_and_weights_validate() {
         vec![[0, 0], [1, 1], [2, 2], [3, 3]]
     );
     assert_eq!(cfg.input_size, [96, 128]);
-    let w = Weights::from_safetensors_file(&golden("tiny/weights.safetensors")).unwrap();
+    // The repository's checkpoint.pt holds the tensors of golden
+    // weights.safetensors bit for bit (`tiny_pt_and_safetensors_are_bit_identical`).
+    let w = Weights::from_file(&tiny("checkpoint.pt")).unwrap();
     config::validate(&cfg, &w).unwrap();
     // Also in the documented order: defaults <- checkpoint args <- shapes <- file.
-    let ck = checkpoint::load_pt_file(&golden("tiny/checkpoint.pt")).unwrap();
-    let json = manifest("tiny/config.json");
+    let ck = checkpoint::load_pt_file(&tiny("checkpoint.pt")).unwrap();
+    let json = manifest(&tiny("config.json"));
     let resolved = ModelConfig::resolve(ck.args.as_ref(), Some(&ck.weights), Some(&json)).unwrap();
     assert_eq!(resolved, cfg);
     // Without the file, args + shapes alone already give a valid layout.
@@ -672,7 +745,7 @@ fn tiny_config_and_weights_validate() {
 #[test]
 fn validation_reports_missing_and_mis_shaped_together() {
     let cfg = tiny_config();
-    let mut w = Weights::from_safetensors_file(&golden("tiny/weights.safetensors")).unwrap();
+    let mut w = Weights::from_file(&tiny("checkpoint.pt")).unwrap();
     w.remove("projection2.bias").unwrap();
     w.insert(
         "query_decoder.time_embedding",
@@ -715,7 +788,7 @@ fn validation_reports_missing_and_mis_shaped_together() {
 #[test]
 fn convert_round_trips() {
     use checkpoint::safetensors::{StoreDtype, write_bytes, write_file};
-    let ck = checkpoint::load_pt_file(&golden("tiny/checkpoint.pt")).unwrap();
+    let ck = checkpoint::load_pt_file(&tiny("checkpoint.pt")).unwrap();
     let w = &ck.weights;
     let dir = std::env::temp_dir().join(format!("trackon_convert_{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
@@ -726,6 +799,7 @@ fn convert_round_trips() {
     for (n, t) in w.iter() {
         let b = back.tensor(n).unwrap();
         assert_eq!(b.shape, t.shape, "{n}");
+        assert_eq!(b.data.len(), t.data.len(), "{n}");
         assert!(
             b.data
                 .iter()
@@ -735,14 +809,18 @@ fn convert_round_trips() {
         );
         assert_eq!(back.source_dtype(n), w.source_dtype(n), "{n}");
     }
-    // Byte-identical to the golden safetensors' tensors as well.
-    let golden_st = Weights::from_safetensors_file(&golden("tiny/weights.safetensors")).unwrap();
-    assert!(golden_st.iter().all(|(n, t)| back.tensor(n).unwrap() == t));
+    // Byte-identical to the golden safetensors' tensors as well (when present).
+    if let Some(p) = golden("tiny/weights.safetensors") {
+        let golden_st = Weights::from_safetensors_file(&p).unwrap();
+        assert_eq!(golden_st.len(), back.len());
+        assert!(golden_st.iter().all(|(n, t)| back.tensor(n).unwrap() == t));
+    }
     let meta = std::collections::HashMap::from([("format".to_string(), "pt".to_string())]);
     let half = write_bytes(w, StoreDtype::F16, Some(meta)).unwrap();
     let back = Weights::from_safetensors_bytes(&half).unwrap();
     for (n, t) in w.iter() {
         let b = back.tensor(n).unwrap();
+        assert_eq!(b.data.len(), t.data.len(), "{n}");
         for (x, y) in b.data.iter().zip(&t.data) {
             let want = half::f16::from_f32(*y).to_f32();
             assert_eq!(x.to_bits(), want.to_bits(), "{n}");

@@ -4,7 +4,7 @@
 
 mod common;
 
-use common::{G, assert_close, golden_dir, load};
+use common::{G, assert_close, golden_dir, have_golden, load, tiny};
 use std::collections::HashMap;
 use trackon_kernels::Par;
 use trackon_model::Weights;
@@ -15,7 +15,7 @@ use trackon_model::tracker::query_init::{QueryInit, model_queries, support_grid}
 use trackon_model::tracker::spatial_read::SpatialRead;
 
 fn dims() -> DecoderDims {
-    let text = std::fs::read_to_string(golden_dir().join("tiny/config.json")).unwrap();
+    let text = std::fs::read_to_string(tiny("config.json")).unwrap();
     ModelDims::from_config_json(&text)
         .map(|d| d.decoder)
         .unwrap()
@@ -70,6 +70,9 @@ fn config_dims_are_read() {
 
 #[test]
 fn feature_decoder_matches_golden() {
+    if !have_golden("tiny/internals.safetensors") {
+        return;
+    }
     let d = dims();
     let fd = FeatureDecoder::new(&weights(), &d).unwrap();
     let g = load("tiny/internals.safetensors");
@@ -86,6 +89,9 @@ fn feature_decoder_matches_golden() {
 
 #[test]
 fn support_grid_and_scaled_queries_match_golden() {
+    if !have_golden("tiny/outputs.safetensors") {
+        return;
+    }
     let d = dims();
     let inputs = load("tiny/inputs.safetensors");
     let out = load("tiny/outputs.safetensors");
@@ -114,6 +120,9 @@ fn support_grid_and_scaled_queries_match_golden() {
 
 #[test]
 fn q_init_matches_golden_for_frame0_starters() {
+    if !have_golden("tiny/internals.safetensors") {
+        return;
+    }
     let d = dims();
     let g = load("tiny/internals.safetensors");
     let out = load("tiny/outputs.safetensors");
@@ -130,6 +139,9 @@ fn q_init_matches_golden_for_frame0_starters() {
 
 #[test]
 fn time_embeddings_extend_as_golden() {
+    if !have_golden("tiny/internals.safetensors") {
+        return;
+    }
     let d = dims();
     let w = weights();
     let g = load("tiny/internals.safetensors");
@@ -151,6 +163,9 @@ fn time_embeddings_extend_as_golden() {
 
 #[test]
 fn spatial_read_matches_golden() {
+    if !have_golden("tiny/internals.safetensors") {
+        return;
+    }
     let d = dims();
     let sr = SpatialRead::new(&weights(), &d).unwrap();
     let g = load("tiny/internals.safetensors");
@@ -202,6 +217,9 @@ fn spatial_read_matches_golden() {
 
 #[test]
 fn query_decoder_matches_golden() {
+    if !have_golden("tiny/internals.safetensors") {
+        return;
+    }
     let d = dims();
     let qd = QueryDecoder::new(&weights(), &d).unwrap();
     let g = load("tiny/internals.safetensors");

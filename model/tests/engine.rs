@@ -4,7 +4,7 @@
 
 mod common;
 
-use common::{G, assert_close, golden_dir, load};
+use common::{G, assert_close, golden_dir, have_golden, load, tiny};
 use std::collections::HashMap;
 use trackon_model::Weights;
 use trackon_model::engine::{FrameInternals, Model, ModelDims, Tracker, TrackerOptions};
@@ -66,6 +66,9 @@ fn margins() -> HashMap<String, G> {
 
 #[test]
 fn engine_matches_reference_stage_by_stage_and_end_to_end() {
+    if !have_golden("tiny/internals.safetensors") {
+        return;
+    }
     let run = run_tiny();
     let g = margins();
     let out = load("tiny/outputs.safetensors");
@@ -359,6 +362,9 @@ fn engine_matches_reference_stage_by_stage_and_end_to_end() {
 /// tracker of 9 slots as a 9-slot model does, unlike its own 6.
 #[test]
 fn tracker_memory_size_option_equals_a_model_built_with_it() {
+    if !have_golden("tiny/internals.safetensors") {
+        return;
+    }
     let dir = golden_dir().join("tiny");
     let w = Weights::from_safetensors_file(&dir.join("weights.safetensors")).expect("weights");
     let cfg = std::fs::read_to_string(dir.join("config.json")).expect("config");

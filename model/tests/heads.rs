@@ -7,7 +7,7 @@
 
 mod common;
 
-use common::{G, assert_close, golden_dir, load};
+use common::{G, assert_close, golden_dir, have_golden, load, tiny};
 use std::collections::HashMap;
 use std::sync::OnceLock;
 use trackon_kernels::Par;
@@ -37,7 +37,7 @@ fn golden() -> &'static Golden {
     static G: OnceLock<Golden> = OnceLock::new();
     G.get_or_init(|| {
         let cfg =
-            std::fs::read_to_string(golden_dir().join("tiny/config.json")).expect("config.json");
+            std::fs::read_to_string(tiny("config.json")).expect("config.json");
         let dims = ModelDims::from_config_json(&cfg)
             .map(|d| d.heads)
             .expect("head dims");
@@ -97,8 +97,10 @@ fn check(name: &str, got: &[f32], want: &[f32], rel: f32) {
 
 #[test]
 fn head_dims_from_config() {
-    let g = golden();
-    let d = &g.dims;
+    let cfg = std::fs::read_to_string(tiny("config.json")).expect("config.json");
+    let d = &ModelDims::from_config_json(&cfg)
+        .map(|d| d.heads)
+        .expect("head dims");
     assert_eq!(
         (d.dim, d.stride, d.input_hw, d.h_prime(), d.w_prime()),
         (64, 4, (96, 128), 24, 32)
@@ -113,6 +115,9 @@ fn head_dims_from_config() {
 
 #[test]
 fn pyramid_layout() {
+    if !have_golden("tiny/internals.safetensors") {
+        return;
+    }
     let g = golden();
     let h = &g.get("f0.h_t").data;
     let p = Pyramid::of_map(h, &g.dims);
@@ -137,6 +142,9 @@ fn pyramid_layout() {
 
 #[test]
 fn correlation_kernel_case() {
+    if !have_golden("tiny/kernels.safetensors") {
+        return;
+    }
     let k = load("tiny/kernels.safetensors");
     let q = &k["kern.correlation4.q"];
     let f = &k["kern.correlation4.f"];
@@ -160,6 +168,9 @@ fn correlation_kernel_case() {
 
 #[test]
 fn correlation_c1_c2() {
+    if !have_golden("tiny/internals.safetensors") {
+        return;
+    }
     let g = golden();
     let (d, p) = (g.dims.dim, g.dims.p());
     let corr = Correlation::new(&g.weights, "corr_layer", g.dims.levels).expect("corr_layer");
@@ -177,6 +188,9 @@ fn correlation_c1_c2() {
 
 #[test]
 fn rerank() {
+    if !have_golden("tiny/internals.safetensors") {
+        return;
+    }
     let g = golden();
     let (d, p, k) = (g.dims.dim, g.dims.p(), g.dims.top_k);
     let module = Rerank::new(&g.weights, "rerank_module", &g.dims).expect("rerank weights");
@@ -253,6 +267,9 @@ fn rerank() {
 
 #[test]
 fn offset_head() {
+    if !have_golden("tiny/internals.safetensors") {
+        return;
+    }
     let g = golden();
     let d = g.dims.dim;
     let head = OffsetHead::new(&g.weights, "offset_head", &g.dims).expect("offset head weights");
@@ -278,6 +295,9 @@ fn offset_head() {
 
 #[test]
 fn visibility_head() {
+    if !have_golden("tiny/internals.safetensors") {
+        return;
+    }
     let g = golden();
     let d = g.dims.dim;
     let head = VisibilityHead::new(&g.weights, "visibility_head", &g.dims)
@@ -305,6 +325,9 @@ fn visibility_head() {
 
 #[test]
 fn memory_write() {
+    if !have_golden("tiny/internals.safetensors") {
+        return;
+    }
     let g = golden();
     let d = g.dims.dim;
     let writer =

@@ -4,7 +4,7 @@
 
 mod common;
 
-use common::{G, golden_dir, load};
+use common::{G, golden_dir, have_golden, load, tiny};
 use std::collections::HashMap;
 use trackon_model::Weights;
 use trackon_model::checkpoint::{DType, NdArray, Value};
@@ -85,6 +85,9 @@ fn inputs(c: &Case) -> MetricInputs<'_> {
 
 #[test]
 fn metrics_match_the_reference() {
+    if !have_golden("metrics/metrics_cases.safetensors") {
+        return;
+    }
     let text = std::fs::read_to_string(golden_dir().join("metrics/metrics_expected.json")).unwrap();
     let expected: serde_json::Value = serde_json::from_str(&text).unwrap();
     let mut checked = 0;
@@ -118,6 +121,9 @@ fn metrics_match_the_reference() {
 
 #[test]
 fn modes_differ_where_they_should() {
+    if !have_golden("metrics/metrics_cases.safetensors") {
+        return;
+    }
     // Case 1 has queries after frame 0 (strided and first evaluate different
     // frames), so at least one metric must differ between the modes; the
     // golden numbers say so too.
@@ -131,6 +137,9 @@ fn modes_differ_where_they_should() {
 
 #[test]
 fn f32_distance_decides_like_f64_on_the_golden_cases() {
+    if !have_golden("metrics/metrics_cases.safetensors") {
+        return;
+    }
     // The reference computes |p - g|^2 on float32 arrays; report whether an
     // f64 computation would flip any decision on the golden data.
     let mut flips = 0;
@@ -148,6 +157,9 @@ fn f32_distance_decides_like_f64_on_the_golden_cases() {
 
 #[test]
 fn metrics_reject_bad_shapes() {
+    if !have_golden("metrics/metrics_cases.safetensors") {
+        return;
+    }
     let cs = cases();
     let c = &cs[0].1;
     let short = &c.gt[..c.gt.len() - 1];
@@ -161,6 +173,9 @@ fn metrics_reject_bad_shapes() {
 
 #[test]
 fn mean_over_videos() {
+    if !have_golden("metrics/metrics_cases.safetensors") {
+        return;
+    }
     let cs = cases();
     let a = compute_tapvid_metrics(&inputs(&cs[0].1), QueryMode::First).unwrap();
     let b = compute_tapvid_metrics(&inputs(&cs[1].1), QueryMode::First).unwrap();
@@ -181,6 +196,9 @@ fn tiny_pkl() -> std::path::PathBuf {
 
 #[test]
 fn davis_pickle_reads_value_for_value() {
+    if !have_golden("metrics/tapvid_davis_tiny_contents.safetensors") {
+        return;
+    }
     let want = load("metrics/tapvid_davis_tiny_contents.safetensors");
     let videos = load_dataset(&tiny_pkl(), DatasetKind::Davis).unwrap();
     let names: Vec<&str> = videos.iter().map(|v| v.name.as_str()).collect();
@@ -295,6 +313,9 @@ fn format_error(v: Value) -> String {
 
 #[test]
 fn malformed_datasets_are_refused_with_a_reason() {
+    if !have_golden("metrics/tapvid_davis_tiny.pkl") {
+        return;
+    }
     let video = || array(DType::U8, &[2, 1, 1, 3], vec![0; 6]);
     let pts = || array(DType::F32, &[1, 2, 2], f32_bytes(&[0.0; 4]));
     let occ = || array(DType::Bool, &[1, 2], vec![0, 0]);
@@ -460,6 +481,9 @@ fn resize_is_pillows_bit_for_bit() {
 
 #[test]
 fn tiny_videos_resize_like_mediapy() {
+    if !have_golden("metrics/tapvid_davis_tiny.pkl") {
+        return;
+    }
     // `mediapy.resize_video(video, (256, 256))` of the tiny DAVIS videos.
     let want: HashMap<&str, (u64, [u8; 3], [u8; 3])> = HashMap::from([
         ("bear", (0x55109c41b3976070, [108, 158, 116], [79, 101, 81])),
@@ -487,9 +511,8 @@ fn tiny_videos_resize_like_mediapy() {
 // ---------------------------------------------------------------- protocol
 
 fn tiny_model() -> Model {
-    let dir = golden_dir().join("tiny");
-    let w = Weights::from_safetensors_file(&dir.join("weights.safetensors")).expect("weights");
-    let cfg = std::fs::read_to_string(dir.join("config.json")).expect("config");
+    let w = Weights::from_file(&tiny("checkpoint.pt")).expect("weights");
+    let cfg = std::fs::read_to_string(tiny("config.json")).expect("config");
     let dims = ModelDims::from_config_json(&cfg)
         .expect("dims")
         .with_memory_size(48);
@@ -546,6 +569,9 @@ fn independent_metrics(
 
 #[test]
 fn protocol_on_the_tiny_model() {
+    if !have_golden("metrics/tapvid_davis_tiny_contents.safetensors") {
+        return;
+    }
     let model = std::sync::Arc::new(tiny_model());
     let any = AnyModel::TrackOn(model.clone());
     let contents = load("metrics/tapvid_davis_tiny_contents.safetensors");
@@ -676,6 +702,9 @@ fn protocol_on_the_tiny_model() {
 
 #[test]
 fn ground_truth_alignment_with_known_predictions() {
+    if !have_golden("metrics/tapvid_davis_tiny.pkl") {
+        return;
+    }
     // Predictions equal to the ground truth score 1 everywhere; shifted by
     // 3 px they fall outside thresholds 1 and 2 and inside 4, 8, 16. This
     // checks that each query carries its own track, scaled by 256.

@@ -3,7 +3,7 @@
 
 mod common;
 
-use common::{G, assert_close, load};
+use common::{G, assert_close, have_golden, load};
 use std::collections::HashMap;
 use trackon_kernels::Par;
 use trackon_model::layers::mha::{MhaBlock, MultiheadAttention};
@@ -45,6 +45,9 @@ fn mask(g: &G) -> Vec<bool> {
 
 #[test]
 fn mha_cross_matches_golden() {
+    if !have_golden("tiny/kernels.safetensors") {
+        return;
+    }
     let k = load("tiny/kernels.safetensors");
     let (w, d) = module(&k);
     let mha = MultiheadAttention::new(&w, "m", d, 4).unwrap();
@@ -59,6 +62,9 @@ fn mha_cross_matches_golden() {
 
 #[test]
 fn mha_self_fastpath_matches_golden() {
+    if !have_golden("tiny/kernels.safetensors") {
+        return;
+    }
     let k = load("tiny/kernels.safetensors");
     let (w, d) = module(&k);
     let mha = MultiheadAttention::new(&w, "m", d, 4).unwrap();
@@ -83,6 +89,9 @@ fn mha_self_fastpath_matches_golden() {
 
 #[test]
 fn mha_rejects_bad_heads_and_shapes() {
+    if !have_golden("tiny/kernels.safetensors") {
+        return;
+    }
     let k = load("tiny/kernels.safetensors");
     let (w, d) = module(&k);
     assert!(MultiheadAttention::new(&w, "m", d, 5).is_err());

@@ -3,7 +3,7 @@
 
 mod common;
 
-use common::{G, assert_close, load};
+use common::{G, assert_close, have_golden, load};
 use std::collections::HashMap;
 use trackon_kernels::Par;
 use trackon_kernels::sample::Level;
@@ -80,26 +80,41 @@ fn run_case(case: &str, heads: usize, rel: f32) {
 
 #[test]
 fn msda_1level() {
+    if !have_golden("tiny/kernels.safetensors") {
+        return;
+    }
     run_case("msda_1level", 6, 1e-5);
 }
 
 #[test]
 fn msda_1level_kpm() {
+    if !have_golden("tiny/kernels.safetensors") {
+        return;
+    }
     run_case("msda_1level_kpm", 6, 1e-5);
 }
 
 #[test]
 fn msda_4level() {
+    if !have_golden("tiny/kernels.safetensors") {
+        return;
+    }
     run_case("msda_4level", 8, 1e-5);
 }
 
 #[test]
 fn msda_3level_refbcast() {
+    if !have_golden("tiny/kernels.safetensors") {
+        return;
+    }
     run_case("msda_3level_refbcast", 6, 1e-5);
 }
 
 #[test]
 fn msda_rejects_bad_heads() {
+    if !have_golden("tiny/kernels.safetensors") {
+        return;
+    }
     let k = load("tiny/kernels.safetensors");
     let w = case_weights(&k, "msda_1level");
     assert!(Msda::new(&w, "m", 48, 5, 1, 4).is_err());

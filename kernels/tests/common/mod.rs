@@ -7,7 +7,7 @@
 mod golden;
 
 #[allow(unused_imports)]
-pub use golden::{G, assert_close, golden_dir, load};
+pub use golden::{G, assert_close, golden_dir, have_golden, load};
 
 /// Deterministic pseudo-random values in [-1, 1).
 pub fn rand_vec(n: usize, seed: u64) -> Vec<f32> {
@@ -22,9 +22,15 @@ pub fn rand_vec(n: usize, seed: u64) -> Vec<f32> {
         .collect()
 }
 
-/// Relative error of `got` against `want`: max |diff| / max |want|.
+/// Relative error of `got` against `want`: max |diff| / max |want|, and
+/// `f32::INFINITY` when any value of either side is not finite (NaN or ±inf:
+/// the twin tests pre-fill outputs with NaN so that an unwritten element
+/// fails every `rel_err(..) < tol` comparison). Lengths must agree.
 pub fn rel_err(got: &[f32], want: &[f32]) -> f32 {
-    assert_eq!(got.len(), want.len());
+    assert_eq!(got.len(), want.len(), "rel_err: lengths differ");
+    if got.iter().chain(want).any(|v| !v.is_finite()) {
+        return f32::INFINITY;
+    }
     let maxmag = want.iter().fold(0.0f32, |a, b| a.max(b.abs())).max(1e-30);
     let d = got
         .iter()
@@ -32,6 +38,7 @@ pub fn rel_err(got: &[f32], want: &[f32]) -> f32 {
         .fold(0.0f32, |a, (g, w)| a.max((g - w).abs()));
     d / maxmag
 }
+
 
 /// `(c, h, w)` → `(h, w, c)`.
 pub fn chw_to_hwc(x: &[f32], c: usize, h: usize, w: usize) -> Vec<f32> {

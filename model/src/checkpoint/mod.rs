@@ -81,7 +81,7 @@ impl From<CheckpointError> for WeightError {
 
 /// A read-only view of a whole file: memory-mapped when possible.
 pub struct FileBytes {
-    map: Option<memmap2::Mmap>,
+    map: Option<trackon_kernels::file_map::ReadOnlyMap>,
 }
 
 impl FileBytes {
@@ -96,12 +96,10 @@ impl FileBytes {
         if len == 0 {
             return Ok(Self { map: None });
         }
-        // SAFETY: the file is opened read-only and mapped read-only (no
-        // `MmapMut`). Another process could still change it while mapped; we
-        // treat the mapping as possibly-changing bytes: every length and
-        // offset read from it is bounds-checked before use and data is only
-        // ever copied out of it, never trusted to stay constant between reads.
-        let map = unsafe { memmap2::Mmap::map(&file) }.map_err(io)?;
+        // The one unsafe call (mmap) lives in `trackon_kernels::file_map`;
+        // as it requires, every length and offset read from the bytes is
+        // bounds-checked before use and data is only ever copied out.
+        let map = trackon_kernels::file_map::map_read_only(&file).map_err(io)?;
         Ok(Self { map: Some(map) })
     }
 

@@ -4,9 +4,24 @@
 use std::collections::HashMap;
 use std::path::PathBuf;
 
-/// `../shared/golden` relative to the repository root.
+/// The golden-data root (`$TRACKON_GOLDEN`, else `../shared/golden` beside
+/// the repository; see `trackon_testkit`). Tests ask [`have_golden`] first.
 pub fn golden_dir() -> PathBuf {
-    PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../../shared/golden"))
+    trackon_testkit::golden_root()
+}
+
+/// Whether the golden file `rel` is present; when it is not, `trackon_testkit`
+/// has printed and logged the skip (or panicked under
+/// `TRACKON_REQUIRE_GOLDEN=1`) and the calling test returns:
+/// `if !have_golden("tiny/internals.safetensors") { return; }`.
+pub fn have_golden(rel: &str) -> bool {
+    trackon_testkit::golden(rel).is_some()
+}
+
+/// A file of the tiny case that the repository holds (`testdata/tiny/`:
+/// `checkpoint.pt`, `config.json`, `frames/`), byte-identical to golden.
+pub fn tiny(rel: &str) -> PathBuf {
+    trackon_testkit::testdata(&format!("tiny/{rel}"))
 }
 
 /// A golden tensor: shape and values as f32 (bool → 0/1, int64 → exact f64
