@@ -119,7 +119,10 @@ fn dir_raw_and_ppm_inputs_and_both_checkpoint_formats_agree_with_the_reference()
         return;
     };
     let dir = scratch("agree");
-    let q = query_file(&dir, &golden_queries(&golden_tiny("inputs.safetensors").unwrap()));
+    let q = query_file(
+        &dir,
+        &golden_queries(&golden_tiny("inputs.safetensors").unwrap()),
+    );
     let mut c = bin();
     track_args(&mut c, &tiny("checkpoint.pt"), &q);
     c.arg("--frames").arg(tiny("frames"));
@@ -402,7 +405,11 @@ fn testdata_tracks_alike_from_dir_raw_and_ppm() {
     assert_eq!(pts.len(), 10, "one line per frame");
     for (t, frame) in pts.iter().enumerate() {
         for (q, p) in frame.iter().enumerate() {
-            assert_eq!(p.is_some(), t >= QUERIES[q][0] as usize, "frame {t} query {q}");
+            assert_eq!(
+                p.is_some(),
+                t >= QUERIES[q][0] as usize,
+                "frame {t} query {q}"
+            );
         }
     }
     let q = query_file(&dir, &QUERIES);
@@ -464,12 +471,19 @@ fn overlay_writes_one_drawn_png_per_frame() {
 fn progress_reports_on_stderr_only() {
     let dir = scratch("progress");
     let plain = track_testdata(&dir, &[]);
-    assert!(plain.stderr.is_empty(), "--no-progress printed: {:?}", plain.stderr);
+    assert!(
+        plain.stderr.is_empty(),
+        "--no-progress printed: {:?}",
+        plain.stderr
+    );
     let out = track_testdata(&dir, &["--progress"]);
     assert_eq!(ok(&out), ok(&plain), "--progress changed stdout");
     let err = String::from_utf8(out.stderr).unwrap();
     for t in 1..=10 {
-        assert!(err.contains(&format!("frame {t}/10 ")), "frame {t} not reported: {err:?}");
+        assert!(
+            err.contains(&format!("frame {t}/10 ")),
+            "frame {t} not reported: {err:?}"
+        );
     }
     assert!(err.trim_end().ends_with("frames/s"), "{err:?}");
     std::fs::remove_dir_all(&dir).unwrap();
@@ -501,7 +515,10 @@ fn precision_f16_tracks_close_to_f32() {
     }
     assert_eq!(d.len(), 50);
     d.sort_by(f64::total_cmp);
-    eprintln!("f16 vs f32 through the CLI: median {:.4} px, max {:.3} px", d[25], d[49]);
+    eprintln!(
+        "f16 vs f32 through the CLI: median {:.4} px, max {:.3} px",
+        d[25], d[49]
+    );
     assert!(d[25] < 0.1, "f16 median distance to f32 {} px", d[25]);
     std::fs::remove_dir_all(&dir).unwrap();
 }

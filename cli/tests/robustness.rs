@@ -488,7 +488,10 @@ fn absolute_paths(v: &Value, out: &mut Vec<String>) {
         } => {
             absolute_paths(func, out);
             absolute_paths(args, out);
-            kwargs.iter().chain(state).for_each(|x| absolute_paths(x, out));
+            kwargs
+                .iter()
+                .chain(state)
+                .for_each(|x| absolute_paths(x, out));
         }
         Value::PersistentId(x) => absolute_paths(x, out),
         _ => {}
@@ -558,7 +561,11 @@ fn pickles_that_call_os_system_or_exec_are_never_run() {
         // the marker this test watches.
         let pkl = if name.ends_with("-zip.pt") {
             let z = trackon_model::checkpoint::zip::ZipArchive::new(bytes).unwrap();
-            let e = z.entries().iter().find(|e| e.name.ends_with("data.pkl")).unwrap();
+            let e = z
+                .entries()
+                .iter()
+                .find(|e| e.name.ends_with("data.pkl"))
+                .unwrap();
             z.read(e).unwrap().to_vec()
         } else {
             bytes.clone()
@@ -1274,7 +1281,10 @@ fn query_file_fuzz_seeds_parse_or_fail_cleanly() {
                 assert!(!name.starts_with("regress_"), "{name}: accepted {qs:?}");
                 assert!(!qs.is_empty(), "{name}: Ok with no query");
                 for q in &qs {
-                    assert!(q.x.is_finite() && q.y.is_finite() && q.t <= 1_000_000_000, "{name}: {q:?}");
+                    assert!(
+                        q.x.is_finite() && q.y.is_finite() && q.t <= 1_000_000_000,
+                        "{name}: {q:?}"
+                    );
                 }
             }
             Err(m) => assert!(!m.to_string().is_empty(), "{name}: empty message"),

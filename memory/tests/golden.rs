@@ -34,10 +34,17 @@ fn extension_matches_reference_set_memory_size() {
         let (k, d, ki) = (shape[1] - 1, shape[2], eshape[1] - 1);
         let got = extend_time_embedding(&te, k, d, ki);
         // (1, Ki + 1, D): one row per extended slot plus the query row.
-        assert_eq!(want.len(), (ki + 1) * d, "{module}: golden shape {eshape:?}");
+        assert_eq!(
+            want.len(),
+            (ki + 1) * d,
+            "{module}: golden shape {eshape:?}"
+        );
         assert_eq!(got.len(), want.len(), "{module}: extended length");
         let maxmag = want.iter().fold(0f32, |a, b| a.max(b.abs()));
-        assert!(maxmag.is_finite() && maxmag > 0.0, "{module}: golden max {maxmag}");
+        assert!(
+            maxmag.is_finite() && maxmag > 0.0,
+            "{module}: golden max {maxmag}"
+        );
         // Single interpolation op: relative 1e-6 of the max magnitude. The
         // negated `>` also fails on NaN.
         for (i, (g, e)) in got.iter().zip(&want).enumerate() {

@@ -225,12 +225,18 @@ fn f16_storage_holds_half_precision_weights() {
         wh,
         queries: QUERIES.to_vec(),
     };
-    let (a, b) = (run(&mk(Precision::F32), Par::Seq), run(&mk(Precision::F16), Par::Seq));
+    let (a, b) = (
+        run(&mk(Precision::F32), Par::Seq),
+        run(&mk(Precision::F16), Par::Seq),
+    );
     let differs = a.iter().zip(&b).any(|(fa, fb)| {
-        fa.points.iter().zip(&fb.points).any(|(pa, pb)| match (pa, pb) {
-            (Some(x), Some(y)) => x.x != y.x || x.y != y.y || x.vis_logit != y.vis_logit,
-            _ => false,
-        })
+        fa.points
+            .iter()
+            .zip(&fb.points)
+            .any(|(pa, pb)| match (pa, pb) {
+                (Some(x), Some(y)) => x.x != y.x || x.y != y.y || x.vis_logit != y.vis_logit,
+                _ => false,
+            })
     });
     assert!(differs, "f16 storage gives bit-identical results to f32");
 }
@@ -264,7 +270,10 @@ fn f16_weights_accuracy_on_tiny() {
                 let i = ti * nu + q;
                 let e =
                     ((p.x - gp.data[2 * i]).powi(2) + (p.y - gp.data[2 * i + 1]).powi(2)).sqrt();
-                assert!(e.is_finite(), "{name}: frame {ti} query {q}: non-finite point {p:?}");
+                assert!(
+                    e.is_finite(),
+                    "{name}: frame {ti} query {q}: non-finite point {p:?}"
+                );
                 worst = worst.max(e);
                 sum += e as f64;
                 errs.push(e);

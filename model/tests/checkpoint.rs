@@ -246,7 +246,10 @@ fn absolute_paths(v: &Value, out: &mut Vec<String>) {
         } => {
             absolute_paths(func, out);
             absolute_paths(args, out);
-            kwargs.iter().chain(state).for_each(|x| absolute_paths(x, out));
+            kwargs
+                .iter()
+                .chain(state)
+                .for_each(|x| absolute_paths(x, out));
         }
         Value::PersistentId(x) => absolute_paths(x, out),
         _ => {}

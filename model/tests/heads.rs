@@ -36,8 +36,7 @@ struct Golden {
 fn golden() -> &'static Golden {
     static G: OnceLock<Golden> = OnceLock::new();
     G.get_or_init(|| {
-        let cfg =
-            std::fs::read_to_string(tiny("config.json")).expect("config.json");
+        let cfg = std::fs::read_to_string(tiny("config.json")).expect("config.json");
         let dims = ModelDims::from_config_json(&cfg)
             .map(|d| d.heads)
             .expect("head dims");

@@ -744,3 +744,52 @@ fn ground_truth_alignment_with_known_predictions() {
         }
     }
 }
+
+/// The README's figures for `--resize-filter` (eval section): on a smooth
+/// 854×480 frame resized to 256×256, how far bicubic and bilinear land from
+/// Lanczos, in grey levels (mean and max absolute difference over all
+/// channels). The frame: three low-frequency sinusoids per channel.
+#[test]
+fn resize_filters_differ_from_lanczos_as_the_readme_says() {
+    use trackon_model::eval::resize::Filter;
+    let (w, h) = (854usize, 480usize);
+    let mut img = vec![0u8; w * h * 3];
+    for y in 0..h {
+        for x in 0..w {
+            for c in 0..3 {
+                let (u, v) = (x as f64 / w as f64, y as f64 / h as f64);
+                let k = c as f64 + 1.0;
+                let s = (std::f64::consts::TAU * (1.5 * k * u + 0.5 * v)).sin()
+                    + 0.5 * (std::f64::consts::TAU * (2.0 * u - 1.5 * k * v)).cos()
+                    + 0.25 * (std::f64::consts::TAU * 3.0 * (u + v)).sin();
+                img[(y * w + x) * 3 + c] = (128.0 + 70.0 * s).round().clamp(0.0, 255.0) as u8;
+            }
+        }
+    }
+    let lanczos = resize_u8(&img, w, h, 3, 256, 256, Filter::Lanczos).unwrap();
+    let stats = |f: Filter| {
+        let o = resize_u8(&img, w, h, 3, 256, 256, f).unwrap();
+        assert_eq!(o.len(), lanczos.len());
+        let d: Vec<i32> = o
+            .iter()
+            .zip(&lanczos)
+            .map(|(&a, &b)| (a as i32 - b as i32).abs())
+            .collect();
+        let mean = d.iter().sum::<i32>() as f64 / d.len() as f64;
+        (mean, *d.iter().max().unwrap())
+    };
+    let (bc_mean, bc_max) = stats(Filter::Bicubic);
+    let (bl_mean, bl_max) = stats(Filter::Bilinear);
+    eprintln!(
+        "vs Lanczos on a smooth 854x480 frame: bicubic mean {bc_mean:.3} max {bc_max}; bilinear mean {bl_mean:.3} max {bl_max} grey levels"
+    );
+    // README: bicubic 0.27 on average (max 2), bilinear 0.98 (max 8).
+    assert!(
+        (0.2..0.35).contains(&bc_mean) && bc_max <= 2,
+        "bicubic {bc_mean} {bc_max}"
+    );
+    assert!(
+        (0.85..1.1).contains(&bl_mean) && bl_max <= 8,
+        "bilinear {bl_mean} {bl_max}"
+    );
+}

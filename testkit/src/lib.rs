@@ -102,8 +102,15 @@ fn record_skip(test: &str, rel: &str) {
         .and_then(|e| e.file_stem().map(|s| s.to_string_lossy().into_owned()))
         .unwrap_or_default();
     // Test binaries are named `<name>-<hash>`; the hash says nothing to a reader.
-    let binary = binary.rsplit_once('-').map_or(binary.as_str(), |(n, _)| n).to_string();
-    if let Ok(mut f) = std::fs::OpenOptions::new().create(true).append(true).open(&log) {
+    let binary = binary
+        .rsplit_once('-')
+        .map_or(binary.as_str(), |(n, _)| n)
+        .to_string();
+    if let Ok(mut f) = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&log)
+    {
         // One write per line: appends of this size are atomic between processes.
         let _ = f.write_all(format!("{}\t{binary}\t{test}\t{rel}\n", run_id()).as_bytes());
     }

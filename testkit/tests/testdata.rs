@@ -17,11 +17,17 @@ fn testdata_tiny_is_byte_identical_to_the_golden_case() {
     for rel in copied_files() {
         let ours = std::fs::read(testdata(&format!("tiny/{rel}"))).unwrap();
         let want = std::fs::read(g.join(&rel)).unwrap_or_else(|e| panic!("golden tiny/{rel}: {e}"));
-        assert!(ours == want, "testdata/tiny/{rel} differs from golden tiny/{rel}");
+        assert!(
+            ours == want,
+            "testdata/tiny/{rel} differs from golden tiny/{rel}"
+        );
     }
     // Nothing else among the frames: the quick start counts them.
     let frames = std::fs::read_dir(testdata("tiny/frames")).unwrap().count();
-    assert_eq!(frames, 10, "testdata/tiny/frames holds exactly the 10 golden frames");
+    assert_eq!(
+        frames, 10,
+        "testdata/tiny/frames holds exactly the 10 golden frames"
+    );
 }
 
 #[test]

@@ -7,7 +7,9 @@ use std::path::Path;
 
 fn main() {
     let Some(log) = trackon_testkit::skip_log() else {
-        println!("trackon-testkit: skip summary unavailable (not run from a cargo target directory)");
+        println!(
+            "trackon-testkit: skip summary unavailable (not run from a cargo target directory)"
+        );
         return;
     };
     let run = trackon_testkit::run_id().to_string();
@@ -15,7 +17,9 @@ fn main() {
     let mut mine = Vec::new();
     let mut others = String::new();
     for line in text.lines() {
-        let Some((id, rest)) = line.split_once('\t') else { continue };
+        let Some((id, rest)) = line.split_once('\t') else {
+            continue;
+        };
         if id == run {
             mine.push(rest.replace('\t', " "));
         } else if Path::new("/proc").join(id).exists() {
@@ -33,7 +37,10 @@ fn main() {
     }
     let root = trackon_testkit::golden_root();
     if mine.is_empty() {
-        println!("trackon-testkit: 0 tests skipped (golden data at {})", root.display());
+        println!(
+            "trackon-testkit: 0 tests skipped (golden data at {})",
+            root.display()
+        );
     } else {
         println!(
             "trackon-testkit: {} tests skipped: golden data not found at {} (set TRACKON_GOLDEN; TRACKON_REQUIRE_GOLDEN=1 makes absence a failure)",

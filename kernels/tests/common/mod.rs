@@ -39,7 +39,6 @@ pub fn rel_err(got: &[f32], want: &[f32]) -> f32 {
     d / maxmag
 }
 
-
 /// `(c, h, w)` → `(h, w, c)`.
 pub fn chw_to_hwc(x: &[f32], c: usize, h: usize, w: usize) -> Vec<f32> {
     let mut o = vec![0.0; c * h * w];
