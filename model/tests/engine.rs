@@ -4,7 +4,7 @@
 
 mod common;
 
-use common::{G, assert_close, golden_dir, have_golden, load, tiny};
+use common::{G, assert_close, golden_dir, have_golden, load};
 use std::collections::HashMap;
 use trackon_model::Weights;
 use trackon_model::engine::{FrameInternals, Model, ModelDims, Tracker, TrackerOptions};

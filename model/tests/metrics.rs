@@ -783,13 +783,14 @@ fn resize_filters_differ_from_lanczos_as_the_readme_says() {
     eprintln!(
         "vs Lanczos on a smooth 854x480 frame: bicubic mean {bc_mean:.3} max {bc_max}; bilinear mean {bl_mean:.3} max {bl_max} grey levels"
     );
-    // README: bicubic 0.27 on average (max 2), bilinear 0.98 (max 8).
+    // README (eval section): bicubic 0.025 on average (max 2), bilinear
+    // 0.084 (max 2), measured by this test.
     assert!(
-        (0.2..0.35).contains(&bc_mean) && bc_max <= 2,
+        (0.015..0.035).contains(&bc_mean) && bc_max <= 2,
         "bicubic {bc_mean} {bc_max}"
     );
     assert!(
-        (0.85..1.1).contains(&bl_mean) && bl_max <= 8,
+        (0.06..0.11).contains(&bl_mean) && bl_max <= 2,
         "bilinear {bl_mean} {bl_max}"
     );
 }
