@@ -1,4 +1,5 @@
-//! Track-On v1 online point tracker: weights, configuration and the model graph.
+//! Track-On v1 online point tracker (and the zero-shot foundation-model
+//! tracker): weights, configuration and the model graphs.
 
 pub mod backbone;
 pub mod checkpoint;
@@ -8,5 +9,6 @@ pub mod eval;
 pub mod layers;
 pub mod tracker;
 pub mod weights;
+pub mod zeroshot;
 
 pub use weights::{Tensor, WeightError, Weights};

@@ -1,4 +1,5 @@
-//! DINOv2 ViT pieces: patch embedding and pre-norm transformer blocks.
+//! ViT pieces: patch embedding and pre-norm transformer blocks (DINOv2 in
+//! the Track-On backbone; every timm ViT variant of the zero-shot method).
 
 use super::dims::{BackboneDims, Grid};
 use crate::layers::linear::Linear;
@@ -75,8 +76,36 @@ impl PatchEmbed {
     }
 }
 
-/// One pre-norm DINOv2 block:
-/// `x += ls1 ⊙ Attn(LN1 x)`, `x += ls2 ⊙ MLP(LN2 x)`.
+/// The MLP of a [`VitBlock`].
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum MlpKind {
+    /// `fc2(GELU(fc1 x))` with erf GELU (timm `Mlp`).
+    Gelu,
+    /// `fc2(SiLU(a) ⊙ b)` where `a | b` are the two halves of `fc1 x`
+    /// (timm `GluMlp` with `gate_last=False`, DINOv2's packed SwiGLU).
+    SwiGlu,
+}
+
+/// Sizes and variant of one [`VitBlock`], read from a checkpoint's shapes.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct BlockSpec {
+    /// Width `C`.
+    pub dim: usize,
+    /// MLP hidden width (the input width of `fc2`).
+    pub hidden: usize,
+    /// Attention heads.
+    pub heads: usize,
+    /// LayerNorm epsilon.
+    pub eps: f32,
+    /// Whether `ls1.gamma` / `ls2.gamma` exist (LayerScale).
+    pub layer_scale: bool,
+    /// The MLP variant (`fc1` is `C → 2·hidden` for SwiGLU).
+    pub mlp: MlpKind,
+}
+
+/// One pre-norm ViT block (timm `Block`):
+/// `x += ls1 ⊙ Attn(LN1 x)`, `x += ls2 ⊙ MLP(LN2 x)` (no `ls` without
+/// LayerScale).
 #[derive(Clone, Debug)]
 pub struct VitBlock {
     /// Pre-attention LayerNorm.
@@ -85,37 +114,66 @@ pub struct VitBlock {
     pub qkv: Linear,
     /// Attention output projection `C → C`.
     pub proj: Linear,
-    /// LayerScale after attention `(C)`.
-    pub ls1: Vec<f32>,
+    /// LayerScale after attention `(C)`, when the model has one.
+    pub ls1: Option<Vec<f32>>,
     /// Pre-MLP LayerNorm.
     pub norm2: LayerNorm,
-    /// MLP `C → ratio·C` (GELU).
+    /// MLP `C → hidden` (`C → 2·hidden` for SwiGLU).
     pub fc1: Linear,
-    /// MLP `ratio·C → C`.
+    /// MLP `hidden → C`.
     pub fc2: Linear,
-    /// LayerScale after the MLP `(C)`.
-    pub ls2: Vec<f32>,
+    /// The MLP variant.
+    pub mlp: MlpKind,
+    /// LayerScale after the MLP `(C)`, when the model has one.
+    pub ls2: Option<Vec<f32>>,
     /// Attention heads.
     pub heads: usize,
 }
 
 impl VitBlock {
-    /// Loads block `{prefix}` (`norm1`, `attn.qkv`, `attn.proj`, `ls1.gamma`,
-    /// `norm2`, `mlp.fc1`, `mlp.fc2`, `ls2.gamma`).
+    /// Loads a DINOv2 block of the Track-On backbone (LayerScale, GELU MLP)
+    /// `{prefix}` (`norm1`, `attn.qkv`, `attn.proj`, `ls1.gamma`, `norm2`,
+    /// `mlp.fc1`, `mlp.fc2`, `ls2.gamma`).
     pub fn new(w: &Weights, prefix: &str, dims: &BackboneDims) -> Result<Self, WeightError> {
-        let c = dims.embed_dim;
-        let hidden = dims.mlp_ratio * c;
-        let eps = dims.vit_ln_eps;
+        let spec = BlockSpec {
+            dim: dims.embed_dim,
+            hidden: dims.mlp_ratio * dims.embed_dim,
+            heads: dims.num_heads,
+            eps: dims.vit_ln_eps,
+            layer_scale: true,
+            mlp: MlpKind::Gelu,
+        };
+        Self::load(w, prefix, &spec)
+    }
+
+    /// Loads block `{prefix}` of the variant `spec` describes.
+    pub fn load(w: &Weights, prefix: &str, spec: &BlockSpec) -> Result<Self, WeightError> {
+        let c = spec.dim;
+        let eps = spec.eps;
+        let fc1_out = match spec.mlp {
+            MlpKind::Gelu => spec.hidden,
+            MlpKind::SwiGlu => 2 * spec.hidden,
+        };
+        let gamma = |name: &str| -> Result<Option<Vec<f32>>, WeightError> {
+            if spec.layer_scale {
+                Ok(Some(
+                    w.get(&format!("{prefix}.{name}.gamma"), &[c])?.to_vec(),
+                ))
+            } else {
+                Ok(None)
+            }
+        };
         Ok(Self {
             norm1: LayerNorm::new(w, &format!("{prefix}.norm1"), c, eps)?,
             qkv: Linear::new(w, &format!("{prefix}.attn.qkv"), c, 3 * c)?,
             proj: Linear::new(w, &format!("{prefix}.attn.proj"), c, c)?,
-            ls1: w.get(&format!("{prefix}.ls1.gamma"), &[c])?.to_vec(),
+            ls1: gamma("ls1")?,
             norm2: LayerNorm::new(w, &format!("{prefix}.norm2"), c, eps)?,
-            fc1: Linear::new(w, &format!("{prefix}.mlp.fc1"), c, hidden)?,
-            fc2: Linear::new(w, &format!("{prefix}.mlp.fc2"), hidden, c)?,
-            ls2: w.get(&format!("{prefix}.ls2.gamma"), &[c])?.to_vec(),
-            heads: dims.num_heads,
+            fc1: Linear::new(w, &format!("{prefix}.mlp.fc1"), c, fc1_out)?,
+            fc2: Linear::new(w, &format!("{prefix}.mlp.fc2"), spec.hidden, c)?,
+            mlp: spec.mlp,
+            ls2: gamma("ls2")?,
+            heads: spec.heads,
         })
     }
 
@@ -145,13 +203,43 @@ impl VitBlock {
         crate::layers::flops::attention(1, n, n, c);
         attention(&qkv, &qkv[c..], &qkv[2 * c..], None, &shape, &mut att, par);
         let o = self.proj.apply(&att, n, par);
-        add_scaled(x, &o, &self.ls1);
-        // (n, ratio·C) MLP hidden
+        add_residual(x, &o, self.ls1.as_deref());
         let y = self.norm2.apply(x);
-        let mut hdn = Buf::<f32>::zeros(n * self.fc1.d_out);
-        self.fc1.forward_act(&y, n, Act::Gelu, &mut hdn, par);
-        let o = self.fc2.apply(&hdn, n, par);
-        add_scaled(x, &o, &self.ls2);
+        let o = match self.mlp {
+            MlpKind::Gelu => {
+                // (n, hidden) MLP hidden
+                let mut hdn = Buf::<f32>::zeros(n * self.fc1.d_out);
+                self.fc1.forward_act(&y, n, Act::Gelu, &mut hdn, par);
+                self.fc2.apply(&hdn, n, par)
+            }
+            MlpKind::SwiGlu => {
+                // (n, 2·hidden) packed a | b
+                let ab = self.fc1.apply(&y, n, par);
+                let hid = self.fc2.d_in;
+                // (n, hidden) SiLU(a) ⊙ b
+                let mut hdn = Buf::<f32>::zeros(n * hid);
+                for (h, r) in hdn.chunks_exact_mut(hid).zip(ab.chunks_exact(2 * hid)) {
+                    let (a, b) = r.split_at(hid);
+                    for ((h, &a), &b) in h.iter_mut().zip(a).zip(b) {
+                        *h = a / (1.0 + (-a).exp()) * b;
+                    }
+                }
+                self.fc2.apply(&hdn, n, par)
+            }
+        };
+        add_residual(x, &o, self.ls2.as_deref());
+    }
+}
+
+/// `x (n, C) += gamma (C) ⊙ y (n, C)`, or `x += y` without `gamma`.
+fn add_residual(x: &mut [f32], y: &[f32], gamma: Option<&[f32]>) {
+    match gamma {
+        Some(g) => add_scaled(x, y, g),
+        None => {
+            for (a, b) in x.iter_mut().zip(y) {
+                *a += b;
+            }
+        }
     }
 }
 

@@ -71,6 +71,16 @@ pub fn resolve_checkpoint(
     path: &Path,
     config_json: Option<&Path>,
 ) -> Result<ResolvedCheckpoint, String> {
+    let checkpoint = load_checkpoint(path).map_err(|e| format!("checkpoint {e}"))?;
+    resolve_loaded(checkpoint, path, config_json)
+}
+
+/// [`resolve_checkpoint`] of a checkpoint already read from `path`.
+pub fn resolve_loaded(
+    checkpoint: LoadedCheckpoint,
+    path: &Path,
+    config_json: Option<&Path>,
+) -> Result<ResolvedCheckpoint, String> {
     let json = match config_json {
         Some(p) => {
             let text =
@@ -82,7 +92,6 @@ pub fn resolve_checkpoint(
         }
         None => None,
     };
-    let checkpoint = load_checkpoint(path).map_err(|e| format!("checkpoint {e}"))?;
     let config = ModelConfig::resolve(
         checkpoint.args.as_ref(),
         Some(&checkpoint.weights),

@@ -6,9 +6,11 @@
 //! [`AnyModel`] and an implementation of the trait, and every front end
 //! serves it with the same code path.
 
+use super::load::LoadedCheckpoint;
 use super::model::Model;
 use super::timing::StageTimes;
 use super::tracker::{EngineError, FrameResult, Tracker, TrackerOptions};
+use crate::zeroshot::{BackboneName, ZeroShotModel, ZeroShotTracker};
 use std::fmt;
 use std::sync::Arc;
 
@@ -18,6 +20,9 @@ use std::sync::Arc;
 pub enum Method {
     /// Track-On v1 (Aydemir et al., ICLR 2025).
     TrackOn,
+    /// Zero-shot tracking with a frozen foundation-model ViT (cosine
+    /// argmax of the query's start-frame feature; no visibility).
+    ZeroShot,
 }
 
 impl Method {
@@ -25,6 +30,7 @@ impl Method {
     pub fn name(self) -> &'static str {
         match self {
             Method::TrackOn => "trackon",
+            Method::ZeroShot => "zeroshot",
         }
     }
 
@@ -33,6 +39,7 @@ impl Method {
     pub fn predicts_visibility(self) -> bool {
         match self {
             Method::TrackOn => true,
+            Method::ZeroShot => false,
         }
     }
 }
@@ -100,6 +107,8 @@ impl PointTracker for Tracker<'_> {
 pub enum AnyModel {
     /// Track-On v1.
     TrackOn(Arc<Model>),
+    /// The zero-shot ViT tracker.
+    ZeroShot(Arc<ZeroShotModel>),
 }
 
 impl AnyModel {
@@ -107,6 +116,7 @@ impl AnyModel {
     pub fn method(&self) -> Method {
         match self {
             AnyModel::TrackOn(_) => Method::TrackOn,
+            AnyModel::ZeroShot(_) => Method::ZeroShot,
         }
     }
 
@@ -115,14 +125,16 @@ impl AnyModel {
     pub fn bytes_per_query(&self) -> u64 {
         match self {
             AnyModel::TrackOn(m) => m.dims.bytes_per_query(),
+            AnyModel::ZeroShot(m) => m.bytes_per_query(),
         }
     }
 
     /// A fresh tracker with no query. Options a method has no use for are
-    /// ignored (documented per method).
+    /// ignored (zero-shot: all but `par`).
     pub fn tracker(&self, opts: TrackerOptions) -> Box<dyn PointTracker> {
         match self {
             AnyModel::TrackOn(m) => Box::new(Tracker::new_shared(Arc::clone(m), opts)),
+            AnyModel::ZeroShot(m) => Box::new(ZeroShotTracker::new(Arc::clone(m), opts.par)),
         }
     }
 }
@@ -136,7 +148,9 @@ impl From<Model> for AnyModel {
 /// Which method to load a checkpoint as.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub enum MethodChoice {
-    /// Recognised from the checkpoint's keys (said on stderr by the CLI).
+    /// Recognised from the checkpoint's keys (said on stderr by the CLI):
+    /// a plain timm ViT (or official DINOv2) checkpoint, or any checkpoint
+    /// with a zero-shot `backbone` given, is zero-shot; the rest Track-On.
     #[default]
     Auto,
     /// This method, whatever the keys suggest (a mismatch is an error).
@@ -158,6 +172,10 @@ pub struct LoadOptions {
     pub precision: crate::layers::linear::Precision,
     /// The method.
     pub method: MethodChoice,
+    /// Zero-shot: the backbone family (`None`: inferred from the keys).
+    pub backbone: Option<BackboneName>,
+    /// Zero-shot: the token grid `(Hf, Wf)` (default 32 × 32).
+    pub feature_size: (usize, usize),
 }
 
 impl LoadOptions {
@@ -169,6 +187,8 @@ impl LoadOptions {
             memory_size: None,
             precision: crate::layers::linear::Precision::F32,
             method: MethodChoice::Auto,
+            backbone: None,
+            feature_size: crate::zeroshot::DEFAULT_FEATURE_SIZE,
         }
     }
 }
@@ -181,7 +201,19 @@ impl AnyModel {
             return Err("--memory-size needs K ≥ 1".into());
         }
         let path = &opts.checkpoint;
-        let resolved = super::resolve_checkpoint(path, opts.config.as_deref())?;
+        let checkpoint = super::load_checkpoint(path).map_err(|e| format!("checkpoint {e}"))?;
+        let zeroshot = match opts.method {
+            MethodChoice::Force(Method::ZeroShot) => true,
+            MethodChoice::Force(_) => false,
+            MethodChoice::Auto => {
+                opts.backbone.is_some()
+                    || crate::zeroshot::layout::looks_like_timm_vit(&checkpoint.weights)
+            }
+        };
+        if zeroshot {
+            return Self::load_zeroshot(checkpoint, opts);
+        }
+        let resolved = super::load::resolve_loaded(checkpoint, path, opts.config.as_deref())?;
         let mut dims =
             super::ModelDims::from_config(&resolved.config).map_err(|e| e.to_string())?;
         if let Some(k) = opts.memory_size {
@@ -194,10 +226,29 @@ impl AnyModel {
         Ok(model.into())
     }
 
+    /// The zero-shot model of `opts` (timm or official DINOv2 layout).
+    fn load_zeroshot(mut ck: LoadedCheckpoint, opts: &LoadOptions) -> Result<AnyModel, String> {
+        let path = &opts.checkpoint;
+        let model = crate::layers::linear::with_weight_precision(opts.precision, || {
+            ZeroShotModel::new(&mut ck.weights, opts.backbone, opts.feature_size)
+        })
+        .map_err(|e| format!("checkpoint {}: {e}", path.display()))?;
+        Ok(AnyModel::ZeroShot(Arc::new(model)))
+    }
+
     /// The Track-On v1 model, when this is one.
     pub fn as_trackon(&self) -> Option<&Model> {
         match self {
             AnyModel::TrackOn(m) => Some(m),
+            AnyModel::ZeroShot(_) => None,
+        }
+    }
+
+    /// The zero-shot model, when this is one.
+    pub fn as_zeroshot(&self) -> Option<&ZeroShotModel> {
+        match self {
+            AnyModel::ZeroShot(m) => Some(m),
+            AnyModel::TrackOn(_) => None,
         }
     }
 
@@ -209,6 +260,11 @@ impl AnyModel {
                 visibility_threshold: Some(m.dims.visibility_threshold),
                 support_grid: Some(m.dims.support_grid),
                 memory_size: Some(m.memory_sizes().0),
+            },
+            AnyModel::ZeroShot(_) => ModelDefaults {
+                visibility_threshold: None,
+                support_grid: None,
+                memory_size: None,
             },
         }
     }

@@ -26,6 +26,7 @@ pub use load::{LoadedCheckpoint, ResolvedCheckpoint, load_checkpoint, resolve_ch
 pub use method::{AnyModel, LoadOptions, Method, MethodChoice, ModelDefaults, PointTracker};
 pub use model::Model;
 pub use random_weights::random_weights;
+pub(crate) use timing::Stopwatch;
 pub use timing::{NUM_STAGES, STAGE_NAMES, Stage, StageTimes};
 pub use tracker::{
     EngineError, FrameInternals, FrameResult, TrackedPoint, Tracker, TrackerOptions,

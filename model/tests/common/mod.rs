@@ -20,7 +20,12 @@ pub struct G {
 
 /// Loads every tensor of a golden safetensors file.
 pub fn load(rel: &str) -> HashMap<String, G> {
-    let bytes = std::fs::read(golden_dir().join(rel)).expect("read golden file");
+    load_path(&golden_dir().join(rel))
+}
+
+/// Loads every tensor of the safetensors file at `path`.
+pub fn load_path(path: &std::path::Path) -> HashMap<String, G> {
+    let bytes = std::fs::read(path).expect("read golden file");
     let st = safetensors::SafeTensors::deserialize(&bytes).expect("parse golden file");
     let mut m = HashMap::new();
     for (name, v) in st.tensors() {
