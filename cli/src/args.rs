@@ -3,8 +3,11 @@
 use crate::output::Format;
 use clap::{Args, Parser, Subcommand};
 use std::path::PathBuf;
+use trackon_model::engine::{LoadOptions, Method, MethodChoice};
+use trackon_model::zeroshot::BackboneName;
 
-/// Online point tracking with Track-On v1, on the CPU.
+/// Online point tracking with Track-On v1 (or zero-shot with a frozen
+/// foundation-model ViT: `--method zeroshot`), on the CPU.
 #[derive(Debug, Parser)]
 #[command(name = "trackon", version, about, propagate_version = true)]
 pub struct Cli {
@@ -29,12 +32,110 @@ pub enum Command {
     Eval(Box<crate::eval::EvalArgs>),
 }
 
+/// `--method`: which tracking method a checkpoint is run with.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, clap::ValueEnum)]
+pub enum MethodArg {
+    /// Recognised from the checkpoint: a bare timm ViT (or official DINOv2)
+    /// checkpoint, or `--backbone` / `--feature-size` given, runs zeroshot;
+    /// anything else Track-On v1.
+    #[default]
+    Auto,
+    /// Track-On v1.
+    Trackon,
+    /// Zero-shot foundation-model tracking over a timm ViT checkpoint
+    /// (cosine argmax of the query's start-frame feature; no visibility:
+    /// every point is reported visible).
+    Zeroshot,
+}
+
+impl MethodArg {
+    /// The loader's choice.
+    pub fn choice(self) -> MethodChoice {
+        match self {
+            MethodArg::Auto => MethodChoice::Auto,
+            MethodArg::Trackon => MethodChoice::Force(Method::TrackOn),
+            MethodArg::Zeroshot => MethodChoice::Force(Method::ZeroShot),
+        }
+    }
+}
+
+/// The method flags shared by `track`, `eval` and `bench`.
+#[derive(Clone, Debug, Args)]
+pub struct MethodArgs {
+    /// Tracking method. `zeroshot` runs a frozen ViT (DINOv2, DINO, MAE,
+    /// CLIP, DeiT-III; timm or official DINOv2 checkpoints) and predicts no
+    /// visibility: every point is reported visible.
+    #[arg(long, value_enum, default_value_t = MethodArg::Auto)]
+    pub method: MethodArg,
+    /// Zero-shot backbone family: auto (inferred from the checkpoint's keys
+    /// and shapes), dinov2_{s,b,l,g}_14, dinov2reg_{s,b,l,g}_14,
+    /// dino_{s,b}_{16,8}, mae_b_16, clip_b_16, deit3_b_16. Depth, width and
+    /// patch come from the checkpoint; a contradicting name is an error.
+    #[arg(long, value_name = "NAME", default_value = "auto", value_parser = parse_backbone)]
+    pub backbone: BackboneArg,
+    /// Zero-shot token grid WxH (a single N is NxN); the input is patch·W ×
+    /// patch·H [default: 32x32, the chapter's setting].
+    #[arg(long, value_name = "W[xH]", value_parser = parse_feature_size)]
+    pub feature_size: Option<(usize, usize)>,
+}
+
+/// A parsed `--backbone`: `None` is `auto`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct BackboneArg(pub Option<BackboneName>);
+
+fn parse_backbone(s: &str) -> Result<BackboneArg, String> {
+    if s.trim().eq_ignore_ascii_case("auto") {
+        return Ok(BackboneArg(None));
+    }
+    BackboneName::parse(s).map(|n| BackboneArg(Some(n)))
+}
+
+/// Parses `W` or `WxH` into `(W, H)`.
+pub fn parse_feature_size(s: &str) -> Result<(usize, usize), String> {
+    if s.contains(['x', 'X']) {
+        return parse_size(s);
+    }
+    match s.trim().parse::<usize>() {
+        Ok(n) if n > 0 => Ok((n, n)),
+        _ => Err(format!("`{s}` is not W or WxH with positive sides")),
+    }
+}
+
+impl MethodArgs {
+    /// Errors when zero-shot flags are given to another method, and the
+    /// method the checkpoint is loaded as.
+    pub fn check(&self) -> Result<MethodChoice, String> {
+        let zeroshot_flags = self.backbone.0.is_some() || self.feature_size.is_some();
+        if self.method == MethodArg::Trackon && zeroshot_flags {
+            return Err("--backbone and --feature-size belong to --method zeroshot".into());
+        }
+        Ok(if zeroshot_flags && self.method == MethodArg::Auto {
+            MethodChoice::Force(Method::ZeroShot)
+        } else {
+            self.method.choice()
+        })
+    }
+
+    /// Fills the method fields of `opts`.
+    pub fn apply(&self, opts: &mut LoadOptions) -> Result<(), String> {
+        opts.method = self.check()?;
+        opts.backbone = self.backbone.0;
+        if let Some((w, h)) = self.feature_size {
+            opts.feature_size = (h, w);
+        }
+        Ok(())
+    }
+}
+
 /// `trackon track`.
 #[derive(Debug, Args)]
 pub struct TrackArgs {
     /// Checkpoint: a `torch.save` file (.pt/.pth) or safetensors.
     #[arg(long, value_name = "FILE")]
     pub checkpoint: PathBuf,
+    /// Method, zero-shot backbone and feature grid.
+    #[command(flatten)]
+    pub method: MethodArgs,
     /// Configuration JSON (the layout of the golden `config.json`).
     #[arg(long, value_name = "FILE.json")]
     pub config: Option<PathBuf>,
@@ -66,7 +167,8 @@ pub struct TrackArgs {
     #[arg(long, value_name = "K")]
     pub memory_size: Option<usize>,
     /// Visibility threshold on sigmoid(logit) [default: the config file's,
-    /// else 0.8].
+    /// else 0.8]. Ignored by `--method zeroshot`: its points are always
+    /// visible.
     #[arg(long, value_name = "T")]
     pub visibility_threshold: Option<f32>,
     /// Side of the support grid of extra queries, 0 = off; changes results

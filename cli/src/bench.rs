@@ -18,14 +18,18 @@
 
 use crate::run::Failure;
 use std::path::PathBuf;
+use std::sync::Arc;
 use std::time::Instant;
 use trackon_kernels::Par;
 use trackon_kernels::alloc_count::allocations;
 use trackon_model::config::ModelConfig;
 use trackon_model::engine::{
-    Model, ModelDims, NUM_STAGES, STAGE_NAMES, Tracker, TrackerOptions, random_weights,
+    AnyModel, LoadOptions, Method, MethodChoice, Model, ModelDims, NUM_STAGES, PointTracker,
+    STAGE_NAMES, Tracker, TrackerOptions, random_weights,
 };
 use trackon_model::layers::{Precision, with_weight_precision};
+use trackon_model::zeroshot::random::random_vit_weights;
+use trackon_model::zeroshot::{BackboneName, ZeroShotModel, ZeroShotTracker};
 
 /// Options of `trackon bench`.
 #[derive(clap::Args, Debug)]
@@ -69,6 +73,44 @@ pub struct BenchArgs {
     /// Print JSON instead of a table.
     #[arg(long)]
     pub json: bool,
+    /// Method, zero-shot backbone and feature grid. `--method zeroshot`
+    /// without `--checkpoint` runs seeded random weights of the named
+    /// backbone at its public size (S 384×12, B 768×12, L 1024×24, G
+    /// 1536×40) [default backbone: dinov2_b_14].
+    #[command(flatten)]
+    pub method: crate::args::MethodArgs,
+}
+
+/// The benchmarked model.
+enum Loaded {
+    TrackOn(Model),
+    ZeroShot(Arc<ZeroShotModel>),
+}
+
+/// Builds the zero-shot model of `a`: the checkpoint's, or random weights
+/// of the named backbone at its public size.
+fn zeroshot_model(a: &BenchArgs) -> Result<Arc<ZeroShotModel>, Failure> {
+    let mut opts = LoadOptions::new(a.checkpoint.clone().unwrap_or_default());
+    opts.precision = a.precision;
+    a.method.apply(&mut opts).map_err(Failure::Usage)?;
+    if a.checkpoint.is_some() {
+        let m = AnyModel::load(&opts).map_err(Failure::Input)?;
+        crate::run::report_model(&m);
+        return match m {
+            AnyModel::ZeroShot(z) => Ok(z),
+            _ => Err(Failure::Input("not a zero-shot checkpoint".into())),
+        };
+    }
+    let name = match opts.backbone {
+        Some(n) => n,
+        None => BackboneName::parse("dinov2_b_14").map_err(Failure::Usage)?,
+    };
+    let mut w = random_vit_weights(&name, a.seed);
+    with_weight_precision(a.precision, || {
+        ZeroShotModel::new(&mut w, Some(name), opts.feature_size)
+    })
+    .map(Arc::new)
+    .map_err(Failure::Input)
 }
 
 /// `f32` / `f16`.
@@ -173,33 +215,43 @@ pub fn bench(a: BenchArgs) -> Result<(), Failure> {
     crate::run::setup_threads(Some(a.threads))?;
     let par = Par::Rayon(a.threads);
 
+    let zeroshot =
+        a.method.check().map_err(Failure::Usage)? == MethodChoice::Force(Method::ZeroShot);
     let t_load = Instant::now();
-    let model = with_weight_precision(a.precision, || -> Result<Model, Failure> {
-        match &a.checkpoint {
-            Some(p) => {
-                Model::load(p, a.config.as_deref(), Some(a.memory_size)).map_err(Failure::Input)
-            }
-            None => {
-                let cfg = match &a.config {
-                    Some(p) => {
-                        ModelConfig::from_json_file(p).map_err(|e| Failure::Input(e.to_string()))?
+    let loaded = if zeroshot {
+        Loaded::ZeroShot(zeroshot_model(&a)?)
+    } else {
+        Loaded::TrackOn(with_weight_precision(
+            a.precision,
+            || -> Result<Model, Failure> {
+                match &a.checkpoint {
+                    Some(p) => Model::load(p, a.config.as_deref(), Some(a.memory_size))
+                        .map_err(Failure::Input),
+                    None => {
+                        let cfg = match &a.config {
+                            Some(p) => ModelConfig::from_json_file(p)
+                                .map_err(|e| Failure::Input(e.to_string()))?,
+                            None => ModelConfig::default(),
+                        };
+                        let dims = ModelDims::from_config(&cfg)
+                            .map_err(|e| Failure::Input(e.to_string()))?
+                            .with_memory_size(a.memory_size);
+                        let w = random_weights(&cfg, a.seed);
+                        Model::new(&w, dims).map_err(|e| Failure::Input(e.to_string()))
                     }
-                    None => ModelConfig::default(),
-                };
-                let dims = ModelDims::from_config(&cfg)
-                    .map_err(|e| Failure::Input(e.to_string()))?
-                    .with_memory_size(a.memory_size);
-                let w = random_weights(&cfg, a.seed);
-                Model::new(&w, dims).map_err(|e| Failure::Input(e.to_string()))
-            }
-        }
-    })?;
+                }
+            },
+        )?)
+    };
     let load_seconds = t_load.elapsed().as_secs_f64();
     let load_peak = proc_status_mib("VmHWM:");
     reset_peak_rss();
     let rss_model = proc_status_mib("VmRSS:");
 
-    let (hin, win) = model.dims.input_hw();
+    let (hin, win) = match &loaded {
+        Loaded::TrackOn(m) => m.dims.input_hw(),
+        Loaded::ZeroShot(m) => m.input_hw(),
+    };
     let (w, h) = match &a.size {
         Some(s) => {
             let (x, y) = s
@@ -220,27 +272,45 @@ pub fn bench(a: BenchArgs) -> Result<(), Failure> {
         memory_size: None,
         par,
     };
-    let mut tracker = Tracker::new(&model, opts);
     let mut rng = Lcg(a.seed ^ 0xB37C);
-    for _ in 0..a.queries {
-        let (x, y) = (rng.next() * w as f32, rng.next() * h as f32);
-        tracker
-            .add_query(0, x, y)
-            .map_err(|e| Failure::Input(e.to_string()))?;
-    }
+    let queries: Vec<(f32, f32)> = (0..a.queries)
+        .map(|_| (rng.next() * w as f32, rng.next() * h as f32))
+        .collect();
     let total_frames = 1 + a.warmup + a.frames;
     let frames: Vec<Vec<u8>> = (0..total_frames.min(4))
         .map(|t| frame(w, h, t, &mut rng))
         .collect();
     let fr = |t: usize| &frames[t % frames.len()];
+    let start = |tr: &mut dyn PointTracker| -> Result<f64, Failure> {
+        for &(x, y) in &queries {
+            tr.add_query(0, x, y)
+                .map_err(|e| Failure::Input(e.to_string()))?;
+        }
+        tr.step(fr(0), w, h)
+            .map_err(|e| Failure::Input(e.to_string()))?;
+        Ok(tr.stage_times().total_seconds())
+    };
 
-    tracker
-        .step(fr(0), w, h)
-        .map_err(|e| Failure::Input(e.to_string()))?;
-    let first_frame = tracker.stage_times().total_seconds();
-    if !a.no_prefill {
-        tracker.prefill_memory_for_benchmark(a.seed);
-    }
+    // Frame 0 (and, for Track-On, the memory pre-fill) on the concrete
+    // tracker; the measured frames through the common interface.
+    let mut trackon_tracker;
+    let mut zeroshot_tracker;
+    let (tracker, first_frame, n_active): (&mut dyn PointTracker, f64, usize) = match &loaded {
+        Loaded::TrackOn(model) => {
+            trackon_tracker = Tracker::new(model, opts);
+            let first = start(&mut trackon_tracker)?;
+            if !a.no_prefill {
+                trackon_tracker.prefill_memory_for_benchmark(a.seed);
+            }
+            let n = trackon_tracker.num_active();
+            (&mut trackon_tracker, first, n)
+        }
+        Loaded::ZeroShot(model) => {
+            zeroshot_tracker = ZeroShotTracker::new(Arc::clone(model), par);
+            let first = start(&mut zeroshot_tracker)?;
+            (&mut zeroshot_tracker, first, a.queries)
+        }
+    };
     for t in 1..=a.warmup {
         tracker
             .step(fr(t), w, h)
@@ -278,7 +348,6 @@ pub fn bench(a: BenchArgs) -> Result<(), Failure> {
     let med = median(&frame_s);
     let gflop: f64 = stage_f.iter().sum::<u64>() as f64 * 1e-9;
     let peak = proc_status_mib("VmHWM:");
-    let n_active = tracker.num_active();
     let precision = match a.precision {
         Precision::F32 => "f32",
         Precision::F16 => "f16",
@@ -307,6 +376,11 @@ pub fn bench(a: BenchArgs) -> Result<(), Failure> {
             })
             .collect();
         let doc = serde_json::json!({
+            "method": if zeroshot { "zeroshot" } else { "trackon" },
+            "backbone": match &loaded {
+                Loaded::ZeroShot(m) => Some(m.spec.name.clone()),
+                Loaded::TrackOn(_) => None,
+            },
             "weights": if a.checkpoint.is_some() { "checkpoint" } else { "random" },
             "precision": precision,
             "threads": a.threads,
@@ -336,6 +410,14 @@ pub fn bench(a: BenchArgs) -> Result<(), Failure> {
         });
         println!("{doc}");
     } else {
+        if let Loaded::ZeroShot(m) = &loaded {
+            println!(
+                "trackon bench: method zeroshot, backbone {}, feature grid {}x{} (input {win}x{hin})",
+                m.spec.describe(),
+                m.grid.w,
+                m.grid.h
+            );
+        }
         println!(
             "trackon bench: {} weights ({precision}), {} user + {} active queries, K = {}, {} thread(s), {}x{} frames, memory {}",
             if a.checkpoint.is_some() {

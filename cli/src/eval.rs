@@ -7,7 +7,7 @@ use std::io::{IsTerminal, Write};
 use std::path::PathBuf;
 use std::time::Instant;
 use trackon_kernels::Par;
-use trackon_model::engine::{AnyModel, LoadOptions, MethodChoice, TrackerOptions};
+use trackon_model::engine::{AnyModel, LoadOptions, TrackerOptions};
 use trackon_model::eval::{
     DatasetKind, Filter, QueryMode, TapVidMetrics, VideoReport, load_dataset, prepare_video,
     score_video, track_video,
@@ -20,6 +20,11 @@ pub struct EvalArgs {
     /// Checkpoint: a `torch.save` file (.pt/.pth) or safetensors.
     #[arg(long, value_name = "FILE")]
     pub checkpoint: PathBuf,
+    /// Method, zero-shot backbone and feature grid. For `zeroshot` the
+    /// reported figure is δavg (every point is predicted visible, so AJ and
+    /// OA say nothing about the method).
+    #[command(flatten)]
+    pub method: crate::args::MethodArgs,
     /// TAP-Vid pickle (`tapvid_davis.pkl`, ...), or a directory of the
     /// split Kinetics (`*_of_0010.pkl`) or RoboTAP (`robotap_split*.pkl`)
     /// files.
@@ -121,7 +126,28 @@ fn percent(x: f64) -> String {
     }
 }
 
-fn video_line(r: &VideoReport) -> String {
+/// What the table says after a metric that is meaningless for a method
+/// that predicts no visibility (everything is predicted visible).
+const MEANINGLESS: &str = "  (meaningless here: every point predicted visible)";
+
+/// Whether `key` depends on the predicted visibility (AJ, Jaccard, OA).
+fn uses_visibility(key: &str) -> bool {
+    key.contains("jaccard") || key == "occlusion_accuracy"
+}
+
+fn video_line(r: &VideoReport, predicts_visibility: bool) -> String {
+    if !predicts_visibility {
+        return format!(
+            "{:<24} frames {:>4}  tracks {:>4}  queries {:>5}  d_avg {:>6}  (AJ {}, OA {}: meaningless, all predicted visible)",
+            r.name,
+            r.num_frames,
+            r.num_tracks,
+            r.num_queries,
+            percent(r.metrics.average_pts_within_thresh),
+            percent(r.metrics.average_jaccard),
+            percent(r.metrics.occlusion_accuracy)
+        );
+    }
     format!(
         "{:<24} frames {:>4}  tracks {:>4}  queries {:>5}  AJ {:>6}  d_avg {:>6}  OA {:>6}",
         r.name,
@@ -134,15 +160,27 @@ fn video_line(r: &VideoReport) -> String {
     )
 }
 
-/// The final table: every metric of the average, in percent.
-pub fn table(avg: &TapVidMetrics, n: usize) -> String {
+/// The final table: every metric of the average, in percent. Without
+/// visibility predictions δavg (`average_pts_within_thresh`) comes first
+/// and the visibility-dependent metrics are labelled meaningless.
+pub fn table(avg: &TapVidMetrics, n: usize, predicts_visibility: bool) -> String {
     let mut s = format!(
         "{:<28}{:>10}\n",
         format!("metric (mean of {n} videos)"),
         "%"
     );
-    for (k, v) in avg.entries() {
-        s.push_str(&format!("{k:<28}{:>10}\n", percent(v)));
+    let mut entries = avg.entries();
+    if !predicts_visibility {
+        // δavg first: the figure the zero-shot method is reported by.
+        entries.sort_by_key(|(k, _)| k != "average_pts_within_thresh");
+    }
+    for (k, v) in entries {
+        let note = if !predicts_visibility && uses_visibility(&k) {
+            MEANINGLESS
+        } else {
+            ""
+        };
+        s.push_str(&format!("{k:<28}{:>10}{note}\n", percent(v)));
     }
     s
 }
@@ -192,14 +230,13 @@ pub fn eval(a: EvalArgs) -> Result<(), Failure> {
             a.checkpoint.display()
         )));
     }
-    let model = AnyModel::load(&LoadOptions {
-        checkpoint: a.checkpoint.clone(),
-        config: a.config.clone(),
-        memory_size: Some(memory_size),
-        precision: Precision::F32,
-        method: MethodChoice::Auto,
-    })
-    .map_err(Failure::Input)?;
+    let mut load = LoadOptions::new(a.checkpoint.clone());
+    load.config = a.config.clone();
+    load.memory_size = Some(memory_size);
+    load.precision = Precision::F32;
+    a.method.apply(&mut load).map_err(Failure::Usage)?;
+    let model = AnyModel::load(&load).map_err(Failure::Input)?;
+    crate::run::report_model(&model);
     let support_grid = a
         .support_grid
         .or(model.defaults().support_grid)
@@ -229,19 +266,36 @@ pub fn eval(a: EvalArgs) -> Result<(), Failure> {
             Failure::Input(format!("writing output: {e}"))
         }
     };
-    writeln!(
-        out,
-        "trackon eval: {} ({}), {} videos, query mode {}, K={}, τ={}, support grid {}, resize {}",
-        a.dataset.display(),
-        kind,
-        videos.len(),
-        settings.query_mode,
-        memory_size,
-        visibility_threshold,
-        support_grid,
-        settings.resize_filter.name()
-    )
-    .map_err(io)?;
+    let with_visibility = model.method().predicts_visibility();
+    if let Some(z) = model.as_zeroshot() {
+        writeln!(
+            out,
+            "trackon eval: {} ({}), {} videos, query mode {}, method zeroshot, backbone {}, feature grid {}x{}, resize {}",
+            a.dataset.display(),
+            kind,
+            videos.len(),
+            settings.query_mode,
+            z.spec.name,
+            z.grid.w,
+            z.grid.h,
+            settings.resize_filter.name()
+        )
+        .map_err(io)?;
+    } else {
+        writeln!(
+            out,
+            "trackon eval: {} ({}), {} videos, query mode {}, K={}, τ={}, support grid {}, resize {}",
+            a.dataset.display(),
+            kind,
+            videos.len(),
+            settings.query_mode,
+            memory_size,
+            visibility_threshold,
+            support_grid,
+            settings.resize_filter.name()
+        )
+        .map_err(io)?;
+    }
     let progress = !a.no_progress && std::io::stderr().is_terminal();
     let start = Instant::now();
     let mut reports: Vec<VideoReport> = Vec::new();
@@ -279,7 +333,7 @@ pub fn eval(a: EvalArgs) -> Result<(), Failure> {
         }
         let report =
             score_video(&prepared, &pred, settings.query_mode).map_err(|e| what(e.to_string()))?;
-        writeln!(out, "{}", video_line(&report)).map_err(io)?;
+        writeln!(out, "{}", video_line(&report, with_visibility)).map_err(io)?;
         if a.json.is_some() {
             let mut j = report.to_json();
             if a.with_predictions {
@@ -305,7 +359,7 @@ pub fn eval(a: EvalArgs) -> Result<(), Failure> {
     let avg = TapVidMetrics::mean(&metrics).expect("at least one video");
     let secs = start.elapsed().as_secs_f64();
     writeln!(out).map_err(io)?;
-    write!(out, "{}", table(&avg, reports.len())).map_err(io)?;
+    write!(out, "{}", table(&avg, reports.len(), with_visibility)).map_err(io)?;
     out.flush().map_err(io)?;
     eprintln!("trackon eval: {} videos in {:.1} s", reports.len(), secs);
 
@@ -323,6 +377,9 @@ pub fn eval(a: EvalArgs) -> Result<(), Failure> {
                 "resize_filter": settings.resize_filter.name(),
                 "eval_size": trackon_model::eval::protocol::EVAL_SIZE,
             },
+            "method": model.method().name(),
+            "backbone": model.as_zeroshot().map(|z| z.spec.name.clone()),
+            "feature_size": model.as_zeroshot().map(|z| [z.grid.w, z.grid.h]),
             "num_videos": reports.len(),
             "videos": json_videos,
             "average": avg.to_json(),

@@ -11,7 +11,7 @@ use trackon_kernels::Par;
 use trackon_model::checkpoint::safetensors::{StoreDtype as SafeStore, write_file};
 use trackon_model::config::summary::summarize;
 use trackon_model::config::{ModelConfig, layout};
-use trackon_model::engine::{AnyModel, LoadOptions, MethodChoice, TrackerOptions, load_checkpoint};
+use trackon_model::engine::{AnyModel, LoadOptions, TrackerOptions, load_checkpoint};
 
 /// How a command failed.
 #[derive(Debug)]
@@ -64,6 +64,20 @@ fn scratch_budget_from_env() -> Result<(), Failure> {
     };
     trackon_kernels::scratch::set_idle_budget(bytes);
     Ok(())
+}
+
+/// Says on stderr what a zero-shot model was loaded as (the family chosen
+/// or checked, the sizes read from the checkpoint, the token grid).
+pub fn report_model(model: &AnyModel) {
+    if let Some(z) = model.as_zeroshot() {
+        let (h, w) = z.input_hw();
+        eprintln!(
+            "trackon: zero-shot backbone {}; feature grid {}x{} (input {w}x{h}); every point is reported visible",
+            z.spec.describe(),
+            z.grid.w,
+            z.grid.h
+        );
+    }
 }
 
 /// Validates a visibility threshold on `sigmoid(logit)`: finite, in `[0, 1]`.
@@ -151,15 +165,14 @@ fn track(a: TrackArgs) -> Result<(), Failure> {
     if a.memory_size == Some(0) {
         return Err(Failure::Usage("--memory-size needs K ≥ 1".into()));
     }
-    let model = AnyModel::load(&LoadOptions {
-        checkpoint: a.checkpoint.clone(),
-        config: a.config.clone(),
-        // Precedence: the flag, then the configuration, then the default (48).
-        memory_size: a.memory_size,
-        precision: a.precision,
-        method: MethodChoice::Auto,
-    })
-    .map_err(Failure::Input)?;
+    let mut load = LoadOptions::new(a.checkpoint.clone());
+    load.config = a.config.clone();
+    // Precedence: the flag, then the configuration, then the default (48).
+    load.memory_size = a.memory_size;
+    load.precision = a.precision;
+    a.method.apply(&mut load).map_err(Failure::Usage)?;
+    let model = AnyModel::load(&load).map_err(Failure::Input)?;
+    report_model(&model);
     let support_grid = a
         .support_grid
         .or(model.defaults().support_grid)
