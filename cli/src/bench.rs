@@ -83,7 +83,7 @@ pub struct BenchArgs {
 
 /// The benchmarked model.
 enum Loaded {
-    TrackOn(Model),
+    TrackOn(Box<Model>),
     ZeroShot(Arc<ZeroShotModel>),
 }
 
@@ -221,7 +221,7 @@ pub fn bench(a: BenchArgs) -> Result<(), Failure> {
     let loaded = if zeroshot {
         Loaded::ZeroShot(zeroshot_model(&a)?)
     } else {
-        Loaded::TrackOn(with_weight_precision(
+        Loaded::TrackOn(Box::new(with_weight_precision(
             a.precision,
             || -> Result<Model, Failure> {
                 match &a.checkpoint {
@@ -241,7 +241,7 @@ pub fn bench(a: BenchArgs) -> Result<(), Failure> {
                     }
                 }
             },
-        )?)
+        )?))
     };
     let load_seconds = t_load.elapsed().as_secs_f64();
     let load_peak = proc_status_mib("VmHWM:");
