@@ -29,12 +29,44 @@ pub enum Command {
     Eval(Box<crate::eval::EvalArgs>),
 }
 
+/// `--method`: which tracking method a checkpoint is loaded as.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, clap::ValueEnum)]
+pub enum MethodArg {
+    /// Recognised from the checkpoint's tensors (said on stderr).
+    #[default]
+    Auto,
+    /// Track-On v1.
+    Trackon,
+    /// Track-On2 / Track-On-R.
+    Trackon2,
+}
+
+impl From<MethodArg> for trackon_model::engine::MethodChoice {
+    fn from(m: MethodArg) -> Self {
+        use trackon_model::engine::{Method, MethodChoice};
+        match m {
+            MethodArg::Auto => MethodChoice::Auto,
+            MethodArg::Trackon => MethodChoice::Force(Method::TrackOn),
+            MethodArg::Trackon2 => MethodChoice::Force(Method::TrackOn2),
+        }
+    }
+}
+
 /// `trackon track`.
 #[derive(Debug, Args)]
 pub struct TrackArgs {
-    /// Checkpoint: a `torch.save` file (.pt/.pth) or safetensors.
+    /// Checkpoint: a `torch.save` file (.pt/.pth) or safetensors (Track-On
+    /// v1, or Track-On2 / Track-On-R with --backbone-weights).
     #[arg(long, value_name = "FILE")]
     pub checkpoint: PathBuf,
+    /// The tracking method (auto: recognised from the checkpoint).
+    #[arg(long, value_enum, default_value_t = MethodArg::Auto)]
+    pub method: MethodArg,
+    /// Track-On2 / Track-On-R: the DINOv3 weights their checkpoints leave
+    /// out, the Hugging Face folder facebook/dinov3-vits16plus-pretrain-lvd1689m
+    /// (config.json + model.safetensors) or its model.safetensors alone.
+    #[arg(long, value_name = "DIR")]
+    pub backbone_weights: Option<PathBuf>,
     /// Configuration JSON (the layout of the golden `config.json`).
     #[arg(long, value_name = "FILE.json")]
     pub config: Option<PathBuf>,
@@ -62,7 +94,7 @@ pub struct TrackArgs {
     #[arg(long, value_name = "N")]
     pub grid: Option<usize>,
     /// Memory slots at inference, temporal embeddings interpolated
-    /// [default: the config file's, else 48].
+    /// [default: the config file's, else 48; Track-On2: 72].
     #[arg(long, value_name = "K")]
     pub memory_size: Option<usize>,
     /// Visibility threshold on sigmoid(logit) [default: the config file's,

@@ -7,7 +7,7 @@ use std::io::{IsTerminal, Write};
 use std::path::PathBuf;
 use std::time::Instant;
 use trackon_kernels::Par;
-use trackon_model::engine::{AnyModel, LoadOptions, MethodChoice, TrackerOptions};
+use trackon_model::engine::{AnyModel, LoadOptions, TrackerOptions};
 use trackon_model::eval::{
     DatasetKind, Filter, QueryMode, TapVidMetrics, VideoReport, load_dataset, prepare_video,
     score_video, track_video,
@@ -17,9 +17,17 @@ use trackon_model::layers::linear::Precision;
 /// `trackon eval`.
 #[derive(clap::Args, Debug)]
 pub struct EvalArgs {
-    /// Checkpoint: a `torch.save` file (.pt/.pth) or safetensors.
+    /// Checkpoint: a `torch.save` file (.pt/.pth) or safetensors (Track-On
+    /// v1, or Track-On2 / Track-On-R with --backbone-weights).
     #[arg(long, value_name = "FILE")]
     pub checkpoint: PathBuf,
+    /// The tracking method (auto: recognised from the checkpoint).
+    #[arg(long, value_enum, default_value_t = crate::args::MethodArg::Auto)]
+    pub method: crate::args::MethodArg,
+    /// Track-On2 / Track-On-R: the DINOv3 weights (the Hugging Face folder
+    /// facebook/dinov3-vits16plus-pretrain-lvd1689m, or its model.safetensors).
+    #[arg(long, value_name = "DIR")]
+    pub backbone_weights: Option<PathBuf>,
     /// TAP-Vid pickle (`tapvid_davis.pkl`, ...), or a directory of the
     /// split Kinetics (`*_of_0010.pkl`) or RoboTAP (`robotap_split*.pkl`)
     /// files.
@@ -36,7 +44,7 @@ pub struct EvalArgs {
     #[arg(long, value_name = "MODE", default_value = "first", value_parser = parse_mode)]
     pub query_mode: QueryMode,
     /// Memory slots at inference [default: the kind's preset: 48 DAVIS and
-    /// RoboTAP, 96 Kinetics, 80 RGB-Stacking].
+    /// RoboTAP, 96 Kinetics, 80 RGB-Stacking; Track-On2: its M_i, 72].
     #[arg(long, value_name = "K")]
     pub memory_size: Option<usize>,
     /// Visibility threshold on sigmoid(logit) [default: the kind's preset:
@@ -158,7 +166,7 @@ pub fn eval(a: EvalArgs) -> Result<(), Failure> {
         .or_else(|| DatasetKind::from_path(&a.dataset))
         .unwrap_or(DatasetKind::Davis);
     let preset = kind.preset();
-    let memory_size = a.memory_size.unwrap_or(preset.memory_size);
+    let mut memory_size = a.memory_size.unwrap_or(preset.memory_size);
     if memory_size == 0 {
         return Err(Failure::Usage("--memory-size needs K ≥ 1".into()));
     }
@@ -195,11 +203,23 @@ pub fn eval(a: EvalArgs) -> Result<(), Failure> {
     let model = AnyModel::load(&LoadOptions {
         checkpoint: a.checkpoint.clone(),
         config: a.config.clone(),
-        memory_size: Some(memory_size),
+        // The flag, else the model's own: v1 then takes the kind's preset
+        // per tracker (below), Track-On2 its official `M_i` (72).
+        memory_size: a.memory_size,
         precision: Precision::F32,
-        method: MethodChoice::Auto,
+        method: a.method.into(),
+        backbone_weights: a.backbone_weights.clone(),
     })
     .map_err(Failure::Input)?;
+    eprintln!("trackon eval: method {}", model.method());
+    let tracker_memory = match (a.memory_size, model.as_trackon2()) {
+        (None, Some(m2)) => {
+            memory_size = m2.cfg.m_i;
+            None
+        }
+        (None, None) => std::num::NonZeroUsize::new(memory_size),
+        (Some(_), _) => None,
+    };
     let support_grid = a
         .support_grid
         .or(model.defaults().support_grid)
@@ -215,8 +235,8 @@ pub fn eval(a: EvalArgs) -> Result<(), Failure> {
     let opts = TrackerOptions {
         visibility_threshold: Some(visibility_threshold),
         support_grid: Some(support_grid),
-        // The memory size was applied when the model was built.
-        memory_size: None,
+        // A given --memory-size was applied when the model was built.
+        memory_size: tracker_memory,
         par: Par::Rayon(threads),
     };
 

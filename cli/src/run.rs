@@ -11,7 +11,7 @@ use trackon_kernels::Par;
 use trackon_model::checkpoint::safetensors::{StoreDtype as SafeStore, write_file};
 use trackon_model::config::summary::summarize;
 use trackon_model::config::{ModelConfig, layout};
-use trackon_model::engine::{AnyModel, LoadOptions, MethodChoice, TrackerOptions, load_checkpoint};
+use trackon_model::engine::{AnyModel, LoadOptions, TrackerOptions, load_checkpoint};
 
 /// How a command failed.
 #[derive(Debug)]
@@ -157,9 +157,11 @@ fn track(a: TrackArgs) -> Result<(), Failure> {
         // Precedence: the flag, then the configuration, then the default (48).
         memory_size: a.memory_size,
         precision: a.precision,
-        method: MethodChoice::Auto,
+        method: a.method.into(),
+        backbone_weights: a.backbone_weights.clone(),
     })
     .map_err(Failure::Input)?;
+    eprintln!("trackon: method {}", model.method());
     let support_grid = a
         .support_grid
         .or(model.defaults().support_grid)

@@ -77,3 +77,46 @@ pub fn l2_normalize_rows(x: &mut [f32], d: usize, eps: f32) {
         }
     }
 }
+
+/// GroupNorm on a `(C, HW)` map, in place (PyTorch `nn.GroupNorm`):
+/// per group of `C / groups` channels, `(x − mean)/sqrt(var + eps)` with
+/// the biased variance over the group's `C/groups · HW` values (accumulated
+/// in f64), then `·gamma[c] + beta[c]`.
+///
+/// # Panics
+/// If `c` is not a multiple of `groups` or the slices are short.
+pub fn group_norm_chw(
+    x: &mut [f32],
+    c: usize,
+    groups: usize,
+    gamma: &[f32],
+    beta: &[f32],
+    eps: f32,
+) {
+    assert!(
+        groups > 0 && c % groups == 0 && gamma.len() >= c && beta.len() >= c,
+        "group_norm_chw: shapes"
+    );
+    let hw = x.len() / c;
+    let cg = c / groups;
+    for g in 0..groups {
+        let block = &mut x[g * cg * hw..(g + 1) * cg * hw];
+        let n = block.len() as f64;
+        let mean = block.iter().map(|&v| v as f64).sum::<f64>() / n;
+        let var = block
+            .iter()
+            .map(|&v| {
+                let d = v as f64 - mean;
+                d * d
+            })
+            .sum::<f64>()
+            / n;
+        let inv = 1.0 / (var + eps as f64).sqrt();
+        for (k, ch) in block.chunks_exact_mut(hw).enumerate() {
+            let (w, b) = (gamma[g * cg + k], beta[g * cg + k]);
+            for v in ch {
+                *v = ((*v as f64 - mean) * inv) as f32 * w + b;
+            }
+        }
+    }
+}

@@ -104,3 +104,35 @@ pub fn resize_bicubic(
 pub fn interp_linear_1d_ac(x: &[f32], c: usize, n: usize, m: usize, out: &mut [f32]) {
     resize_bilinear(x, c, 1, n, 1, m, true, out);
 }
+
+/// Nearest-neighbour resize of `x (c, h, w)` to `out (c, ho, wo)` (PyTorch
+/// `F.interpolate(mode="nearest")` with a `size`): source index
+/// `min(⌊d · in/out⌋, in − 1)`, the scale computed in f32.
+///
+/// # Panics
+/// If the slices are short.
+#[allow(clippy::too_many_arguments)]
+pub fn resize_nearest(
+    x: &[f32],
+    c: usize,
+    h: usize,
+    w: usize,
+    ho: usize,
+    wo: usize,
+    out: &mut [f32],
+) {
+    assert!(
+        x.len() >= c * h * w && out.len() >= c * ho * wo,
+        "resize_nearest: shapes"
+    );
+    let (sh, sw) = (h as f32 / ho as f32, w as f32 / wo as f32);
+    let src = |scale: f32, d: usize, n: usize| ((scale * d as f32) as usize).min(n - 1);
+    for ch in 0..c {
+        for y in 0..ho {
+            let sy = src(sh, y, h);
+            for xo in 0..wo {
+                out[(ch * ho + y) * wo + xo] = x[(ch * h + sy) * w + src(sw, xo, w)];
+            }
+        }
+    }
+}

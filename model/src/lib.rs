@@ -7,6 +7,7 @@ pub mod engine;
 pub mod eval;
 pub mod layers;
 pub mod tracker;
+pub mod trackon2;
 pub mod weights;
 
 pub use weights::{Tensor, WeightError, Weights};

@@ -158,22 +158,38 @@ impl Extractor {
 /// The running state of the adapter between interaction blocks.
 #[derive(Clone, Debug, PartialEq)]
 pub struct AdapterState {
-    /// `(Hv·Wv, C)` ViT tokens (class token removed).
+    /// `(Hv·Wv, C)` ViT tokens (prefix tokens removed).
     pub x: Buf<f32>,
     /// `(Nc, C)` adapter tokens c2 | c3 | c4.
     pub c: Buf<f32>,
-    /// `(C)` class token.
+    /// `(n_prefix, C)` prefix tokens the ViT blocks see before the patches:
+    /// the class token (Track-On v1, DINOv2), or the class token then the
+    /// register tokens (Track-On2, DINOv3).
     pub cls: Buf<f32>,
 }
 
+/// A ViT layer the interaction blocks run over `(n, C)` tokens, prefix
+/// tokens first: DINOv2's [`VitBlock`] (v1) or DINOv3's layer (Track-On2,
+/// [`crate::trackon2::dinov3::Dinov3Layer`]).
+pub trait TokenLayer: Clone + std::fmt::Debug + Send + Sync {
+    /// Updates `x (n, C)` in place.
+    fn forward(&self, x: &mut [f32], n: usize, par: Par);
+}
+
+impl TokenLayer for VitBlock {
+    fn forward(&self, x: &mut [f32], n: usize, par: Par) {
+        VitBlock::forward(self, x, n, par);
+    }
+}
+
 /// One `InteractionBlockWithCls`: injector, the ViT block range with the
-/// class token prepended, extractor, and any extra extractors.
+/// prefix tokens prepended, extractor, and any extra extractors.
 #[derive(Clone, Debug)]
-pub struct InteractionBlock {
+pub struct InteractionBlock<B: TokenLayer = VitBlock> {
     /// Adapter → ViT.
     pub injector: Injector,
-    /// The ViT blocks this interaction runs.
-    pub blocks: Vec<VitBlock>,
+    /// The ViT blocks this interaction runs (possibly none).
+    pub blocks: Vec<B>,
     /// ViT → adapter.
     pub extractor: Extractor,
     /// Further extractors (the last block only).
@@ -198,7 +214,13 @@ pub struct AdapterGeometry {
 impl AdapterGeometry {
     /// Grids and reference points for `dims`.
     pub fn new(dims: &BackboneDims) -> Self {
-        let vit = dims.vit_grid();
+        Self::with_vit_grid(dims, dims.vit_grid())
+    }
+
+    /// Geometry with the ViT on its own grid `vit` (Track-On2 feeds the ViT
+    /// an upscaled frame: `deform_inputs(vit_size, adapter_size)` of
+    /// `dinov3_adapter_modules.py`).
+    pub fn with_vit_grid(dims: &BackboneDims, vit: Grid) -> Self {
         let c_grids = dims.c_grids();
         Self {
             vit_refs: reference_points(&[vit]),
@@ -226,11 +248,26 @@ impl InteractionBlock {
         extra: usize,
         dims: &BackboneDims,
     ) -> Result<Self, WeightError> {
+        let blocks = (range[0]..=range[1])
+            .map(|b| VitBlock::new(w, &format!("{vit_prefix}.blocks.{b}"), dims))
+            .collect::<Result<_, _>>()?;
+        Self::with_blocks(w, prefix, blocks, extra, dims)
+    }
+}
+
+impl<B: TokenLayer> InteractionBlock<B> {
+    /// Loads `{prefix}.injector`, `{prefix}.extractor` and `extra` extractors
+    /// `{prefix}.extra_extractors.{k}` around the given ViT `blocks`.
+    pub fn with_blocks(
+        w: &Weights,
+        prefix: &str,
+        blocks: Vec<B>,
+        extra: usize,
+        dims: &BackboneDims,
+    ) -> Result<Self, WeightError> {
         Ok(Self {
             injector: Injector::new(w, &format!("{prefix}.injector"), dims)?,
-            blocks: (range[0]..=range[1])
-                .map(|b| VitBlock::new(w, &format!("{vit_prefix}.blocks.{b}"), dims))
-                .collect::<Result<_, _>>()?,
+            blocks,
             extractor: Extractor::new(w, &format!("{prefix}.extractor"), dims)?,
             extra_extractors: (0..extra)
                 .map(|k| Extractor::new(w, &format!("{prefix}.extra_extractors.{k}"), dims))
@@ -240,22 +277,23 @@ impl InteractionBlock {
 
     /// Runs the block on `s` in place.
     pub fn forward(&self, s: &mut AdapterState, geo: &AdapterGeometry, par: Par) {
-        let cdim = s.cls.len();
+        let cdim = self.injector.gamma.len();
+        let n_prefix = s.cls.len();
         let prof = super::profile_on();
         let t0 = std::time::Instant::now();
         self.injector
             .forward(&mut s.x, &s.c, &geo.vit_refs, &geo.c_levels, par);
         let t1 = std::time::Instant::now();
-        // (1 + Hv·Wv, C) class token first
-        let n = 1 + s.x.len() / cdim;
+        // (n_prefix + Hv·Wv, C) prefix tokens first
+        let n = (n_prefix + s.x.len()) / cdim;
         let mut t = Buf::with_capacity(n * cdim);
         t.extend_from_slice(&s.cls);
         t.extend_from_slice(&s.x);
         for b in &self.blocks {
             b.forward(&mut t, n, par);
         }
-        s.cls.copy_from_slice(&t[..cdim]);
-        s.x.copy_from_slice(&t[cdim..]);
+        s.cls.copy_from_slice(&t[..n_prefix]);
+        s.x.copy_from_slice(&t[n_prefix..]);
         let t2 = std::time::Instant::now();
         for e in std::iter::once(&self.extractor).chain(&self.extra_extractors) {
             e.forward(

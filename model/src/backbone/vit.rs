@@ -27,16 +27,35 @@ pub struct PatchEmbed {
 impl PatchEmbed {
     /// Loads `{prefix}.proj.weight (C, 3, p, p)` and `{prefix}.proj.bias (C)`.
     pub fn new(w: &Weights, prefix: &str, dims: &BackboneDims) -> Result<Self, WeightError> {
-        let (c, p) = (dims.embed_dim, dims.patch);
-        let weight = w
-            .get(&format!("{prefix}.proj.weight"), &[c, 3, p, p])?
-            .to_vec();
-        let bias = w.get(&format!("{prefix}.proj.bias"), &[c])?.to_vec();
+        let conv = format!("{prefix}.proj");
+        Self::from_conv(
+            w,
+            &conv,
+            dims.embed_dim,
+            dims.patch,
+            dims.vit_grid(),
+            dims.input_hw,
+        )
+    }
+
+    /// Loads the patch convolution `{conv}.weight (C, 3, p, p)` /
+    /// `{conv}.bias (C)` for a frame of `input_hw` resized (bilinear) to
+    /// `grid·p` before patching.
+    pub fn from_conv(
+        w: &Weights,
+        conv: &str,
+        c: usize,
+        p: usize,
+        grid: Grid,
+        input_hw: (usize, usize),
+    ) -> Result<Self, WeightError> {
+        let weight = w.get(&format!("{conv}.weight"), &[c, 3, p, p])?.to_vec();
+        let bias = w.get(&format!("{conv}.bias"), &[c])?.to_vec();
         Ok(Self {
             proj: Linear::from_parts(weight, Some(bias), 3 * p * p, c),
             patch: p,
-            grid: dims.vit_grid(),
-            input_hw: dims.input_hw,
+            grid,
+            input_hw,
         })
     }
 

@@ -71,18 +71,32 @@ pub fn resolve_checkpoint(
     path: &Path,
     config_json: Option<&Path>,
 ) -> Result<ResolvedCheckpoint, String> {
-    let json = match config_json {
-        Some(p) => {
-            let text =
-                std::fs::read_to_string(p).map_err(|e| format!("config {}: {e}", p.display()))?;
-            Some(
-                serde_json::from_str::<serde_json::Value>(&text)
-                    .map_err(|e| format!("config {}: {e}", p.display()))?,
-            )
-        }
-        None => None,
-    };
+    let json = config_json.map(read_config_json).transpose()?;
     let checkpoint = load_checkpoint(path).map_err(|e| format!("checkpoint {e}"))?;
+    resolve_loaded_json(checkpoint, path, json)
+}
+
+/// Reads a configuration JSON file; the error names the file.
+pub fn read_config_json(p: &Path) -> Result<serde_json::Value, String> {
+    let text = std::fs::read_to_string(p).map_err(|e| format!("config {}: {e}", p.display()))?;
+    serde_json::from_str(&text).map_err(|e| format!("config {}: {e}", p.display()))
+}
+
+/// [`resolve_checkpoint`] of a checkpoint already read from `path`.
+pub fn resolve_loaded(
+    checkpoint: LoadedCheckpoint,
+    path: &Path,
+    config_json: Option<&Path>,
+) -> Result<ResolvedCheckpoint, String> {
+    let json = config_json.map(read_config_json).transpose()?;
+    resolve_loaded_json(checkpoint, path, json)
+}
+
+fn resolve_loaded_json(
+    checkpoint: LoadedCheckpoint,
+    path: &Path,
+    json: Option<serde_json::Value>,
+) -> Result<ResolvedCheckpoint, String> {
     let config = ModelConfig::resolve(
         checkpoint.args.as_ref(),
         Some(&checkpoint.weights),

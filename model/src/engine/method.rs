@@ -18,6 +18,9 @@ use std::sync::Arc;
 pub enum Method {
     /// Track-On v1 (Aydemir et al., ICLR 2025).
     TrackOn,
+    /// Track-On2 / Track-On-R (the same architecture, two released
+    /// checkpoints; [`crate::trackon2`]).
+    TrackOn2,
 }
 
 impl Method {
@@ -25,6 +28,7 @@ impl Method {
     pub fn name(self) -> &'static str {
         match self {
             Method::TrackOn => "trackon",
+            Method::TrackOn2 => "trackon2",
         }
     }
 
@@ -32,7 +36,7 @@ impl Method {
     /// reported point is visible.
     pub fn predicts_visibility(self) -> bool {
         match self {
-            Method::TrackOn => true,
+            Method::TrackOn | Method::TrackOn2 => true,
         }
     }
 }
@@ -100,6 +104,8 @@ impl PointTracker for Tracker<'_> {
 pub enum AnyModel {
     /// Track-On v1.
     TrackOn(Arc<Model>),
+    /// Track-On2 / Track-On-R.
+    TrackOn2(Arc<crate::trackon2::TrackOn2Model>),
 }
 
 impl AnyModel {
@@ -107,6 +113,7 @@ impl AnyModel {
     pub fn method(&self) -> Method {
         match self {
             AnyModel::TrackOn(_) => Method::TrackOn,
+            AnyModel::TrackOn2(_) => Method::TrackOn2,
         }
     }
 
@@ -115,6 +122,12 @@ impl AnyModel {
     pub fn bytes_per_query(&self) -> u64 {
         match self {
             AnyModel::TrackOn(m) => m.dims.bytes_per_query(),
+            // q_init, the memory ring, its gathered copy and the decoder's
+            // (M_i + 1)-row context with its q/k copy and MHA working set
+            AnyModel::TrackOn2(m) => {
+                let (d, mi) = (m.cfg.d as u64, m.head.memory as u64);
+                4 * d * (1 + 2 * mi + 6 * (mi + 1) + 4 * m.cfg.k as u64)
+            }
         }
     }
 
@@ -123,6 +136,7 @@ impl AnyModel {
     pub fn tracker(&self, opts: TrackerOptions) -> Box<dyn PointTracker> {
         match self {
             AnyModel::TrackOn(m) => Box::new(Tracker::new_shared(Arc::clone(m), opts)),
+            AnyModel::TrackOn2(m) => Box::new(crate::trackon2::Tracker2::new(Arc::clone(m), opts)),
         }
     }
 }
@@ -158,6 +172,10 @@ pub struct LoadOptions {
     pub precision: crate::layers::linear::Precision,
     /// The method.
     pub method: MethodChoice,
+    /// Track-On2: the DINOv3 weights (a Hugging Face folder with
+    /// `config.json` + `model.safetensors`, or a bare safetensors file) the
+    /// released checkpoints leave out.
+    pub backbone_weights: Option<std::path::PathBuf>,
 }
 
 impl LoadOptions {
@@ -169,6 +187,7 @@ impl LoadOptions {
             memory_size: None,
             precision: crate::layers::linear::Precision::F32,
             method: MethodChoice::Auto,
+            backbone_weights: None,
         }
     }
 }
@@ -181,7 +200,30 @@ impl AnyModel {
             return Err("--memory-size needs K ≥ 1".into());
         }
         let path = &opts.checkpoint;
-        let resolved = super::resolve_checkpoint(path, opts.config.as_deref())?;
+        let loaded = super::load_checkpoint(path).map_err(|e| format!("checkpoint {e}"))?;
+        let found = if crate::trackon2::is_trackon2(&loaded.weights) {
+            Method::TrackOn2
+        } else {
+            Method::TrackOn
+        };
+        if let MethodChoice::Force(m) = opts.method {
+            if m != found {
+                return Err(format!(
+                    "checkpoint {}: --method {m}, but its tensors are a {found} checkpoint",
+                    path.display()
+                ));
+            }
+        }
+        if found == Method::TrackOn2 {
+            return load_trackon2(loaded, opts);
+        }
+        if opts.backbone_weights.is_some() {
+            return Err(format!(
+                "checkpoint {}: --backbone-weights is for Track-On2 checkpoints; this is a Track-On v1 checkpoint (its backbone is inside)",
+                path.display()
+            ));
+        }
+        let resolved = super::load::resolve_loaded(loaded, path, opts.config.as_deref())?;
         let mut dims =
             super::ModelDims::from_config(&resolved.config).map_err(|e| e.to_string())?;
         if let Some(k) = opts.memory_size {
@@ -198,6 +240,15 @@ impl AnyModel {
     pub fn as_trackon(&self) -> Option<&Model> {
         match self {
             AnyModel::TrackOn(m) => Some(m),
+            AnyModel::TrackOn2(_) => None,
+        }
+    }
+
+    /// The Track-On2 model, when this is one.
+    pub fn as_trackon2(&self) -> Option<&crate::trackon2::TrackOn2Model> {
+        match self {
+            AnyModel::TrackOn2(m) => Some(m),
+            AnyModel::TrackOn(_) => None,
         }
     }
 
@@ -210,8 +261,42 @@ impl AnyModel {
                 support_grid: Some(m.dims.support_grid),
                 memory_size: Some(m.memory_sizes().0),
             },
+            AnyModel::TrackOn2(m) => ModelDefaults {
+                visibility_threshold: Some(m.cfg.delta_v),
+                support_grid: Some(m.cfg.support_grid),
+                memory_size: Some(m.head.memory),
+            },
         }
     }
+}
+
+/// Track-On2 half of [`AnyModel::load`]: merges the DINOv3 weights,
+/// configures and builds (every tensor checked before any compute).
+fn load_trackon2(
+    mut loaded: super::LoadedCheckpoint,
+    opts: &LoadOptions,
+) -> Result<AnyModel, String> {
+    let path = &opts.checkpoint;
+    let ctx = |e: String| format!("checkpoint {}: {e}", path.display());
+    let dinov3_json = match &opts.backbone_weights {
+        Some(b) => crate::trackon2::merge_backbone_weights(&mut loaded.weights, b).map_err(ctx)?,
+        None => None,
+    };
+    let override_json = opts
+        .config
+        .as_deref()
+        .map(super::load::read_config_json)
+        .transpose()?;
+    let model = crate::layers::linear::with_weight_precision(opts.precision, || {
+        crate::trackon2::TrackOn2Model::from_weights(
+            &loaded.weights,
+            dinov3_json.as_ref(),
+            override_json.as_ref(),
+            opts.memory_size,
+        )
+    })
+    .map_err(ctx)?;
+    Ok(AnyModel::TrackOn2(Arc::new(model)))
 }
 
 /// The settings a loaded model runs with unless a tracker overrides them.

@@ -18,7 +18,7 @@ mod load;
 mod method;
 mod model;
 mod random_weights;
-mod timing;
+pub(crate) mod timing;
 mod tracker;
 
 pub use dims::ModelDims;

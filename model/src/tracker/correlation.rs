@@ -40,6 +40,16 @@ impl CorrTarget {
         Self { pyramid, h, w }
     }
 
+    /// A target of given levels (Track-On2: `f4, f8, f16, f32`, level 0 the
+    /// full `h×w` grid), each L2-normalised per position
+    /// (`multiscale_correlation` of the Track-On2 `model/trackon.py`).
+    pub fn from_levels(levels: &[(&[f32], usize, usize)], d: usize) -> Self {
+        let mut pyramid = Pyramid::from_levels(levels, d);
+        l2_normalize_rows(&mut pyramid.tokens, d, NORM_EPS);
+        let (_, h, w) = levels[0];
+        Self { pyramid, h, w }
+    }
+
     /// The target of a `(P, D)` map on the heads' grid.
     pub fn of_map(map: &[f32], dims: &HeadDims) -> Self {
         Self::new(map, dims.h_prime(), dims.w_prime(), dims.dim, dims.levels)
@@ -51,6 +61,9 @@ impl CorrTarget {
 pub struct Correlation {
     /// `(levels)` weights of the 1x1 convolution over the level maps.
     pub weight: Vec<f32>,
+    /// Bias of that convolution: 0 in v1 (`bias=False`), learned in
+    /// Track-On2 (`ms_corr_proj = nn.Conv2d(4, 1, 1)`, `model/trackon.py`).
+    pub bias: f32,
 }
 
 impl Correlation {
@@ -60,6 +73,15 @@ impl Correlation {
             weight: w
                 .get(&format!("{prefix}.weight"), &[1, levels, 1, 1])?
                 .to_vec(),
+            bias: 0.0,
+        })
+    }
+
+    /// Loads `{prefix}.weight (1, levels, 1, 1)` and `{prefix}.bias (1)`.
+    pub fn with_bias(w: &Weights, prefix: &str, levels: usize) -> Result<Self, WeightError> {
+        Ok(Self {
+            bias: w.get(&format!("{prefix}.bias"), &[1])?[0],
+            ..Self::new(w, prefix, levels)?
         })
     }
 
@@ -168,10 +190,14 @@ impl Correlation {
             let c = out.len() / p;
             Self::fused_block(&q[r0 * d..(r0 + c) * d], c, d, g, out, inner);
         });
+        if self.bias != 0.0 {
+            out.iter_mut().for_each(|v| *v += self.bias);
+        }
         out
     }
 
-    /// [`Correlation::topk`] from the fused target.
+    /// [`Correlation::topk`] from the fused target (the bias, a constant
+    /// per row, does not change the order and is left out).
     pub fn topk_fused(&self, q: &[f32], n: usize, g: &[f32], k: usize, par: Par) -> Buf<usize> {
         let d = self.fused_dim(q, n, g);
         let p = g.len() / d;
@@ -245,6 +271,9 @@ impl Correlation {
             for (o, v) in out.iter_mut().zip(src) {
                 *o += wl * v;
             }
+        }
+        if self.bias != 0.0 {
+            out.iter_mut().for_each(|v| *v += self.bias);
         }
     }
 }

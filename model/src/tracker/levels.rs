@@ -242,6 +242,29 @@ impl Pyramid {
         v
     }
 
+    /// A pyramid of given levels `(tokens (h·w, d), h, w)`, none pooled
+    /// (Track-On2's four projected backbone outputs).
+    pub fn from_levels(levels: &[(&[f32], usize, usize)], d: usize) -> Self {
+        let total: usize = levels.iter().map(|(_, h, w)| h * w).sum();
+        let mut tokens = Buf::with_capacity(total * d);
+        let mut lv = Buf::with_capacity(levels.len());
+        for &(t, h, w) in levels {
+            assert_eq!(t.len(), h * w * d, "pyramid: level shape");
+            lv.push(Level {
+                h,
+                w,
+                start: tokens.len() / d,
+            });
+            tokens.extend_from_slice(t);
+        }
+        Self {
+            tokens,
+            levels: lv,
+            dim: d,
+            pooled: (0..levels.len()).map(|_| false).collect(),
+        }
+    }
+
     /// The pyramid of a `(P, D)` map on the heads' `H'×W'` grid.
     pub fn of_map(map: &[f32], dims: &HeadDims) -> Self {
         Self::new(map, dims.h_prime(), dims.w_prime(), dims.dim, dims.levels)

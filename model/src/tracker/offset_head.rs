@@ -40,9 +40,22 @@ pub struct OffsetHead {
 impl OffsetHead {
     /// Loads the head under `prefix` (`offset_head` in the checkpoint).
     pub fn new(w: &Weights, prefix: &str, dims: &HeadDims) -> Result<Self, WeightError> {
+        Self::with_blocks_key(w, prefix, "local_transformer", dims)
+    }
+
+    /// As [`OffsetHead::new`] with the deformable blocks under
+    /// `{prefix}.{blocks}.{i}` (Track-On2's `Prediction_Head` names them
+    /// `offset_transformer`, `model/prediction_head.py`; the computation is
+    /// the same).
+    pub fn with_blocks_key(
+        w: &Weights,
+        prefix: &str,
+        blocks: &str,
+        dims: &HeadDims,
+    ) -> Result<Self, WeightError> {
         let dd = dims.deform_dims();
         let blocks = (0..dims.offset_layers)
-            .map(|i| DeformBlock::new(w, &format!("{prefix}.local_transformer.{i}"), &dd))
+            .map(|i| DeformBlock::new(w, &format!("{prefix}.{blocks}.{i}"), &dd))
             .collect::<Result<_, _>>()?;
         Ok(Self {
             blocks,

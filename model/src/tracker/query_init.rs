@@ -123,6 +123,17 @@ impl QueryInit {
         }
     }
 
+    /// Sampling of a `(grid_hw, dim)` map at points given in an `extent_hw`
+    /// pixel frame (Track-On2 samples `f_fused` at raw-frame points:
+    /// `x / W_raw`, `Predictor.init_queries` of `model/trackon_predictor.py`).
+    pub fn with_extent(dim: usize, grid_hw: (usize, usize), extent_hw: (usize, usize)) -> Self {
+        Self {
+            dim,
+            grid_hw,
+            input_hw: extent_hw,
+        }
+    }
+
     /// `q_init (n, D)`: bilinear samples (border padding, align_corners
     /// False) of `f_t (P, D)` viewed as an `(H', W')` map at the model-pixel
     /// positions `points (n, 2)` = `(x, y)`, normalised as

@@ -112,6 +112,64 @@ pub struct Rerank {
     pub sample_query_fusion: Linear,
     /// Sizes.
     pub dims: HeadDims,
+    /// Whether the concatenations put the query first (`[q, patch]`,
+    /// `[q, fused]`: v1) or second (`[patch, q]`, `[fused, q]`: Track-On2).
+    pub query_first: bool,
+}
+
+/// Checkpoint names and concatenation order of a re-ranking module: the
+/// computation of v1's `Rerank_Module` and Track-On2's (`model/reranking.py`)
+/// is the same up to these.
+#[derive(Clone, Debug, PartialEq)]
+pub struct RerankLayout {
+    /// Deformable patch encoder blocks: `{prefix}.{encoder}.{i}`.
+    pub encoder: &'static str,
+    /// Fusion MHA blocks, names under `{prefix}`.
+    pub decoders: Vec<String>,
+    /// `Linear(2D, D)` on the (query, patch) pairs.
+    pub projection: &'static str,
+    /// `Linear(D, 1)` per-patch uncertainty.
+    pub uncertainty: &'static str,
+    /// `Linear(2D, D)` on the (query, fused) pair.
+    pub fusion: &'static str,
+    /// See [`Rerank::query_first`].
+    pub query_first: bool,
+    /// Whether the v1 re-ranking pyramid quirk applies ([`rerank_pyramid`]).
+    pub pyramid_quirk: bool,
+}
+
+impl RerankLayout {
+    /// Track-On v1 (`rerank_module`).
+    pub fn trackon(dims: &HeadDims) -> Self {
+        Self {
+            encoder: "local_patch_encoder",
+            decoders: (0..dims.rerank_fusion_layers)
+                .map(|i| format!("local_decoder.{i}"))
+                .collect(),
+            projection: "sample_projection",
+            uncertainty: "sample_uncertainty",
+            fusion: "sample_query_fusion",
+            query_first: true,
+            pyramid_quirk: true,
+        }
+    }
+
+    /// Track-On2 (`reranking_head`, `model/reranking.py`): encoder
+    /// `local_decoder`, one fusion block `fusion`, `fusion_layer([patch, q])`,
+    /// `certainty_layer`, `final_projection_layer([fused, q])`; its
+    /// `score_layer` is unused at inference. The pyramid is the four
+    /// backbone levels themselves.
+    pub fn trackon2() -> Self {
+        Self {
+            encoder: "local_decoder",
+            decoders: vec!["fusion".into()],
+            projection: "fusion_layer",
+            uncertainty: "certainty_layer",
+            fusion: "final_projection_layer",
+            query_first: false,
+            pyramid_quirk: false,
+        }
+    }
 }
 
 impl Rerank {
@@ -120,7 +178,17 @@ impl Rerank {
     /// Fails when the sizes do not allow the reference's re-ranking pyramid
     /// (see [`rerank_pyramid`]).
     pub fn new(w: &Weights, prefix: &str, dims: &HeadDims) -> Result<Self, WeightError> {
-        if dims.levels == QUIRK_LEVELS && !quirk_level_fits(dims) {
+        Self::with_layout(w, prefix, dims, &RerankLayout::trackon(dims))
+    }
+
+    /// Loads a re-ranking module of the given layout.
+    pub fn with_layout(
+        w: &Weights,
+        prefix: &str,
+        dims: &HeadDims,
+        layout: &RerankLayout,
+    ) -> Result<Self, WeightError> {
+        if layout.pyramid_quirk && dims.levels == QUIRK_LEVELS && !quirk_level_fits(dims) {
             return Err(WeightError::Other(format!(
                 "{prefix}: D = {} and a {}x{} grid do not fit the reference's re-ranking pyramid",
                 dims.dim,
@@ -131,23 +199,24 @@ impl Rerank {
         let d = dims.dim;
         let dd = dims.deform_dims();
         let encoder = (0..dims.rerank_layers)
-            .map(|i| DeformBlock::new(w, &format!("{prefix}.local_patch_encoder.{i}"), &dd))
+            .map(|i| DeformBlock::new(w, &format!("{prefix}.{}.{i}", layout.encoder), &dd))
             .collect::<Result<_, _>>()?;
-        let decoder = (0..dims.rerank_fusion_layers)
-            .map(|i| MhaBlock::new(w, &format!("{prefix}.local_decoder.{i}"), d, dims.heads))
+        let decoder = layout
+            .decoders
+            .iter()
+            .map(|name| MhaBlock::new(w, &format!("{prefix}.{name}"), d, dims.heads))
             .collect::<Result<_, _>>()?;
+        let lin = |name: &str, din: usize, dout: usize| {
+            Linear::new(w, &format!("{prefix}.{name}"), din, dout)
+        };
         Ok(Self {
             encoder,
             decoder,
-            sample_projection: Linear::new(w, &format!("{prefix}.sample_projection"), 2 * d, d)?,
-            sample_uncertainty: Linear::new(w, &format!("{prefix}.sample_uncertainty"), d, 1)?,
-            sample_query_fusion: Linear::new(
-                w,
-                &format!("{prefix}.sample_query_fusion"),
-                2 * d,
-                d,
-            )?,
+            sample_projection: lin(layout.projection, 2 * d, d)?,
+            sample_uncertainty: lin(layout.uncertainty, d, 1)?,
+            sample_query_fusion: lin(layout.fusion, 2 * d, d)?,
             dims: dims.clone(),
+            query_first: layout.query_first,
         })
     }
 
@@ -206,9 +275,12 @@ impl Rerank {
         }
 
         // (n·K, D) s = sample_projection([q, patch])
-        let s = self
-            .sample_projection
-            .apply(&concat_rows(&q_rep, d, &local, d, nk), nk, par);
+        let pairs = if self.query_first {
+            concat_rows(&q_rep, d, &local, d, nk)
+        } else {
+            concat_rows(&local, d, &q_rep, d, nk)
+        };
+        let s = self.sample_projection.apply(&pairs, nk, par);
         drop((q_rep, local));
         // (n·K) uncertainty logits
         let topk_unc = self.sample_uncertainty.apply(&s, nk, par);
@@ -220,9 +292,12 @@ impl Rerank {
         }
 
         // (n, D) sample_query_fusion([q, fused])
-        let q_out = self
-            .sample_query_fusion
-            .apply(&concat_rows(q, d, &fused, d, n), n, par);
+        let pair = if self.query_first {
+            concat_rows(q, d, &fused, d, n)
+        } else {
+            concat_rows(&fused, d, q, d, n)
+        };
+        let q_out = self.sample_query_fusion.apply(&pair, n, par);
         RerankOut {
             topk_idx,
             topk_coords,

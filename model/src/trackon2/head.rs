@@ -1,0 +1,264 @@
+//! One frame of Track-On2 tracking (`Track_On2.track_frame`,
+//! `model/trackon.py`): the query decoder with ONE point memory, the two
+//! multi-scale correlations around re-ranking, and the prediction head.
+//! The MHA blocks, deformable blocks, re-ranking, offset head and
+//! correlation are v1's modules ([`crate::layers`], [`crate::tracker`]);
+//! what differs is here.
+
+use super::backbone::Levels;
+use super::config::TrackOn2Config;
+use crate::layers::linear::Linear;
+use crate::layers::mha::MhaBlock;
+use crate::tracker::correlation::{CorrTarget, Correlation};
+use crate::tracker::levels::{HeadDims, Pyramid};
+use crate::tracker::offset_head::OffsetHead;
+use crate::tracker::rerank::{Rerank, RerankLayout};
+use crate::weights::{WeightError, Weights};
+use trackon_kernels::Par;
+use trackon_kernels::gemm::Act;
+use trackon_kernels::scratch::Buf;
+use trackon_kernels::select::argmax;
+
+/// A frame's features as the tracking head uses them.
+#[derive(Clone, Debug)]
+pub struct FrameFeatures {
+    /// The four projected levels.
+    pub levels: Levels,
+    /// `f_fused (P, D)`.
+    pub f_fused: Buf<f32>,
+    /// The levels as one deformable-attention pyramid.
+    pub pyramid: Pyramid,
+    /// The levels L2-normalised for the correlations.
+    pub corr: CorrTarget,
+}
+
+impl FrameFeatures {
+    /// Bundles the levels and `f_fused`.
+    pub fn new(levels: Levels, f_fused: Buf<f32>, d: usize) -> Self {
+        let lv: Vec<(&[f32], usize, usize)> = levels
+            .f
+            .iter()
+            .zip(&levels.grids)
+            .map(|(f, g)| (&f[..], g.h, g.w))
+            .collect();
+        let pyramid = Pyramid::from_levels(&lv, d);
+        let corr = CorrTarget::from_levels(&lv, d);
+        Self {
+            levels,
+            f_fused,
+            pyramid,
+            corr,
+        }
+    }
+}
+
+/// Everything one frame computes for `n` started queries.
+#[derive(Clone, Debug, PartialEq)]
+pub struct FrameOut {
+    /// `(n, D)` after `projection1`.
+    pub projection1_out: Buf<f32>,
+    /// `(n, D)` the re-ranking module's output.
+    pub rerank_q: Buf<f32>,
+    /// `(n, D)` after `projection2`: also the new memory entry.
+    pub projection2_out: Buf<f32>,
+    /// `(n, P)` correlation of `projection1_out`.
+    pub c1: Buf<f32>,
+    /// `(n, P)` correlation of `projection2_out`.
+    pub c2: Buf<f32>,
+    /// `(n)` argmax of `c2`.
+    pub c2_argmax: Buf<usize>,
+    /// `(layers, n, 2)` offsets in model pixels.
+    pub offsets: Buf<f32>,
+    /// `(n)` visibility logits.
+    pub vis_logit: Buf<f32>,
+    /// `(n)` uncertainty logits.
+    pub unc_logit: Buf<f32>,
+    /// `(n, 2)` points in model pixels.
+    pub points_model: Buf<f32>,
+}
+
+/// `Linear(D, D) → ReLU → Linear(D, 1)`.
+#[derive(Clone, Debug)]
+struct Mlp2 {
+    l0: Linear,
+    l2: Linear,
+}
+
+impl Mlp2 {
+    fn new(w: &Weights, prefix: &str, d: usize) -> Result<Self, WeightError> {
+        Ok(Self {
+            l0: Linear::new(w, &format!("{prefix}.0"), d, d)?,
+            l2: Linear::new(w, &format!("{prefix}.2"), d, 1)?,
+        })
+    }
+
+    fn forward(&self, x: &[f32], n: usize, par: Par) -> Buf<f32> {
+        let mut h = Buf::<f32>::zeros(n * self.l0.d_out);
+        self.l0.forward_act(x, n, Act::Relu, &mut h, par);
+        self.l2.apply(&h, n, par)
+    }
+}
+
+/// The tracking head of Track-On2 with its weights.
+#[derive(Clone, Debug)]
+pub struct Head2 {
+    /// Sizes shared with v1's heads.
+    pub dims: HeadDims,
+    feature_attention: Vec<MhaBlock>,
+    query_attention: Vec<MhaBlock>,
+    memory_attention: Vec<MhaBlock>,
+    projection1: Linear,
+    projection2: Linear,
+    /// `ms_corr_proj`: per-level weights + bias.
+    pub correlation: Correlation,
+    rerank: Rerank,
+    offset: OffsetHead,
+    vis: Mlp2,
+    unc: Mlp2,
+    /// `(M_i + 1, D)` temporal embedding after the memory extension.
+    pub t_embedding: Vec<f32>,
+    /// Memory slots `M_i`.
+    pub memory: usize,
+}
+
+impl Head2 {
+    /// Loads the tracker weights; the temporal embedding is extended from
+    /// `M` to `memory` slots (`Track_On2.memory_extension`).
+    pub fn new(w: &Weights, cfg: &TrackOn2Config, memory: usize) -> Result<Self, WeightError> {
+        let d = cfg.d;
+        let dims = HeadDims {
+            dim: d,
+            stride: 4,
+            input_hw: cfg.input_size,
+            heads: cfg.nhead,
+            levels: 4,
+            points: 4,
+            ffn_mult: 4,
+            ln_eps: 1e-5,
+            top_k: cfg.k,
+            rerank_layers: cfg.rerank_layers,
+            rerank_fusion_layers: 1,
+            offset_layers: cfg.head_layers,
+            writer_layers: 0,
+        };
+        dims.validate()?;
+        let blocks = |name: &str| {
+            (0..cfg.decoder_layers)
+                .map(|i| MhaBlock::new(w, &format!("{name}.{i}"), d, cfg.nhead))
+                .collect::<Result<Vec<_>, _>>()
+        };
+        let te = w.get("t_embedding", &[1, cfg.m + 1, d])?;
+        let t_embedding = if memory == cfg.m {
+            te.to_vec()
+        } else {
+            trackon_memory::extend_time_embedding(te, cfg.m, d, memory)
+        };
+        Ok(Self {
+            feature_attention: blocks("feature_attention")?,
+            query_attention: blocks("query_attention")?,
+            memory_attention: blocks("memory_attention")?,
+            projection1: Linear::new(w, "projection1", d, d)?,
+            projection2: Linear::new(w, "projection2", d, d)?,
+            correlation: Correlation::with_bias(w, "ms_corr_proj", 4)?,
+            rerank: Rerank::with_layout(w, "reranking_head", &dims, &RerankLayout::trackon2())?,
+            offset: OffsetHead::with_blocks_key(w, "prediction_head", "offset_transformer", &dims)?,
+            vis: Mlp2::new(w, "prediction_head.vis_layer", d)?,
+            unc: Mlp2::new(w, "prediction_head.unc_layer", d)?,
+            t_embedding,
+            memory,
+            dims,
+        })
+    }
+
+    /// The query decoder: `q_init (n, D)`, `memory (n, M_i, D)` and its
+    /// `mask (n, M_i)` (`true` = empty) → `(n, D)` after `projection1`.
+    ///
+    /// Per layer: attention to `f_fused`, to the other queries (unmasked),
+    /// then to `[memory, q] + t_embedding` (q and k; the values without it)
+    /// with the memory mask; the memory rows that layer outputs feed the next
+    /// layer (`track_frame`, `model/trackon.py`).
+    pub fn decode(
+        &self,
+        q_init: &[f32],
+        n: usize,
+        memory: &[f32],
+        mask: &[bool],
+        f: &FrameFeatures,
+        par: Par,
+    ) -> Buf<f32> {
+        let d = self.dims.dim;
+        let m = self.memory;
+        let p = f.f_fused.len() / d;
+        assert_eq!(q_init.len(), n * d, "decode: q_init shape");
+        assert_eq!(memory.len(), n * m * d, "decode: memory shape");
+        assert_eq!(mask.len(), n * m, "decode: mask shape");
+        // (n, M_i + 1, D) [memory, q] and its (n, M_i + 1) mask
+        let mut qkv = Buf::<f32>::zeros(n * (m + 1) * d);
+        let mut full_mask = Vec::with_capacity(n * (m + 1));
+        for i in 0..n {
+            qkv[i * (m + 1) * d..][..m * d].copy_from_slice(&memory[i * m * d..][..m * d]);
+            full_mask.extend_from_slice(&mask[i * m..(i + 1) * m]);
+            full_mask.push(false);
+        }
+        let mut q = Buf::from_slice(q_init);
+        for i in 0..self.feature_attention.len() {
+            q = self.feature_attention[i].forward(&q, &f.f_fused, &f.f_fused, 1, n, p, None, par);
+            q = self.query_attention[i].forward(&q, &q, &q, 1, n, n, None, par);
+            for r in 0..n {
+                qkv[(r * (m + 1) + m) * d..][..d].copy_from_slice(&q[r * d..(r + 1) * d]);
+            }
+            // (n·(M_i + 1), D) q and k inputs with the temporal embedding
+            let mut qk = qkv.clone();
+            for row in qk.chunks_exact_mut((m + 1) * d) {
+                for (a, b) in row.iter_mut().zip(&self.t_embedding) {
+                    *a += b;
+                }
+            }
+            qkv = self.memory_attention[i].forward(
+                &qk,
+                &qk,
+                &qkv,
+                n,
+                m + 1,
+                m + 1,
+                Some(&full_mask),
+                par,
+            );
+            for r in 0..n {
+                q[r * d..(r + 1) * d].copy_from_slice(&qkv[(r * (m + 1) + m) * d..][..d]);
+            }
+        }
+        self.projection1.apply(&q, n, par)
+    }
+
+    /// Correlation, re-ranking, the second correlation and the prediction
+    /// head for the decoded queries `q1 (n, D)` (after `projection1`).
+    pub fn predict(&self, q1: Buf<f32>, n: usize, f: &FrameFeatures, par: Par) -> FrameOut {
+        let p = self.dims.p();
+        let c1 = self.correlation.forward(&q1, n, &f.corr, par);
+        let rr = self.rerank.forward(&q1, n, &c1, &f.pyramid, par);
+        let q2 = self.projection2.apply(&rr.q, n, par);
+        let c2 = self.correlation.forward(&q2, n, &f.corr, par);
+        let c2_argmax: Buf<usize> = c2.chunks_exact(p).map(argmax).collect();
+        // (n, 2) patch centres of the argmax (`indices_to_coords`)
+        let p_patch = Buf::collect(
+            n * 2,
+            c2_argmax.iter().flat_map(|&k| self.dims.patch_centre(k)),
+        );
+        let off = self.offset.forward(&q2, n, &f.pyramid, &p_patch, par);
+        let vis_logit = self.vis.forward(&q2, n, par);
+        let unc_logit = self.unc.forward(&q2, n, par);
+        FrameOut {
+            projection1_out: q1,
+            rerank_q: rr.q,
+            projection2_out: q2,
+            c1,
+            c2,
+            c2_argmax,
+            offsets: off.offsets,
+            vis_logit,
+            unc_logit,
+            points_model: off.p,
+        }
+    }
+}

@@ -1,0 +1,266 @@
+//! The streaming Track-On2 tracker (`Predictor.forward_frame`,
+//! `model/trackon_predictor.py`) behind [`PointTracker`].
+//!
+//! Tracking order is start order: at a frame, the user queries starting
+//! there in the order added, then (frame 0) the support grid laid out in
+//! raw-frame coordinates. Only started queries are computed. After each
+//! frame every started query's memory rolls left and its newest slot is
+//! `projection2_out`, unmasked (the ring of [`trackon_memory`]). Memory is
+//! constant in the number of frames. Visibility is
+//! `sigmoid(v) >= threshold` (v1 uses `>`).
+
+use super::TrackOn2Model;
+use super::head::FrameOut;
+use crate::engine::timing::Stopwatch;
+use crate::engine::{
+    EngineError, FrameResult, Method, PointTracker, Stage, StageTimes, TrackedPoint, TrackerOptions,
+};
+use crate::tracker::query_init::support_grid;
+use std::sync::Arc;
+use trackon_kernels::Par;
+use trackon_kernels::activation::sigmoid;
+use trackon_kernels::scratch::Buf;
+use trackon_memory::QueryRing;
+
+/// Who a tracked row belongs to.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Owner {
+    User(usize),
+    Grid,
+}
+
+/// A user query.
+#[derive(Clone, Copy, Debug)]
+struct UserQuery {
+    t: usize,
+    xy: [f32; 2],
+    row: Option<usize>,
+}
+
+/// What one frame computed, in tracking order (for parity tests).
+#[derive(Clone, Debug)]
+pub struct FrameRecord {
+    /// `(n, D)` the queries' initial features.
+    pub q_init: Buf<f32>,
+    /// `(n, M_i, D)` memory as given to the frame.
+    pub memory_in: Buf<f32>,
+    /// `(n, M_i)` its mask (`true` = empty).
+    pub mask_in: Buf<bool>,
+    /// The head's outputs.
+    pub out: FrameOut,
+    /// `(n, 2)` points in raw pixels.
+    pub points: Buf<f32>,
+}
+
+/// A streaming Track-On2 tracker.
+pub struct Tracker2 {
+    model: Arc<TrackOn2Model>,
+    threshold: f32,
+    grid: usize,
+    par: Par,
+    users: Vec<UserQuery>,
+    rows: Vec<Owner>,
+    q_init: Vec<f32>,
+    memory: QueryRing,
+    next_frame: usize,
+    frame_wh: Option<(usize, usize)>,
+    times: StageTimes,
+    record: bool,
+    last: Option<FrameRecord>,
+}
+
+impl Tracker2 {
+    /// A tracker with no query. `opts.memory_size` is ignored (the model's
+    /// `M_i` holds; load with another memory size to change it).
+    pub fn new(model: Arc<TrackOn2Model>, opts: TrackerOptions) -> Self {
+        let cfg = &model.cfg;
+        Self {
+            threshold: opts.visibility_threshold.unwrap_or(cfg.delta_v),
+            grid: opts.support_grid.unwrap_or(cfg.support_grid),
+            par: opts.par,
+            users: Vec::new(),
+            rows: Vec::new(),
+            q_init: Vec::new(),
+            memory: QueryRing::new(model.head.memory, cfg.d),
+            next_frame: 0,
+            frame_wh: None,
+            times: StageTimes::default(),
+            record: false,
+            last: None,
+            model,
+        }
+    }
+
+    /// Keeps the tensors of each frame for [`Tracker2::last_record`].
+    pub fn record_internals(&mut self, on: bool) {
+        self.record = on;
+    }
+
+    /// The last frame's tensors (when recording and something was tracked).
+    pub fn last_record(&self) -> Option<&FrameRecord> {
+        self.last.as_ref()
+    }
+
+    /// Number of started rows (user and support queries).
+    pub fn num_active(&self) -> usize {
+        self.rows.len()
+    }
+
+    fn step_here(
+        &mut self,
+        rgb: &[u8],
+        width: usize,
+        height: usize,
+    ) -> Result<FrameResult, EngineError> {
+        let t = self.next_frame;
+        if rgb.len() != width * height * 3 {
+            return Err(EngineError::FrameBuffer {
+                frame: t,
+                expected: width * height * 3,
+                found: rgb.len(),
+            });
+        }
+        match self.frame_wh {
+            Some(wh) if wh != (width, height) => {
+                return Err(EngineError::FrameSize {
+                    frame: t,
+                    expected: wh,
+                    found: (width, height),
+                });
+            }
+            _ => self.frame_wh = Some((width, height)),
+        }
+        let starting: Vec<usize> = (0..self.users.len())
+            .filter(|&i| self.users[i].t == t && self.users[i].row.is_none())
+            .collect();
+        let grid_starts = t == 0 && self.grid > 0;
+        self.next_frame += 1;
+        self.last = None;
+        if self.rows.is_empty() && starting.is_empty() && !grid_starts {
+            self.times = StageTimes::default();
+            return Ok(FrameResult {
+                frame: t,
+                points: vec![None; self.users.len()],
+            });
+        }
+        let model = Arc::clone(&self.model);
+        let (d, par, raw_hw) = (model.cfg.d, self.par, (height, width));
+        let mut sw = Stopwatch::start();
+        let f = model.encode(rgb, height, width, par);
+        // start new queries: sampled from f_fused at their raw position
+        let mut pts = Vec::new();
+        for &i in &starting {
+            pts.extend_from_slice(&self.users[i].xy);
+            self.users[i].row = Some(self.rows.len());
+            self.rows.push(Owner::User(i));
+        }
+        if grid_starts {
+            let g = support_grid(self.grid, raw_hw);
+            pts.extend_from_slice(&g);
+            self.rows
+                .extend(std::iter::repeat_n(Owner::Grid, g.len() / 2));
+        }
+        if !pts.is_empty() {
+            let q0 = model.sample_queries(&f, &pts, raw_hw);
+            self.q_init.extend_from_slice(&q0);
+            self.memory.add_queries(pts.len() / 2);
+        }
+        sw.lap(Stage::Backbone);
+        let n = self.rows.len();
+        let m = model.head.memory;
+        // (n, M_i, D) memory oldest first and its mask
+        let mut mem = Buf::<f32>::zeros(n * m * d);
+        let mut mask = Buf::filled(n * m, true);
+        let mut occ = Buf::filled(m, false);
+        let view = self.memory.view(m);
+        for q in 0..n {
+            view.gather(
+                q,
+                &mut mem[q * m * d..(q + 1) * m * d],
+                &mut mask[q * m..(q + 1) * m],
+                &mut occ,
+            );
+        }
+        let q1 = model.head.decode(&self.q_init, n, &mem, &mask, &f, par);
+        sw.lap(Stage::QueryDecoder);
+        let out = model.head.predict(q1, n, &f, par);
+        sw.lap(Stage::OffsetHead);
+        let flags = Buf::filled(n, false);
+        self.memory.push(&out.projection2_out, &flags, &flags);
+        sw.lap(Stage::MemoryWrite);
+        self.times = sw.times;
+        let mut points = vec![None; self.users.len()];
+        let mut raw = Buf::with_capacity(2 * n);
+        for (r, owner) in self.rows.iter().enumerate() {
+            let p = [out.points_model[2 * r], out.points_model[2 * r + 1]];
+            let [x, y] = model.to_raw(p, raw_hw);
+            raw.extend_from_slice(&[x, y]);
+            if let Owner::User(i) = *owner {
+                let v = out.vis_logit[r];
+                points[i] = Some(TrackedPoint {
+                    x,
+                    y,
+                    // `v_logit.sigmoid() >= delta_v` (trackon_predictor.py)
+                    visible: sigmoid(v) >= self.threshold,
+                    vis_logit: v,
+                });
+            }
+        }
+        if self.record {
+            self.last = Some(FrameRecord {
+                q_init: Buf::from_slice(&self.q_init),
+                memory_in: mem,
+                mask_in: mask,
+                out,
+                points: raw,
+            });
+        }
+        Ok(FrameResult { frame: t, points })
+    }
+}
+
+impl PointTracker for Tracker2 {
+    fn method(&self) -> Method {
+        Method::TrackOn2
+    }
+
+    fn add_query(&mut self, t: usize, x: f32, y: f32) -> Result<usize, EngineError> {
+        if t < self.next_frame {
+            return Err(EngineError::QueryInPast {
+                t,
+                next: self.next_frame,
+            });
+        }
+        if !(x.is_finite() && y.is_finite()) {
+            return Err(EngineError::QueryNotFinite);
+        }
+        self.users.push(UserQuery {
+            t,
+            xy: [x, y],
+            row: None,
+        });
+        Ok(self.users.len() - 1)
+    }
+
+    fn step(
+        &mut self,
+        rgb: &[u8],
+        width: usize,
+        height: usize,
+    ) -> Result<FrameResult, EngineError> {
+        let par = self.par;
+        par.install(|| self.step_here(rgb, width, height))
+    }
+
+    fn next_frame(&self) -> usize {
+        self.next_frame
+    }
+
+    fn num_queries(&self) -> usize {
+        self.users.len()
+    }
+
+    fn stage_times(&self) -> &StageTimes {
+        &self.times
+    }
+}
