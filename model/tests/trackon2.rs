@@ -414,9 +414,9 @@ fn decoder_rerank_and_head() {
                 [out.points_model[2 * i], out.points_model[2 * i + 1]],
                 (h, w),
             );
-            for c in 0..2 {
+            for (pc, want) in p.iter().zip(&pts[2 * i..2 * i + 2]) {
                 assert!(
-                    (p[c] - pts[2 * i + c]).abs() <= POINT_TOL,
+                    (pc - want).abs() <= POINT_TOL,
                     "f{t}: point row {i}: {p:?} vs {:?}",
                     &pts[2 * i..2 * i + 2]
                 );

@@ -142,7 +142,7 @@ impl Backbone2 {
             d: cfg.d,
             stride: 4,
         };
-        if c % cfg.deform_heads.max(1) != 0 || cfg.deform_heads == 0 {
+        if cfg.deform_heads == 0 || !c.is_multiple_of(cfg.deform_heads) {
             return Err(WeightError::Other(format!(
                 "adapter width {c} not divisible by {} deformable heads",
                 cfg.deform_heads

@@ -139,10 +139,10 @@ impl Dinov3Config {
         if self.num_hidden_layers == 0 || self.patch_size == 0 {
             return Err("no layers or zero patch size".into());
         }
-        let act_ok = match (self.use_gated_mlp, self.hidden_act.as_str()) {
-            (true, "silu") | (false, "gelu") => true,
-            _ => false,
-        };
+        let act_ok = matches!(
+            (self.use_gated_mlp, self.hidden_act.as_str()),
+            (true, "silu") | (false, "gelu")
+        );
         if !act_ok {
             return Err(format!(
                 "MLP {} with activation {:?} (supported: gated silu, plain gelu)",

@@ -78,12 +78,17 @@ impl Rope {
         let (c, s) = (&self.cos[p * dh..][..dh], &self.sin[p * dh..][..dh]);
         let mut r = [0.0f32; 512];
         let r = &mut r[..dh];
-        for i in 0..half {
-            r[i] = -x[i + half];
-            r[i + half] = x[i];
+        let (r1, r2) = r.split_at_mut(half);
+        for ((a, b), (x1, x2)) in r1
+            .iter_mut()
+            .zip(r2.iter_mut())
+            .zip(x[..half].iter().zip(&x[half..]))
+        {
+            *a = -x2;
+            *b = *x1;
         }
-        for i in 0..dh {
-            x[i] = x[i] * c[i] + r[i] * s[i];
+        for (((xi, ri), ci), si) in x.iter_mut().zip(r.iter()).zip(c).zip(s) {
+            *xi = *xi * ci + ri * si;
         }
     }
 }

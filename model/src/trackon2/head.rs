@@ -201,9 +201,14 @@ impl Head2 {
             full_mask.push(false);
         }
         let mut q = Buf::from_slice(q_init);
-        for i in 0..self.feature_attention.len() {
-            q = self.feature_attention[i].forward(&q, &f.f_fused, &f.f_fused, 1, n, p, None, par);
-            q = self.query_attention[i].forward(&q, &q, &q, 1, n, n, None, par);
+        let layers = self
+            .feature_attention
+            .iter()
+            .zip(&self.query_attention)
+            .zip(&self.memory_attention);
+        for ((feature_attention, query_attention), memory_attention) in layers {
+            q = feature_attention.forward(&q, &f.f_fused, &f.f_fused, 1, n, p, None, par);
+            q = query_attention.forward(&q, &q, &q, 1, n, n, None, par);
             for r in 0..n {
                 qkv[(r * (m + 1) + m) * d..][..d].copy_from_slice(&q[r * d..(r + 1) * d]);
             }
@@ -214,16 +219,7 @@ impl Head2 {
                     *a += b;
                 }
             }
-            qkv = self.memory_attention[i].forward(
-                &qk,
-                &qk,
-                &qkv,
-                n,
-                m + 1,
-                m + 1,
-                Some(&full_mask),
-                par,
-            );
+            qkv = memory_attention.forward(&qk, &qk, &qkv, n, m + 1, m + 1, Some(&full_mask), par);
             for r in 0..n {
                 q[r * d..(r + 1) * d].copy_from_slice(&qkv[(r * (m + 1) + m) * d..][..d]);
             }

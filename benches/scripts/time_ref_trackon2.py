@@ -1,0 +1,167 @@
+#!/usr/bin/env python
+"""CPU timing anchor for the official Track-On2 streaming Predictor.
+
+The released configuration (config/test.yaml: DINOv3 ViT-S/16+ ViT-Adapter,
+D = 256, input 384x512, trained memory 24 extended to 72, delta_v 0.8,
+vit_upsample_factor 1.143) with seeded random weights: the DINOv3 ViT is
+built from its Hugging Face configuration (no download; AutoModel.from_pretrained
+is replaced by a local constructor), the tracker by Track_On2(args). Times
+Predictor.forward(video, queries) under torch.no_grad() with
+torch.set_num_threads(N), as ../shared/reference/harness/time_ref.py does for
+v1: raw frames 480x640 (that script's load_frames), 5 user queries at t = 0 +
+the 400 support-grid queries, 7 frames (frame 0 = warm-up, statistics over
+frames 1..6). Per-frame times from a wrapper of Predictor.forward_frame;
+stages from forward hooks (backbone, fpn, the decoder's attention blocks,
+re-ranking, prediction head).
+
+    $REF_PY benches/scripts/time_ref_trackon2.py [--frames 7] [--threads 2] [--json OUT]
+
+Needs the reference venv (torch, transformers >= 4.56 with dinov3_vit) and
+the mmcv shim of ../shared/reference/harness/shim on the path (added below).
+"""
+import argparse
+import json
+import os
+import resource
+import statistics
+import sys
+import time
+from collections import defaultdict
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+REF = os.path.normpath(os.path.join(HERE, "..", "..", "..", "shared", "reference"))
+for p in (os.path.join(REF, "harness", "shim"), os.path.join(REF, "harness"), os.path.join(REF, "trackon2_ref")):
+    if os.path.isdir(p) and p not in sys.path:
+        sys.path.insert(0, p)
+
+import torch  # noqa: E402
+import transformers  # noqa: E402
+from transformers import DINOv3ViTConfig, DINOv3ViTModel  # noqa: E402
+
+VITS16PLUS = dict(hidden_size=384, num_attention_heads=6, num_hidden_layers=12, intermediate_size=1536,
+                  num_register_tokens=4, patch_size=16, rope_theta=100.0, layer_norm_eps=1e-5,
+                  use_gated_mlp=True, hidden_act="silu", key_bias=False, query_bias=True, value_bias=True,
+                  proj_bias=True, mlp_bias=True, layerscale_value=1.0, pos_embed_rescale=2.0)
+
+
+def local_from_pretrained(name, *a, **k):
+    torch.manual_seed(1234)
+    return DINOv3ViTModel(DINOv3ViTConfig(**VITS16PLUS)).eval()
+
+
+transformers.AutoModel.from_pretrained = local_from_pretrained
+
+from model.trackon_predictor import Predictor  # noqa: E402
+
+
+class Args:
+    input_size = [384, 512]
+    M = 24
+    D = 256
+    K = 16
+    decoder_layer_num = 3
+    predicton_head_layer_num = 3
+    rerank_layer_num = 3
+    vit_backbone = "dinov3_s_plus"
+    vit_upsample_factor = 1.143
+    grad_checkpoint = False
+    M_i = 72
+    delta_v = 0.8
+
+
+def rss_mib():
+    vals = {}
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith(("VmRSS", "VmHWM")):
+                k, v = line.split(":")
+                vals[k] = int(v.split()[0]) / 1024.0
+    return vals
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--frames", type=int, default=7)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--video", default=None)
+    ap.add_argument("--json", default=None)
+    a = ap.parse_args()
+    torch.set_num_threads(a.threads)
+
+    t0 = time.perf_counter()
+    torch.manual_seed(0)
+    pred = Predictor(Args(), checkpoint_path=None, support_grid_size=20)
+    with torch.no_grad():  # seeded perturbation so no stage is degenerate
+        g = torch.Generator().manual_seed(7)
+        for n, p in pred.model.named_parameters():
+            if "dinov3" not in n:
+                p.add_(torch.randn(p.shape, generator=g) * 0.01)
+    build_s = time.perf_counter() - t0
+    n_params = sum(p.numel() for p in pred.model.parameters())
+
+    from time_ref import load_frames  # the v1 script's frames (sample.mp4 or synthetic)
+    frames_u8, src = load_frames(a.frames, a.video)
+    video = frames_u8.permute(0, 3, 1, 2).float().unsqueeze(0)  # (1, T, 3, 480, 640) in [0, 255]
+    H, W = frames_u8.shape[1:3]
+    user = torch.tensor([[0, 320.0, 240.0], [0, 100.5, 60.25], [0, 600.0, 400.0],
+                         [0, 5.0, 470.0], [0, 455.5, 120.75]], dtype=torch.float32)
+
+    m = pred.model
+    stage = defaultdict(lambda: defaultdict(float))
+    frame_no = {"t": -1}
+    per_frame = []
+
+    def hook(mod, name):
+        st = {}
+        mod.register_forward_pre_hook(lambda *_: st.__setitem__("t0", time.perf_counter()))
+        mod.register_forward_hook(
+            lambda *_: stage[frame_no["t"]].__setitem__(name, stage[frame_no["t"]][name] + time.perf_counter() - st["t0"]))
+
+    hook(m.backbone, "backbone")
+    hook(m.fpn, "fpn")
+    for i in range(m.decoder_layer_num):
+        hook(m.feature_attention[i], "feature_attention")
+        hook(m.query_attention[i], "query_attention")
+        hook(m.memory_attention[i], "memory_attention")
+    hook(m.reranking_head, "rerank")
+    hook(m.prediction_head, "prediction_head")
+    orig = pred.forward_frame
+
+    def timed_frame(*args, **kw):
+        frame_no["t"] += 1
+        s = time.perf_counter()
+        out = orig(*args, **kw)
+        per_frame.append(time.perf_counter() - s)
+        return out
+
+    pred.forward_frame = timed_frame
+    rss_before = rss_mib()
+    with torch.no_grad():
+        s = time.perf_counter()
+        points, vis = pred(video, user.unsqueeze(0).clone())
+        total = time.perf_counter() - s
+    timed = list(range(1, len(per_frame)))
+    names = sorted({k for t in timed for k in stage[t]})
+    res = dict(
+        machine=dict(cpu_threads=a.threads, torch=torch.__version__, transformers=transformers.__version__,
+                     nproc=os.cpu_count()),
+        model=dict(n_parameters=n_params, input_size=Args.input_size, memory="24->72",
+                   n_queries=int(user.shape[0]) + 400, build_seconds=round(build_s, 2)),
+        video=dict(source=src, raw_hw=[H, W], frames=len(per_frame), warmup_frames=1, timed_frames=len(timed)),
+        frame0_seconds=round(per_frame[0], 3),
+        per_frame_seconds=[round(x, 3) for x in per_frame],
+        median_seconds_per_frame=round(statistics.median([per_frame[t] for t in timed]), 3),
+        median_stage_seconds={k: round(statistics.median([stage[t][k] for t in timed]), 4) for k in names},
+        total_inference_seconds=round(total, 2),
+        rss_mib=dict(before=round(rss_before.get("VmRSS", 0), 1), after=round(rss_mib().get("VmRSS", 0), 1),
+                     peak_process_ru_maxrss=round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1)),
+        sanity=dict(points_shape=list(points.shape), visible_fraction=float(vis.float().mean())),
+    )
+    print(json.dumps(res, indent=1))
+    if a.json:
+        with open(a.json, "w") as f:
+            json.dump(res, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
