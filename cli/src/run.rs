@@ -338,6 +338,9 @@ fn inspect(a: InspectArgs) -> Result<(), Failure> {
         None => None,
     };
     let ckpt = load_checkpoint(&a.file).map_err(Failure::Input)?;
+    if trackon_model::trackon2::is_trackon2(&ckpt.weights) {
+        return inspect_trackon2(&a, &ckpt.weights, json.as_ref());
+    }
     let config = ModelConfig::resolve(ckpt.args.as_ref(), Some(&ckpt.weights), json.as_ref())
         .map_err(|e| Failure::Input(format!("{}: {e}", a.file.display())))?;
     let summary = summarize(&ckpt.weights);
@@ -385,6 +388,68 @@ fn inspect(a: InspectArgs) -> Result<(), Failure> {
             e.mis_shaped.len()
         ))
     })
+}
+
+/// `inspect` of a Track-On2 / Track-On-R checkpoint: its configuration
+/// (sizes from the shapes, the official defaults, `--config` on top), the
+/// parameter summary and whether it holds the DINOv3 weights.
+fn inspect_trackon2(
+    a: &InspectArgs,
+    w: &trackon_model::Weights,
+    json: Option<&serde_json::Value>,
+) -> Result<(), Failure> {
+    use trackon_model::trackon2::{DINOV3_FOLDER, Dinov3Config, TrackOn2Config};
+    let prefix = "backbone.vit_encoder.dinov3";
+    let has_vit = w.contains(&format!("{prefix}.embeddings.patch_embeddings.weight"));
+    let vit = if has_vit {
+        Dinov3Config::infer(w, prefix).map_err(Failure::Input)?
+    } else {
+        Dinov3Config::default()
+    };
+    let mut cfg = TrackOn2Config::from_weights(w, vit)
+        .map_err(|e| Failure::Input(format!("{}: {e}", a.file.display())))?;
+    if let Some(v) = json {
+        cfg.apply_json(v).map_err(Failure::Input)?;
+    }
+    let summary = summarize(w);
+    let config = serde_json::json!({
+        "method": "trackon2",
+        "input_size": [cfg.input_size.0, cfg.input_size.1],
+        "D": cfg.d,
+        "M": cfg.m,
+        "M_i": cfg.m_i,
+        "K": cfg.k,
+        "decoder_layer_num": cfg.decoder_layers,
+        "predicton_head_layer_num": cfg.head_layers,
+        "rerank_layer_num": cfg.rerank_layers,
+        "vit_upsample_factor": cfg.vit_upsample_factor,
+        "delta_v": cfg.delta_v,
+        "support_grid": cfg.support_grid,
+        "adapter_dim": cfg.adapter_dim,
+        "deform_heads": cfg.deform_heads,
+        "dinov3_included": has_vit,
+    });
+    let vit_note = if has_vit {
+        "DINOv3 weights: included".to_string()
+    } else {
+        format!("DINOv3 weights: not included (track needs --backbone-weights {DINOV3_FOLDER})")
+    };
+    let mut out = std::io::stdout().lock();
+    let text = if a.json {
+        serde_json::to_string_pretty(&serde_json::json!({
+            "file": a.file.display().to_string(),
+            "config": config,
+            "summary": summary.to_json(),
+        }))
+        .unwrap_or_default()
+    } else {
+        format!(
+            "file: {}\nmethod: Track-On2 / Track-On-R\nconfiguration:\n{}\nparameters: {summary}\n{vit_note}",
+            a.file.display(),
+            serde_json::to_string_pretty(&config).unwrap_or_default()
+        )
+    };
+    writeln!(out, "{text}").map_err(|e| io_fail(e, "writing"))
 }
 
 fn convert(a: ConvertArgs) -> Result<(), Failure> {
