@@ -46,6 +46,8 @@ pub enum MethodArg {
     /// (cosine argmax of the query's start-frame feature; no visibility:
     /// every point is reported visible).
     Zeroshot,
+    /// Track-On2 / Track-On-R (recognised from the checkpoint under auto).
+    Trackon2,
 }
 
 impl MethodArg {
@@ -55,6 +57,7 @@ impl MethodArg {
             MethodArg::Auto => MethodChoice::Auto,
             MethodArg::Trackon => MethodChoice::Force(Method::TrackOn),
             MethodArg::Zeroshot => MethodChoice::Force(Method::ZeroShot),
+            MethodArg::Trackon2 => MethodChoice::Force(Method::TrackOn2),
         }
     }
 }
@@ -77,6 +80,11 @@ pub struct MethodArgs {
     /// patch·H [default: 32x32, the chapter's setting].
     #[arg(long, value_name = "W[xH]", value_parser = parse_feature_size)]
     pub feature_size: Option<(usize, usize)>,
+    /// Track-On2 / Track-On-R: the DINOv3 weights their checkpoints leave
+    /// out, the Hugging Face folder facebook/dinov3-vits16plus-pretrain-lvd1689m
+    /// (config.json + model.safetensors) or its model.safetensors alone.
+    #[arg(long, value_name = "DIR")]
+    pub backbone_weights: Option<std::path::PathBuf>,
 }
 
 /// A parsed `--backbone`: `None` is `auto`.
@@ -120,6 +128,7 @@ impl MethodArgs {
     pub fn apply(&self, opts: &mut LoadOptions) -> Result<(), String> {
         opts.method = self.check()?;
         opts.backbone = self.backbone.0;
+        opts.backbone_weights = self.backbone_weights.clone();
         if let Some((w, h)) = self.feature_size {
             opts.feature_size = (h, w);
         }
@@ -130,7 +139,8 @@ impl MethodArgs {
 /// `trackon track`.
 #[derive(Debug, Args)]
 pub struct TrackArgs {
-    /// Checkpoint: a `torch.save` file (.pt/.pth) or safetensors.
+    /// Checkpoint: a `torch.save` file (.pt/.pth) or safetensors (Track-On
+    /// v1, or Track-On2 / Track-On-R with --backbone-weights).
     #[arg(long, value_name = "FILE")]
     pub checkpoint: PathBuf,
     /// Method, zero-shot backbone and feature grid.
@@ -163,7 +173,7 @@ pub struct TrackArgs {
     #[arg(long, value_name = "N")]
     pub grid: Option<usize>,
     /// Memory slots at inference, temporal embeddings interpolated
-    /// [default: the config file's, else 48].
+    /// [default: the config file's, else 48; Track-On2: 72].
     #[arg(long, value_name = "K")]
     pub memory_size: Option<usize>,
     /// Visibility threshold on sigmoid(logit) [default: the config file's,

@@ -16,7 +16,8 @@ use trackon_model::layers::linear::Precision;
 /// `trackon eval`.
 #[derive(clap::Args, Debug)]
 pub struct EvalArgs {
-    /// Checkpoint: a `torch.save` file (.pt/.pth) or safetensors.
+    /// Checkpoint: a `torch.save` file (.pt/.pth) or safetensors (Track-On
+    /// v1, or Track-On2 / Track-On-R with --backbone-weights).
     #[arg(long, value_name = "FILE")]
     pub checkpoint: PathBuf,
     /// Method, zero-shot backbone and feature grid. For `zeroshot` the
@@ -40,7 +41,7 @@ pub struct EvalArgs {
     #[arg(long, value_name = "MODE", default_value = "first", value_parser = parse_mode)]
     pub query_mode: QueryMode,
     /// Memory slots at inference [default: the kind's preset: 48 DAVIS and
-    /// RoboTAP, 96 Kinetics, 80 RGB-Stacking].
+    /// RoboTAP, 96 Kinetics, 80 RGB-Stacking; Track-On2: its M_i, 72].
     #[arg(long, value_name = "K")]
     pub memory_size: Option<usize>,
     /// Visibility threshold on sigmoid(logit) [default: the kind's preset:
@@ -187,7 +188,7 @@ pub fn eval(a: EvalArgs) -> Result<(), Failure> {
         .or_else(|| DatasetKind::from_path(&a.dataset))
         .unwrap_or(DatasetKind::Davis);
     let preset = kind.preset();
-    let memory_size = a.memory_size.unwrap_or(preset.memory_size);
+    let mut memory_size = a.memory_size.unwrap_or(preset.memory_size);
     if memory_size == 0 {
         return Err(Failure::Usage("--memory-size needs K ≥ 1".into()));
     }
@@ -223,11 +224,21 @@ pub fn eval(a: EvalArgs) -> Result<(), Failure> {
     }
     let mut load = LoadOptions::new(a.checkpoint.clone());
     load.config = a.config.clone();
-    load.memory_size = Some(memory_size);
+    // The flag, else the model's own: v1 then takes the kind's preset per
+    // tracker (below), Track-On2 its official `M_i` (72).
+    load.memory_size = a.memory_size;
     load.precision = Precision::F32;
     a.method.apply(&mut load).map_err(Failure::Usage)?;
     let model = AnyModel::load(&load).map_err(Failure::Input)?;
     crate::run::report_model(&model);
+    let tracker_memory = match (a.memory_size, model.as_trackon2()) {
+        (None, Some(m2)) => {
+            memory_size = m2.cfg.m_i;
+            None
+        }
+        (None, None) => std::num::NonZeroUsize::new(memory_size),
+        (Some(_), _) => None,
+    };
     let support_grid = a
         .support_grid
         .or(model.defaults().support_grid)
@@ -243,8 +254,8 @@ pub fn eval(a: EvalArgs) -> Result<(), Failure> {
     let opts = TrackerOptions {
         visibility_threshold: Some(visibility_threshold),
         support_grid: Some(support_grid),
-        // The memory size was applied when the model was built.
-        memory_size: None,
+        // A given --memory-size was applied when the model was built.
+        memory_size: tracker_memory,
         par: Par::Rayon(threads),
     };
 

@@ -9,6 +9,7 @@ pub mod engine;
 pub mod eval;
 pub mod layers;
 pub mod tracker;
+pub mod trackon2;
 pub mod weights;
 pub mod zeroshot;
 

@@ -23,6 +23,9 @@ pub enum Method {
     /// Zero-shot tracking with a frozen foundation-model ViT (cosine
     /// argmax of the query's start-frame feature; no visibility).
     ZeroShot,
+    /// Track-On2 / Track-On-R (the same architecture, two released
+    /// checkpoints; [`crate::trackon2`]).
+    TrackOn2,
 }
 
 impl Method {
@@ -31,6 +34,7 @@ impl Method {
         match self {
             Method::TrackOn => "trackon",
             Method::ZeroShot => "zeroshot",
+            Method::TrackOn2 => "trackon2",
         }
     }
 
@@ -38,7 +42,7 @@ impl Method {
     /// reported point is visible.
     pub fn predicts_visibility(self) -> bool {
         match self {
-            Method::TrackOn => true,
+            Method::TrackOn | Method::TrackOn2 => true,
             Method::ZeroShot => false,
         }
     }
@@ -109,6 +113,8 @@ pub enum AnyModel {
     TrackOn(Arc<Model>),
     /// The zero-shot ViT tracker.
     ZeroShot(Arc<ZeroShotModel>),
+    /// Track-On2 / Track-On-R.
+    TrackOn2(Arc<crate::trackon2::TrackOn2Model>),
 }
 
 impl AnyModel {
@@ -117,6 +123,7 @@ impl AnyModel {
         match self {
             AnyModel::TrackOn(_) => Method::TrackOn,
             AnyModel::ZeroShot(_) => Method::ZeroShot,
+            AnyModel::TrackOn2(_) => Method::TrackOn2,
         }
     }
 
@@ -126,6 +133,12 @@ impl AnyModel {
         match self {
             AnyModel::TrackOn(m) => m.dims.bytes_per_query(),
             AnyModel::ZeroShot(m) => m.bytes_per_query(),
+            // q_init, the memory ring, its gathered copy and the decoder's
+            // (M_i + 1)-row context with its q/k copy and MHA working set
+            AnyModel::TrackOn2(m) => {
+                let (d, mi) = (m.cfg.d as u64, m.head.memory as u64);
+                4 * d * (1 + 2 * mi + 6 * (mi + 1) + 4 * m.cfg.k as u64)
+            }
         }
     }
 
@@ -135,6 +148,7 @@ impl AnyModel {
         match self {
             AnyModel::TrackOn(m) => Box::new(Tracker::new_shared(Arc::clone(m), opts)),
             AnyModel::ZeroShot(m) => Box::new(ZeroShotTracker::new(Arc::clone(m), opts.par)),
+            AnyModel::TrackOn2(m) => Box::new(crate::trackon2::Tracker2::new(Arc::clone(m), opts)),
         }
     }
 }
@@ -176,6 +190,10 @@ pub struct LoadOptions {
     pub backbone: Option<BackboneName>,
     /// Zero-shot: the token grid `(Hf, Wf)` (default 32 × 32).
     pub feature_size: (usize, usize),
+    /// Track-On2: the DINOv3 weights (a Hugging Face folder with
+    /// `config.json` + `model.safetensors`, or a bare safetensors file) the
+    /// released checkpoints leave out.
+    pub backbone_weights: Option<std::path::PathBuf>,
 }
 
 impl LoadOptions {
@@ -189,6 +207,7 @@ impl LoadOptions {
             method: MethodChoice::Auto,
             backbone: None,
             feature_size: crate::zeroshot::DEFAULT_FEATURE_SIZE,
+            backbone_weights: None,
         }
     }
 }
@@ -201,19 +220,41 @@ impl AnyModel {
             return Err("--memory-size needs K ≥ 1".into());
         }
         let path = &opts.checkpoint;
-        let checkpoint = super::load_checkpoint(path).map_err(|e| format!("checkpoint {e}"))?;
+        let loaded = super::load_checkpoint(path).map_err(|e| format!("checkpoint {e}"))?;
         let zeroshot = match opts.method {
             MethodChoice::Force(Method::ZeroShot) => true,
             MethodChoice::Force(_) => false,
             MethodChoice::Auto => {
                 opts.backbone.is_some()
-                    || crate::zeroshot::layout::looks_like_timm_vit(&checkpoint.weights)
+                    || crate::zeroshot::layout::looks_like_timm_vit(&loaded.weights)
             }
         };
         if zeroshot {
-            return Self::load_zeroshot(checkpoint, opts);
+            return Self::load_zeroshot(loaded, opts);
         }
-        let resolved = super::load::resolve_loaded(checkpoint, path, opts.config.as_deref())?;
+        let found = if crate::trackon2::is_trackon2(&loaded.weights) {
+            Method::TrackOn2
+        } else {
+            Method::TrackOn
+        };
+        if let MethodChoice::Force(m) = opts.method {
+            if m != found {
+                return Err(format!(
+                    "checkpoint {}: --method {m}, but its tensors are a {found} checkpoint",
+                    path.display()
+                ));
+            }
+        }
+        if found == Method::TrackOn2 {
+            return load_trackon2(loaded, opts);
+        }
+        if opts.backbone_weights.is_some() {
+            return Err(format!(
+                "checkpoint {}: --backbone-weights is for Track-On2 checkpoints; this is a Track-On v1 checkpoint (its backbone is inside)",
+                path.display()
+            ));
+        }
+        let resolved = super::load::resolve_loaded(loaded, path, opts.config.as_deref())?;
         let mut dims =
             super::ModelDims::from_config(&resolved.config).map_err(|e| e.to_string())?;
         if let Some(k) = opts.memory_size {
@@ -240,7 +281,7 @@ impl AnyModel {
     pub fn as_trackon(&self) -> Option<&Model> {
         match self {
             AnyModel::TrackOn(m) => Some(m),
-            AnyModel::ZeroShot(_) => None,
+            _ => None,
         }
     }
 
@@ -248,7 +289,15 @@ impl AnyModel {
     pub fn as_zeroshot(&self) -> Option<&ZeroShotModel> {
         match self {
             AnyModel::ZeroShot(m) => Some(m),
-            AnyModel::TrackOn(_) => None,
+            _ => None,
+        }
+    }
+
+    /// The Track-On2 model, when this is one.
+    pub fn as_trackon2(&self) -> Option<&crate::trackon2::TrackOn2Model> {
+        match self {
+            AnyModel::TrackOn2(m) => Some(m),
+            _ => None,
         }
     }
 
@@ -266,8 +315,42 @@ impl AnyModel {
                 support_grid: None,
                 memory_size: None,
             },
+            AnyModel::TrackOn2(m) => ModelDefaults {
+                visibility_threshold: Some(m.cfg.delta_v),
+                support_grid: Some(m.cfg.support_grid),
+                memory_size: Some(m.head.memory),
+            },
         }
     }
+}
+
+/// Track-On2 half of [`AnyModel::load`]: merges the DINOv3 weights,
+/// configures and builds (every tensor checked before any compute).
+fn load_trackon2(
+    mut loaded: super::LoadedCheckpoint,
+    opts: &LoadOptions,
+) -> Result<AnyModel, String> {
+    let path = &opts.checkpoint;
+    let ctx = |e: String| format!("checkpoint {}: {e}", path.display());
+    let dinov3_json = match &opts.backbone_weights {
+        Some(b) => crate::trackon2::merge_backbone_weights(&mut loaded.weights, b).map_err(ctx)?,
+        None => None,
+    };
+    let override_json = opts
+        .config
+        .as_deref()
+        .map(super::load::read_config_json)
+        .transpose()?;
+    let model = crate::layers::linear::with_weight_precision(opts.precision, || {
+        crate::trackon2::TrackOn2Model::from_weights(
+            &loaded.weights,
+            dinov3_json.as_ref(),
+            override_json.as_ref(),
+            opts.memory_size,
+        )
+    })
+    .map_err(ctx)?;
+    Ok(AnyModel::TrackOn2(Arc::new(model)))
 }
 
 /// The settings a loaded model runs with unless a tracker overrides them.
