@@ -151,8 +151,37 @@ fn json_number(x: f64) -> serde_json::Value {
     serde_json::Number::from_f64(x).map_or(serde_json::Value::Null, serde_json::Value::Number)
 }
 
-/// Runs `trackon eval`.
+/// Runs `trackon eval`: the report on stdout, the JSON document where
+/// `--json` asks.
 pub fn eval(a: EvalArgs) -> Result<(), Failure> {
+    let progress = !a.no_progress && std::io::stderr().is_terminal();
+    let stdout = std::io::stdout();
+    let doc = evaluate(&a, &mut stdout.lock(), progress)?;
+    if let Some(path) = &a.json {
+        write_json(path, &doc)?;
+    }
+    Ok(())
+}
+
+/// Writes the `--json` document of [`evaluate`] to `path` (pretty-printed).
+pub fn write_json(path: &std::path::Path, doc: &serde_json::Value) -> Result<(), Failure> {
+    let text =
+        serde_json::to_string_pretty(doc).map_err(|e| Failure::Input(format!("json: {e}")))?;
+    std::fs::write(path, text + "\n")
+        .map_err(|e| Failure::Input(format!("json {}: {e}", path.display())))
+}
+
+/// The evaluation behind `trackon eval` (and `trackon.eval` in Python):
+/// checks the flags, loads the dataset and the model, tracks and scores
+/// every video, writes the per-video lines and the final table onto `out`
+/// (a per-frame progress line on stderr when `progress`) and returns the
+/// JSON document of `--json` (per-video and average metrics as fractions;
+/// predictions included under `--with-predictions`).
+pub fn evaluate(
+    a: &EvalArgs,
+    out: &mut dyn Write,
+    progress: bool,
+) -> Result<serde_json::Value, Failure> {
     let kind = a
         .kind
         .or_else(|| DatasetKind::from_path(&a.dataset))
@@ -220,8 +249,6 @@ pub fn eval(a: EvalArgs) -> Result<(), Failure> {
         par: Par::Rayon(threads),
     };
 
-    let stdout = std::io::stdout();
-    let mut out = stdout.lock();
     let io = |e: std::io::Error| {
         if e.kind() == std::io::ErrorKind::BrokenPipe {
             Failure::BrokenPipe
@@ -242,7 +269,6 @@ pub fn eval(a: EvalArgs) -> Result<(), Failure> {
         settings.resize_filter.name()
     )
     .map_err(io)?;
-    let progress = !a.no_progress && std::io::stderr().is_terminal();
     let start = Instant::now();
     let mut reports: Vec<VideoReport> = Vec::new();
     let mut json_videos: Vec<serde_json::Value> = Vec::new();
@@ -280,7 +306,7 @@ pub fn eval(a: EvalArgs) -> Result<(), Failure> {
         let report =
             score_video(&prepared, &pred, settings.query_mode).map_err(|e| what(e.to_string()))?;
         writeln!(out, "{}", video_line(&report)).map_err(io)?;
-        if a.json.is_some() {
+        {
             let mut j = report.to_json();
             if a.with_predictions {
                 let t = prepared.num_frames();
@@ -309,28 +335,21 @@ pub fn eval(a: EvalArgs) -> Result<(), Failure> {
     out.flush().map_err(io)?;
     eprintln!("trackon eval: {} videos in {:.1} s", reports.len(), secs);
 
-    if let Some(path) = &a.json {
-        let doc = serde_json::json!({
-            "dataset": a.dataset.display().to_string(),
-            "kind": kind.name(),
-            "query_mode": settings.query_mode.name(),
-            "settings": {
-                "checkpoint": a.checkpoint.display().to_string(),
-                "config": a.config.as_ref().map(|p| p.display().to_string()),
-                "memory_size": memory_size,
-                "visibility_threshold": json_number(visibility_threshold as f64),
-                "support_grid": support_grid,
-                "resize_filter": settings.resize_filter.name(),
-                "eval_size": trackon_model::eval::protocol::EVAL_SIZE,
-            },
-            "num_videos": reports.len(),
-            "videos": json_videos,
-            "average": avg.to_json(),
-        });
-        let text =
-            serde_json::to_string_pretty(&doc).map_err(|e| Failure::Input(format!("json: {e}")))?;
-        std::fs::write(path, text + "\n")
-            .map_err(|e| Failure::Input(format!("json {}: {e}", path.display())))?;
-    }
-    Ok(())
+    Ok(serde_json::json!({
+        "dataset": a.dataset.display().to_string(),
+        "kind": kind.name(),
+        "query_mode": settings.query_mode.name(),
+        "settings": {
+            "checkpoint": a.checkpoint.display().to_string(),
+            "config": a.config.as_ref().map(|p| p.display().to_string()),
+            "memory_size": memory_size,
+            "visibility_threshold": json_number(visibility_threshold as f64),
+            "support_grid": support_grid,
+            "resize_filter": settings.resize_filter.name(),
+            "eval_size": trackon_model::eval::protocol::EVAL_SIZE,
+        },
+        "num_videos": reports.len(),
+        "videos": json_videos,
+        "average": avg.to_json(),
+    }))
 }

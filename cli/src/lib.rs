@@ -9,3 +9,4 @@ pub mod output;
 pub mod overlay;
 pub mod queries;
 pub mod run;
+pub mod session;

@@ -29,7 +29,9 @@ impl std::error::Error for QueryError {}
 /// Largest start frame accepted (guards against absurd numbers).
 const MAX_T: f64 = 1e9;
 
-fn make(t: f64, x: f64, y: f64, at: &str) -> Result<QuerySpec, QueryError> {
+/// One query from numbers, checked: finite, `t` a non-negative whole number
+/// (≤ 1e9), `x` and `y` within f32; `at` names the place in the message.
+pub fn checked_query(t: f64, x: f64, y: f64, at: &str) -> Result<QuerySpec, QueryError> {
     if !(t.is_finite() && x.is_finite() && y.is_finite()) {
         return Err(QueryError(format!(
             "{at}: coordinates must be finite numbers (got t={t}, x={x}, y={y})"
@@ -71,7 +73,7 @@ pub fn parse_triple(s: &str, at: &str) -> Result<QuerySpec, QueryError> {
             .parse::<f64>()
             .map_err(|_| QueryError(format!("{at}: `{p}` is not a number")))?;
     }
-    make(v[0], v[1], v[2], at)
+    checked_query(v[0], v[1], v[2], at)
 }
 
 /// Parses a query file's text: a JSON array of `[t, x, y]` when it starts
@@ -131,7 +133,7 @@ fn parse_json(text: &str, source: &str) -> Result<Vec<QuerySpec>, QueryError> {
                 t[j].as_f64()
                     .ok_or_else(|| QueryError(format!("{at}: element {j} is not a number")))
             };
-            make(num(0)?, num(1)?, num(2)?, &at)
+            checked_query(num(0)?, num(1)?, num(2)?, &at)
         })
         .collect()
 }

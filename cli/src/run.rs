@@ -1,12 +1,8 @@
 //! What each subcommand does.
 
 use crate::args::{Cli, Command, ConvertArgs, InspectArgs, TrackArgs};
-use crate::frames::{DirSource, Frame, FrameSource, PpmSource, RawSource};
-use crate::output::{PointOut, TrackWriter};
-use crate::overlay::Overlay;
-use crate::queries::{QuerySpec, grid_queries, parse_queries, parse_triple};
-use std::io::{BufWriter, IsTerminal, Write};
-use std::time::Instant;
+use crate::queries::QuerySpec;
+use std::io::{IsTerminal, Write};
 use trackon_kernels::Par;
 use trackon_model::checkpoint::safetensors::{StoreDtype as SafeStore, write_file};
 use trackon_model::config::summary::summarize;
@@ -116,31 +112,24 @@ fn mem_available() -> u64 {
         .map_or(8 << 30, |kb| kb * 1024)
 }
 
-fn track(a: TrackArgs) -> Result<(), Failure> {
+/// A model loaded for `trackon track`, the queries its flags give and the
+/// options of its trackers.
+pub struct PreparedTrack {
+    /// The queries of `--queries` and `--query` (the grid is added on the
+    /// first frame).
+    pub queries: Vec<QuerySpec>,
+    /// The model.
+    pub model: AnyModel,
+    /// The options of every tracker of this run.
+    pub opts: TrackerOptions,
+}
+
+/// Everything of `trackon track` before the frames: the queries, the
+/// threads, the model (validated before any compute) and the tracker
+/// options. The CLI and the Python batch runner both start here.
+pub fn prepare_track(a: &TrackArgs) -> Result<PreparedTrack, Failure> {
     // Queries first: a malformed query file fails before any heavy work.
-    let mut queries: Vec<QuerySpec> = Vec::new();
-    if let Some(path) = &a.queries {
-        let text = std::fs::read_to_string(path)
-            .map_err(|e| Failure::Input(format!("query file {}: {e}", path.display())))?;
-        queries.extend(
-            parse_queries(&text, &path.display().to_string())
-                .map_err(|e| Failure::Input(e.to_string()))?,
-        );
-    }
-    for (i, q) in a.query.iter().enumerate() {
-        queries.push(
-            parse_triple(q, &format!("--query #{}", i + 1))
-                .map_err(|e| Failure::Usage(e.to_string()))?,
-        );
-    }
-    if queries.is_empty() && a.grid.is_none() {
-        return Err(Failure::Usage(
-            "no queries: give --queries FILE, --query t,x,y or --grid N".into(),
-        ));
-    }
-    if a.grid == Some(0) {
-        return Err(Failure::Usage("--grid needs N ≥ 1".into()));
-    }
+    let queries = crate::session::collect_queries(a)?;
     let threads = setup_threads(a.threads)?;
     if let Some(t) = a.visibility_threshold {
         check_threshold(t)?;
@@ -171,37 +160,6 @@ fn track(a: TrackArgs) -> Result<(), Failure> {
         .saturating_add(squared(support_grid));
     check_query_memory(total_queries, model.bytes_per_query()).map_err(Failure::Input)?;
 
-    // Frames.
-    let mut source: Box<dyn FrameSource> = match (&a.frames, a.stdin, a.size) {
-        (Some(dir), _, _) => Box::new(DirSource::new(dir).map_err(Failure::Input)?),
-        (None, true, Some((w, h))) => {
-            Box::new(RawSource::new(std::io::stdin().lock(), w, h).map_err(Failure::Usage)?)
-        }
-        (None, true, None) => Box::new(PpmSource::new(std::io::stdin().lock())),
-        _ => return Err(Failure::Usage("give --frames DIR or --stdin".into())),
-    };
-    if let Some((n, q)) = source
-        .len_hint()
-        .and_then(|n| Some((n, queries.iter().position(|q| q.t >= n)?)))
-    {
-        return Err(Failure::Input(format!(
-            "query {q} starts at frame {}, but the frames directory holds only {n} frames",
-            queries[q].t
-        )));
-    }
-
-    // Output.
-    let sink: Box<dyn Write> = match &a.output {
-        Some(p) => Box::new(
-            std::fs::File::create(p)
-                .map_err(|e| Failure::Input(format!("output {}: {e}", p.display())))?,
-        ),
-        None => Box::new(std::io::stdout().lock()),
-    };
-    let mut writer = TrackWriter::new(a.format, BufWriter::new(sink))
-        .map_err(|e| io_fail(e, "writing output"))?;
-    let progress = !a.no_progress && (a.progress || std::io::stderr().is_terminal());
-
     let opts = TrackerOptions {
         visibility_threshold: a.visibility_threshold,
         support_grid: Some(support_grid),
@@ -209,116 +167,40 @@ fn track(a: TrackArgs) -> Result<(), Failure> {
         memory_size: None,
         par: Par::Rayon(threads),
     };
-    let mut tracker = model.tracker(opts);
-    let mut overlay: Option<Overlay> = None;
-    let start = Instant::now();
-    let mut t = 0usize;
-    let result = loop {
-        let frame: Frame = match source.next_frame() {
-            Ok(Some(f)) => f,
-            Ok(None) => break Ok(()),
-            Err(e) => break Err(Failure::Input(e.to_string())),
-        };
-        if t == 0 {
-            if let Some(g) = a.grid {
-                queries.extend(grid_queries(g, frame.width, frame.height));
-            }
-            let (fw, fh) = (frame.width as f32, frame.height as f32);
-            let mut outside = None;
-            for (i, q) in queries.iter_mut().enumerate() {
-                if q.x >= 0.0 && q.y >= 0.0 && q.x <= fw && q.y <= fh {
-                    continue;
-                }
-                if a.clamp_queries {
-                    q.x = q.x.clamp(0.0, fw);
-                    q.y = q.y.clamp(0.0, fh);
-                } else {
-                    outside = Some((i, *q));
-                    break;
-                }
-            }
-            if let Some((i, q)) = outside {
-                break Err(Failure::Input(format!(
-                    "query {i} at ({}, {}) lies outside the {}x{} frame (use --clamp-queries to move it onto the border)",
-                    q.x, q.y, frame.width, frame.height
-                )));
-            }
-            if let Some(e) = queries
-                .iter()
-                .find_map(|q| tracker.add_query(q.t, q.x, q.y).err())
-            {
-                break Err(Failure::Input(e.to_string()));
-            }
-            if let Some(dir) = &a.overlay {
-                match Overlay::new(dir, queries.len()) {
-                    Ok(o) => overlay = Some(o),
-                    Err(e) => {
-                        break Err(Failure::Input(format!(
-                            "overlay directory {}: {e}",
-                            dir.display()
-                        )));
-                    }
-                }
-            }
-        }
-        let r = match tracker.step(&frame.rgb, frame.width, frame.height) {
-            Ok(r) => r,
-            Err(e) => break Err(Failure::Input(e.to_string())),
-        };
-        let pts: Vec<Option<PointOut>> = r
-            .points
-            .iter()
-            .map(|p| {
-                p.map(|p| PointOut {
-                    x: p.x,
-                    y: p.y,
-                    visible: p.visible,
-                })
+    Ok(PreparedTrack {
+        queries,
+        model,
+        opts,
+    })
+}
+
+fn track(a: TrackArgs) -> Result<(), Failure> {
+    let prepared = prepare_track(&a)?;
+    let mut source = crate::session::open_source(&a)?;
+    let progress = !a.no_progress && (a.progress || std::io::stderr().is_terminal());
+    let mut tracker = prepared.model.tracker(prepared.opts);
+    let summary = crate::session::track_stream(
+        &mut *tracker,
+        &mut *source,
+        prepared.queries,
+        &crate::session::SessionOptions::from_args(&a, progress),
+        || -> Result<Box<dyn Write>, Failure> {
+            Ok(match &a.output {
+                Some(p) => Box::new(
+                    std::fs::File::create(p)
+                        .map_err(|e| Failure::Input(format!("output {}: {e}", p.display())))?,
+                ),
+                None => Box::new(std::io::stdout().lock()),
             })
-            .collect();
-        if let Err(e) = writer.write_frame(t, &pts) {
-            break Err(io_fail(e, "writing output"));
-        }
-        if let Some(Err(e)) = overlay.as_mut().map(|o| o.write(t, &frame, &pts)) {
-            break Err(Failure::Input(e));
-        }
-        t += 1;
-        if progress {
-            let fps = t as f64 / start.elapsed().as_secs_f64().max(1e-9);
-            let total = source
-                .len_hint()
-                .map(|n| format!("/{n}"))
-                .unwrap_or_default();
-            eprint!("\rframe {t}{total}  {fps:.2} frames/s ");
-        }
-    };
-    if progress {
-        eprintln!();
-    }
-    // Whatever happened, keep what was produced.
-    if !matches!(result, Err(Failure::BrokenPipe)) {
-        writer
-            .finish(&queries)
-            .map_err(|e| io_fail(e, "writing output"))?;
-    }
-    result?;
-    if t == 0 {
-        return Err(Failure::Input(
-            "no frames: the input stream was empty".into(),
-        ));
-    }
-    if let Some(q) = queries.iter().position(|q| q.t >= t) {
-        return Err(Failure::Input(format!(
-            "query {q} starts at frame {}, but the stream ended after {t} frames",
-            queries[q].t
-        )));
-    }
-    let secs = start.elapsed().as_secs_f64();
+        },
+    )?;
+    let secs = summary.seconds;
     eprintln!(
-        "trackon: {t} frames, {} queries, {:.2} s ({:.2} frames/s)",
-        queries.len(),
+        "trackon: {} frames, {} queries, {:.2} s ({:.2} frames/s)",
+        summary.frames,
+        summary.queries,
         secs,
-        t as f64 / secs.max(1e-9)
+        summary.frames as f64 / secs.max(1e-9)
     );
     Ok(())
 }
