@@ -2,7 +2,7 @@
 
 use crate::errors::input;
 use numpy::ndarray::{ArrayView2, ArrayViewD, Axis};
-use numpy::{PyArrayDyn, PyReadonlyArrayDyn, PyUntypedArrayMethods};
+use numpy::{PyArrayDyn, PyArrayMethods, PyReadonlyArrayDyn, PyUntypedArrayMethods};
 use pyo3::prelude::*;
 use trackon_cli::queries::checked_query;
 
@@ -16,12 +16,10 @@ pub fn describe(obj: &Bound<'_, PyAny>) -> String {
         .and_then(|s| s.str().map(|s| s.to_string()));
     match (dtype, shape) {
         (Ok(d), Ok(s)) => format!("{d} array of shape {s}"),
-        _ => format!(
-            "{}",
-            obj.get_type()
-                .name()
-                .map_or("object".to_string(), |n| n.to_string())
-        ),
+        _ => obj
+            .get_type()
+            .name()
+            .map_or("object".to_string(), |n| n.to_string()),
     }
 }
 

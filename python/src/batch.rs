@@ -66,7 +66,7 @@ fn command() -> Command {
     for id in SET_PER_INPUT {
         cmd = cmd.mut_arg(id, |a| {
             a.required(false)
-                .required_unless_present(None::<&str>)
+                .required_unless_present(clap::builder::Resettable::<clap::Id>::Reset)
                 .hide(true)
         });
     }
@@ -92,7 +92,10 @@ fn parse(argv: &[String]) -> Result<BatchArgs, (i32, String)> {
         .map_err(|e| (e.exit_code(), e.render().to_string()))?;
     let track = TrackArgs::from_arg_matches(&m).map_err(|e| (2, e.render().to_string()))?;
     let usage = |m: String| (2, format!("error: {m}\n"));
-    if let Some(id) = SET_PER_INPUT.iter().find(|id| m.value_source(id).is_some()) {
+    if let Some(id) = SET_PER_INPUT
+        .iter()
+        .find(|id| m.value_source(id) == Some(clap::parser::ValueSource::CommandLine))
+    {
         return Err(usage(format!(
             "--{} is set per input by the batch and cannot be given",
             id.replace('_', "-")

@@ -7,6 +7,7 @@ use numpy::{IntoPyArray, PyArray1, PyArray2, PyUntypedArrayMethods};
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 use std::path::PathBuf;
+use std::sync::Mutex;
 use trackon_kernels::Par;
 use trackon_model::engine::{
     AnyModel, FrameResult, LoadOptions, Method, MethodChoice, PointTracker, TrackerOptions,
@@ -150,7 +151,7 @@ impl PyModel {
     ) -> PyResult<PyTracker> {
         let opts = tracker_options(&self.model, visibility_threshold, support_grid, threads)?;
         Ok(PyTracker {
-            inner: self.model.tracker(opts),
+            inner: Mutex::new(self.model.tracker(opts)),
             size: None,
             copy: Vec::new(),
         })
@@ -205,11 +206,19 @@ impl PyModel {
 /// An online tracker: add queries, feed frames one at a time.
 #[pyclass(name = "Tracker", module = "trackon")]
 pub struct PyTracker {
-    inner: Box<dyn PointTracker>,
+    /// The tracker (a mutex only to make the class `Sync`; `&mut self`
+    /// reaches it without locking).
+    inner: Mutex<Box<dyn PointTracker>>,
     /// `(height, width)` of the first frame.
     size: Option<(usize, usize)>,
     /// Reused copy of a non-contiguous frame.
     copy: Vec<u8>,
+}
+
+impl PyTracker {
+    fn inner_mut(&mut self) -> &mut Box<dyn PointTracker> {
+        self.inner.get_mut().unwrap_or_else(|e| e.into_inner())
+    }
 }
 
 /// The points of one frame.
@@ -256,25 +265,22 @@ impl PyTracker {
     /// checked before any is added.
     fn add_queries(&mut self, queries: &Bound<'_, PyAny>) -> PyResult<Vec<usize>> {
         let rows = query_rows(queries)?;
-        let next = self.inner.next_frame();
+        let inner = self.inner_mut();
+        let next = inner.next_frame();
         if let Some((i, &(t, _, _))) = rows.iter().enumerate().find(|(_, q)| q.0 < next) {
             return Err(input(format!(
                 "query {i} starts at frame {t}, but frame {next} is next: queries cannot start in the past"
             )));
         }
         rows.into_iter()
-            .map(|(t, x, y)| {
-                self.inner
-                    .add_query(t, x, y)
-                    .map_err(|e| input(e.to_string()))
-            })
+            .map(|(t, x, y)| inner.add_query(t, x, y).map_err(|e| input(e.to_string())))
             .collect()
     }
 
     /// Adds one query starting at frame `t` at raw pixel `(x, y)`; returns its index.
     fn add_query(&mut self, t: f64, x: f64, y: f64) -> PyResult<usize> {
         let (t, x, y) = query(t, x, y, "query")?;
-        self.inner
+        self.inner_mut()
             .add_query(t, x, y)
             .map_err(|e| input(e.to_string()))
     }
@@ -285,7 +291,7 @@ impl PyTracker {
         let arr = rgb_u8(frame, 3, "frame", "(H, W, 3)")?;
         let shape = arr.shape();
         let (h, w) = (shape[0], shape[1]);
-        let t = self.inner.next_frame();
+        let t = self.inner_mut().next_frame();
         if let Some((h0, w0)) = self.size {
             if (h0, w0) != (h, w) {
                 return Err(input(format!(
@@ -295,7 +301,7 @@ impl PyTracker {
         }
         let view = arr.as_array();
         let bytes = frame_bytes(&view, &mut self.copy);
-        let inner = &mut self.inner;
+        let inner = self.inner.get_mut().unwrap_or_else(|e| e.into_inner());
         let r = py
             .allow_threads(|| inner.step(bytes, w, h))
             .map_err(|e| input(e.to_string()))?;
@@ -310,22 +316,23 @@ impl PyTracker {
 
     /// Index of the next frame `step` will process.
     #[getter]
-    fn next_frame(&self) -> usize {
-        self.inner.next_frame()
+    fn next_frame(&mut self) -> usize {
+        self.inner_mut().next_frame()
     }
 
     /// Number of queries added.
     #[getter]
-    fn num_queries(&self) -> usize {
-        self.inner.num_queries()
+    fn num_queries(&mut self) -> usize {
+        self.inner_mut().num_queries()
     }
 
-    fn __repr__(&self) -> String {
+    fn __repr__(&mut self) -> String {
+        let inner = self.inner_mut();
         format!(
             "trackon.Tracker(method={:?}, queries={}, next_frame={})",
-            self.inner.method().name(),
-            self.inner.num_queries(),
-            self.inner.next_frame()
+            inner.method().name(),
+            inner.num_queries(),
+            inner.next_frame()
         )
     }
 }

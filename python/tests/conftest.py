@@ -21,13 +21,13 @@ from typing import Dict, List, Optional
 import numpy as np
 import pytest
 
-REPO = Path(__file__).resolve().parents[2]
+REPO = Path(os.path.abspath(__file__)).parents[2]  # not resolve(): ../shared is relative to the worktree as given
 
 
 def golden_root() -> Path:
     """``$TRACKON_GOLDEN``, else ``<repo>/../shared/golden``."""
     env = os.environ.get("TRACKON_GOLDEN")
-    return Path(env) if env else REPO.parent / "shared" / "golden"
+    return Path(env) if env else REPO / ".." / "shared" / "golden"
 
 
 def _missing(what: str, where: Path) -> None:

@@ -172,7 +172,7 @@ def test_bad_arrays_are_refused_with_a_message(tiny_model, tiny_inputs):
     assert tracker.step(video[1]).frame == 1, "the tracker goes on after a refusal"
     # track(): the video's shape and queries beyond its end.
     _refused("\\(T, H, W, 3\\)", trackon.track, tiny_model, video[0], tiny_inputs["queries"])
-    _refused("starts at frame 5, but the video holds only 3 frames", trackon.track, tiny_model, video[:3], tiny_inputs["queries"])
+    _refused("query 4 starts at frame 3, but the video holds only 3 frames", trackon.track, tiny_model, video[:3], tiny_inputs["queries"])
     _refused("visibility_threshold", tiny_model.tracker, visibility_threshold=1.5)
 
 
