@@ -11,3 +11,4 @@ pub mod output;
 pub mod overlay;
 pub mod queries;
 pub mod run;
+pub mod session;
