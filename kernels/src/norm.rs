@@ -94,7 +94,7 @@ pub fn group_norm_chw(
     eps: f32,
 ) {
     assert!(
-        groups > 0 && c % groups == 0 && gamma.len() >= c && beta.len() >= c,
+        groups > 0 && c.is_multiple_of(groups) && gamma.len() >= c && beta.len() >= c,
         "group_norm_chw: shapes"
     );
     let hw = x.len() / c;
