@@ -91,7 +91,8 @@ pub struct MethodArgs {
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct BackboneArg(pub Option<BackboneName>);
 
-fn parse_backbone(s: &str) -> Result<BackboneArg, String> {
+/// Parses `--backbone`: `auto` or a family name.
+pub fn parse_backbone(s: &str) -> Result<BackboneArg, String> {
     if s.trim().eq_ignore_ascii_case("auto") {
         return Ok(BackboneArg(None));
     }

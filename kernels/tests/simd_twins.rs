@@ -692,10 +692,21 @@ mod rel_err_tests {
         assert!((rel_err(&[1.0, 2.0, 3.0, 4.5], &[1.0, 2.0, 3.0, 4.0]) - 0.125).abs() < 1e-7);
         // NaN where the kernel never wrote: must not compare as close.
         let nan = rel_err(&[1.0, 2.0, f32::NAN, f32::NAN], &[1.0, 2.0, 3.0, 4.0]);
-        assert!(!(nan < 1e-3), "NaN output compared as close: {nan}");
+        assert!(
+            nan.partial_cmp(&1e-3) != Some(std::cmp::Ordering::Less),
+            "NaN output compared as close: {nan}"
+        );
         for bad in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY] {
-            assert!(!(rel_err(&[bad, 1.0], &[1.0, 1.0]) < 1e30), "got {bad}");
-            assert!(!(rel_err(&[1.0, 1.0], &[bad, 1.0]) < 1e30), "want {bad}");
+            assert!(
+                rel_err(&[bad, 1.0], &[1.0, 1.0]).partial_cmp(&1e30)
+                    != Some(std::cmp::Ordering::Less),
+                "got {bad}"
+            );
+            assert!(
+                rel_err(&[1.0, 1.0], &[bad, 1.0]).partial_cmp(&1e30)
+                    != Some(std::cmp::Ordering::Less),
+                "want {bad}"
+            );
         }
     }
 

@@ -49,7 +49,7 @@ fn extension_matches_reference_set_memory_size() {
         // negated `>` also fails on NaN.
         for (i, (g, e)) in got.iter().zip(&want).enumerate() {
             assert!(
-                !((g - e).abs() > 1e-6 * maxmag) && g.is_finite(),
+                g.is_finite() && (g - e).abs() <= 1e-6 * maxmag,
                 "{module}[{i}]: {g} vs {e}"
             );
         }

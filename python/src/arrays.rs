@@ -42,7 +42,7 @@ pub fn rgb_u8<'py>(
     if shape.len() != ndim || shape[ndim - 1] != 3 {
         return Err(bad());
     }
-    if shape.iter().any(|&s| s == 0) {
+    if shape.contains(&0) {
         return Err(input(format!(
             "{what} of shape {shape:?} is empty: every side must be at least 1"
         )));

@@ -2,36 +2,44 @@
 
 use crate::arrays::{frame_bytes, frame_of, query, query_rows, rgb_u8};
 use crate::errors::{about_file, failure, input};
+use clap::ValueEnum;
 use numpy::ndarray::{Array2, Array3};
 use numpy::{IntoPyArray, PyArray1, PyArray2, PyUntypedArrayMethods};
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 use std::path::PathBuf;
 use std::sync::Mutex;
+use trackon_cli::args::{BackboneArg, MethodArg, MethodArgs, parse_backbone, parse_feature_size};
 use trackon_kernels::Par;
-use trackon_model::engine::{
-    AnyModel, FrameResult, LoadOptions, Method, MethodChoice, PointTracker, TrackerOptions,
-};
+use trackon_model::engine::{AnyModel, FrameResult, LoadOptions, PointTracker, TrackerOptions};
 
-/// The methods `method=` names (besides `auto`).
-const METHODS: &[Method] = &[Method::TrackOn];
+/// `method=`: `auto` (recognised from the checkpoint) or a method's name,
+/// parsed as the CLI's `--method`.
+fn method_arg(name: &str) -> PyResult<MethodArg> {
+    <MethodArg as ValueEnum>::from_str(name, true).map_err(|_| {
+        let known: Vec<String> = MethodArg::value_variants()
+            .iter()
+            .filter_map(|v| v.to_possible_value().map(|p| p.get_name().to_string()))
+            .collect();
+        input(format!(
+            "unknown method `{name}` (one of: {})",
+            known.join(", ")
+        ))
+    })
+}
 
-/// `method=`: `auto` (recognised from the checkpoint) or a method's name.
-fn method_choice(name: &str) -> PyResult<MethodChoice> {
-    if name.eq_ignore_ascii_case("auto") {
-        return Ok(MethodChoice::Auto);
+/// `feature_size=`: an int `N` (N×N), a `(W, H)` pair or a `"WxH"` string.
+fn feature_size(v: &Bound<'_, PyAny>) -> PyResult<(usize, usize)> {
+    if let Ok(n) = v.extract::<usize>() {
+        return parse_feature_size(&n.to_string()).map_err(input);
     }
-    METHODS
-        .iter()
-        .find(|m| m.name().eq_ignore_ascii_case(name))
-        .map(|&m| MethodChoice::Force(m))
-        .ok_or_else(|| {
-            let known: Vec<&str> = METHODS.iter().map(|m| m.name()).collect();
-            input(format!(
-                "unknown method `{name}` (auto or one of: {})",
-                known.join(", ")
-            ))
-        })
+    if let Ok((w, h)) = v.extract::<(usize, usize)>() {
+        return parse_feature_size(&format!("{w}x{h}")).map_err(input);
+    }
+    let s: String = v
+        .extract()
+        .map_err(|_| input("feature_size must be N, (W, H) or \"WxH\""))?;
+    parse_feature_size(&s).map_err(input)
 }
 
 /// The [`LoadOptions`] of `trackon.load`'s arguments. Method-specific
@@ -52,14 +60,32 @@ fn load_options(
     opts.config = config;
     opts.memory_size = memory_size;
     opts.precision = trackon_cli::bench::parse_precision(precision).map_err(input)?;
-    opts.method = method_choice(method)?;
+    // The CLI's method flags, checked and applied by the CLI's own code.
+    let mut flags = MethodArgs {
+        method: method_arg(method)?,
+        backbone: BackboneArg(None),
+        feature_size: None,
+        backbone_weights: None,
+    };
     if let Some(extra) = options {
-        if let Some((key, _)) = extra.iter().next() {
-            return Err(input(format!(
-                "unknown load option `{key}` for this build of trackon"
-            )));
+        for (key, value) in extra.iter() {
+            let key: String = key.extract()?;
+            match key.as_str() {
+                "backbone" => {
+                    let name: String = value.extract()?;
+                    flags.backbone = parse_backbone(&name).map_err(input)?;
+                }
+                "feature_size" => flags.feature_size = Some(feature_size(&value)?),
+                "backbone_weights" => flags.backbone_weights = Some(value.extract()?),
+                _ => {
+                    return Err(input(format!(
+                        "unknown load option `{key}` (backbone, feature_size, backbone_weights)"
+                    )));
+                }
+            }
         }
     }
+    flags.apply(&mut opts).map_err(input)?;
     Ok(opts)
 }
 
@@ -292,12 +318,12 @@ impl PyTracker {
         let shape = arr.shape();
         let (h, w) = (shape[0], shape[1]);
         let t = self.inner_mut().next_frame();
-        if let Some((h0, w0)) = self.size {
-            if (h0, w0) != (h, w) {
-                return Err(input(format!(
-                    "frame {t} is {w}x{h}, but the first frame is {w0}x{h0}"
-                )));
-            }
+        if let Some((h0, w0)) = self.size
+            && (h0, w0) != (h, w)
+        {
+            return Err(input(format!(
+                "frame {t} is {w}x{h}, but the first frame is {w0}x{h0}"
+            )));
         }
         let view = arr.as_array();
         let bytes = frame_bytes(&view, &mut self.copy);

@@ -237,13 +237,13 @@ impl AnyModel {
         } else {
             Method::TrackOn
         };
-        if let MethodChoice::Force(m) = opts.method {
-            if m != found {
-                return Err(format!(
-                    "checkpoint {}: --method {m}, but its tensors are a {found} checkpoint",
-                    path.display()
-                ));
-            }
+        if let MethodChoice::Force(m) = opts.method
+            && m != found
+        {
+            return Err(format!(
+                "checkpoint {}: --method {m}, but its tensors are a {found} checkpoint",
+                path.display()
+            ));
         }
         if found == Method::TrackOn2 {
             return load_trackon2(loaded, opts);
