@@ -111,7 +111,7 @@ pub fn group_norm_chw(
             })
             .sum::<f64>()
             / n;
-        let inv = 1.0 / (var + eps as f64).sqrt();
+        let inv = 1.0 / libm::sqrt(var + eps as f64);
         for (k, ch) in block.chunks_exact_mut(hw).enumerate() {
             let (w, b) = (gamma[g * cg + k], beta[g * cg + k]);
             for v in ch {

@@ -188,6 +188,50 @@ impl fmt::Display for EngineError {
 
 impl std::error::Error for EngineError {}
 
+impl EngineError {
+    /// The checks every method's `add_query` makes: the start frame `t` not
+    /// before `next`, finite coordinates.
+    pub(crate) fn check_query(t: usize, next: usize, x: f32, y: f32) -> Result<(), EngineError> {
+        if t < next {
+            return Err(EngineError::QueryInPast { t, next });
+        }
+        if !(x.is_finite() && y.is_finite()) {
+            return Err(EngineError::QueryNotFinite);
+        }
+        Ok(())
+    }
+
+    /// The checks every method's `step` makes on frame `frame`: a buffer of
+    /// `width·height·3` bytes, the size of the first frame (recorded in
+    /// `first` when this is it).
+    pub(crate) fn check_frame(
+        frame: usize,
+        first: &mut Option<(usize, usize)>,
+        len: usize,
+        width: usize,
+        height: usize,
+    ) -> Result<(), EngineError> {
+        if len != width * height * 3 {
+            return Err(EngineError::FrameBuffer {
+                frame,
+                expected: width * height * 3,
+                found: len,
+            });
+        }
+        match *first {
+            Some(wh) if wh != (width, height) => Err(EngineError::FrameSize {
+                frame,
+                expected: wh,
+                found: (width, height),
+            }),
+            _ => {
+                *first = Some((width, height));
+                Ok(())
+            }
+        }
+    }
+}
+
 /// One query's output in one frame.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct TrackedPoint {
@@ -415,15 +459,7 @@ impl<'m> Tracker<'m> {
     /// `(x, y)`; returns its index. Positions outside the frame are accepted
     /// (sampling clamps to the border, as the reference does).
     pub fn add_query(&mut self, t: usize, x: f32, y: f32) -> Result<usize, EngineError> {
-        if t < self.next_frame {
-            return Err(EngineError::QueryInPast {
-                t,
-                next: self.next_frame,
-            });
-        }
-        if !(x.is_finite() && y.is_finite()) {
-            return Err(EngineError::QueryNotFinite);
-        }
+        EngineError::check_query(t, self.next_frame, x, y)?;
         self.users.push(UserQuery {
             t,
             xy: [x, y],
@@ -462,23 +498,7 @@ impl<'m> Tracker<'m> {
         height: usize,
     ) -> Result<FrameResult, EngineError> {
         let t = self.next_frame;
-        if rgb.len() != width * height * 3 {
-            return Err(EngineError::FrameBuffer {
-                frame: t,
-                expected: width * height * 3,
-                found: rgb.len(),
-            });
-        }
-        match self.frame_wh {
-            Some(wh) if wh != (width, height) => {
-                return Err(EngineError::FrameSize {
-                    frame: t,
-                    expected: wh,
-                    found: (width, height),
-                });
-            }
-            _ => self.frame_wh = Some((width, height)),
-        }
+        EngineError::check_frame(t, &mut self.frame_wh, rgb.len(), width, height)?;
         let starting_users: Buf<usize> = (0..self.users.len())
             .filter(|&i| self.users[i].t == t && self.users[i].row.is_none())
             .collect();

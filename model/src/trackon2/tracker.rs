@@ -113,23 +113,7 @@ impl Tracker2 {
         height: usize,
     ) -> Result<FrameResult, EngineError> {
         let t = self.next_frame;
-        if rgb.len() != width * height * 3 {
-            return Err(EngineError::FrameBuffer {
-                frame: t,
-                expected: width * height * 3,
-                found: rgb.len(),
-            });
-        }
-        match self.frame_wh {
-            Some(wh) if wh != (width, height) => {
-                return Err(EngineError::FrameSize {
-                    frame: t,
-                    expected: wh,
-                    found: (width, height),
-                });
-            }
-            _ => self.frame_wh = Some((width, height)),
-        }
+        EngineError::check_frame(t, &mut self.frame_wh, rgb.len(), width, height)?;
         let starting: Vec<usize> = (0..self.users.len())
             .filter(|&i| self.users[i].t == t && self.users[i].row.is_none())
             .collect();
@@ -225,15 +209,7 @@ impl PointTracker for Tracker2 {
     }
 
     fn add_query(&mut self, t: usize, x: f32, y: f32) -> Result<usize, EngineError> {
-        if t < self.next_frame {
-            return Err(EngineError::QueryInPast {
-                t,
-                next: self.next_frame,
-            });
-        }
-        if !(x.is_finite() && y.is_finite()) {
-            return Err(EngineError::QueryNotFinite);
-        }
+        EngineError::check_query(t, self.next_frame, x, y)?;
         self.users.push(UserQuery {
             t,
             xy: [x, y],

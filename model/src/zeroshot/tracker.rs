@@ -101,23 +101,7 @@ impl ZeroShotTracker {
         height: usize,
     ) -> Result<FrameResult, EngineError> {
         let t = self.next_frame;
-        if rgb.len() != width * height * 3 {
-            return Err(EngineError::FrameBuffer {
-                frame: t,
-                expected: width * height * 3,
-                found: rgb.len(),
-            });
-        }
-        match self.frame_wh {
-            Some(wh) if wh != (width, height) => {
-                return Err(EngineError::FrameSize {
-                    frame: t,
-                    expected: wh,
-                    found: (width, height),
-                });
-            }
-            _ => self.frame_wh = Some((width, height)),
-        }
+        EngineError::check_frame(t, &mut self.frame_wh, rgb.len(), width, height)?;
         self.next_frame += 1;
         self.last = None;
         let starting: Vec<usize> = (0..self.queries.len())
@@ -217,15 +201,7 @@ impl PointTracker for ZeroShotTracker {
     }
 
     fn add_query(&mut self, t: usize, x: f32, y: f32) -> Result<usize, EngineError> {
-        if t < self.next_frame {
-            return Err(EngineError::QueryInPast {
-                t,
-                next: self.next_frame,
-            });
-        }
-        if !x.is_finite() || !y.is_finite() {
-            return Err(EngineError::QueryNotFinite);
-        }
+        EngineError::check_query(t, self.next_frame, x, y)?;
         self.queries.push(Query {
             t,
             xy: [x, y],
