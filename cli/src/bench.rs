@@ -2,14 +2,16 @@
 //! peak memory of the engine, on seeded random weights in the official
 //! layout (or a real checkpoint) and synthetic frames.
 //!
-//! Protocol: build the model (the load peak is reported apart, then the
-//! kernel's peak-RSS counter is reset), add `--queries` user queries at
-//! frame 0 (plus the support grid), run frame 0, then — unless
-//! `--no-prefill` — fill every memory slot of every query with random,
-//! unmasked, visible entries so that every memory-attention block runs at
-//! its full size `K` from the first measured frame (with `--no-prefill`,
-//! give `--warmup` ≥ K+1 to get there by tracking). Then `--warmup` frames,
-//! then `--frames` measured frames.
+//! Protocol: build the model through [`AnyModel`] (the load peak is
+//! reported apart, then the kernel's peak-RSS counter is reset), add
+//! `--queries` user queries at frame 0 (plus the support grid), run frame 0
+//! through [`PointTracker`], then — unless `--no-prefill` — fill every
+//! memory slot of every query with random, unmasked, visible entries
+//! ([`PointTracker::prefill_memory_for_benchmark`]: both memories of
+//! Track-On, the point memory of Track-On2; zero-shot has none) so that
+//! every memory-attention block runs at its full size `K` from the first
+//! measured frame (with `--no-prefill`, give `--warmup` ≥ K+1 to get there
+//! by tracking). Then `--warmup` frames, then `--frames` measured frames.
 //!
 //! `heap_allocations_per_frame` counts the allocations inside each measured
 //! `step` (the `trackon` binary's global allocator counts; the returned
@@ -25,11 +27,12 @@ use trackon_kernels::alloc_count::allocations;
 use trackon_model::config::ModelConfig;
 use trackon_model::engine::{
     AnyModel, LoadOptions, Method, MethodChoice, Model, ModelDims, NUM_STAGES, PointTracker,
-    STAGE_NAMES, Tracker, TrackerOptions, random_weights,
+    STAGE_NAMES, Stage, TrackerOptions, random_weights,
 };
 use trackon_model::layers::{Precision, with_weight_precision};
+use trackon_model::trackon2::{self, TrackOn2Config, TrackOn2Model};
 use trackon_model::zeroshot::random::random_vit_weights;
-use trackon_model::zeroshot::{BackboneName, ZeroShotModel, ZeroShotTracker};
+use trackon_model::zeroshot::{BackboneName, ZeroShotModel};
 
 /// Options of `trackon bench`.
 #[derive(clap::Args, Debug)]
@@ -46,16 +49,22 @@ pub struct BenchArgs {
     /// Side of the support grid (0 = none) [default: the configuration's, 20].
     #[arg(long, value_name = "G")]
     pub support_grid: Option<usize>,
-    /// Memory slots K (both memories).
-    #[arg(long, value_name = "K", default_value_t = 48)]
-    pub memory_size: usize,
+    /// Memory slots K (both memories of Track-On; Track-On2's one point
+    /// memory) [default: 48; Track-On2: 72; with --checkpoint: its
+    /// configuration's, officially the same].
+    #[arg(long, value_name = "K")]
+    pub memory_size: Option<usize>,
     /// Worker threads.
     #[arg(long, value_name = "T", default_value_t = 2)]
     pub threads: usize,
-    /// Real checkpoint instead of random weights.
+    /// Real checkpoint instead of random weights (Track-On2 / Track-On-R
+    /// with `--backbone-weights`).
     #[arg(long, value_name = "FILE")]
     pub checkpoint: Option<PathBuf>,
-    /// Configuration JSON (golden `config.json` layout).
+    /// Configuration JSON (golden `config.json` layout). Track-On2 with
+    /// random weights: `args` (`input_size`, `D`, `M`, `M_i`, `K`, layer
+    /// counts, `conv_inplane`, `deform_heads`, ...) and a `dinov3` section
+    /// (a Hugging Face `config.json`) over the released configuration.
     #[arg(long, value_name = "FILE.json")]
     pub config: Option<PathBuf>,
     /// Weight storage precision: f32 (default, the parity reference) or f16.
@@ -76,41 +85,100 @@ pub struct BenchArgs {
     /// Method, zero-shot backbone and feature grid. `--method zeroshot`
     /// without `--checkpoint` runs seeded random weights of the named
     /// backbone at its public size (S 384×12, B 768×12, L 1024×24, G
-    /// 1536×40) [default backbone: dinov2_b_14].
+    /// 1536×40) [default backbone: dinov2_b_14]; `--method trackon2`
+    /// without `--checkpoint` seeded random weights in the released
+    /// checkpoint's layout with a random DINOv3 ViT-S/16+ (384×512, D = 256,
+    /// memory 24 extended to 72).
     #[command(flatten)]
     pub method: crate::args::MethodArgs,
 }
 
-/// The benchmarked model.
-enum Loaded {
-    TrackOn(Box<Model>),
-    ZeroShot(Arc<ZeroShotModel>),
-}
+/// Memory slots of Track-On v1 when `--memory-size` is not given.
+const V1_MEMORY: usize = 48;
 
-/// Builds the zero-shot model of `a`: the checkpoint's, or random weights
-/// of the named backbone at its public size.
-fn zeroshot_model(a: &BenchArgs) -> Result<Arc<ZeroShotModel>, Failure> {
+/// The benchmarked model: the checkpoint's (through the one loader,
+/// [`AnyModel::load`]), or seeded random weights of `method`.
+fn build_model(a: &BenchArgs, method: MethodChoice) -> Result<AnyModel, Failure> {
     let mut opts = LoadOptions::new(a.checkpoint.clone().unwrap_or_default());
     opts.precision = a.precision;
+    opts.config = a.config.clone();
     a.method.apply(&mut opts).map_err(Failure::Usage)?;
     if a.checkpoint.is_some() {
+        // without --memory-size: the checkpoint configuration's (v1's
+        // `val_memory_size`, 48 officially; Track-On2's `M_i`, 72)
+        opts.memory_size = a.memory_size;
         let m = AnyModel::load(&opts).map_err(Failure::Input)?;
         crate::run::report_model(&m);
-        return match m {
-            AnyModel::ZeroShot(z) => Ok(z),
-            _ => Err(Failure::Input("not a zero-shot checkpoint".into())),
-        };
+        return Ok(m);
     }
-    let name = match opts.backbone {
-        Some(n) => n,
-        None => BackboneName::parse("dinov2_b_14").map_err(Failure::Usage)?,
+    if a.method.backbone_weights.is_some() {
+        return Err(Failure::Usage(
+            "--backbone-weights belongs with --checkpoint (a Track-On2 / Track-On-R checkpoint)"
+                .into(),
+        ));
+    }
+    match method {
+        MethodChoice::Force(Method::ZeroShot) => {
+            let name = match opts.backbone {
+                Some(n) => n,
+                None => BackboneName::parse("dinov2_b_14").map_err(Failure::Usage)?,
+            };
+            let mut w = random_vit_weights(&name, a.seed);
+            with_weight_precision(a.precision, || {
+                ZeroShotModel::new(&mut w, Some(name), opts.feature_size)
+            })
+            .map(|m| AnyModel::ZeroShot(Arc::new(m)))
+            .map_err(Failure::Input)
+        }
+        MethodChoice::Force(Method::TrackOn2) => {
+            let json = match &a.config {
+                Some(p) => Some(read_json(p)?),
+                None => None,
+            };
+            let cfg = TrackOn2Config::for_random_weights(json.as_ref()).map_err(Failure::Input)?;
+            let w = trackon2::layout::random_weights(&cfg, a.seed);
+            let dinov3 = json.as_ref().and_then(|v| v.get("dinov3"));
+            with_weight_precision(a.precision, || {
+                TrackOn2Model::from_weights(&w, dinov3, json.as_ref(), a.memory_size)
+            })
+            .map(|m| AnyModel::TrackOn2(Arc::new(m)))
+            .map_err(Failure::Input)
+        }
+        _ => {
+            let cfg = match &a.config {
+                Some(p) => {
+                    ModelConfig::from_json_file(p).map_err(|e| Failure::Input(e.to_string()))?
+                }
+                None => ModelConfig::default(),
+            };
+            let dims = ModelDims::from_config(&cfg)
+                .map_err(|e| Failure::Input(e.to_string()))?
+                .with_memory_size(a.memory_size.unwrap_or(V1_MEMORY));
+            let w = random_weights(&cfg, a.seed);
+            with_weight_precision(a.precision, || Model::new(&w, dims))
+                .map(AnyModel::from)
+                .map_err(|e| Failure::Input(e.to_string()))
+        }
+    }
+}
+
+/// A JSON file.
+fn read_json(p: &std::path::Path) -> Result<serde_json::Value, Failure> {
+    let text = std::fs::read_to_string(p)
+        .map_err(|e| Failure::Input(format!("config {}: {e}", p.display())))?;
+    serde_json::from_str(&text).map_err(|e| Failure::Input(format!("config {}: {e}", p.display())))
+}
+
+/// The stages a method reports (Track-On2 has no spatial memory and no
+/// feature decoder; the others report all nine).
+fn stages_of(method: Method) -> Vec<usize> {
+    let skip: &[Stage] = match method {
+        Method::TrackOn2 => &[Stage::SpatialMemoryRead, Stage::FeatureDecoder],
+        _ => &[],
     };
-    let mut w = random_vit_weights(&name, a.seed);
-    with_weight_precision(a.precision, || {
-        ZeroShotModel::new(&mut w, Some(name), opts.feature_size)
-    })
-    .map(Arc::new)
-    .map_err(Failure::Input)
+    (0..NUM_STAGES)
+        .filter(|&i| !skip.iter().any(|&s| s as usize == i))
+        .collect()
 }
 
 /// `f32` / `f16`.
@@ -206,7 +274,7 @@ pub fn bench(a: BenchArgs) -> Result<(), Failure> {
     if a.threads == 0 {
         return Err(Failure::Usage("--threads needs T ≥ 1".into()));
     }
-    if a.memory_size == 0 {
+    if a.memory_size == Some(0) {
         return Err(Failure::Usage("--memory-size needs K ≥ 1".into()));
     }
     if a.frames == 0 {
@@ -215,43 +283,33 @@ pub fn bench(a: BenchArgs) -> Result<(), Failure> {
     crate::run::setup_threads(Some(a.threads))?;
     let par = Par::Rayon(a.threads);
 
-    let zeroshot =
-        a.method.check().map_err(Failure::Usage)? == MethodChoice::Force(Method::ZeroShot);
+    let choice = a.method.check().map_err(Failure::Usage)?;
+    if choice == MethodChoice::Force(Method::TrackOn2)
+        && (a.method.backbone.0.is_some() || a.method.feature_size.is_some())
+    {
+        return Err(Failure::Usage(
+            "--backbone and --feature-size belong to --method zeroshot".into(),
+        ));
+    }
     let t_load = Instant::now();
-    let loaded = if zeroshot {
-        Loaded::ZeroShot(zeroshot_model(&a)?)
-    } else {
-        Loaded::TrackOn(Box::new(with_weight_precision(
-            a.precision,
-            || -> Result<Model, Failure> {
-                match &a.checkpoint {
-                    Some(p) => Model::load(p, a.config.as_deref(), Some(a.memory_size))
-                        .map_err(Failure::Input),
-                    None => {
-                        let cfg = match &a.config {
-                            Some(p) => ModelConfig::from_json_file(p)
-                                .map_err(|e| Failure::Input(e.to_string()))?,
-                            None => ModelConfig::default(),
-                        };
-                        let dims = ModelDims::from_config(&cfg)
-                            .map_err(|e| Failure::Input(e.to_string()))?
-                            .with_memory_size(a.memory_size);
-                        let w = random_weights(&cfg, a.seed);
-                        Model::new(&w, dims).map_err(|e| Failure::Input(e.to_string()))
-                    }
-                }
-            },
-        )?))
-    };
+    let model = build_model(&a, choice)?;
+    let method = model.method();
     let load_seconds = t_load.elapsed().as_secs_f64();
     let load_peak = proc_status_mib("VmHWM:");
     reset_peak_rss();
     let rss_model = proc_status_mib("VmRSS:");
 
-    let (hin, win) = match &loaded {
-        Loaded::TrackOn(m) => m.dims.input_hw(),
-        Loaded::ZeroShot(m) => m.input_hw(),
+    let (hin, win) = match &model {
+        AnyModel::TrackOn(m) => m.dims.input_hw(),
+        AnyModel::ZeroShot(m) => m.input_hw(),
+        AnyModel::TrackOn2(m) => m.cfg.input_size,
+        _ => return Err(Failure::Usage(format!("bench: method {method}"))),
     };
+    // zero-shot has no memory: the v1 default is reported, as before
+    let memory_size = model
+        .defaults()
+        .memory_size
+        .unwrap_or(a.memory_size.unwrap_or(V1_MEMORY));
     let (w, h) = match &a.size {
         Some(s) => {
             let (x, y) = s
@@ -281,36 +339,22 @@ pub fn bench(a: BenchArgs) -> Result<(), Failure> {
         .map(|t| frame(w, h, t, &mut rng))
         .collect();
     let fr = |t: usize| &frames[t % frames.len()];
-    let start = |tr: &mut dyn PointTracker| -> Result<f64, Failure> {
-        for &(x, y) in &queries {
-            tr.add_query(0, x, y)
-                .map_err(|e| Failure::Input(e.to_string()))?;
-        }
-        tr.step(fr(0), w, h)
+    // Frame 0, then (methods with a memory) the pre-fill; every frame
+    // through the common interface.
+    let mut tracker: Box<dyn PointTracker> = model.tracker(opts);
+    for &(x, y) in &queries {
+        tracker
+            .add_query(0, x, y)
             .map_err(|e| Failure::Input(e.to_string()))?;
-        Ok(tr.stage_times().total_seconds())
-    };
-
-    // Frame 0 (and, for Track-On, the memory pre-fill) on the concrete
-    // tracker; the measured frames through the common interface.
-    let mut trackon_tracker;
-    let mut zeroshot_tracker;
-    let (tracker, first_frame, n_active): (&mut dyn PointTracker, f64, usize) = match &loaded {
-        Loaded::TrackOn(model) => {
-            trackon_tracker = Tracker::new(model, opts);
-            let first = start(&mut trackon_tracker)?;
-            if !a.no_prefill {
-                trackon_tracker.prefill_memory_for_benchmark(a.seed);
-            }
-            let n = trackon_tracker.num_active();
-            (&mut trackon_tracker, first, n)
-        }
-        Loaded::ZeroShot(model) => {
-            zeroshot_tracker = ZeroShotTracker::new(Arc::clone(model), par);
-            let first = start(&mut zeroshot_tracker)?;
-            (&mut zeroshot_tracker, first, a.queries)
-        }
-    };
+    }
+    tracker
+        .step(fr(0), w, h)
+        .map_err(|e| Failure::Input(e.to_string()))?;
+    let first_frame = tracker.stage_times().total_seconds();
+    if !a.no_prefill {
+        tracker.prefill_memory_for_benchmark(a.seed);
+    }
+    let n_active = tracker.num_active();
     for t in 1..=a.warmup {
         tracker
             .step(fr(t), w, h)
@@ -321,6 +365,7 @@ pub fn bench(a: BenchArgs) -> Result<(), Failure> {
     // Heap allocations inside each measured `step` (counted by the binary's
     // global allocator; the returned result is one of them).
     let mut allocs: Vec<u64> = Vec::with_capacity(a.frames);
+    let shown = stages_of(method);
     let mut stage_s = [0.0f64; NUM_STAGES];
     let mut stage_f = [0u64; NUM_STAGES];
     // Measured frames run inside the rayon pool, as a library user's frame
@@ -354,19 +399,22 @@ pub fn bench(a: BenchArgs) -> Result<(), Failure> {
     };
 
     if a.json {
-        let stages: serde_json::Map<String, serde_json::Value> = (0..NUM_STAGES)
-            .map(|i| (STAGE_NAMES[i].to_string(), serde_json::json!(stage_s[i])))
+        let stages: serde_json::Map<String, serde_json::Value> = shown
+            .iter()
+            .map(|&i| (STAGE_NAMES[i].to_string(), serde_json::json!(stage_s[i])))
             .collect();
-        let stage_gflop: serde_json::Map<String, serde_json::Value> = (0..NUM_STAGES)
-            .map(|i| {
+        let stage_gflop: serde_json::Map<String, serde_json::Value> = shown
+            .iter()
+            .map(|&i| {
                 (
                     STAGE_NAMES[i].to_string(),
                     serde_json::json!(stage_f[i] as f64 * 1e-9),
                 )
             })
             .collect();
-        let stage_rate: serde_json::Map<String, serde_json::Value> = (0..NUM_STAGES)
-            .map(|i| {
+        let stage_rate: serde_json::Map<String, serde_json::Value> = shown
+            .iter()
+            .map(|&i| {
                 let r = if stage_s[i] > 0.0 {
                     stage_f[i] as f64 * 1e-9 / stage_s[i]
                 } else {
@@ -376,17 +424,14 @@ pub fn bench(a: BenchArgs) -> Result<(), Failure> {
             })
             .collect();
         let doc = serde_json::json!({
-            "method": if zeroshot { "zeroshot" } else { "trackon" },
-            "backbone": match &loaded {
-                Loaded::ZeroShot(m) => Some(m.spec.name.clone()),
-                Loaded::TrackOn(_) => None,
-            },
+            "method": method.name(),
+            "backbone": backbone_name(&model),
             "weights": if a.checkpoint.is_some() { "checkpoint" } else { "random" },
             "precision": precision,
             "threads": a.threads,
             "user_queries": a.queries,
             "active_queries": n_active,
-            "memory_size": a.memory_size,
+            "memory_size": memory_size,
             "prefilled_memory": !a.no_prefill,
             "frame_size": [w, h],
             "warmup_frames": a.warmup,
@@ -410,12 +455,23 @@ pub fn bench(a: BenchArgs) -> Result<(), Failure> {
         });
         println!("{doc}");
     } else {
-        if let Loaded::ZeroShot(m) = &loaded {
+        if let Some(m) = model.as_zeroshot() {
             println!(
                 "trackon bench: method zeroshot, backbone {}, feature grid {}x{} (input {win}x{hin})",
                 m.spec.describe(),
                 m.grid.w,
                 m.grid.h
+            );
+        }
+        if let Some(m) = model.as_trackon2() {
+            let c = &m.cfg;
+            let (vh, vw) = c.vit_input_hw();
+            println!(
+                "trackon bench: method trackon2, {}, D = {}, input {win}x{hin} (ViT {vw}x{vh}), memory {} extended to {}",
+                backbone_name(&model).unwrap_or_default(),
+                c.d,
+                c.m,
+                m.head.memory
             );
         }
         println!(
@@ -427,7 +483,7 @@ pub fn bench(a: BenchArgs) -> Result<(), Failure> {
             },
             a.queries,
             n_active,
-            a.memory_size,
+            memory_size,
             a.threads,
             w,
             h,
@@ -441,7 +497,7 @@ pub fn bench(a: BenchArgs) -> Result<(), Failure> {
             "{:<22} {:>10} {:>10} {:>10}",
             "stage", "s/frame", "GFLOP", "GFLOP/s"
         );
-        for i in 0..NUM_STAGES {
+        for &i in &shown {
             let g = stage_f[i] as f64 * 1e-9;
             let r = if stage_s[i] > 0.0 {
                 g / stage_s[i]
@@ -471,4 +527,23 @@ pub fn bench(a: BenchArgs) -> Result<(), Failure> {
         println!("heap allocations per measured frame: {allocs:?}");
     }
     Ok(())
+}
+
+/// The backbone named in reports: the zero-shot family, Track-On2's DINOv3
+/// size (Track-On v1: none, its ViT-S/14 is fixed).
+fn backbone_name(model: &AnyModel) -> Option<String> {
+    if let Some(m) = model.as_zeroshot() {
+        return Some(m.spec.name.clone());
+    }
+    model.as_trackon2().map(|m| {
+        let v = &m.cfg.dinov3;
+        format!(
+            "dinov3_vit C={} L={} heads={} p{} registers={}",
+            v.hidden_size,
+            v.num_hidden_layers,
+            v.num_attention_heads,
+            v.patch_size,
+            v.num_register_tokens
+        )
+    })
 }

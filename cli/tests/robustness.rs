@@ -458,58 +458,10 @@ fn zip_whose_pickle_is_truncated() {
     assert_eq!(succeeds(&track_frames_with(&p)).lines().count(), 10);
 }
 
-/// Every absolute path named by a string in `v` (tokens of `Str`/`Bytes`
-/// values that start with `/`, split at blanks, quotes, brackets and commas),
-/// however deep: what a hostile payload would touch if it ran.
-fn absolute_paths(v: &Value, out: &mut Vec<String>) {
-    let mut text = |s: &str| {
-        for t in s.split(|c: char| c.is_whitespace() || "'\"(),".contains(c)) {
-            if t.starts_with('/') {
-                out.push(t.to_string());
-            }
-        }
-    };
-    match v {
-        Value::Str(s) => text(s),
-        Value::Bytes(b) => text(&String::from_utf8_lossy(b)),
-        Value::List(xs) | Value::Tuple(xs) | Value::Set(xs) => {
-            xs.iter().for_each(|x| absolute_paths(x, out))
-        }
-        Value::Dict(kv) => kv.iter().for_each(|(k, x)| {
-            absolute_paths(k, out);
-            absolute_paths(x, out)
-        }),
-        Value::Namespace(kv) => kv.iter().for_each(|(_, x)| absolute_paths(x, out)),
-        Value::Call {
-            func,
-            args,
-            kwargs,
-            state,
-        } => {
-            absolute_paths(func, out);
-            absolute_paths(args, out);
-            kwargs
-                .iter()
-                .chain(state)
-                .for_each(|x| absolute_paths(x, out));
-        }
-        Value::PersistentId(x) => absolute_paths(x, out),
-        _ => {}
-    }
-}
-
-/// Asserts that the hostile payload `v` names `marker` and no other path,
-/// so that "the marker does not exist" really means "its code did not run".
+/// Asserts that the hostile payload `v` names `marker` and no other path.
 #[track_caller]
 fn names_only_the_marker(what: &str, v: &Value, marker: &Path) {
-    let mut paths = Vec::new();
-    absolute_paths(v, &mut paths);
-    let m = marker.display().to_string();
-    assert!(!paths.is_empty(), "{what}: the payload names no path");
-    assert!(
-        paths.iter().all(|p| *p == m),
-        "{what}: the payload names {paths:?}, the test watches only {m}"
-    );
+    trackon_testkit::assert_names_only_the_marker(what, &v.absolute_paths(), marker);
 }
 
 #[test]

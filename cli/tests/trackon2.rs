@@ -105,3 +105,139 @@ fn track_golden_case_matches_the_official_predictor() {
     assert!(out.stdout.is_empty());
     let _ = std::fs::remove_dir_all(&scratch);
 }
+
+/// A tiny Track-On2 configuration for random weights (D = 32, 64×64 input,
+/// a 4-layer 48-wide DINOv3), written to a scratch file.
+fn tiny_bench_config() -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("trackon2-bench-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let p = dir.join("tiny.json");
+    let v = serde_json::json!({
+        "args": {"input_size": [64, 64], "D": 32, "M": 2, "M_i": 3, "K": 4,
+                  "decoder_layer_num": 1, "predicton_head_layer_num": 1,
+                  "rerank_layer_num": 1, "conv_inplane": 8},
+        "dinov3": {"model_type": "dinov3_vit", "hidden_size": 48, "num_attention_heads": 2,
+                   "num_hidden_layers": 4, "intermediate_size": 64,
+                   "num_register_tokens": 4, "patch_size": 16},
+        "support_grid": 4
+    });
+    std::fs::write(&p, v.to_string()).unwrap();
+    p
+}
+
+/// `trackon bench --method trackon2` with random weights at a tiny size:
+/// the table has Track-On2's stages and every field of v1's bench; the
+/// JSON has the keys, the method, the memory and the active queries.
+#[test]
+fn bench_trackon2_random_weights_reports_every_field() {
+    let cfg = tiny_bench_config();
+    let run = |json: bool| {
+        let mut c = bin();
+        c.args(["bench", "--method", "trackon2", "--config"])
+            .arg(&cfg)
+            .args(["--frames", "1", "--warmup", "0", "--threads", "1"]);
+        if json {
+            c.arg("--json");
+        }
+        let out = c.output().unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        String::from_utf8(out.stdout).unwrap()
+    };
+    let text = run(false);
+    for want in [
+        "method trackon2",
+        "5 user + 21 active queries",
+        "K = 3",
+        "memory pre-filled",
+        "backbone",
+        "query_decoder",
+        "rerank",
+        "correlation",
+        "memory_write",
+        "offset_head",
+        "visibility",
+        "frame (median)",
+        "CPU ",
+        "peak RSS",
+        "heap allocations per measured frame",
+    ] {
+        assert!(text.contains(want), "missing {want:?} in\n{text}");
+    }
+    // no v1-only stage
+    assert!(!text.contains("spatial_memory_read"), "{text}");
+    let v: serde_json::Value = serde_json::from_str(run(true).trim()).unwrap();
+    assert_eq!(v["method"], "trackon2");
+    assert_eq!(v["memory_size"], 3);
+    assert_eq!(v["active_queries"], 21);
+    assert_eq!(v["frame_size"], serde_json::json!([64, 64]));
+    // CPU seconds come from /proc/self/stat in clock ticks (10 ms): a tiny
+    // frame may take less than one, so 0 is a valid reading there
+    assert!(
+        v["median_frame_cpu_seconds"]
+            .as_f64()
+            .is_some_and(|x| x.is_finite() && x >= 0.0),
+        "median_frame_cpu_seconds: {}",
+        v["median_frame_cpu_seconds"]
+    );
+    for key in [
+        "median_frame_seconds",
+        "gflop_per_frame",
+        "gflop_per_second",
+        "peak_rss_mib",
+    ] {
+        assert!(
+            v[key].as_f64().is_some_and(|x| x > 0.0),
+            "{key}: {}",
+            v[key]
+        );
+    }
+    let stages = v["stages"].as_object().unwrap();
+    assert_eq!(stages.len(), 7, "{stages:?}");
+    // every stage but the memory ring counts operations
+    for (name, g) in v["stage_gflop"].as_object().unwrap() {
+        assert!(
+            name == "memory_write" || g.as_f64().unwrap() > 0.0,
+            "{name}: {g}"
+        );
+    }
+    assert_eq!(v["heap_allocations_per_frame"].as_array().unwrap().len(), 1);
+}
+
+/// `trackon bench --checkpoint --backbone-weights` on the golden Track-On2
+/// case loads it through the common loader; `--backbone-weights` without a
+/// checkpoint is refused.
+#[test]
+fn bench_trackon2_checkpoint_and_refusals() {
+    let out = bin()
+        .args(["bench", "--method", "trackon2", "--backbone-weights", "x"])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--checkpoint"));
+    let Some(dir) = trackon_testkit::golden("trackon2") else {
+        return;
+    };
+    let out = bin()
+        .arg("bench")
+        .arg("--checkpoint")
+        .arg(dir.join("checkpoint.pt"))
+        .arg("--backbone-weights")
+        .arg(dir.join("dinov3"))
+        .arg("--config")
+        .arg(dir.join("config.json"))
+        .args(["--frames", "1", "--warmup", "0", "--threads", "1", "--json"])
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    assert!(stderr.contains("method trackon2"), "{stderr}");
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["method"], "trackon2");
+    assert_eq!(v["weights"], "checkpoint");
+    assert_eq!(v["memory_size"], 6);
+    assert_eq!(v["frame_size"], serde_json::json!([128, 96]));
+}

@@ -105,6 +105,12 @@ fn conv2d_gemm(
         );
         return;
     }
+    let threads = par.threads().min(ho);
+    // Banded only where the weight is small: every band packs it again.
+    if threads > 1 && cv.cout * kk * 4 <= BAND_WEIGHT_BYTES && crate::cpu::opt_enabled("conv_bands")
+    {
+        return conv2d_gemm_bands(x, h, w, cv, &wmat, out, threads);
+    }
     let band = (IM2COL_BYTES / 4 / (kk * wo).max(1)).clamp(1, ho);
     // pooled, contents stale: every element of the band's `kk × ncol` block
     // is written below before the GEMM reads it
@@ -112,47 +118,7 @@ fn conv2d_gemm(
     for y0 in (0..ho).step_by(band) {
         let rows = (ho - y0).min(band);
         let ncol = rows * wo;
-        // col (kk, rows·wo): row (c, ky, kx), column (y − y0)·wo + xo
-        for c in 0..cv.cin {
-            for ky in 0..cv.kh {
-                for kx in 0..cv.kw {
-                    let r = (c * cv.kh + ky) * cv.kw + kx;
-                    let dst = &mut col[r * ncol..(r + 1) * ncol];
-                    for yy in 0..rows {
-                        let yi = ((y0 + yy) * cv.stride + ky) as isize - cv.pad as isize;
-                        let d = &mut dst[yy * wo..(yy + 1) * wo];
-                        if yi < 0 || yi >= h as isize {
-                            d.fill(0.0);
-                            continue;
-                        }
-                        let src = &x[(c * h + yi as usize) * w..][..w];
-                        // valid outputs: 0 ≤ xo·stride + kx − pad < w
-                        let (st, off) = (cv.stride, kx as isize - cv.pad as isize);
-                        let xs = if off >= 0 {
-                            0
-                        } else {
-                            ((-off) as usize).div_ceil(st).min(wo)
-                        };
-                        let xe = if (w as isize) <= off {
-                            0
-                        } else {
-                            ((w as isize - off) as usize).div_ceil(st).min(wo)
-                        };
-                        let xe = xe.max(xs);
-                        d[..xs].fill(0.0);
-                        d[xe..].fill(0.0);
-                        let i0 = (xs as isize * st as isize + off) as usize;
-                        if st == 1 {
-                            d[xs..xe].copy_from_slice(&src[i0..i0 + (xe - xs)]);
-                        } else {
-                            for (t, dv) in d[xs..xe].iter_mut().enumerate() {
-                                *dv = src[i0 + t * st];
-                            }
-                        }
-                    }
-                }
-            }
-        }
+        im2col_band(x, h, w, cv, y0, rows, wo, &mut col[..kk * ncol]);
         let cm = MatRef::row_major(&col[..kk * ncol], kk, ncol);
         let dst = MatMut {
             data: &mut out[y0 * wo..],
@@ -162,6 +128,148 @@ fn conv2d_gemm(
             cs: 1,
         };
         gemm(1.0, wmat, cm, 1.0, dst, par);
+    }
+}
+
+/// Bytes of im2col scratch one band of [`conv2d_gemm_bands`] uses at most
+/// (its column block then stays in L2 for the GEMM that reads it), unless
+/// that is less than [`BAND_MIN_COLS`] output pixels.
+const BAND_BYTES: usize = 256 << 10;
+/// Output pixels a band of [`conv2d_gemm_bands`] has at least (where the
+/// map has them): fewer make each band's GEMM too narrow for its packing.
+const BAND_MIN_COLS: usize = 256;
+/// Largest weight (bytes) for which [`conv2d`] runs banded: each band's
+/// GEMM packs the whole weight again.
+const BAND_WEIGHT_BYTES: usize = 320 << 10;
+
+/// [`conv2d_gemm`] with the output rows dealt out to `threads` threads in
+/// bands: each thread builds the im2col block of its own band (L2-sized)
+/// and runs a one-thread GEMM into that band's rows, so the im2col runs in
+/// parallel and its block is read from cache (`TRACKON_NO_OPT=conv_bands`:
+/// one im2col block of 4 MiB at a time, on the calling thread, and a
+/// threaded GEMM). `out` already holds the bias (the GEMM adds to it).
+fn conv2d_gemm_bands(
+    x: &[f32],
+    h: usize,
+    w: usize,
+    cv: &Conv2d,
+    wmat: &MatRef<'_>,
+    out: &mut [f32],
+    threads: usize,
+) {
+    let (ho, wo) = cv.out_size(h, w);
+    let kk = cv.cin * cv.kh * cv.kw;
+    let plane = ho * wo;
+    let by_bytes = BAND_BYTES / 4 / (kk * wo).max(1);
+    let band = by_bytes.max(BAND_MIN_COLS.div_ceil(wo.max(1))).clamp(1, ho);
+    // whole rounds of bands over the threads, then rows spread evenly
+    let bands = ho.div_ceil(band).div_ceil(threads) * threads;
+    let band = ho.div_ceil(bands.min(ho));
+    let bands = ho.div_ceil(band);
+    let t = threads.min(bands);
+    let col_len = kk * band * wo;
+    // pooled, contents stale: each thread's im2col writes every element its
+    // GEMM then reads
+    let mut cols = Buf::<f32>::scratch(t * col_len);
+    let dst = SendPtr(out.as_mut_ptr());
+    let job = |idx: usize, col: &mut [f32]| {
+        let dst = &dst;
+        for bi in bands * idx / t..bands * (idx + 1) / t {
+            let y0 = bi * band;
+            let rows = (ho - y0).min(band);
+            let ncol = rows * wo;
+            im2col_band(x, h, w, cv, y0, rows, wo, &mut col[..kk * ncol]);
+            let cm = MatRef::row_major(&col[..kk * ncol], kk, ncol);
+            let c = crate::gemm::CPtr {
+                ptr: dst.0.wrapping_add(y0 * wo),
+                rs: plane,
+                cs: 1,
+            };
+            // SAFETY: C is rows y0..y0+rows of every output plane
+            // (`cout × ncol` at row stride `plane` from `y0·wo`), inside
+            // `out` (`cout · plane` floats, asserted by conv2d); bands are
+            // disjoint and each is written by one job only, and `out` is
+            // exclusively borrowed for the whole call.
+            unsafe {
+                crate::gemm::gemm_cptr(
+                    1.0,
+                    wmat,
+                    &cm,
+                    1.0,
+                    c,
+                    cv.cout,
+                    ncol,
+                    &crate::gemm::Epilogue::NONE,
+                    1,
+                    crate::gemm::Tile::Best,
+                )
+            };
+        }
+    };
+    crate::par::run_chunks_mut(t, &mut cols, col_len, &job);
+}
+
+/// The output buffer of [`conv2d_gemm_bands`], shared by the jobs that
+/// write its disjoint bands.
+struct SendPtr(*mut f32);
+// SAFETY: the jobs holding it write pairwise disjoint elements of one
+// exclusively borrowed buffer (see conv2d_gemm_bands).
+unsafe impl Sync for SendPtr {}
+
+/// The im2col block of output rows `y0..y0+rows`: `col (kk, rows·wo)`,
+/// row `(c, ky, kx)`, column `(y − y0)·wo + xo`, zeros where the tap falls
+/// in the padding.
+#[allow(clippy::too_many_arguments)]
+fn im2col_band(
+    x: &[f32],
+    h: usize,
+    w: usize,
+    cv: &Conv2d,
+    y0: usize,
+    rows: usize,
+    wo: usize,
+    col: &mut [f32],
+) {
+    let ncol = rows * wo;
+    for c in 0..cv.cin {
+        for ky in 0..cv.kh {
+            for kx in 0..cv.kw {
+                let r = (c * cv.kh + ky) * cv.kw + kx;
+                let dst = &mut col[r * ncol..(r + 1) * ncol];
+                for yy in 0..rows {
+                    let yi = ((y0 + yy) * cv.stride + ky) as isize - cv.pad as isize;
+                    let d = &mut dst[yy * wo..(yy + 1) * wo];
+                    if yi < 0 || yi >= h as isize {
+                        d.fill(0.0);
+                        continue;
+                    }
+                    let src = &x[(c * h + yi as usize) * w..][..w];
+                    // valid outputs: 0 ≤ xo·stride + kx − pad < w
+                    let (st, off) = (cv.stride, kx as isize - cv.pad as isize);
+                    let xs = if off >= 0 {
+                        0
+                    } else {
+                        ((-off) as usize).div_ceil(st).min(wo)
+                    };
+                    let xe = if (w as isize) <= off {
+                        0
+                    } else {
+                        ((w as isize - off) as usize).div_ceil(st).min(wo)
+                    };
+                    let xe = xe.max(xs);
+                    d[..xs].fill(0.0);
+                    d[xe..].fill(0.0);
+                    let i0 = (xs as isize * st as isize + off) as usize;
+                    if st == 1 {
+                        d[xs..xe].copy_from_slice(&src[i0..i0 + (xe - xs)]);
+                    } else {
+                        for (t, dv) in d[xs..xe].iter_mut().enumerate() {
+                            *dv = src[i0 + t * st];
+                        }
+                    }
+                }
+            }
+        }
     }
 }
 
@@ -202,6 +310,87 @@ fn conv2d_depthwise_s1(
                     crate::simd::axpy(wt, src, &mut o[yo * wo + xs..yo * wo + xe]);
                 }
             }
+        }
+    }
+}
+
+/// Depthwise 3x3 convolution, stride 1, zero padding 1, of a channel-last
+/// map: `out (h·w, c) = bias + Σ_taps w[tap] ⊙ x[p + tap]` for
+/// `x (h·w, c)` (row-major grid), `weight_t (9, c)` (tap `ky·3 + kx`
+/// first: the PyTorch `(c, 1, 3, 3)` weight transposed) and `bias (c)`.
+/// Each output starts from the bias and adds the in-bounds taps in
+/// `(ky, kx)` order, as [`conv2d`] does on the channel-major map; the
+/// channel loop is contiguous (vectorised by the compiler). Output rows are
+/// dealt out to `par`'s threads.
+#[allow(clippy::too_many_arguments)]
+pub fn depthwise3x3_hwc(
+    x: &[f32],
+    h: usize,
+    w: usize,
+    c: usize,
+    weight_t: &[f32],
+    bias: &[f32],
+    out: &mut [f32],
+    par: Par,
+) {
+    let plane = h * w;
+    assert!(
+        x.len() >= plane * c
+            && out.len() >= plane * c
+            && weight_t.len() >= 9 * c
+            && bias.len() >= c,
+        "depthwise3x3_hwc: shapes"
+    );
+    if plane == 0 || c == 0 {
+        return;
+    }
+    let row = |yo: usize, dst: &mut [f32]| {
+        for xo in 0..w {
+            let o = &mut dst[xo * c..(xo + 1) * c];
+            o.copy_from_slice(&bias[..c]);
+            for ky in 0..3 {
+                let yi = yo as isize + ky as isize - 1;
+                if yi < 0 || yi >= h as isize {
+                    continue;
+                }
+                for kx in 0..3 {
+                    let xi = xo as isize + kx as isize - 1;
+                    if xi < 0 || xi >= w as isize {
+                        continue;
+                    }
+                    let src = &x[(yi as usize * w + xi as usize) * c..][..c];
+                    let wt = &weight_t[(ky * 3 + kx) * c..][..c];
+                    for ((ov, &xv), &wv) in o.iter_mut().zip(src).zip(wt) {
+                        *ov += wv * xv;
+                    }
+                }
+            }
+        }
+    };
+    let t = par.threads().min(h);
+    if t > 1 {
+        let band = h.div_ceil(t);
+        let bands = h.div_ceil(band);
+        // the last band may be short: run_chunks_mut wants equal chunks, so
+        // the full bands go through it and the short one runs here
+        let full = if h.is_multiple_of(band) {
+            bands
+        } else {
+            bands - 1
+        };
+        let (head, tail) = out[..plane * c].split_at_mut(full * band * w * c);
+        let job = |i: usize, dst: &mut [f32]| {
+            for r in 0..band {
+                row(i * band + r, &mut dst[r * w * c..(r + 1) * w * c]);
+            }
+        };
+        crate::par::run_chunks_mut(full, head, band * w * c, &job);
+        for (r, dst) in tail.chunks_exact_mut(w * c).enumerate() {
+            row(full * band + r, dst);
+        }
+    } else {
+        for (yo, dst) in out[..plane * c].chunks_exact_mut(w * c).enumerate() {
+            row(yo, dst);
         }
     }
 }
@@ -284,17 +473,108 @@ pub fn conv_transpose2x2_s2(
         MatMut::row_major(&mut y, cout * 4, hw),
         Par::Seq,
     );
-    for o in 0..cout {
-        let bo = bias.map_or(0.0, |b| b[o]);
-        for ab in 0..4 {
-            let (a, bb) = (ab / 2, ab % 2);
-            let src = &y[(o * 4 + ab) * hw..(o * 4 + ab + 1) * hw];
-            for i in 0..h {
-                let orow = &mut out[(o * ho + 2 * i + a) * wo..][..wo];
-                for j in 0..w {
-                    orow[2 * j + bb] = src[i * w + j] + bo;
-                }
+    let plane = ho * wo;
+    for (o, dst) in out[..cout * plane].chunks_exact_mut(plane).enumerate() {
+        scatter_2x2(&y, o, h, w, bias.map_or(0.0, |b| b[o]), dst);
+    }
+}
+
+/// The output plane `dst (2h, 2w)` of channel `o` of a 2x2/s2 transposed
+/// convolution from its GEMM rows `y (cout·4, h·w)` (row `o·4 + 2a + b`):
+/// `dst[2i+a, 2j+b] = y[o·4 + 2a + b, i·w + j] + bo`.
+fn scatter_2x2(y: &[f32], o: usize, h: usize, w: usize, bo: f32, dst: &mut [f32]) {
+    let (hw, wo) = (h * w, 2 * w);
+    for ab in 0..4 {
+        let (a, bb) = (ab / 2, ab % 2);
+        let src = &y[(o * 4 + ab) * hw..(o * 4 + ab + 1) * hw];
+        for i in 0..h {
+            let orow = &mut dst[(2 * i + a) * wo..][..wo];
+            for j in 0..w {
+                orow[2 * j + bb] = src[i * w + j] + bo;
             }
+        }
+    }
+}
+
+/// [`conv_transpose2x2_s2`] of channel-last tokens, with the sum and the
+/// BatchNorm that follow it in the ViT-Adapter's `f1` head fused into the
+/// scatter, on `par` threads:
+/// `out (cout, 2h, 2w) = bn(convT(x) + bias + add)` for `x (h·w, cin)`
+/// tokens (row-major grid), `add (cout, 2h, 2w)` and `bn` optional. Each
+/// element takes the same operations in the same order as
+/// `conv_transpose2x2_s2` of the transposed map, then `+= add`, then
+/// [`crate::norm::batch_norm_chw`].
+#[allow(clippy::too_many_arguments)]
+pub fn conv_transpose2x2_s2_tokens(
+    x: &[f32],
+    cin: usize,
+    h: usize,
+    w: usize,
+    weight: &[f32],
+    cout: usize,
+    bias: Option<&[f32]>,
+    add: Option<&[f32]>,
+    bn: Option<&crate::norm::BatchNorm<'_>>,
+    out: &mut [f32],
+    par: Par,
+) {
+    let (ho, wo) = (2 * h, 2 * w);
+    let hw = h * w;
+    assert!(
+        x.len() >= cin * hw && weight.len() >= cin * cout * 4 && out.len() >= cout * ho * wo,
+        "conv_transpose2x2_s2_tokens: shapes"
+    );
+    assert!(
+        add.is_none_or(|a| a.len() >= cout * ho * wo),
+        "conv_transpose2x2_s2_tokens: addend too short"
+    );
+    if cout == 0 || hw == 0 {
+        return;
+    }
+    // y (cout·4, h·w) = Wᵀ (cout·4, cin) · xᵀ (cin, h·w), row o·4 + 2a + b;
+    // xᵀ is the token matrix read column-wise (no transposed copy).
+    // pooled, contents stale: the GEMM (beta = 0) overwrites all of it
+    let mut y = Buf::<f32>::scratch(cout * 4 * hw);
+    let wt = MatRef {
+        data: &weight[..cin * cout * 4],
+        rows: cout * 4,
+        cols: cin,
+        rs: 1,
+        cs: cout * 4,
+    };
+    let xt = MatRef {
+        data: &x[..cin * hw],
+        rows: cin,
+        cols: hw,
+        rs: 1,
+        cs: cin,
+    };
+    gemm(
+        1.0,
+        wt,
+        xt,
+        0.0,
+        MatMut::row_major(&mut y, cout * 4, hw),
+        par,
+    );
+    let plane = ho * wo;
+    let y = &y[..];
+    let job = |o: usize, dst: &mut [f32]| {
+        scatter_2x2(y, o, h, w, bias.map_or(0.0, |b| b[o]), dst);
+        if let Some(add) = add {
+            for (v, a) in dst.iter_mut().zip(&add[o * plane..(o + 1) * plane]) {
+                *v += a;
+            }
+        }
+        if let Some(bn) = bn {
+            crate::norm::batch_norm_plane(dst, o, bn);
+        }
+    };
+    if par.threads() > 1 {
+        crate::par::run_chunks_mut(cout, &mut out[..cout * plane], plane, &job);
+    } else {
+        for (o, dst) in out[..cout * plane].chunks_exact_mut(plane).enumerate() {
+            job(o, dst);
         }
     }
 }

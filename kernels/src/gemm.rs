@@ -21,7 +21,8 @@ mod blocked;
 
 use crate::Par;
 use crate::scratch::Buf;
-use blocked::{CPtr, Epilogue, MicroKernel};
+use blocked::MicroKernel;
+pub(crate) use blocked::{CPtr, Epilogue};
 
 /// A read-only strided matrix view: element `(i, j)` is
 /// `data[i * rs + j * cs]`.
@@ -128,7 +129,7 @@ pub fn gemm_blocked_avx2(
 
 /// Which register tile [`gemm_tile`] may use.
 #[derive(Clone, Copy, PartialEq, Eq)]
-enum Tile {
+pub(crate) enum Tile {
     /// The widest the CPU supports.
     Best,
     /// At most the AVX2+FMA tile.
@@ -215,6 +216,34 @@ fn gemm_epilogue(
     } else {
         1
     };
+    // SAFETY: `cp` addresses all m×n elements of the exclusively borrowed C
+    // (checked by the callers, with check_shapes).
+    unsafe { gemm_cptr(alpha, a, b, beta, cp, m, n, epi, threads, tile) }
+}
+
+/// `C = alpha·A·B + beta·C` (then the epilogue) on `threads` bands, into a
+/// raw destination: the body of [`gemm_epilogue`], for callers that own
+/// disjoint parts of one buffer from several threads (the banded
+/// convolutions).
+///
+/// # Safety
+/// `c` must address every `(i, j)`, `i < m`, `j < n`, valid for reads and
+/// writes, with no other live access to those elements while this runs, and
+/// distinct `(i, j)` must be distinct memory when `threads > 1`; `a` is
+/// `m × k`, `b` is `k × n`; `epi.bias`, if given, holds at least `n` values.
+#[allow(clippy::too_many_arguments)]
+pub(crate) unsafe fn gemm_cptr(
+    alpha: f32,
+    a: &MatRef<'_>,
+    b: &MatRef<'_>,
+    beta: f32,
+    cp: CPtr,
+    m: usize,
+    n: usize,
+    epi: &Epilogue<'_>,
+    threads: usize,
+    tile: Tile,
+) {
     #[cfg(target_arch = "x86_64")]
     {
         if tile == Tile::Best && crate::cpu::has_avx512f() {

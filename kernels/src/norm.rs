@@ -59,11 +59,16 @@ pub struct BatchNorm<'a> {
 pub fn batch_norm_chw(x: &mut [f32], c: usize, bn: &BatchNorm<'_>) {
     let hw = x.len() / c;
     for ch in 0..c {
-        let inv = 1.0 / libm::sqrtf(bn.var[ch] + bn.eps);
-        let (m, w, b) = (bn.mean[ch], bn.weight[ch], bn.bias[ch]);
-        for v in &mut x[ch * hw..(ch + 1) * hw] {
-            *v = (*v - m) * inv * w + b;
-        }
+        batch_norm_plane(&mut x[ch * hw..(ch + 1) * hw], ch, bn);
+    }
+}
+
+/// [`batch_norm_chw`] of one channel's plane `x`, channel `ch`.
+pub fn batch_norm_plane(x: &mut [f32], ch: usize, bn: &BatchNorm<'_>) {
+    let inv = 1.0 / libm::sqrtf(bn.var[ch] + bn.eps);
+    let (m, w, b) = (bn.mean[ch], bn.weight[ch], bn.bias[ch]);
+    for v in x {
+        *v = (*v - m) * inv * w + b;
     }
 }
 

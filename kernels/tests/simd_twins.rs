@@ -396,7 +396,10 @@ fn layer_norm_matches_scalar() {
 use trackon_kernels::attention::{
     AttnShape, attention, attention_avx2, attention_avx512, attention_scalar,
 };
-use trackon_kernels::conv::{Conv2d, avg_pool_hwc, conv_transpose2x2_s2, conv2d, conv2d_scalar};
+use trackon_kernels::conv::{
+    Conv2d, avg_pool_hwc, conv_transpose2x2_s2, conv_transpose2x2_s2_tokens, conv2d, conv2d_scalar,
+    depthwise3x3_hwc,
+};
 use trackon_kernels::sample::{
     Level, Padding, grid_sample_hwc, grid_sample_hwc_scalar, msda_sample, msda_sample_scalar,
 };
@@ -635,6 +638,103 @@ fn conv2d_matches_scalar() {
             conv2d(&x, h, w, &cv, &wt, Some(&b), &mut got, par);
             let e = rel_err(&got, &want);
             assert!(e < 1e-5, "conv {cv:?} {h}x{w}: {e:e}");
+        }
+    }
+}
+
+#[test]
+fn depthwise_hwc_matches_the_channel_major_scalar_twin() {
+    // the ConvFFN's grids (one row, odd sizes, and more rows than threads)
+    for (c, h, w) in [(5, 1, 7), (17, 6, 5), (96, 12, 16), (8, 3, 1)] {
+        let x = rand_vec(h * w * c, 31); // (h·w, c)
+        let wt = rand_vec(c * 9, 32); // (c, 1, 3, 3)
+        let b = rand_vec(c, 33);
+        let wt_t: Vec<f32> = (0..9 * c).map(|i| wt[(i % c) * 9 + i / c]).collect();
+        let mut xc = vec![0.0f32; c * h * w];
+        for p in 0..h * w {
+            for ch in 0..c {
+                xc[ch * h * w + p] = x[p * c + ch];
+            }
+        }
+        let cv = Conv2d {
+            cin: c,
+            cout: c,
+            kh: 3,
+            kw: 3,
+            stride: 1,
+            pad: 1,
+            groups: c,
+        };
+        let mut want = vec![f32::NAN; c * h * w];
+        conv2d_scalar(&xc, h, w, &cv, &wt, Some(&b), &mut want);
+        for par in [Par::Seq, Par::Rayon(2)] {
+            let mut got = vec![f32::NAN; h * w * c];
+            depthwise3x3_hwc(&x, h, w, c, &wt_t, &b, &mut got, par);
+            for p in 0..h * w {
+                for ch in 0..c {
+                    let (g, e) = (got[p * c + ch], want[ch * h * w + p]);
+                    assert!(
+                        (g - e).abs() <= 1e-5 * (1.0 + e.abs()),
+                        "depthwise hwc {par:?} {c}x{h}x{w} at ({p}, {ch}): {g} vs {e}"
+                    );
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn conv_transpose_tokens_fused_matches_the_unfused_passes() {
+    use trackon_kernels::norm::{BatchNorm, batch_norm_chw};
+    // the f1 head's shape class: cout·4 and h·w past the GEMM's blocks
+    for (cin, cout, h, w) in [(7, 5, 3, 9), (40, 36, 12, 17)] {
+        let x = rand_vec(h * w * cin, 21); // (h·w, cin) tokens
+        let wt = rand_vec(cin * cout * 4, 22);
+        let b = rand_vec(cout, 23);
+        let add = rand_vec(cout * 4 * h * w, 24);
+        let (g, sh, m) = (rand_vec(cout, 25), rand_vec(cout, 26), rand_vec(cout, 27));
+        let var: Vec<f32> = rand_vec(cout, 28).iter().map(|v| v.abs() + 0.1).collect();
+        let bn = BatchNorm {
+            weight: &g,
+            bias: &sh,
+            mean: &m,
+            var: &var,
+            eps: 1e-5,
+        };
+        // unfused: transposed map, one-thread transposed conv, sum, BatchNorm
+        let mut xc = vec![0.0f32; cin * h * w];
+        for p in 0..h * w {
+            for c in 0..cin {
+                xc[c * h * w + p] = x[p * cin + c];
+            }
+        }
+        let mut want = vec![f32::NAN; cout * 4 * h * w];
+        conv_transpose2x2_s2(&xc, cin, h, w, &wt, cout, Some(&b), &mut want);
+        for (v, a) in want.iter_mut().zip(&add) {
+            *v += a;
+        }
+        batch_norm_chw(&mut want, cout, &bn);
+        for par in [Par::Seq, Par::Rayon(2)] {
+            let mut got = vec![f32::NAN; cout * 4 * h * w];
+            conv_transpose2x2_s2_tokens(
+                &x,
+                cin,
+                h,
+                w,
+                &wt,
+                cout,
+                Some(&b),
+                Some(&add),
+                Some(&bn),
+                &mut got,
+                par,
+            );
+            for (i, (g, e)) in got.iter().zip(&want).enumerate() {
+                assert!(
+                    (g - e).abs() <= 1e-5 * (1.0 + e.abs()),
+                    "fused convT {par:?} at {i}: {g} vs {e}"
+                );
+            }
         }
     }
 }

@@ -243,7 +243,9 @@ fn f1_from_final_tokens() {
     let f = fixture();
     // c1 comes from the SPM (not dumped); c from the golden last block.
     let spm = f.backbone.spm(f.g("f0.frame_norm"), Par::Seq);
-    let f1 = f.backbone.f1(f.g("f0.interaction3.c"), &spm.c1);
+    let f1 = f
+        .backbone
+        .f1(f.g("f0.interaction3.c"), &spm.c1, Par::Rayon(2));
     assert_close("f0.adapter.f1", &f1, f.g("f0.adapter.f1"), REL);
 }
 

@@ -271,7 +271,11 @@ fn interaction_blocks_and_adapter_maps() {
         let (ih, iw) = m.cfg.input_size;
         let spm = bb.spm.forward(&x, ih, iw, Par::Seq);
         let last = bb.interactions.len() - 1;
-        let from_golden = bb.adapter_maps(f.g(&format!("f{t}.interaction{last}.c")), &spm.c1);
+        let from_golden = bb.adapter_maps(
+            f.g(&format!("f{t}.interaction{last}.c")),
+            &spm.c1,
+            Par::Rayon(2),
+        );
         for (l, (a, b)) in maps.iter().zip(&from_golden).enumerate() {
             let key = format!("f{t}.adapter.f{}", l + 1);
             assert_close(&format!("{key} (whole adapter)"), a, f.g(&key), REL);
@@ -685,4 +689,77 @@ fn bare_safetensors_backbone_infers_the_config() {
     assert_eq!(m.cfg.dinov3.num_hidden_layers, 4);
     assert_eq!(m.cfg.dinov3.num_register_tokens, 4);
     assert!(m.cfg.dinov3.use_gated_mlp && !m.cfg.dinov3.key_bias);
+}
+
+/// The layout behind `trackon bench --method trackon2`'s random weights is
+/// the released checkpoint's (every name, shape and dtype of the manifest,
+/// in its order) at the released configuration, and the golden case's
+/// (tracker and DINOv3 folder) at the golden configuration.
+#[test]
+fn random_weight_layout_is_the_released_and_golden_layout() {
+    use trackon_model::checkpoint::DType;
+    use trackon_model::trackon2::layout::{dinov3_tensors, expected_tensors};
+    use trackon_model::trackon2::{Dinov3Config, TrackOn2Config};
+    let dtype = |d: DType| if d == DType::F32 { "float32" } else { "int64" };
+    if let Some(path) = trackon_testkit::golden("trackon2_official/manifest.json") {
+        let v: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
+        let want: Vec<(String, Vec<usize>, String)> = v["tensors"]
+            .as_object()
+            .unwrap()
+            .iter()
+            .map(|(k, t)| {
+                (
+                    k.clone(),
+                    serde_json::from_value(t["shape"].clone()).unwrap(),
+                    t["dtype"].as_str().unwrap().to_string(),
+                )
+            })
+            .collect();
+        // (serde_json's map is sorted by name: compare sorted)
+        let mut got: Vec<(String, Vec<usize>, String)> =
+            expected_tensors(&TrackOn2Config::released())
+                .into_iter()
+                .map(|s| (s.name, s.shape, dtype(s.dtype).to_string()))
+                .collect();
+        got.sort();
+        assert_eq!(got.len(), want.len());
+        for (g, w) in got.iter().zip(&want) {
+            assert_eq!(g, w);
+        }
+    }
+    let Some(dir) = trackon_testkit::golden("trackon2") else {
+        return;
+    };
+    let shapes = |file: PathBuf| -> Vec<(String, Vec<usize>)> {
+        let bytes = std::fs::read(file).unwrap();
+        let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+        let mut v: Vec<(String, Vec<usize>)> = st
+            .tensors()
+            .into_iter()
+            .map(|(k, t)| (k, t.shape().to_vec()))
+            .collect();
+        v.sort();
+        v
+    };
+    let sorted = |specs: Vec<trackon_model::config::TensorSpec>| {
+        let mut v: Vec<(String, Vec<usize>)> =
+            specs.into_iter().map(|s| (s.name, s.shape)).collect();
+        v.sort();
+        v
+    };
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("config.json")).unwrap()).unwrap();
+    let mut cfg_json = json.clone();
+    cfg_json["args"]["conv_inplane"] = 16.into();
+    let c = TrackOn2Config::for_random_weights(Some(&cfg_json)).unwrap();
+    assert_eq!(
+        sorted(expected_tensors(&c)),
+        shapes(dir.join("weights.safetensors"))
+    );
+    let d = Dinov3Config::from_json(&json["dinov3"]).unwrap();
+    assert_eq!(
+        sorted(dinov3_tensors(&d, "")),
+        shapes(dir.join("dinov3/model.safetensors"))
+    );
 }

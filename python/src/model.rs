@@ -183,7 +183,7 @@ impl PyModel {
         })
     }
 
-    /// The method's name (`"trackon"`).
+    /// The method's name: `"trackon"` (Track-On v1), `"zeroshot"` or `"trackon2"`.
     #[getter]
     fn method(&self) -> &'static str {
         self.model.method().name()

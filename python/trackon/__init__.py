@@ -1,4 +1,5 @@
-"""trackon: online point tracking (Track-On v1) on the CPU, numpy in and out.
+"""trackon: online point tracking (Track-On v1, Track-On2 / Track-On-R and the
+zero-shot foundation-model tracker) on the CPU, numpy in and out.
 
 >>> import numpy as np, trackon
 >>> model = trackon.load("ckpt.pt")

@@ -42,7 +42,7 @@ class Model:
     """A loaded model; its trackers share the weights."""
 
     method: str
-    """The method's name ("trackon")."""
+    """The method's name: "trackon" (Track-On v1), "zeroshot" or "trackon2"."""
     path: str
     """The checkpoint it was loaded from."""
     visibility_threshold: Optional[float]

@@ -124,3 +124,16 @@ pub fn golden_or_panic(rel: &str) -> PathBuf {
     assert!(p.exists(), "golden {rel} not found at {}", p.display());
     p
 }
+
+/// Asserts that the paths a hostile pickle names (its `Value::absolute_paths`)
+/// are exactly `marker`, so that "the marker does not exist" really means
+/// "its code did not run" (the robustness tests of the CLI and the model).
+#[track_caller]
+pub fn assert_names_only_the_marker(what: &str, paths: &[String], marker: &Path) {
+    let m = marker.display().to_string();
+    assert!(!paths.is_empty(), "{what}: the payload names no path");
+    assert!(
+        paths.iter().all(|p| *p == m),
+        "{what}: the payload names {paths:?}, the test watches only {m}"
+    );
+}

@@ -83,8 +83,8 @@ impl Injector {
     /// `(nv, 1, 2)` the ViT cell centres, `levels` the c2, c3, c4 layout.
     pub fn forward(&self, x: &mut [f32], c: &[f32], refs: &[f32], levels: &[Level], par: Par) {
         let nv = x.len() / self.gamma.len();
-        let q = self.query_norm.apply(x);
-        let f = self.feat_norm.apply(c);
+        let q = self.query_norm.apply_par(x, par);
+        let f = self.feat_norm.apply_par(c, par);
         // (nv, C) attn + LNq(x)
         let a = self.attn.forward(&q, nv, &f, levels, refs, 1, None, par);
         add_scaled(x, &a, &self.gamma);
@@ -140,14 +140,14 @@ impl Extractor {
         par: Par,
     ) {
         let nc = c.len() / self.query_norm.dim();
-        let q = self.query_norm.apply(c);
-        let f = self.feat_norm.apply(x);
+        let q = self.query_norm.apply_par(c, par);
+        let f = self.feat_norm.apply_par(x, par);
         // (nc, C) attn + LNq(c)
         let a = self.attn.forward(&q, nc, &f, &[vit], refs, 1, None, par);
         for (ci, ai) in c.iter_mut().zip(&a) {
             *ci += ai;
         }
-        let y = self.ffn_norm.apply(c);
+        let y = self.ffn_norm.apply_par(c, par);
         let o = self.ffn.forward(&y, c_grids, par);
         for (ci, oi) in c.iter_mut().zip(&o) {
             *ci += oi;

@@ -127,7 +127,7 @@ impl Backbone {
             self.interaction(i, &mut s, par);
         }
         let t3 = std::time::Instant::now();
-        let f1 = self.f1(&s.c, &spm.c1);
+        let f1 = self.f1(&s.c, &spm.c1, par);
         if prof {
             eprintln!(
                 "backbone: spm {:.3} s, patch embed {:.3} s, interactions {:.3} s, f1 {:.3} s",
@@ -195,8 +195,8 @@ impl Backbone {
 
     /// `f1 (C, H/4, W/4)` from the final adapter tokens `c (Nc, C)` and the
     /// SPM's `c1 (C, H/4, W/4)`.
-    pub fn f1(&self, c: &[f32], c1: &[f32]) -> Buf<f32> {
-        self.f1_head.forward(c, c1)
+    pub fn f1(&self, c: &[f32], c1: &[f32], par: Par) -> Buf<f32> {
+        self.f1_head.forward(c, c1, par)
     }
 
     /// `f1 (C, H', W')` → `f_t (P, D)`.

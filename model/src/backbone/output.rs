@@ -5,9 +5,10 @@ use super::dims::{BackboneDims, Grid};
 use super::pos_embed::transpose;
 use super::spm::conv1x1_tokens;
 use crate::layers::linear::Linear;
+use crate::layers::parallel::opt_enabled;
 use crate::weights::{WeightError, Weights};
 use trackon_kernels::Par;
-use trackon_kernels::conv::conv_transpose2x2_s2;
+use trackon_kernels::conv::{conv_transpose2x2_s2, conv_transpose2x2_s2_tokens};
 use trackon_kernels::norm::{BatchNorm, batch_norm_chw};
 use trackon_kernels::scratch::Buf;
 
@@ -55,8 +56,38 @@ impl F1Head {
 
     /// `c` `(Nc, C)` final adapter tokens (c2 first) and `c1 (C, H/4, W/4)`
     /// from the SPM → `f1 (C, H/4, W/4)`.
-    pub fn forward(&self, c: &[f32], c1: &[f32]) -> Buf<f32> {
+    ///
+    /// The transposed convolution reads the c2 tokens in place and the sum
+    /// with c1 and the BatchNorm are fused into its scatter, on `par`
+    /// threads (`TRACKON_NO_OPT=f1_fused`: the transposed copy of c2, a
+    /// one-thread GEMM and separate passes, as before).
+    pub fn forward(&self, c: &[f32], c1: &[f32], par: Par) -> Buf<f32> {
         let g = self.c2;
+        let bn = BatchNorm {
+            weight: &self.bn[0],
+            bias: &self.bn[1],
+            mean: &self.bn[2],
+            var: &self.bn[3],
+            eps: self.eps,
+        };
+        if opt_enabled("f1_fused") {
+            // (C, H/4, W/4), every element written by the scatter
+            let mut f1 = Buf::<f32>::for_overwrite(self.c * 4 * g.len());
+            conv_transpose2x2_s2_tokens(
+                &c[..g.len() * self.c],
+                self.c,
+                g.h,
+                g.w,
+                &self.up_weight,
+                self.c,
+                Some(&self.up_bias),
+                Some(c1),
+                Some(&bn),
+                &mut f1,
+                par,
+            );
+            return f1;
+        }
         // (C, H/8, W/8)
         let c2 = transpose(&c[..g.len() * self.c], g.len(), self.c);
         // (C, H/4, W/4)
@@ -74,13 +105,6 @@ impl F1Head {
         for (a, b) in f1.iter_mut().zip(c1) {
             *a += b;
         }
-        let bn = BatchNorm {
-            weight: &self.bn[0],
-            bias: &self.bn[1],
-            mean: &self.bn[2],
-            var: &self.bn[3],
-            eps: self.eps,
-        };
         batch_norm_chw(&mut f1, self.c, &bn);
         f1
     }

@@ -201,7 +201,7 @@ impl VitBlock {
         let c = self.proj.d_out;
         let dh = c / self.heads;
         // (n, C) LN1 x
-        let y = self.norm1.apply(x);
+        let y = self.norm1.apply_par(x, par);
         // (n, 3C) packed q | k | v
         let qkv = self.qkv.apply(&y, n, par);
         // (n, C) attention, heads concatenated
@@ -223,7 +223,7 @@ impl VitBlock {
         attention(&qkv, &qkv[c..], &qkv[2 * c..], None, &shape, &mut att, par);
         let o = self.proj.apply(&att, n, par);
         add_residual(x, &o, self.ls1.as_deref());
-        let y = self.norm2.apply(x);
+        let y = self.norm2.apply_par(x, par);
         let o = match self.mlp {
             MlpKind::Gelu => {
                 // (n, hidden) MLP hidden

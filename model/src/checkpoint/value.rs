@@ -148,6 +148,54 @@ pub enum Value {
 }
 
 impl Value {
+    /// Every absolute path a string in this value names (tokens of `Str` /
+    /// `Bytes` values that start with `/`, split at blanks, quotes,
+    /// brackets and commas), however deep: what an uninterpreted call in a
+    /// hostile pickle would touch if something ran it (the robustness
+    /// tests check with it that the file they watch is the only one).
+    pub fn absolute_paths(&self) -> Vec<String> {
+        let mut out = Vec::new();
+        self.collect_paths(&mut out);
+        out
+    }
+
+    fn collect_paths(&self, out: &mut Vec<String>) {
+        let mut text = |s: &str| {
+            for t in s.split(|c: char| c.is_whitespace() || "'\"(),".contains(c)) {
+                if t.starts_with('/') {
+                    out.push(t.to_string());
+                }
+            }
+        };
+        match self {
+            Value::Str(s) => text(s),
+            Value::Bytes(b) => text(&String::from_utf8_lossy(b)),
+            Value::List(xs) | Value::Tuple(xs) | Value::Set(xs) => {
+                xs.iter().for_each(|x| x.collect_paths(out))
+            }
+            Value::Dict(kv) => kv.iter().for_each(|(k, x)| {
+                k.collect_paths(out);
+                x.collect_paths(out)
+            }),
+            Value::Namespace(kv) => kv.iter().for_each(|(_, x)| x.collect_paths(out)),
+            Value::Call {
+                func,
+                args,
+                kwargs,
+                state,
+            } => {
+                func.collect_paths(out);
+                args.collect_paths(out);
+                kwargs
+                    .iter()
+                    .chain(state)
+                    .for_each(|x| x.collect_paths(out));
+            }
+            Value::PersistentId(x) => x.collect_paths(out),
+            _ => {}
+        }
+    }
+
     /// A short name of the variant (`dict`, `tensor`, `call`, ...), for messages.
     pub fn kind(&self) -> &'static str {
         match self {

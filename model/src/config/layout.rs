@@ -21,11 +21,12 @@ pub struct TensorSpec {
     pub buffer: bool,
 }
 
-/// Collects specs under a growing name prefix.
-struct Specs(Vec<TensorSpec>);
+/// Collects specs under a growing name prefix (shared with the Track-On2
+/// layout, [`crate::trackon2::layout`]).
+pub(crate) struct Specs(pub(crate) Vec<TensorSpec>);
 
 impl Specs {
-    fn p(&mut self, name: String, shape: &[usize]) {
+    pub(crate) fn p(&mut self, name: String, shape: &[usize]) {
         self.0.push(TensorSpec {
             name,
             shape: shape.to_vec(),
@@ -34,20 +35,20 @@ impl Specs {
         });
     }
 
-    fn wb(&mut self, pre: &str, w: &[usize], b: &[usize]) {
+    pub(crate) fn wb(&mut self, pre: &str, w: &[usize], b: &[usize]) {
         self.p(format!("{pre}.weight"), w);
         self.p(format!("{pre}.bias"), b);
     }
 
-    fn linear(&mut self, pre: &str, out: usize, inp: usize) {
+    pub(crate) fn linear(&mut self, pre: &str, out: usize, inp: usize) {
         self.wb(pre, &[out, inp], &[out]);
     }
 
-    fn norm(&mut self, pre: &str, n: usize) {
+    pub(crate) fn norm(&mut self, pre: &str, n: usize) {
         self.wb(pre, &[n], &[n]);
     }
 
-    fn batchnorm(&mut self, pre: &str, n: usize) {
+    pub(crate) fn batchnorm(&mut self, pre: &str, n: usize) {
         self.norm(pre, n);
         for s in ["running_mean", "running_var"] {
             self.0.push(TensorSpec {
@@ -66,7 +67,7 @@ impl Specs {
     }
 
     /// mmcv / ViT-Adapter multi-scale deformable attention.
-    fn msda(
+    pub(crate) fn msda(
         &mut self,
         pre: &str,
         dim: usize,
@@ -83,7 +84,7 @@ impl Specs {
     }
 
     /// FFN + two LayerNorms shared by both tracker block kinds.
-    fn ffn_norms(&mut self, pre: &str, d: usize, f: usize) {
+    pub(crate) fn ffn_norms(&mut self, pre: &str, d: usize, f: usize) {
         self.linear(&format!("{pre}.linear1"), f, d);
         self.linear(&format!("{pre}.linear2"), d, f);
         self.norm(&format!("{pre}.norm1"), d);
@@ -91,7 +92,7 @@ impl Specs {
     }
 
     /// Post-norm `nn.MultiheadAttention` block.
-    fn mha_block(&mut self, pre: &str, d: usize, f: usize) {
+    pub(crate) fn mha_block(&mut self, pre: &str, d: usize, f: usize) {
         self.p(format!("{pre}.mha.in_proj_weight"), &[3 * d, d]);
         self.p(format!("{pre}.mha.in_proj_bias"), &[3 * d]);
         self.linear(&format!("{pre}.mha.out_proj"), d, d);
@@ -147,6 +148,63 @@ pub fn expected_tensors(c: &ModelConfig) -> Vec<TensorSpec> {
     }
     s.norm(&format!("{v}.norm"), e);
 
+    adapter_specs(&mut s, v, e, a);
+    s.wb("backbone.token_projection", &[d, e, 1, 1], &[d]);
+
+    // Spatial memory.
+    let m1 = c.memory_size + 1;
+    s.p("sm_query_updater.time_embedding".into(), &[1, m1, d]);
+    for i in 0..c.num_layers_spatial_writer {
+        s.dmsmha_block(&format!("sm_query_updater.query_to_feature.{i}"), c);
+    }
+    for i in 0..c.num_layers_spatial_self {
+        s.mha_block(&format!("sm_query_updater.memory_to_memory.{i}"), d, f);
+    }
+    for i in 0..c.num_layers_spatial_cross {
+        s.mha_block(&format!("sm_query_updater.query_to_memory.{i}"), d, f);
+    }
+    s.linear("sm_query_updater.augment_layer", d, 2 * d);
+    s.linear("sm_query_updater.query_residual", d, d);
+
+    // Query decoder.
+    s.p("query_decoder.time_embedding".into(), &[1, m1, d]);
+    for part in ["token_to_query", "query_to_query", "memory_to_query"] {
+        for i in 0..c.num_layers {
+            s.mha_block(&format!("query_decoder.{part}.{i}"), d, f);
+        }
+    }
+    for k in 1..=4 {
+        s.linear(&format!("feature_decoder.linear{k}"), d, d);
+    }
+
+    // Heads.
+    s.norm("offset_head.offset_layer.0", d);
+    s.linear("offset_head.offset_layer.1", 2, d);
+    for i in 0..c.num_layers_offset_head {
+        s.dmsmha_block(&format!("offset_head.local_transformer.{i}"), c);
+    }
+    s.linear("rerank_module.sample_query_fusion", d, 2 * d);
+    s.linear("rerank_module.sample_projection", d, 2 * d);
+    s.linear("rerank_module.sample_uncertainty", 1, d);
+    for i in 0..c.num_layers_rerank {
+        s.dmsmha_block(&format!("rerank_module.local_patch_encoder.{i}"), c);
+    }
+    for i in 0..c.num_layers_rerank_fusion {
+        s.mha_block(&format!("rerank_module.local_decoder.{i}"), d, f);
+    }
+    s.linear("visibility_head.vis_layer", 1, 2 * d);
+    s.linear("visibility_head.unc_layer", 1, 2 * d);
+    s.dmsmha_block("visibility_head.decoder_layer", c);
+    s.linear("projection1", d, d);
+    s.linear("projection2", d, d);
+    s.p("corr_layer.weight".into(), &[1, c.msda_levels, 1, 1]);
+    s.0
+}
+
+/// The ViT-Adapter around the ViT under `v` (the same modules in Track-On v1
+/// and Track-On2): spatial prior module, interaction blocks (injector,
+/// extractor, the last block's extra extractors), `up` and `norm1..4`.
+pub(crate) fn adapter_specs(s: &mut Specs, v: &str, e: usize, a: &super::AdapterConfig) {
     // Spatial prior module.
     let ci = a.conv_inplane;
     let spm = format!("{v}.spm");
@@ -212,10 +270,10 @@ pub fn expected_tensors(c: &ModelConfig) -> Vec<TensorSpec> {
             a.n_points,
             vdim,
         );
-        extractor(&mut s, &format!("{pre}.extractor"));
+        extractor(s, &format!("{pre}.extractor"));
         if i + 1 == n_inter {
             for j in 0..a.extra_extractors {
-                extractor(&mut s, &format!("{pre}.extra_extractors.{j}"));
+                extractor(s, &format!("{pre}.extra_extractors.{j}"));
             }
         }
     }
@@ -223,56 +281,6 @@ pub fn expected_tensors(c: &ModelConfig) -> Vec<TensorSpec> {
     for k in 1..=4 {
         s.batchnorm(&format!("{v}.norm{k}"), e);
     }
-    s.wb("backbone.token_projection", &[d, e, 1, 1], &[d]);
-
-    // Spatial memory.
-    let m1 = c.memory_size + 1;
-    s.p("sm_query_updater.time_embedding".into(), &[1, m1, d]);
-    for i in 0..c.num_layers_spatial_writer {
-        s.dmsmha_block(&format!("sm_query_updater.query_to_feature.{i}"), c);
-    }
-    for i in 0..c.num_layers_spatial_self {
-        s.mha_block(&format!("sm_query_updater.memory_to_memory.{i}"), d, f);
-    }
-    for i in 0..c.num_layers_spatial_cross {
-        s.mha_block(&format!("sm_query_updater.query_to_memory.{i}"), d, f);
-    }
-    s.linear("sm_query_updater.augment_layer", d, 2 * d);
-    s.linear("sm_query_updater.query_residual", d, d);
-
-    // Query decoder.
-    s.p("query_decoder.time_embedding".into(), &[1, m1, d]);
-    for part in ["token_to_query", "query_to_query", "memory_to_query"] {
-        for i in 0..c.num_layers {
-            s.mha_block(&format!("query_decoder.{part}.{i}"), d, f);
-        }
-    }
-    for k in 1..=4 {
-        s.linear(&format!("feature_decoder.linear{k}"), d, d);
-    }
-
-    // Heads.
-    s.norm("offset_head.offset_layer.0", d);
-    s.linear("offset_head.offset_layer.1", 2, d);
-    for i in 0..c.num_layers_offset_head {
-        s.dmsmha_block(&format!("offset_head.local_transformer.{i}"), c);
-    }
-    s.linear("rerank_module.sample_query_fusion", d, 2 * d);
-    s.linear("rerank_module.sample_projection", d, 2 * d);
-    s.linear("rerank_module.sample_uncertainty", 1, d);
-    for i in 0..c.num_layers_rerank {
-        s.dmsmha_block(&format!("rerank_module.local_patch_encoder.{i}"), c);
-    }
-    for i in 0..c.num_layers_rerank_fusion {
-        s.mha_block(&format!("rerank_module.local_decoder.{i}"), d, f);
-    }
-    s.linear("visibility_head.vis_layer", 1, 2 * d);
-    s.linear("visibility_head.unc_layer", 1, 2 * d);
-    s.dmsmha_block("visibility_head.decoder_layer", c);
-    s.linear("projection1", d, d);
-    s.linear("projection2", d, d);
-    s.p("corr_layer.weight".into(), &[1, c.msda_levels, 1, 1]);
-    s.0
 }
 
 /// Everything wrong between a checkpoint and a configuration, all at once.

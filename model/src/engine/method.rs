@@ -77,6 +77,20 @@ pub trait PointTracker: Send {
 
     /// Seconds and counted operations per stage of the last step.
     fn stage_times(&self) -> &StageTimes;
+
+    /// Rows computed per frame: the started user queries plus any support
+    /// queries the method adds (default: the queries added).
+    fn num_active(&self) -> usize {
+        self.num_queries()
+    }
+
+    /// Benchmark aid: fills every memory slot of every started query with
+    /// seeded random, unmasked entries, so that the memory blocks run at
+    /// their full size from the next frame on (results are meaningless
+    /// afterwards). Returns `false` where the method has no memory.
+    fn prefill_memory_for_benchmark(&mut self, _seed: u64) -> bool {
+        false
+    }
 }
 
 impl PointTracker for Tracker<'_> {
@@ -102,6 +116,13 @@ impl PointTracker for Tracker<'_> {
     }
     fn stage_times(&self) -> &StageTimes {
         Tracker::stage_times(self)
+    }
+    fn num_active(&self) -> usize {
+        Tracker::num_active(self)
+    }
+    fn prefill_memory_for_benchmark(&mut self, seed: u64) -> bool {
+        Tracker::prefill_memory_for_benchmark(self, seed);
+        true
     }
 }
 

@@ -25,6 +25,7 @@ pub use dims::ModelDims;
 pub use load::{LoadedCheckpoint, ResolvedCheckpoint, load_checkpoint, resolve_checkpoint};
 pub use method::{AnyModel, LoadOptions, Method, MethodChoice, ModelDefaults, PointTracker};
 pub use model::Model;
+pub(crate) use random_weights::random_from_specs;
 pub use random_weights::random_weights;
 pub(crate) use timing::Stopwatch;
 pub use timing::{NUM_STAGES, STAGE_NAMES, Stage, StageTimes};

@@ -6,7 +6,7 @@
 //! variances positive, embeddings small.
 
 use crate::checkpoint::DType;
-use crate::config::{ModelConfig, expected_tensors};
+use crate::config::{ModelConfig, TensorSpec, expected_tensors};
 use crate::weights::{Tensor, Weights};
 
 /// SplitMix64: small, fast, good enough for weights.
@@ -31,9 +31,15 @@ impl Rng {
 /// same tensors). Integer buffers (`num_batches_tracked`) are left out: the
 /// model never reads them.
 pub fn random_weights(c: &ModelConfig, seed: u64) -> Weights {
+    random_from_specs(&expected_tensors(c), seed)
+}
+
+/// Random weights for every float tensor of `specs` (any method's layout),
+/// by the rules of [`random_weights`]; integer buffers are left out.
+pub(crate) fn random_from_specs(specs: &[TensorSpec], seed: u64) -> Weights {
     let mut rng = Rng(seed ^ 0x7261_6E64_6F6D_5F77);
     let mut w = Weights::new();
-    for spec in expected_tensors(c) {
+    for spec in specs {
         if spec.dtype != DType::F32 {
             continue;
         }
@@ -55,7 +61,8 @@ pub fn random_weights(c: &ModelConfig, seed: u64) -> Weights {
                     "running_var" => 1.0 + 0.25 * u.abs(),
                     "running_mean" => 0.05 * u,
                     "bias" | "in_proj_bias" => 0.02 * u,
-                    "gamma" => 0.5 + 0.25 * u,
+                    // LayerScale (timm `gamma`, DINOv3 `lambda1`)
+                    "gamma" | "lambda1" => 0.5 + 0.25 * u,
                     _ if is_norm_scale => 1.0 + 0.1 * u,
                     _ if is_matrix => u * scale,
                     _ => 0.1 * u,

@@ -1,7 +1,11 @@
 //! LayerNorm with loaded parameters.
 
 use crate::weights::{WeightError, Weights};
+use trackon_kernels::Par;
 use trackon_kernels::scratch::Buf;
+
+/// Floats below which [`LayerNorm::apply_par`] stays on one thread.
+const PAR_MIN_LEN: usize = 1 << 16;
 
 /// `nn.LayerNorm(d, eps)` over the last dimension.
 #[derive(Clone, Debug)]
@@ -38,6 +42,31 @@ impl LayerNorm {
     pub fn apply(&self, x: &[f32]) -> Buf<f32> {
         let mut y = Buf::from_slice(x);
         self.forward_inplace(&mut y);
+        y
+    }
+
+    /// [`LayerNorm::apply`] with the rows dealt out to `par`'s threads in
+    /// bands (each band copied and normalised while in cache) when `x` is
+    /// large (`TRACKON_NO_OPT=ln_par`: one thread). Every row takes the
+    /// same operations as in [`LayerNorm::apply`].
+    pub fn apply_par(&self, x: &[f32], par: Par) -> Buf<f32> {
+        let d = self.dim();
+        let t = par.threads();
+        if t == 1 || x.len() < PAR_MIN_LEN || !crate::layers::parallel::opt_enabled("ln_par") {
+            return self.apply(x);
+        }
+        let rows = x.len() / d;
+        let band = rows.div_ceil(t);
+        // (t·band, d), every row below `rows` written; the rest cut off
+        let mut y = Buf::<f32>::for_overwrite(t * band * d);
+        trackon_kernels::par::run_chunks_mut(t, &mut y, band * d, &|i, dst: &mut [f32]| {
+            let lo = (i * band).min(rows);
+            let hi = ((i + 1) * band).min(rows);
+            let dst = &mut dst[..(hi - lo) * d];
+            dst.copy_from_slice(&x[lo * d..hi * d]);
+            self.forward_inplace(dst);
+        });
+        y.truncate(rows * d);
         y
     }
 }

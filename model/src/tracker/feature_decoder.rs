@@ -44,12 +44,33 @@ impl FeatureDecoder {
         // (p, D) running activation
         let mut a = Buf::from_slice(&f[..p * d]);
         let mut y = Buf::<f32>::for_overwrite(p * d);
+        let t = par.threads();
+        let fused = t > 1 && p > 0 && crate::layers::parallel::opt_enabled("fd_residual");
         for l in &self.residual {
             l.forward(&a, p, &mut y, par);
-            for (yi, ai) in y.iter_mut().zip(&a) {
-                *yi += ai;
+            if fused {
+                // y = relu(y + a) in one pass, rows dealt out to the
+                // threads (`TRACKON_NO_OPT=fd_residual`: two passes on the
+                // calling thread); the same two operations per element
+                let rows = p.div_ceil(t);
+                let full = p / rows;
+                let (head, tail) = y[..p * d].split_at_mut(full * rows * d);
+                let ar = &a[..p * d];
+                let job = |i: usize, ys: &mut [f32]| {
+                    for (yi, ai) in ys.iter_mut().zip(&ar[i * rows * d..]) {
+                        *yi = (*yi + ai).max(0.0);
+                    }
+                };
+                trackon_kernels::par::run_chunks_mut(full, head, rows * d, &job);
+                for (yi, ai) in tail.iter_mut().zip(&ar[full * rows * d..]) {
+                    *yi = (*yi + ai).max(0.0);
+                }
+            } else {
+                for (yi, ai) in y.iter_mut().zip(&a) {
+                    *yi += ai;
+                }
+                relu(&mut y);
             }
-            relu(&mut y);
             std::mem::swap(&mut a, &mut y);
         }
         self.out.apply(&a, p, par)

@@ -224,7 +224,9 @@ impl Pyramid {
         assert_eq!(lin.d_in, d, "pyramid: projection width");
         let l0 = self.levels[0];
         let p = l0.h * l0.w;
-        let mut v = Buf::<f32>::zeros(self.len() * dout);
+        // every row written below: level 0 and the unpooled levels by their
+        // projection, the pooled ones by avg_pool_hwc (it fills each output)
+        let mut v = Buf::<f32>::for_overwrite(self.len() * dout);
         if !crate::layers::parallel::opt_enabled("pyr_proj") {
             lin.forward(&self.tokens, self.len(), &mut v, par);
             return v;

@@ -282,14 +282,14 @@ impl Backbone2 {
             block.forward(&mut s, &self.geometry, par);
             each(i, &s);
         }
-        self.adapter_maps(&s.c, &spm.c1)
+        self.adapter_maps(&s.c, &spm.c1, par)
     }
 
     /// Final adapter tokens `c (Nc, C)` and SPM `c1 (C, H/4, W/4)` →
     /// `f1 = BN1(up(c2) + c1)`, `f2..f4 = BN(c2..c4)` `(C, h, w)`.
-    pub fn adapter_maps(&self, c: &[f32], c1: &[f32]) -> AdapterMaps {
+    pub fn adapter_maps(&self, c: &[f32], c1: &[f32], par: Par) -> AdapterMaps {
         let cd = self.dims.embed_dim;
-        let f1 = self.f1_head.forward(c, c1);
+        let f1 = self.f1_head.forward(c, c1, par);
         let mut start = 0;
         let rest: [Buf<f32>; 3] = std::array::from_fn(|l| {
             let g = self.grids[l + 1];

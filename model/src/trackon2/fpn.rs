@@ -46,6 +46,8 @@ impl ConvW {
     /// `(D, h, w)` → `(D, h, w)`.
     fn forward(&self, x: &[f32], h: usize, w: usize, par: Par) -> Buf<f32> {
         let mut out = Buf::<f32>::zeros(self.cv.cout * h * w);
+        // counted as the GEMM it is (`trackon bench`'s GFLOP)
+        crate::layers::flops::gemm(self.cv.cout, h * w, self.cv.cin * self.cv.kh * self.cv.kw);
         conv2d(
             x,
             h,

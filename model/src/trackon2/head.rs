@@ -7,6 +7,7 @@
 
 use super::backbone::Levels;
 use super::config::TrackOn2Config;
+use crate::engine::{Stage, Stopwatch};
 use crate::layers::linear::Linear;
 use crate::layers::mha::MhaBlock;
 use crate::tracker::correlation::{CorrTarget, Correlation};
@@ -206,7 +207,9 @@ impl Head2 {
             .iter()
             .zip(&self.query_attention)
             .zip(&self.memory_attention);
-        for ((feature_attention, query_attention), memory_attention) in layers {
+        let n_layers = self.memory_attention.len();
+        for (layer, ((feature_attention, query_attention), memory_attention)) in layers.enumerate()
+        {
             q = feature_attention.forward(&q, &f.f_fused, &f.f_fused, 1, n, p, None, par);
             q = query_attention.forward(&q, &q, &q, 1, n, n, None, par);
             for r in 0..n {
@@ -219,6 +222,22 @@ impl Head2 {
                     *a += b;
                 }
             }
+            if layer + 1 == n_layers && crate::layers::parallel::opt_enabled("last_layer") {
+                // The last layer's memory rows are never read (the reference
+                // keeps only the query row, `model/trackon.py` track_frame):
+                // only the query rows (+ their temporal embedding) run through
+                // the block, as the only queries of their sequences; every
+                // kept output takes the same operations as in the full block
+                // (`TRACKON_NO_OPT=last_layer`: all M_i + 1 rows).
+                // (n, D) the query rows of qk
+                let qlast = Buf::collect(
+                    n * d,
+                    qk.chunks_exact((m + 1) * d)
+                        .flat_map(|r| r[m * d..].iter().copied()),
+                );
+                q = memory_attention.forward(&qlast, &qk, &qkv, n, 1, m + 1, Some(&full_mask), par);
+                break;
+            }
             qkv = memory_attention.forward(&qk, &qk, &qkv, n, m + 1, m + 1, Some(&full_mask), par);
             for r in 0..n {
                 q[r * d..(r + 1) * d].copy_from_slice(&qkv[(r * (m + 1) + m) * d..][..d]);
@@ -230,20 +249,40 @@ impl Head2 {
     /// Correlation, re-ranking, the second correlation and the prediction
     /// head for the decoded queries `q1 (n, D)` (after `projection1`).
     pub fn predict(&self, q1: Buf<f32>, n: usize, f: &FrameFeatures, par: Par) -> FrameOut {
+        self.predict_timed(q1, n, f, par, &mut Stopwatch::start())
+    }
+
+    /// [`predict`](Self::predict), charging its parts to the stages of
+    /// `sw`: both correlations (and the argmax) to `correlation`,
+    /// re-ranking + `projection2` to `rerank`, the offset head to
+    /// `offset_head`, the visibility and uncertainty MLPs to `visibility`.
+    pub(crate) fn predict_timed(
+        &self,
+        q1: Buf<f32>,
+        n: usize,
+        f: &FrameFeatures,
+        par: Par,
+        sw: &mut Stopwatch,
+    ) -> FrameOut {
         let p = self.dims.p();
         let c1 = self.correlation.forward(&q1, n, &f.corr, par);
+        sw.lap(Stage::Correlation);
         let rr = self.rerank.forward(&q1, n, &c1, &f.pyramid, par);
         let q2 = self.projection2.apply(&rr.q, n, par);
+        sw.lap(Stage::Rerank);
         let c2 = self.correlation.forward(&q2, n, &f.corr, par);
         let c2_argmax: Buf<usize> = c2.chunks_exact(p).map(argmax).collect();
+        sw.lap(Stage::Correlation);
         // (n, 2) patch centres of the argmax (`indices_to_coords`)
         let p_patch = Buf::collect(
             n * 2,
             c2_argmax.iter().flat_map(|&k| self.dims.patch_centre(k)),
         );
         let off = self.offset.forward(&q2, n, &f.pyramid, &p_patch, par);
+        sw.lap(Stage::OffsetHead);
         let vis_logit = self.vis.forward(&q2, n, par);
         let unc_logit = self.unc.forward(&q2, n, par);
+        sw.lap(Stage::Visibility);
         FrameOut {
             projection1_out: q1,
             rerank_q: rr.q,

@@ -13,6 +13,7 @@ pub mod config;
 pub mod dinov3;
 pub mod fpn;
 pub mod head;
+pub mod layout;
 pub mod tracker;
 
 pub use backbone::{Backbone2, Levels};

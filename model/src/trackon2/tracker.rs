@@ -106,6 +106,27 @@ impl Tracker2 {
         self.rows.len()
     }
 
+    /// Benchmark aid (as v1's `Tracker::prefill_memory_for_benchmark`):
+    /// fills every memory slot of every started query with seeded random,
+    /// unmasked entries, so that the memory attention sees a full memory
+    /// from the next frame on. Results are meaningless afterwards.
+    pub fn prefill_memory_for_benchmark(&mut self, seed: u64) {
+        let n = self.rows.len();
+        let d = self.model.cfg.d;
+        let mut state = seed ^ 0x5EED_F3E3;
+        let mut rnd = move || {
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((state >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+        };
+        let flags = Buf::filled(n, false);
+        for _ in 0..self.model.head.memory {
+            let e: Vec<f32> = (0..n * d).map(|_| rnd()).collect();
+            self.memory.push(&e, &flags, &flags);
+        }
+    }
+
     fn step_here(
         &mut self,
         rgb: &[u8],
@@ -167,8 +188,7 @@ impl Tracker2 {
         }
         let q1 = model.head.decode(&self.q_init, n, &mem, &mask, &f, par);
         sw.lap(Stage::QueryDecoder);
-        let out = model.head.predict(q1, n, &f, par);
-        sw.lap(Stage::OffsetHead);
+        let out = model.head.predict_timed(q1, n, &f, par, &mut sw);
         let flags = Buf::filled(n, false);
         self.memory.push(&out.projection2_out, &flags, &flags);
         sw.lap(Stage::MemoryWrite);
@@ -238,5 +258,14 @@ impl PointTracker for Tracker2 {
 
     fn stage_times(&self) -> &StageTimes {
         &self.times
+    }
+
+    fn num_active(&self) -> usize {
+        Tracker2::num_active(self)
+    }
+
+    fn prefill_memory_for_benchmark(&mut self, seed: u64) -> bool {
+        Tracker2::prefill_memory_for_benchmark(self, seed);
+        true
     }
 }
