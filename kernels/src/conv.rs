@@ -171,20 +171,20 @@ fn conv2d_gemm_bands(
     // pooled, contents stale: each thread's im2col writes every element its
     // GEMM then reads
     let mut cols = Buf::<f32>::scratch(t * col_len);
-    let dst = SendPtr(out.as_mut_ptr());
+    // (cout, plane) the whole output; each band writes its rows of it
+    let c_all = crate::gemm::CPtr {
+        ptr: out.as_mut_ptr(),
+        rs: plane,
+        cs: 1,
+    };
     let job = |idx: usize, col: &mut [f32]| {
-        let dst = &dst;
         for bi in bands * idx / t..bands * (idx + 1) / t {
             let y0 = bi * band;
             let rows = (ho - y0).min(band);
             let ncol = rows * wo;
             im2col_band(x, h, w, cv, y0, rows, wo, &mut col[..kk * ncol]);
             let cm = MatRef::row_major(&col[..kk * ncol], kk, ncol);
-            let c = crate::gemm::CPtr {
-                ptr: dst.0.wrapping_add(y0 * wo),
-                rs: plane,
-                cs: 1,
-            };
+            let c = c_all.offset(y0 * wo);
             // SAFETY: C is rows y0..y0+rows of every output plane
             // (`cout × ncol` at row stride `plane` from `y0·wo`), inside
             // `out` (`cout · plane` floats, asserted by conv2d); bands are
@@ -208,13 +208,6 @@ fn conv2d_gemm_bands(
     };
     crate::par::run_chunks_mut(t, &mut cols, col_len, &job);
 }
-
-/// The output buffer of [`conv2d_gemm_bands`], shared by the jobs that
-/// write its disjoint bands.
-struct SendPtr(*mut f32);
-// SAFETY: the jobs holding it write pairwise disjoint elements of one
-// exclusively borrowed buffer (see conv2d_gemm_bands).
-unsafe impl Sync for SendPtr {}
 
 /// The im2col block of output rows `y0..y0+rows`: `col (kk, rows·wo)`,
 /// row `(c, ky, kx)`, column `(y − y0)·wo + xo`, zeros where the tap falls
@@ -370,24 +363,12 @@ pub fn depthwise3x3_hwc(
     let t = par.threads().min(h);
     if t > 1 {
         let band = h.div_ceil(t);
-        let bands = h.div_ceil(band);
-        // the last band may be short: run_chunks_mut wants equal chunks, so
-        // the full bands go through it and the short one runs here
-        let full = if h.is_multiple_of(band) {
-            bands
-        } else {
-            bands - 1
-        };
-        let (head, tail) = out[..plane * c].split_at_mut(full * band * w * c);
         let job = |i: usize, dst: &mut [f32]| {
-            for r in 0..band {
-                row(i * band + r, &mut dst[r * w * c..(r + 1) * w * c]);
+            for (r, d) in dst.chunks_exact_mut(w * c).enumerate() {
+                row(i * band + r, d);
             }
         };
-        crate::par::run_chunks_mut(full, head, band * w * c, &job);
-        for (r, dst) in tail.chunks_exact_mut(w * c).enumerate() {
-            row(full * band + r, dst);
-        }
+        crate::par::run_bands_mut(&mut out[..plane * c], band * w * c, &job);
     } else {
         for (yo, dst) in out[..plane * c].chunks_exact_mut(w * c).enumerate() {
             row(yo, dst);

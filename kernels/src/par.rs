@@ -75,36 +75,51 @@ pub fn run_chunks_mut<T: Send>(
     len: usize,
     job: &(dyn Fn(usize, &mut [T]) + Sync),
 ) {
-    fn split<T: Send>(
-        lo: usize,
-        hi: usize,
-        data: &mut [T],
-        len: usize,
-        job: &(dyn Fn(usize, &mut [T]) + Sync),
-    ) {
-        match hi - lo {
-            0 => {}
-            1 => job(lo, data),
-            cnt => {
-                let mid = lo + cnt / 2;
-                let (l, r) = data.split_at_mut((mid - lo) * len);
-                #[cfg(feature = "rayon")]
-                rayon::join(
-                    || split(lo, mid, l, len, job),
-                    || split(mid, hi, r, len, job),
-                );
-                #[cfg(not(feature = "rayon"))]
-                {
-                    split(lo, mid, l, len, job);
-                    split(mid, hi, r, len, job);
-                }
-            }
-        }
-    }
     let total = n
         .checked_mul(len)
         .expect("run_chunks_mut: n · len overflows");
-    split(0, n, &mut data[..total], len, job);
+    split_chunks(0, n, &mut data[..total], len, job);
+}
+
+/// Calls `job(i, band)` for every band of `data`: runs of `len` elements,
+/// the last one shorter when `len` does not divide `data.len()` (rows of a
+/// map dealt out to threads, `len` = rows per band × row length), spread
+/// like [`run_chunks_mut`]. Panics if `len` is 0 and `data` is not empty.
+pub fn run_bands_mut<T: Send>(data: &mut [T], len: usize, job: &(dyn Fn(usize, &mut [T]) + Sync)) {
+    if data.is_empty() {
+        return;
+    }
+    assert!(len > 0, "run_bands_mut: empty bands");
+    split_chunks(0, data.len().div_ceil(len), data, len, job);
+}
+
+/// Jobs `lo..hi` over `data`, the runs of `len` elements from job `lo` on
+/// (the last run may be shorter), halved by `rayon::join`.
+fn split_chunks<T: Send>(
+    lo: usize,
+    hi: usize,
+    data: &mut [T],
+    len: usize,
+    job: &(dyn Fn(usize, &mut [T]) + Sync),
+) {
+    match hi - lo {
+        0 => {}
+        1 => job(lo, data),
+        cnt => {
+            let mid = lo + cnt / 2;
+            let (l, r) = data.split_at_mut((mid - lo) * len);
+            #[cfg(feature = "rayon")]
+            rayon::join(
+                || split_chunks(lo, mid, l, len, job),
+                || split_chunks(mid, hi, r, len, job),
+            );
+            #[cfg(not(feature = "rayon"))]
+            {
+                split_chunks(lo, mid, l, len, job);
+                split_chunks(mid, hi, r, len, job);
+            }
+        }
+    }
 }
 
 #[cfg(test)]
@@ -138,6 +153,36 @@ mod tests {
                 assert_eq!(v, j / len + 1, "n = {n}, len = {len}");
             }
             assert_eq!(data[n * len], 0, "past n · len untouched");
+        }
+    }
+
+    #[test]
+    fn run_bands_mut_hands_each_job_its_band_the_last_short() {
+        for (total, len) in [
+            (0usize, 0usize),
+            (0, 3),
+            (1, 4),
+            (9, 3),
+            (10, 3),
+            (17, 5),
+            (5, 8),
+        ] {
+            let mut data = alloc::vec![0usize; total];
+            let calls = AtomicUsize::new(0);
+            run_bands_mut(&mut data, len, &|i, c| {
+                calls.fetch_add(1, Ordering::Relaxed);
+                assert_eq!(c.len(), len.min(total - i * len), "band {i}");
+                c.fill(i + 1);
+            });
+            for (j, &v) in data.iter().enumerate() {
+                assert_eq!(v, j / len + 1, "total = {total}, len = {len}");
+            }
+            let bands = if total == 0 { 0 } else { total.div_ceil(len) };
+            assert_eq!(
+                calls.load(Ordering::Relaxed),
+                bands,
+                "total = {total}, len = {len}"
+            );
         }
     }
 }

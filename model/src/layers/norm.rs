@@ -56,17 +56,46 @@ impl LayerNorm {
             return self.apply(x);
         }
         let rows = x.len() / d;
-        let band = rows.div_ceil(t);
-        // (t·band, d), every row below `rows` written; the rest cut off
-        let mut y = Buf::<f32>::for_overwrite(t * band * d);
-        trackon_kernels::par::run_chunks_mut(t, &mut y, band * d, &|i, dst: &mut [f32]| {
-            let lo = (i * band).min(rows);
-            let hi = ((i + 1) * band).min(rows);
-            let dst = &mut dst[..(hi - lo) * d];
-            dst.copy_from_slice(&x[lo * d..hi * d]);
+        let band = rows.div_ceil(t) * d;
+        // (rows, d), every row written by its band
+        let mut y = Buf::<f32>::for_overwrite(rows * d);
+        trackon_kernels::par::run_bands_mut(&mut y, band, &|i, dst: &mut [f32]| {
+            dst.copy_from_slice(&x[i * band..][..dst.len()]);
             self.forward_inplace(dst);
         });
-        y.truncate(rows * d);
         y
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// `apply_par` gives `apply`'s values bit for bit, over row counts that
+    /// the threads divide and do not (a short last band).
+    #[test]
+    fn apply_par_matches_apply() {
+        let d = 96;
+        let ln = LayerNorm {
+            weight: (0..d).map(|i| 0.5 + i as f32 / d as f32).collect(),
+            bias: (0..d).map(|i| (i as f32 * 0.37).sin()).collect(),
+            eps: 1e-6,
+        };
+        for rows in [1000usize, 1001, 683] {
+            let x: Vec<f32> = (0..rows * d)
+                .map(|i| ((i * 7919 % 1013) as f32 - 506.0) / 97.0)
+                .collect();
+            assert!(x.len() >= PAR_MIN_LEN, "the banded path runs");
+            let want = ln.apply(&x);
+            for par in [Par::Rayon(2), Par::Rayon(3)] {
+                let got = ln.apply_par(&x, par);
+                assert_eq!(got.len(), want.len(), "rows {rows}");
+                let same = got
+                    .iter()
+                    .zip(want.iter())
+                    .all(|(a, b)| a.to_bits() == b.to_bits());
+                assert!(same, "rows {rows}, {par:?}");
+            }
+        }
     }
 }

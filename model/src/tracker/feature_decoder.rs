@@ -52,19 +52,14 @@ impl FeatureDecoder {
                 // y = relu(y + a) in one pass, rows dealt out to the
                 // threads (`TRACKON_NO_OPT=fd_residual`: two passes on the
                 // calling thread); the same two operations per element
-                let rows = p.div_ceil(t);
-                let full = p / rows;
-                let (head, tail) = y[..p * d].split_at_mut(full * rows * d);
+                let band = p.div_ceil(t) * d;
                 let ar = &a[..p * d];
                 let job = |i: usize, ys: &mut [f32]| {
-                    for (yi, ai) in ys.iter_mut().zip(&ar[i * rows * d..]) {
+                    for (yi, ai) in ys.iter_mut().zip(&ar[i * band..]) {
                         *yi = (*yi + ai).max(0.0);
                     }
                 };
-                trackon_kernels::par::run_chunks_mut(full, head, rows * d, &job);
-                for (yi, ai) in tail.iter_mut().zip(&ar[full * rows * d..]) {
-                    *yi = (*yi + ai).max(0.0);
-                }
+                trackon_kernels::par::run_bands_mut(&mut y[..p * d], band, &job);
             } else {
                 for (yi, ai) in y.iter_mut().zip(&a) {
                     *yi += ai;
