@@ -8,7 +8,7 @@ use trackon_cli::eval::decode_frame;
 use trackon_cli::frames::{DirSource, FrameSource, decode_image};
 
 fn fixtures() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/jpeg")
+    trackon_testkit::package_dir(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/jpeg")
 }
 
 /// FNV-1a 64, as `make_jpegs.py` computes it.

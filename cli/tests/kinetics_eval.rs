@@ -9,29 +9,13 @@ use std::path::{Path, PathBuf};
 use trackon_cli::eval::{EvalArgs, eval};
 use trackon_cli::run::Failure;
 
-/// The tiny golden model (`$TRACKON_GOLDEN`, else `../shared/golden` beside
-/// the repository), or `None` (skip, said why) when it is missing;
-/// `TRACKON_REQUIRE_GOLDEN=1` makes that a failure.
-fn tiny() -> Option<PathBuf> {
-    let golden = std::env::var_os("TRACKON_GOLDEN").map_or_else(
-        || Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/golden"),
-        PathBuf::from,
-    );
-    let d = golden.join("tiny");
-    if d.join("checkpoint.pt").is_file() {
-        return Some(d);
-    }
-    assert!(
-        std::env::var_os("TRACKON_REQUIRE_GOLDEN").is_none(),
-        "golden data missing: {}",
-        d.display()
-    );
-    eprintln!("skipping: no golden data at {}", d.display());
-    None
+/// The tiny model of `testdata/tiny` (byte-identical to golden's).
+fn tiny() -> PathBuf {
+    trackon_testkit::testdata("tiny")
 }
 
 fn shard_dir(which: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
+    trackon_testkit::package_dir(env!("CARGO_MANIFEST_DIR"))
         .join("tests/fixtures/kinetics")
         .join(which)
 }
@@ -69,7 +53,7 @@ fn run(tiny: &Path, dataset: &Path, json: &Path) -> Result<serde_json::Value, Fa
 
 #[test]
 fn jpeg_shard_tracks_exactly_like_pillow_decoded_frames() {
-    let Some(tiny) = tiny() else { return };
+    let tiny = tiny();
     let tmp = std::env::temp_dir().join(format!("trackon-kinetics-eval-{}", std::process::id()));
     std::fs::create_dir_all(&tmp).unwrap();
     let jpeg = run(&tiny, &shard_dir("good"), &tmp.join("jpeg.json")).unwrap();
@@ -125,7 +109,7 @@ fn jpeg_shard_tracks_exactly_like_pillow_decoded_frames() {
 
 #[test]
 fn malformed_jpeg_in_a_shard_names_video_and_frame() {
-    let Some(tiny) = tiny() else { return };
+    let tiny = tiny();
     let tmp = std::env::temp_dir().join(format!("trackon-kinetics-bad-{}", std::process::id()));
     std::fs::create_dir_all(&tmp).unwrap();
     let r = run(&tiny, &shard_dir("bad"), &tmp.join("bad.json"));

@@ -11,7 +11,7 @@
 //! `soak_600_frames_memory_flat` runs in `cargo test` (600 frames, baseline
 //! at frame 100); `soak_5000_frames_memory_flat` is the full check
 //! (5,000 frames, baseline at frame 500), `#[ignore]`d and run by `.ci/slow`
-//! with `cargo test -p trackon --test soak -- --ignored`.
+//! with `cargo test --workspace --test soak -- --ignored`.
 
 use std::io::{BufRead, BufReader, Write};
 use std::path::PathBuf;

@@ -96,7 +96,9 @@ fn tapvid_pickle_matches_contents() {
 // ------------------------------------------------------------------ fixtures
 
 fn fixture(name: &str) -> PathBuf {
-    PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures")).join(name)
+    trackon_testkit::package_dir(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/fixtures")
+        .join(name)
 }
 
 #[test]

@@ -13,7 +13,7 @@ const W: usize = 5;
 const N: usize = 2;
 
 fn fixture(name: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
+    trackon_testkit::package_dir(env!("CARGO_MANIFEST_DIR"))
         .join("tests/fixtures/tapvid")
         .join(name)
 }

@@ -19,11 +19,27 @@
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
-/// The repository root (the workspace directory).
+/// The directory of the package whose test is running: `$CARGO_MANIFEST_DIR`
+/// as `cargo test` sets it when it starts a test binary, else `compiled` (the
+/// caller's `env!("CARGO_MANIFEST_DIR")`, for a binary started by hand).
+///
+/// The run-time value comes first because cargo reuses a test binary built
+/// from the same sources in another checkout that shares the target
+/// directory (`.ci/fresh-clone` does): the compiled-in path then names the
+/// other checkout, while the run-time one names the checkout being tested.
+pub fn package_dir(compiled: &str) -> PathBuf {
+    match std::env::var_os("CARGO_MANIFEST_DIR") {
+        Some(p) if !p.is_empty() => PathBuf::from(p),
+        _ => PathBuf::from(compiled),
+    }
+}
+
+/// The repository root (the workspace directory): the parent of
+/// [`package_dir`], since every workspace member sits one level below it.
 pub fn repo_root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
+    package_dir(env!("CARGO_MANIFEST_DIR"))
         .parent()
-        .expect("testkit lives one level below the repository root")
+        .expect("workspace members live one level below the repository root")
         .to_path_buf()
 }
 
