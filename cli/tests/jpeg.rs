@@ -3,7 +3,7 @@
 //! `make_jpegs.py`) are compared here without Python, through the one
 //! decoder every entry point uses (frame directories, dataset frames).
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use trackon_cli::eval::decode_frame;
 use trackon_cli::frames::{DirSource, FrameSource, decode_image};
 

@@ -3,7 +3,7 @@
 //! `fixtures/make_pickles.py`, whose docstring gives the contents computed
 //! again here).
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use trackon_model::checkpoint::{Value, load_pickle_file};
 use trackon_model::eval::{DatasetKind, Frames, TapVidVideo, load_dataset, parse_dataset};
 
