@@ -168,16 +168,27 @@ fn conv2d_gemm_bands(
     let bands = ho.div_ceil(band);
     let t = threads.min(bands);
     let col_len = kk * band * wo;
+    // Each band's GEMM packs into its own part of the one pooled buffer,
+    // taken here: scratch taken inside the jobs would depend on how many
+    // ran at once, and a pool warmed by jobs that happened to run one after
+    // another would miss when they overlap.
+    let last = ho - (bands - 1) * band;
+    let gemm_len =
+        crate::gemm::gemm_seq_scratch_len(cv.cout, band * wo, kk, crate::gemm::Tile::Best).max(
+            crate::gemm::gemm_seq_scratch_len(cv.cout, last * wo, kk, crate::gemm::Tile::Best),
+        );
+    let chunk = col_len + gemm_len;
     // pooled, contents stale: each thread's im2col writes every element its
-    // GEMM then reads
-    let mut cols = Buf::<f32>::scratch(t * col_len);
+    // GEMM then reads, and the GEMM's packing writes what it reads
+    let mut cols = Buf::<f32>::scratch(t * chunk);
     // (cout, plane) the whole output; each band writes its rows of it
     let c_all = crate::gemm::CPtr {
         ptr: out.as_mut_ptr(),
         rs: plane,
         cs: 1,
     };
-    let job = |idx: usize, col: &mut [f32]| {
+    let job = |idx: usize, chunk: &mut [f32]| {
+        let (col, pack) = chunk.split_at_mut(col_len);
         for bi in bands * idx / t..bands * (idx + 1) / t {
             let y0 = bi * band;
             let rows = (ho - y0).min(band);
@@ -191,7 +202,7 @@ fn conv2d_gemm_bands(
             // disjoint and each is written by one job only, and `out` is
             // exclusively borrowed for the whole call.
             unsafe {
-                crate::gemm::gemm_cptr(
+                crate::gemm::gemm_cptr_seq(
                     1.0,
                     wmat,
                     &cm,
@@ -200,13 +211,13 @@ fn conv2d_gemm_bands(
                     cv.cout,
                     ncol,
                     &crate::gemm::Epilogue::NONE,
-                    1,
                     crate::gemm::Tile::Best,
+                    pack,
                 )
             };
         }
     };
-    crate::par::run_chunks_mut(t, &mut cols, col_len, &job);
+    crate::par::run_chunks_mut(t, &mut cols, chunk, &job);
 }
 
 /// The im2col block of output rows `y0..y0+rows`: `col (kk, rows·wo)`,

@@ -279,6 +279,89 @@ pub(crate) unsafe fn gemm_cptr(
     );
 }
 
+/// Floats of scratch [`gemm_cptr_seq`] needs for an `m × n × k` product
+/// (for the micro-kernel that `tile` and the CPU select).
+pub(crate) fn gemm_seq_scratch_len(m: usize, n: usize, k: usize, tile: Tile) -> usize {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if tile == Tile::Best && crate::cpu::has_avx512f() {
+            return blocked::scratch_len::<avx512::Avx512Kernel>(m, n, k);
+        }
+        if crate::cpu::avx2() {
+            return blocked::scratch_len::<avx2::Avx2Kernel>(m, n, k);
+        }
+    }
+    let _ = tile;
+    blocked::scratch_len::<blocked::Portable>(m, n, k)
+}
+
+/// [`gemm_cptr`] with one thread, packing into the caller's `scratch` (at
+/// least [`gemm_seq_scratch_len`] floats, any contents) instead of a pooled
+/// buffer: for callers that run several products at once on pool threads
+/// (the banded convolution), which take every band's scratch up front on
+/// the calling thread, so that the pool sees the same requests whatever
+/// the threads' timing (and steady state allocates nothing).
+///
+/// # Safety
+/// As [`gemm_cptr`] with `threads == 1`.
+#[allow(clippy::too_many_arguments)]
+pub(crate) unsafe fn gemm_cptr_seq(
+    alpha: f32,
+    a: &MatRef<'_>,
+    b: &MatRef<'_>,
+    beta: f32,
+    cp: CPtr,
+    m: usize,
+    n: usize,
+    epi: &Epilogue<'_>,
+    tile: Tile,
+    scratch: &mut [f32],
+) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if tile == Tile::Best && crate::cpu::has_avx512f() {
+            // SAFETY: the caller's contract (C addressed and exclusively
+            // ours); AVX-512F was detected just above.
+            return unsafe {
+                blocked::gemm_seq(
+                    &avx512::Avx512Kernel,
+                    alpha,
+                    a,
+                    b,
+                    beta,
+                    cp,
+                    m,
+                    n,
+                    epi,
+                    scratch,
+                )
+            };
+        }
+        if crate::cpu::avx2() {
+            // SAFETY: as above; AVX2 + FMA detected by `cpu::avx2`.
+            return unsafe {
+                blocked::gemm_seq(&avx2::Avx2Kernel, alpha, a, b, beta, cp, m, n, epi, scratch)
+            };
+        }
+    }
+    let _ = tile;
+    // SAFETY: the caller's contract; the portable kernel needs no CPU feature.
+    unsafe {
+        blocked::gemm_seq(
+            &blocked::Portable,
+            alpha,
+            a,
+            b,
+            beta,
+            cp,
+            m,
+            n,
+            epi,
+            scratch,
+        )
+    }
+}
+
 /// Runs our blocked driver with micro-kernel `kern` on `threads` bands of
 /// C (columns when C is at least as wide as tall, rows otherwise), each
 /// band sequentially, fanned out with
