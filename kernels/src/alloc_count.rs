@@ -4,6 +4,11 @@
 //! `#[global_allocator] static A: CountingAlloc = CountingAlloc;` and reads
 //! [`allocations`] around the work it measures (`trackon bench` reports
 //! heap allocations per frame this way).
+//!
+//! [`allocations`] counts every thread of the process. Where other threads
+//! allocate meanwhile (a test harness reporting a slow test), a measurement
+//! tags the threads doing the work ([`tag_thread`], [`tag_rayon_workers`])
+//! and reads [`tagged_allocations`], which counts only theirs.
 
 use core::sync::atomic::{AtomicU64, Ordering};
 use std::alloc::{GlobalAlloc, Layout, System};
@@ -11,6 +16,15 @@ use std::alloc::{GlobalAlloc, Layout, System};
 static ALLOCS: AtomicU64 = AtomicU64::new(0);
 static BYTES: AtomicU64 = AtomicU64::new(0);
 static FREED: AtomicU64 = AtomicU64::new(0);
+static TAGGED_ALLOCS: AtomicU64 = AtomicU64::new(0);
+static TAGGED_BYTES: AtomicU64 = AtomicU64::new(0);
+
+std::thread_local! {
+    /// Whether this thread's allocations also go to the tagged counters
+    /// (const-initialised and without a destructor: readable from the
+    /// allocator at any point of a thread's life).
+    static TAGGED: core::cell::Cell<bool> = const { core::cell::Cell::new(false) };
+}
 
 /// The counting wrapper around [`System`].
 pub struct CountingAlloc;
@@ -18,6 +32,10 @@ pub struct CountingAlloc;
 fn count(bytes: usize) {
     ALLOCS.fetch_add(1, Ordering::Relaxed);
     BYTES.fetch_add(bytes as u64, Ordering::Relaxed);
+    if TAGGED.try_with(|t| t.get()).unwrap_or(false) {
+        TAGGED_ALLOCS.fetch_add(1, Ordering::Relaxed);
+        TAGGED_BYTES.fetch_add(bytes as u64, Ordering::Relaxed);
+    }
 }
 
 fn count_free(bytes: usize) {
@@ -59,6 +77,27 @@ pub fn allocations() -> (u64, u64) {
     (
         ALLOCS.load(Ordering::Relaxed),
         BYTES.load(Ordering::Relaxed),
+    )
+}
+
+/// Tags the calling thread: from now on its allocations also count in
+/// [`tagged_allocations`].
+pub fn tag_thread() {
+    TAGGED.with(|t| t.set(true));
+}
+
+/// Tags every worker of the current rayon pool (the global one outside
+/// any pool), with [`tag_thread`] run on each by `rayon::broadcast`.
+#[cfg(feature = "rayon")]
+pub fn tag_rayon_workers() {
+    rayon::broadcast(|_| tag_thread());
+}
+
+/// `(allocations, bytes)` counted so far on tagged threads ([`tag_thread`]).
+pub fn tagged_allocations() -> (u64, u64) {
+    (
+        TAGGED_ALLOCS.load(Ordering::Relaxed),
+        TAGGED_BYTES.load(Ordering::Relaxed),
     )
 }
 

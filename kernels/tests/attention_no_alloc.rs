@@ -9,7 +9,7 @@ mod common;
 
 use common::rand_vec;
 use trackon_kernels::Par;
-use trackon_kernels::alloc_count::{CountingAlloc, allocations};
+use trackon_kernels::alloc_count::{CountingAlloc, tag_thread, tagged_allocations};
 use trackon_kernels::attention::{AttnShape, attention};
 
 #[global_allocator]
@@ -31,12 +31,15 @@ fn attention_second_call_allocates_nothing() {
         (1, 193, 193, 6, 64, false),
     ];
     let mut checked_counter = false;
+    // Only this thread and the rayon workers are counted: the test harness
+    // allocates on its own thread when it reports a test running over 60 s.
+    tag_thread();
     for par in pars {
-        // Start every pool thread first: a worker still starting up (its
-        // own allocations) must not land in a counted call.
+        // Start (and tag) every pool thread first: a worker still starting
+        // up (its own allocations) must not land in a counted call.
         #[cfg(feature = "rayon")]
         if par != Par::Seq {
-            rayon::broadcast(|_| ());
+            trackon_kernels::alloc_count::tag_rayon_workers();
         }
         // Run inside the pool (as the engine's `Par::install` does): a
         // threaded call from outside queues its jobs on rayon's shared
@@ -63,11 +66,11 @@ fn attention_second_call_allocates_nothing() {
                     ldo: d,
                     scale: 1.0 / (dh as f32).sqrt(),
                 };
-                let start = allocations().0;
+                let start = tagged_allocations().0;
                 attention(&q, &k, &v, mask, &s, &mut out, par);
                 if !*checked {
                     // the pool starts empty: the counter must see the first call
-                    assert!(allocations().0 > start, "counter inactive");
+                    assert!(tagged_allocations().0 > start, "counter inactive");
                     *checked = true;
                 }
                 // threads take pool buffers in a varying order: the pool
@@ -78,9 +81,9 @@ fn attention_second_call_allocates_nothing() {
                     }
                 }
                 let first = out.clone();
-                let before = allocations().0;
+                let before = tagged_allocations().0;
                 attention(&q, &k, &v, mask, &s, &mut out, par);
-                let n = allocations().0 - before;
+                let n = tagged_allocations().0 - before;
                 assert_eq!(
                     n, 0,
                     "{n} allocations in the second call: b{batch} nq{nq} nk{nk} h{heads} dh{dh} masked={masked} {par:?}"

@@ -1,7 +1,7 @@
 //! Steady-state kernels do not touch the heap: each kernel is warmed once
 //! (which fills the scratch pool, and starts rayon's threads), then the
 //! identical call runs under a counting global allocator that must see no
-//! `alloc`, `alloc_zeroed` or `realloc` on any thread.
+//! `alloc`, `alloc_zeroed` or `realloc` on a counted thread.
 //!
 //! Only the test's thread and the workers of its rayon pool are counted
 //! (the test harness's own thread allocates while the test starts), and
@@ -19,67 +19,18 @@
 mod common;
 
 use common::rand_vec;
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::cell::Cell;
-use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
-
 use trackon_kernels::Par;
 use trackon_kernels::activation::{gelu, softmax_rows};
+use trackon_kernels::alloc_count::{CountingAlloc, tag_thread, tagged_allocations};
 use trackon_kernels::conv::{Conv2d, conv_transpose2x2_s2, conv2d};
 use trackon_kernels::gemm::{Act, MatMut, MatRef, gemm, gemm_blocked, linear};
 use trackon_kernels::norm::{layer_norm, layer_norm_to};
 use trackon_kernels::sample::{Level, Padding, grid_sample_hwc, msda_sample};
 
-struct Counting;
-
-static ON: AtomicBool = AtomicBool::new(false);
-static COUNT: AtomicUsize = AtomicUsize::new(0);
-/// Sizes of the first few counted allocations (for the failure message).
-static SIZES: [AtomicUsize; 8] = [const { AtomicUsize::new(0) }; 8];
-
-thread_local! {
-    /// Whether this thread's allocations are counted (const-initialised and
-    /// without a destructor, so reading it never allocates).
-    static COUNTED: Cell<bool> = const { Cell::new(false) };
-}
-
-impl Counting {
-    fn note(&self, size: usize) {
-        if ON.load(Ordering::Relaxed) && COUNTED.try_with(Cell::get).unwrap_or(false) {
-            let i = COUNT.fetch_add(1, Ordering::Relaxed);
-            if let Some(s) = SIZES.get(i) {
-                s.store(size, Ordering::Relaxed);
-            }
-        }
-    }
-}
-
-// SAFETY: every call is forwarded unchanged to the system allocator; the
-// bookkeeping is two relaxed atomics and never allocates.
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        self.note(layout.size());
-        // SAFETY: forwarded contract.
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
-        self.note(layout.size());
-        // SAFETY: forwarded contract.
-        unsafe { System.alloc_zeroed(layout) }
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        self.note(new_size);
-        // SAFETY: forwarded contract.
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        // SAFETY: forwarded contract.
-        unsafe { System.dealloc(ptr, layout) }
-    }
-}
-
+/// The kernels' counting allocator; the test's thread and its pool's
+/// workers are tagged, and only their allocations are read.
 #[global_allocator]
-static GLOBAL: Counting = Counting;
+static GLOBAL: CountingAlloc = CountingAlloc;
 
 /// Runs `f` `warm` times, then once more counting allocations; returns a
 /// failure line if that last run allocated.
@@ -87,27 +38,20 @@ fn check(name: &str, warm: usize, mut f: impl FnMut()) -> Option<String> {
     for _ in 0..warm {
         f();
     }
-    COUNT.store(0, Ordering::SeqCst);
-    ON.store(true, Ordering::SeqCst);
+    let (a0, b0) = tagged_allocations();
     f();
-    ON.store(false, Ordering::SeqCst);
-    let n = COUNT.load(Ordering::SeqCst);
-    (n > 0).then(|| {
-        let sizes: Vec<usize> = SIZES[..n.min(SIZES.len())]
-            .iter()
-            .map(|s| s.load(Ordering::SeqCst))
-            .collect();
-        format!("{name}: {n} allocations (bytes: {sizes:?}, ...)")
-    })
+    let (a1, b1) = tagged_allocations();
+    let (n, bytes) = (a1 - a0, b1 - b0);
+    (n > 0).then(|| format!("{name}: {n} allocations ({bytes} bytes)"))
 }
 
 #[test]
 fn steady_state_kernels_do_not_allocate() {
-    COUNTED.set(true);
+    tag_thread();
     #[cfg(feature = "rayon")]
     rayon::ThreadPoolBuilder::new()
         .num_threads(2)
-        .start_handler(|_| COUNTED.set(true))
+        .start_handler(|_| tag_thread())
         .build()
         .expect("rayon pool")
         .install(|| {
@@ -309,5 +253,16 @@ fn all_checks() {
         conv_transpose2x2_s2(&xin, cin, h, w, &wt, cout, Some(&b), &mut o)
     }));
 
+    // The counter itself: an allocation on a counted thread (the test's,
+    // and, with threads, a pool worker's) must be seen.
+    let seen = |name: &str| check(name, 0, || drop(std::hint::black_box(vec![0u8; 64]))).is_some();
+    assert!(seen("a Vec on the test's thread"), "counter inactive");
+    #[cfg(feature = "rayon")]
+    assert!(
+        rayon::broadcast(|_| seen("a Vec on a pool worker"))
+            .iter()
+            .all(|&s| s),
+        "counter inactive on the pool's workers"
+    );
     assert!(fails.is_empty(), "kernels allocated:\n{}", fails.join("\n"));
 }

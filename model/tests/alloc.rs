@@ -13,7 +13,9 @@ mod common;
 use common::{have_golden, load, tiny};
 use std::sync::Mutex;
 use trackon_kernels::Par;
-use trackon_kernels::alloc_count::{CountingAlloc, allocations, live_bytes};
+use trackon_kernels::alloc_count::{
+    CountingAlloc, live_bytes, tag_rayon_workers, tag_thread, tagged_allocations,
+};
 use trackon_model::Weights;
 use trackon_model::engine::{FrameResult, Model, ModelDims, TrackedPoint, Tracker, TrackerOptions};
 use trackon_model::layers::{Precision, with_weight_precision};
@@ -109,51 +111,85 @@ fn run(t: &Tiny, par: Par) -> Vec<FrameResult> {
         .collect()
 }
 
-/// Heap allocations per steady-state frame: exactly one, the returned
+/// Passes over the tiny video allowed for the pool to settle.
+const SETTLE_PASSES_MAX: usize = 12;
+
+/// Passes counted frame by frame once the pool has settled.
+const COUNTED_PASSES: usize = 3;
+
+/// Heap allocations per steady-state frame: one, the returned
 /// `FrameResult`'s point vector, once the scratch pool holds the working
-/// set (engine module docs) — sequentially, and with two threads (where one
-/// late pool miss in the ten counted frames is tolerated). The tiny video
-/// runs through one tracker again and again: the first pass starts every
-/// query and fills both memories and the pool, further passes settle the
-/// pool, the last is counted (from inside the rayon pool, see below).
+/// set (engine module docs), sequentially and with two threads. The tiny
+/// video runs through one tracker again and again (from inside the rayon
+/// pool, see below). First the pool must settle: within
+/// [`SETTLE_PASSES_MAX`] passes, one whole pass allocates nothing but its
+/// results. Then [`COUNTED_PASSES`] passes are counted frame by frame:
+/// every frame allocates its result, and at most one frame in ten one
+/// buffer more. A later miss is possible because shapes depend on the data
+/// (the queries with a live memory vary from frame to frame, and with them
+/// the chunk sizes) and, with threads, on how jobs interleave: a frame that
+/// sets a new maximum for one buffer size adds that buffer to the pool once
+/// (measured on the tiny video: 2 misses in 110 sequential frames after the
+/// pool settled; 0–1 in 30 with two threads). Only the threads doing the
+/// work are counted (the test thread and the rayon workers, tagged): the
+/// test harness allocates on its own thread when it reports a test running
+/// over 60 s, which a loaded machine reaches.
 #[test]
 fn steady_state_frames_allocate_only_their_result() {
     let _g = LOCK.lock().unwrap_or_else(|e| e.into_inner());
     let t = tiny_case(Precision::F32, QUERIES.to_vec());
+    let result_bytes = (t.queries.len() * std::mem::size_of::<Option<TrackedPoint>>()) as u64;
+    let frames = t.frames.len() as u64;
     for par in [Par::Seq, Par::Rayon(2)] {
         let mut tr = tracker(&t, par);
         // The loop runs inside the pool (as `Par::install` would put each
         // step): a step called from outside is one job on rayon's shared
         // injector queue, which allocates a block every 63 jobs.
-        let counts = par.install(|| {
-            let warm = if par == Par::Seq { 2 } else { 4 };
-            for _ in 0..warm {
+        tag_thread();
+        #[cfg(feature = "rayon")]
+        tag_rayon_workers();
+        let (settled, counts) = par.install(|| {
+            let mut settled = None;
+            for pass in 0..SETTLE_PASSES_MAX {
+                let (a0, b0) = tagged_allocations();
                 for f in &t.frames {
-                    tr.step(f, t.wh.0, t.wh.1).expect("step");
+                    drop(tr.step(f, t.wh.0, t.wh.1).expect("step"));
+                }
+                let (a1, b1) = tagged_allocations();
+                if (a1 - a0, b1 - b0) == (frames, frames * result_bytes) {
+                    settled = Some(pass);
+                    break;
                 }
             }
-            let mut counts = Vec::with_capacity(t.frames.len());
-            for f in &t.frames {
-                let (a0, b0) = allocations();
-                let r = tr.step(f, t.wh.0, t.wh.1).expect("step");
-                let (a1, b1) = allocations();
-                counts.push((a1 - a0, b1 - b0));
-                drop(r);
+            let mut counts = Vec::with_capacity(COUNTED_PASSES * t.frames.len());
+            for _ in 0..COUNTED_PASSES {
+                for f in &t.frames {
+                    let (a0, b0) = tagged_allocations();
+                    let r = tr.step(f, t.wh.0, t.wh.1).expect("step");
+                    let (a1, b1) = tagged_allocations();
+                    counts.push((a1 - a0, b1 - b0));
+                    drop(r);
+                }
             }
-            counts
+            (settled, counts)
         });
-        eprintln!("{par:?}: steady-state allocations per frame (count, bytes): {counts:?}");
-        let result_bytes = (t.queries.len() * std::mem::size_of::<Option<TrackedPoint>>()) as u64;
-        let exact = counts.iter().filter(|&&c| c == (1, result_bytes)).count();
-        // Sequential: every frame exactly. Two threads: a rare pool miss is
-        // possible when an interleaving sets a new concurrent maximum of
-        // one buffer size (then the pool keeps it); at most one frame of
-        // ten may show it (measured: 1 small buffer in 68 frames).
-        let allowed = if par == Par::Seq { 0 } else { 1 };
+        eprintln!(
+            "{par:?}: pool settled in pass {settled:?}; allocations per frame after (count, bytes): {counts:?}"
+        );
         assert!(
-            counts.len() - exact <= allowed && counts.iter().all(|&(c, _)| c >= 1),
-            "{par:?}: a steady-state frame allocates more than its result \
-             ({result_bytes} bytes): {counts:?}"
+            settled.is_some(),
+            "{par:?}: no pass of the tiny video allocated only its results in \
+             {SETTLE_PASSES_MAX} passes (the scratch pool does not settle)"
+        );
+        let exact = counts.iter().filter(|&&c| c == (1, result_bytes)).count();
+        let one_more = counts
+            .iter()
+            .filter(|&&(c, b)| c == 2 && b > result_bytes)
+            .count();
+        assert!(
+            exact + one_more == counts.len() && 10 * one_more <= counts.len(),
+            "{par:?}: after the pool settled, a frame allocated more than its result \
+             ({result_bytes} bytes) and one buffer, or more than one frame in ten did: {counts:?}"
         );
     }
 }

@@ -65,9 +65,12 @@
 //! the pool, that one job goes through rayon's shared injector queue,
 //! which allocates a 1.5 KB block every 63 jobs (so, one frame in 63) —
 //! call `step` from inside the pool (`ThreadPool::install`) to avoid even
-//! that. `tests/alloc.rs` counts with a global allocator (exactly one
-//! allocation per steady-state frame, sequential and two threads), and
-//! `trackon bench` reports the count per measured frame.
+//! that. Shapes depend on the data (the queries with a live memory) and,
+//! with threads, pool requests on how jobs interleave, so a settled pool
+//! still grows by one buffer now and then. `tests/alloc.rs` counts with a
+//! global allocator (one allocation per frame once the pool has settled,
+//! at most one frame in ten with one buffer more, sequential and two
+//! threads), and `trackon bench` reports the count per measured frame.
 //!
 //! Idle pooled buffers stay allocated; on Linux the pages of large idle
 //! ones beyond a budget go back to the kernel
