@@ -244,11 +244,22 @@ pub(crate) unsafe fn gemm_cptr(
     threads: usize,
     tile: Tile,
 ) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if tile == Tile::Best && crate::cpu::has_avx512f() {
-            return split_run(
-                &avx512::Avx512Kernel,
+    /// [`split_run`]'s arguments.
+    struct Split<'s, 'd> {
+        alpha: f32,
+        a: &'s MatRef<'d>,
+        b: &'s MatRef<'d>,
+        beta: f32,
+        cp: CPtr,
+        m: usize,
+        n: usize,
+        epi: &'s Epilogue<'d>,
+        threads: usize,
+    }
+    impl WithKernel for Split<'_, '_> {
+        type Out = ();
+        fn run<K: MicroKernel>(self, kern: &K) {
+            let Split {
                 alpha,
                 a,
                 b,
@@ -258,41 +269,64 @@ pub(crate) unsafe fn gemm_cptr(
                 n,
                 epi,
                 threads,
-            );
+            } = self;
+            split_run(kern, alpha, a, b, beta, cp, m, n, epi, threads);
+        }
+    }
+    with_kernel(
+        tile,
+        Split {
+            alpha,
+            a,
+            b,
+            beta,
+            cp,
+            m,
+            n,
+            epi,
+            threads,
+        },
+    );
+}
+
+/// An operation generic over the micro-kernel: [`with_kernel`] runs it
+/// with the kernel that the tile setting and the CPU select.
+trait WithKernel {
+    /// What the operation returns.
+    type Out;
+    /// Runs the operation with `kern`, which the CPU supports.
+    fn run<K: MicroKernel>(self, kern: &K) -> Self::Out;
+}
+
+/// Runs `op` with the widest micro-kernel that `tile` allows and the CPU
+/// supports: AVX-512F (only for [`Tile::Best`]), else AVX2 + FMA, else the
+/// portable one. The one place the GEMM's micro-kernel is chosen.
+fn with_kernel<W: WithKernel>(tile: Tile, op: W) -> W::Out {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if tile == Tile::Best && crate::cpu::has_avx512f() {
+            return op.run(&avx512::Avx512Kernel);
         }
         if crate::cpu::avx2() {
-            return split_run(&avx2::Avx2Kernel, alpha, a, b, beta, cp, m, n, epi, threads);
+            return op.run(&avx2::Avx2Kernel);
         }
     }
     let _ = tile;
-    split_run(
-        &blocked::Portable,
-        alpha,
-        a,
-        b,
-        beta,
-        cp,
-        m,
-        n,
-        epi,
-        threads,
-    );
+    op.run(&blocked::Portable)
 }
 
 /// Floats of scratch [`gemm_cptr_seq`] needs for an `m × n × k` product
 /// (for the micro-kernel that `tile` and the CPU select).
 pub(crate) fn gemm_seq_scratch_len(m: usize, n: usize, k: usize, tile: Tile) -> usize {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if tile == Tile::Best && crate::cpu::has_avx512f() {
-            return blocked::scratch_len::<avx512::Avx512Kernel>(m, n, k);
-        }
-        if crate::cpu::avx2() {
-            return blocked::scratch_len::<avx2::Avx2Kernel>(m, n, k);
+    /// The product's dimensions.
+    struct Len(usize, usize, usize);
+    impl WithKernel for Len {
+        type Out = usize;
+        fn run<K: MicroKernel>(self, _: &K) -> usize {
+            blocked::scratch_len::<K>(self.0, self.1, self.2)
         }
     }
-    let _ = tile;
-    blocked::scratch_len::<blocked::Portable>(m, n, k)
+    with_kernel(tile, Len(m, n, k))
 }
 
 /// [`gemm_cptr`] with one thread, packing into the caller's `scratch` (at
@@ -317,38 +351,42 @@ pub(crate) unsafe fn gemm_cptr_seq(
     tile: Tile,
     scratch: &mut [f32],
 ) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if tile == Tile::Best && crate::cpu::has_avx512f() {
-            // SAFETY: the caller's contract (C addressed and exclusively
-            // ours); AVX-512F was detected just above.
-            return unsafe {
-                blocked::gemm_seq(
-                    &avx512::Avx512Kernel,
-                    alpha,
-                    a,
-                    b,
-                    beta,
-                    cp,
-                    m,
-                    n,
-                    epi,
-                    scratch,
-                )
-            };
-        }
-        if crate::cpu::avx2() {
-            // SAFETY: as above; AVX2 + FMA detected by `cpu::avx2`.
-            return unsafe {
-                blocked::gemm_seq(&avx2::Avx2Kernel, alpha, a, b, beta, cp, m, n, epi, scratch)
-            };
+    /// [`blocked::gemm_seq`]'s arguments; made only here, under this
+    /// function's safety contract.
+    struct Seq<'s, 'd> {
+        alpha: f32,
+        a: &'s MatRef<'d>,
+        b: &'s MatRef<'d>,
+        beta: f32,
+        cp: CPtr,
+        m: usize,
+        n: usize,
+        epi: &'s Epilogue<'d>,
+        scratch: &'s mut [f32],
+    }
+    impl WithKernel for Seq<'_, '_> {
+        type Out = ();
+        fn run<K: MicroKernel>(self, kern: &K) {
+            let Seq {
+                alpha,
+                a,
+                b,
+                beta,
+                cp,
+                m,
+                n,
+                epi,
+                scratch,
+            } = self;
+            // SAFETY: a `Seq` is built only by `gemm_cptr_seq`, whose caller
+            // guarantees C is addressed and exclusively ours; `with_kernel`
+            // passes a kernel the CPU supports.
+            unsafe { blocked::gemm_seq(kern, alpha, a, b, beta, cp, m, n, epi, scratch) }
         }
     }
-    let _ = tile;
-    // SAFETY: the caller's contract; the portable kernel needs no CPU feature.
-    unsafe {
-        blocked::gemm_seq(
-            &blocked::Portable,
+    with_kernel(
+        tile,
+        Seq {
             alpha,
             a,
             b,
@@ -358,8 +396,8 @@ pub(crate) unsafe fn gemm_cptr_seq(
             n,
             epi,
             scratch,
-        )
-    }
+        },
+    );
 }
 
 /// Runs our blocked driver with micro-kernel `kern` on `threads` bands of
