@@ -193,7 +193,7 @@ fn attention_flash(
     let nblk = s.nq.div_ceil(qb);
     let jobs = units * nblk;
     let optr = flash::OutPtr(out.as_mut_ptr());
-    let job = |idx: usize, scratch: &mut flash::FlashScratch| {
+    let job = |idx: usize, scratch: &mut flash::FlashScratch<'_>| {
         let (u, blk) = (idx / nblk, idx % nblk);
         let (b, h) = (u / s.heads, u % s.heads);
         let i0 = blk * qb;
@@ -209,29 +209,21 @@ fn attention_flash(
             }
         };
     };
-    let scratch = || flash::FlashScratch::new(qb, s.dh);
-    run_jobs(jobs, threads, &scratch, &job);
-}
-
-/// Runs `job(0..jobs)` on up to `threads` workers (contiguous ranges, fanned
-/// out by [`crate::par::run_indexed`], which does not allocate), each worker
-/// with one scratch from `scratch()` (pool buffers) reused for all its jobs.
-#[cfg(target_arch = "x86_64")]
-fn run_jobs<S>(
-    jobs: usize,
-    threads: usize,
-    scratch: &(dyn Fn() -> S + Sync),
-    job: &(dyn Fn(usize, &mut S) + Sync),
-) {
     let t = threads.min(jobs).max(1);
-    let range = |w: usize| {
-        let mut sc = scratch();
+    let per = flash::FlashScratch::len(qb, s.dh);
+    // One pooled buffer for every worker's scratch, taken here on the
+    // calling thread: requests made inside the jobs would depend on how many
+    // ran at once (a steady state could still miss the pool).
+    let mut scratch = crate::scratch::Buf::<f32>::scratch(per * t);
+    // Worker w runs jobs [jobs·w/t, jobs·(w+1)/t) with its own scratch.
+    let range = |w: usize, buf: &mut [f32]| {
+        let mut sc = flash::FlashScratch::carve(buf, qb, s.dh);
         (jobs * w / t..jobs * (w + 1) / t).for_each(|i| job(i, &mut sc));
     };
     if t == 1 {
-        range(0);
+        range(0, &mut scratch);
     } else {
-        crate::par::run_indexed(t, &range);
+        crate::par::run_chunks_mut(t, &mut scratch, per, &range);
     }
 }
 

@@ -14,7 +14,6 @@
 //! no score matrix beyond one `6 × KB` tile exists.
 
 use super::AttnShape;
-use crate::scratch::Buf;
 use crate::simd::avx2::{hmax, hsum};
 use core::arch::x86_64::*;
 
@@ -32,32 +31,52 @@ unsafe impl Send for OutPtr {}
 // SAFETY: as above.
 unsafe impl Sync for OutPtr {}
 
-/// Working memory of [`head_block`], taken from the scratch pool once per
-/// worker and call, and reused by every (sequence, head, query block) job
-/// the worker runs.
-pub(crate) struct FlashScratch {
-    pub(super) mx: Buf<f32>,
-    pub(super) sum: Buf<f32>,
-    pub(super) acc: Buf<f32>,
-    pub(super) kt: Buf<f32>,
-    pub(super) vp: Buf<f32>,
+/// Working memory of [`head_block`]: one worker's slice of a pooled
+/// buffer taken once per call on the calling thread (so the pool sees the
+/// same request whatever the threads' timing), reused by every (sequence,
+/// head, query block) job the worker runs.
+pub(crate) struct FlashScratch<'s> {
+    pub(super) mx: &'s mut [f32],
+    pub(super) sum: &'s mut [f32],
+    pub(super) acc: &'s mut [f32],
+    pub(super) kt: &'s mut [f32],
+    pub(super) vp: &'s mut [f32],
 }
 
-impl FlashScratch {
-    /// Scratch for query blocks of up to `qb` rows of head width `dh`.
-    /// (Accumulator and V rows are padded to 16 columns, enough for both the
-    /// AVX2 path and the AVX-512 one in `flash512`.)
-    pub(crate) fn new(qb: usize, dh: usize) -> Self {
+impl<'s> FlashScratch<'s> {
+    /// The parts' lengths for query blocks of up to `qb` rows of head width
+    /// `dh`: `[mx, sum, acc, kt, vp]`. (Accumulator and V rows are padded to
+    /// 16 columns, enough for both the AVX2 path and the AVX-512 one in
+    /// `flash512`; 16 spare floats each: the vector-loaded buffers are used
+    /// from their first 64-byte boundary (`lines`), so that no vector load
+    /// straddles two cache lines.)
+    fn parts(qb: usize, dh: usize) -> [usize; 5] {
         let dhp = dh.next_multiple_of(16);
-        // 16 spare floats each: the vector-loaded buffers are used from
-        // their first 64-byte boundary (`lines`), so that no vector load
-        // straddles two cache lines.
+        [qb, qb, qb * dhp + LINE, KB * dh + LINE, KB * dhp + LINE]
+    }
+
+    /// Floats one worker's scratch needs ([`FlashScratch::carve`]).
+    pub(crate) fn len(qb: usize, dh: usize) -> usize {
+        Self::parts(qb, dh).iter().sum()
+    }
+
+    /// One worker's scratch carved from `buf` (at least
+    /// [`FlashScratch::len`] floats, any contents), zeroed as fresh buffers
+    /// would be.
+    pub(crate) fn carve(buf: &'s mut [f32], qb: usize, dh: usize) -> Self {
+        let [l0, l1, l2, l3, _] = Self::parts(qb, dh);
+        let buf = &mut buf[..Self::len(qb, dh)];
+        buf.fill(0.0);
+        let (mx, rest) = buf.split_at_mut(l0);
+        let (sum, rest) = rest.split_at_mut(l1);
+        let (acc, rest) = rest.split_at_mut(l2);
+        let (kt, vp) = rest.split_at_mut(l3);
         Self {
-            mx: Buf::zeros(qb),
-            sum: Buf::zeros(qb),
-            acc: Buf::zeros(qb * dhp + LINE),
-            kt: Buf::zeros(KB * dh + LINE),
-            vp: Buf::zeros(KB * dhp + LINE),
+            mx,
+            sum,
+            acc,
+            kt,
+            vp,
         }
     }
 }
@@ -111,7 +130,7 @@ pub(crate) unsafe fn head_block(
     i0: usize,
     i1: usize,
     out: OutPtr,
-    scratch: &mut FlashScratch,
+    scratch: &mut FlashScratch<'_>,
 ) {
     let dh = s.dh;
     let dhp = dh.next_multiple_of(8);
@@ -122,10 +141,10 @@ pub(crate) unsafe fn head_block(
     mx.fill(f32::NEG_INFINITY);
     let sum = &mut scratch.sum[..nqb];
     sum.fill(0.0);
-    let acc = lines(&mut scratch.acc, nqb * dhp); // (nqb, dhp) running numerators
+    let acc = lines(scratch.acc, nqb * dhp); // (nqb, dhp) running numerators
     acc.fill(0.0);
-    let kt = lines(&mut scratch.kt, KB * dh);
-    let vp = lines(&mut scratch.vp, KB * dhp);
+    let kt = lines(scratch.kt, KB * dh);
+    let vp = lines(scratch.vp, KB * dhp);
     let mut bias = Lines([0.0f32; KB]); // 0 or −inf per key of the tile
     let mut live = [false; KB];
     let mut p = Lines([[0.0f32; KB]; QB]); // scores, then probabilities

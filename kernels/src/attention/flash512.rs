@@ -29,7 +29,7 @@ const BW: usize = 32;
 /// # Safety
 /// AVX-512F, AVX2 and FMA must be available; `out` must address every
 /// written element (`(b·nq + i)·ldo + h·dh + dh ≤ len`) with no concurrent
-/// access to them; `scratch` must come from `FlashScratch::new(qb, dh)` with
+/// access to them; `scratch` must come from `FlashScratch::carve(_, qb, dh)` with
 /// `qb ≥ i1 − i0`; `q`, `k`, `v`, `mask` are bounds-checked slices.
 #[target_feature(enable = "avx512f,avx2,fma")]
 #[allow(clippy::too_many_arguments)]
@@ -44,7 +44,7 @@ pub(crate) unsafe fn head_block(
     i0: usize,
     i1: usize,
     out: OutPtr,
-    scratch: &mut FlashScratch,
+    scratch: &mut FlashScratch<'_>,
 ) {
     let dh = s.dh;
     let dhp = dh.next_multiple_of(16);
@@ -54,10 +54,10 @@ pub(crate) unsafe fn head_block(
     mx.fill(f32::NEG_INFINITY);
     let sum = &mut scratch.sum[..nqb];
     sum.fill(0.0);
-    let acc = lines(&mut scratch.acc, nqb * dhp);
+    let acc = lines(scratch.acc, nqb * dhp);
     acc.fill(0.0);
-    let kt = lines(&mut scratch.kt, KB * dh);
-    let vp = lines(&mut scratch.vp, KB * dhp);
+    let kt = lines(scratch.kt, KB * dh);
+    let vp = lines(scratch.vp, KB * dhp);
     let mut bias = Lines([0.0f32; KB]);
     let mut live = [false; KB];
     let mut p = Lines([[0.0f32; KB]; QB]);
