@@ -220,11 +220,8 @@ fn attention_flash(
         let mut sc = flash::FlashScratch::carve(buf, qb, s.dh);
         (jobs * w / t..jobs * (w + 1) / t).for_each(|i| job(i, &mut sc));
     };
-    if t == 1 {
-        range(0, &mut scratch);
-    } else {
-        crate::par::run_chunks_mut(t, &mut scratch, per, &range);
-    }
+    // (one worker: `range` runs here, on the calling thread)
+    crate::par::run_chunks_mut(t, &mut scratch, per, &range);
 }
 
 /// Portable reference attention (same contract as [`attention`]).

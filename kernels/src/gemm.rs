@@ -221,6 +221,32 @@ fn gemm_epilogue(
     unsafe { gemm_cptr(alpha, a, b, beta, cp, m, n, epi, threads, tile) }
 }
 
+/// Evaluates `$body` with `$kern` bound to the widest micro-kernel that
+/// `$tile` allows and the CPU supports: AVX-512F (only for [`Tile::Best`]),
+/// else AVX2 + FMA, else the portable one. The one place the GEMM's
+/// micro-kernel is chosen; `$body` is instantiated once per kernel type.
+macro_rules! with_kernel {
+    ($tile:expr, $kern:ident => $body:expr) => {
+        'dispatch: {
+            let tile: Tile = $tile;
+            #[cfg(target_arch = "x86_64")]
+            {
+                if tile == Tile::Best && crate::cpu::has_avx512f() {
+                    let $kern = &avx512::Avx512Kernel;
+                    break 'dispatch $body;
+                }
+                if crate::cpu::avx2() {
+                    let $kern = &avx2::Avx2Kernel;
+                    break 'dispatch $body;
+                }
+            }
+            let _ = tile;
+            let $kern = &blocked::Portable;
+            $body
+        }
+    };
+}
+
 /// `C = alpha·A·B + beta·C` (then the epilogue) on `threads` bands, into a
 /// raw destination: the body of [`gemm_epilogue`], for callers that own
 /// disjoint parts of one buffer from several threads (the banded
@@ -244,89 +270,17 @@ pub(crate) unsafe fn gemm_cptr(
     threads: usize,
     tile: Tile,
 ) {
-    /// [`split_run`]'s arguments.
-    struct Split<'s, 'd> {
-        alpha: f32,
-        a: &'s MatRef<'d>,
-        b: &'s MatRef<'d>,
-        beta: f32,
-        cp: CPtr,
-        m: usize,
-        n: usize,
-        epi: &'s Epilogue<'d>,
-        threads: usize,
-    }
-    impl WithKernel for Split<'_, '_> {
-        type Out = ();
-        fn run<K: MicroKernel>(self, kern: &K) {
-            let Split {
-                alpha,
-                a,
-                b,
-                beta,
-                cp,
-                m,
-                n,
-                epi,
-                threads,
-            } = self;
-            split_run(kern, alpha, a, b, beta, cp, m, n, epi, threads);
-        }
-    }
-    with_kernel(
-        tile,
-        Split {
-            alpha,
-            a,
-            b,
-            beta,
-            cp,
-            m,
-            n,
-            epi,
-            threads,
-        },
-    );
-}
-
-/// An operation generic over the micro-kernel: [`with_kernel`] runs it
-/// with the kernel that the tile setting and the CPU select.
-trait WithKernel {
-    /// What the operation returns.
-    type Out;
-    /// Runs the operation with `kern`, which the CPU supports.
-    fn run<K: MicroKernel>(self, kern: &K) -> Self::Out;
-}
-
-/// Runs `op` with the widest micro-kernel that `tile` allows and the CPU
-/// supports: AVX-512F (only for [`Tile::Best`]), else AVX2 + FMA, else the
-/// portable one. The one place the GEMM's micro-kernel is chosen.
-fn with_kernel<W: WithKernel>(tile: Tile, op: W) -> W::Out {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if tile == Tile::Best && crate::cpu::has_avx512f() {
-            return op.run(&avx512::Avx512Kernel);
-        }
-        if crate::cpu::avx2() {
-            return op.run(&avx2::Avx2Kernel);
-        }
-    }
-    let _ = tile;
-    op.run(&blocked::Portable)
+    with_kernel!(tile, kern => split_run(kern, alpha, a, b, beta, cp, m, n, epi, threads))
 }
 
 /// Floats of scratch [`gemm_cptr_seq`] needs for an `m × n × k` product
 /// (for the micro-kernel that `tile` and the CPU select).
 pub(crate) fn gemm_seq_scratch_len(m: usize, n: usize, k: usize, tile: Tile) -> usize {
-    /// The product's dimensions.
-    struct Len(usize, usize, usize);
-    impl WithKernel for Len {
-        type Out = usize;
-        fn run<K: MicroKernel>(self, _: &K) -> usize {
-            blocked::scratch_len::<K>(self.0, self.1, self.2)
-        }
+    /// [`blocked::scratch_len`] for the kernel `kern` is.
+    fn len_for<K: MicroKernel>(_kern: &K, m: usize, n: usize, k: usize) -> usize {
+        blocked::scratch_len::<K>(m, n, k)
     }
-    with_kernel(tile, Len(m, n, k))
+    with_kernel!(tile, kern => len_for(kern, m, n, k))
 }
 
 /// [`gemm_cptr`] with one thread, packing into the caller's `scratch` (at
@@ -351,53 +305,11 @@ pub(crate) unsafe fn gemm_cptr_seq(
     tile: Tile,
     scratch: &mut [f32],
 ) {
-    /// [`blocked::gemm_seq`]'s arguments; made only here, under this
-    /// function's safety contract.
-    struct Seq<'s, 'd> {
-        alpha: f32,
-        a: &'s MatRef<'d>,
-        b: &'s MatRef<'d>,
-        beta: f32,
-        cp: CPtr,
-        m: usize,
-        n: usize,
-        epi: &'s Epilogue<'d>,
-        scratch: &'s mut [f32],
-    }
-    impl WithKernel for Seq<'_, '_> {
-        type Out = ();
-        fn run<K: MicroKernel>(self, kern: &K) {
-            let Seq {
-                alpha,
-                a,
-                b,
-                beta,
-                cp,
-                m,
-                n,
-                epi,
-                scratch,
-            } = self;
-            // SAFETY: a `Seq` is built only by `gemm_cptr_seq`, whose caller
-            // guarantees C is addressed and exclusively ours; `with_kernel`
-            // passes a kernel the CPU supports.
-            unsafe { blocked::gemm_seq(kern, alpha, a, b, beta, cp, m, n, epi, scratch) }
-        }
-    }
-    with_kernel(
-        tile,
-        Seq {
-            alpha,
-            a,
-            b,
-            beta,
-            cp,
-            m,
-            n,
-            epi,
-            scratch,
-        },
-    );
+    // SAFETY: the caller's contract (C addressed and exclusively ours);
+    // `with_kernel!` binds only a kernel the CPU supports.
+    with_kernel!(tile, kern => unsafe {
+        blocked::gemm_seq(kern, alpha, a, b, beta, cp, m, n, epi, scratch)
+    })
 }
 
 /// Runs our blocked driver with micro-kernel `kern` on `threads` bands of
