@@ -1,8 +1,9 @@
 //! Best-of-N timing of the dense 3x3 convolutions of the ViT-Adapter's
-//! spatial prior module at the official input (384×512), 1 and 2 threads:
+//! spatial prior module at the official input (384×512) and of Track-On2's
+//! FPN, 1 and 2 threads:
 //! `cargo run --release -p trackon-benches --example conv_probe [reps]`
-//! (compare `TRACKON_NO_OPT=conv_bands` runs, alternately, for the banded
-//! path's effect).
+//! (compare `TRACKON_NO_OPT=conv_bands` and `TRACKON_NO_OPT=conv_taps`
+//! runs, alternately, for the banded and tap-shifted paths' effects).
 #![forbid(unsafe_code)]
 
 use trackon_benches::{rand_vec, time};
@@ -22,6 +23,8 @@ fn main() {
         (64, 128, 2, 96, 128),
         (128, 256, 2, 48, 64),
         (256, 256, 2, 24, 32),
+        // Track-On2's FPN output convolutions at stride 4 (D = 256)
+        (256, 256, 1, 96, 128),
     ] {
         let cv = Conv2d {
             cin,

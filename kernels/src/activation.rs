@@ -37,6 +37,27 @@ pub fn relu_scalar(x: &mut [f32]) {
     }
 }
 
+/// SwiGLU's gated product `h ← h · silu(g) = h · g / (1 + e^(−g))`,
+/// element by element over `min(h.len(), g.len())` values (AVX2+FMA
+/// dispatched; the AVX2 `e^x` is within about 1 ulp of libm's, and for
+/// `g < −87.3`, where its range ends, the product is `±0` instead of a
+/// value under 1e-36).
+pub fn silu_mul(h: &mut [f32], g: &[f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if crate::cpu::avx2() {
+        // SAFETY: AVX2+FMA were detected.
+        return unsafe { crate::simd::avx2::silu_mul(h, g) };
+    }
+    silu_mul_scalar(h, g);
+}
+
+/// Scalar twin of [`silu_mul`] (libm `expf`).
+pub fn silu_mul_scalar(h: &mut [f32], g: &[f32]) {
+    for (hi, &gi) in h.iter_mut().zip(g) {
+        *hi *= gi / (1.0 + libm::expf(-gi));
+    }
+}
+
 /// `tanh`, in place.
 pub fn tanh(x: &mut [f32]) {
     for v in x {

@@ -87,6 +87,10 @@ fn conv2d_gemm(
     let (ho, wo) = cv.out_size(h, w);
     let kk = cv.cin * cv.kh * cv.kw;
     let plane = ho * wo;
+    let threads = par.threads().min(ho);
+    if cv.stride == 1 && cv.kh * cv.kw > 1 && plane > 0 && crate::cpu::opt_enabled("conv_taps") {
+        return conv2d_taps(x, h, w, cv, weight, bias, out, threads.max(1));
+    }
     // bias first, then accumulate (beta = 1)
     for o in 0..cv.cout {
         out[o * plane..(o + 1) * plane].fill(bias.map_or(0.0, |b| b[o]));
@@ -105,7 +109,6 @@ fn conv2d_gemm(
         );
         return;
     }
-    let threads = par.threads().min(ho);
     // Banded only where the weight is small: every band packs it again.
     if threads > 1 && cv.cout * kk * 4 <= BAND_WEIGHT_BYTES && crate::cpu::opt_enabled("conv_bands")
     {
@@ -218,6 +221,175 @@ fn conv2d_gemm_bands(
         }
     };
     crate::par::run_chunks_mut(t, &mut cols, chunk, &job);
+}
+
+/// Bytes of the wide output block one band of [`conv2d_taps`] accumulates
+/// in (kept in L2 across the `kh·kw` tap products).
+const TAPS_C_BYTES: usize = 512 << 10;
+
+/// Stride-1 dense convolution as `kh·kw` shifted products, without im2col:
+/// each band of output rows copies its input rows once, zero-padded, into
+/// `xp (cin, rows + kh − 1, wp)` (`wp = w + 2·pad`, plus `kw − 1` floats of
+/// slack), and accumulates `C (cout, rows·wp) += W_t (cout, cin) ·
+/// xp[:, ky·wp + kx ..]` over the taps `t = (ky, kx)`: the column `y·wp + x`
+/// of `C` is output pixel `(y0 + y, x)` for `x < wo`; the `kw − 1` columns
+/// past `wo` of each row read across the row's end and are dropped. Every
+/// valid output sums the same products as the im2col GEMM (over `cin`
+/// within a tap, then tap by tap), so only the float summation order
+/// differs. Bands are dealt out to `threads` threads, each with one-thread
+/// GEMMs into its own L2-sized `C` (`TRACKON_NO_OPT=conv_taps`: the im2col
+/// paths). Every output element is written (`C` starts from the bias).
+#[allow(clippy::too_many_arguments)]
+fn conv2d_taps(
+    x: &[f32],
+    h: usize,
+    w: usize,
+    cv: &Conv2d,
+    weight: &[f32],
+    bias: Option<&[f32]>,
+    out: &mut [f32],
+    threads: usize,
+) {
+    let (ho, wo) = cv.out_size(h, w);
+    let (cin, cout, taps) = (cv.cin, cv.cout, cv.kh * cv.kw);
+    let plane = ho * wo;
+    let wp = w + 2 * cv.pad;
+    let by_bytes = TAPS_C_BYTES / 4 / (cout * wp).max(1);
+    let band = by_bytes.clamp(1, ho);
+    // whole rounds of bands over the threads, then rows spread evenly
+    let bands = ho.div_ceil(band).div_ceil(threads) * threads;
+    let band = ho.div_ceil(bands.min(ho));
+    let bands = ho.div_ceil(band);
+    let t = threads.min(bands);
+    let last = ho - (bands - 1) * band;
+    let xp_plane = (band + cv.kh - 1) * wp;
+    let xp_len = cin * xp_plane + cv.kw - 1;
+    let c_len = cout * band * wp;
+    let gemm_len =
+        crate::gemm::gemm_seq_scratch_len(cout, band * wp, cin, crate::gemm::Tile::Best).max(
+            crate::gemm::gemm_seq_scratch_len(cout, last * wp, cin, crate::gemm::Tile::Best),
+        );
+    let chunk = xp_len + c_len + gemm_len;
+    // (taps, cout, cin) the weight tap-major, then every worker's scratch,
+    // all taken here (requests inside the jobs would depend on how many ran
+    // at once); pooled, contents stale: every element is written before it
+    // is read (the slack is zeroed with the padding)
+    let wt_len = taps * cout * cin;
+    let mut buf = Buf::<f32>::scratch(wt_len + t * chunk);
+    let (wt, work) = buf.split_at_mut(wt_len);
+    for (o, wrow) in weight.chunks_exact(cin * taps).take(cout).enumerate() {
+        for (c, wc) in wrow.chunks_exact(taps).enumerate() {
+            for (tap, &v) in wc.iter().enumerate() {
+                wt[(tap * cout + o) * cin + c] = v;
+            }
+        }
+    }
+    let wt: &[f32] = wt;
+    let out_ptr = crate::gemm::CPtr {
+        ptr: out.as_mut_ptr(),
+        rs: plane,
+        cs: 1,
+    };
+    let job = |idx: usize, chunk: &mut [f32]| {
+        let (xp, rest) = chunk.split_at_mut(xp_len);
+        let (cw, pack) = rest.split_at_mut(c_len);
+        for bi in bands * idx / t..bands * (idx + 1) / t {
+            let y0 = bi * band;
+            let rows = (ho - y0).min(band);
+            let hb = rows + cv.kh - 1;
+            pad_rows(x, h, w, cin, cv.pad, y0, hb, xp_plane, &mut xp[..]);
+            let ncol = rows * wp;
+            // C starts from the bias
+            for (o, crow) in cw[..cout * ncol].chunks_exact_mut(ncol).enumerate() {
+                crow.fill(bias.map_or(0.0, |b| b[o]));
+            }
+            let c = crate::gemm::CPtr {
+                ptr: cw.as_mut_ptr(),
+                rs: ncol,
+                cs: 1,
+            };
+            for tap in 0..taps {
+                let (ky, kx) = (tap / cv.kw, tap % cv.kw);
+                let a = MatRef::row_major(&wt[tap * cout * cin..(tap + 1) * cout * cin], cout, cin);
+                let off = ky * wp + kx;
+                let b = MatRef {
+                    data: &xp[off..],
+                    rows: cin,
+                    cols: ncol,
+                    rs: xp_plane,
+                    cs: 1,
+                };
+                // SAFETY: C is this job's own `cw` block, `cout × ncol` at
+                // row stride `ncol` (`c_len ≥ cout · ncol` floats),
+                // exclusively borrowed here.
+                unsafe {
+                    crate::gemm::gemm_cptr_seq(
+                        1.0,
+                        &a,
+                        &b,
+                        1.0,
+                        c,
+                        cout,
+                        ncol,
+                        &crate::gemm::Epilogue::NONE,
+                        crate::gemm::Tile::Best,
+                        pack,
+                    )
+                };
+            }
+            for o in 0..cout {
+                for y in 0..rows {
+                    let src = &cw[o * ncol + y * wp..][..wo];
+                    // SAFETY: row `y0 + y < ho` of plane `o < cout` of `out`
+                    // (`cout · plane` floats, asserted by conv2d); bands are
+                    // disjoint rows, each written by one job only, and `out`
+                    // is exclusively borrowed for the whole call.
+                    unsafe {
+                        core::ptr::copy_nonoverlapping(
+                            src.as_ptr(),
+                            out_ptr.offset(o * plane + (y0 + y) * wo).ptr,
+                            wo,
+                        )
+                    };
+                }
+            }
+        }
+    };
+    crate::par::run_chunks_mut(t, work, chunk, &job);
+}
+
+/// Input rows `y0 − pad .. y0 − pad + hb` of every channel of `x (cin, h, w)`
+/// into `xp`: channel `c` at `c · xp_plane`, rows of `w + 2·pad` with zero
+/// borders, zero rows outside the map, and the tail of `xp` past the last
+/// channel zeroed.
+#[allow(clippy::too_many_arguments)]
+fn pad_rows(
+    x: &[f32],
+    h: usize,
+    w: usize,
+    cin: usize,
+    pad: usize,
+    y0: usize,
+    hb: usize,
+    xp_plane: usize,
+    xp: &mut [f32],
+) {
+    let wp = w + 2 * pad;
+    for c in 0..cin {
+        let dst = &mut xp[c * xp_plane..(c + 1) * xp_plane];
+        for (r, d) in dst[..hb * wp].chunks_exact_mut(wp).enumerate() {
+            let yi = (y0 + r) as isize - pad as isize;
+            if yi < 0 || yi >= h as isize {
+                d.fill(0.0);
+                continue;
+            }
+            d[..pad].fill(0.0);
+            d[pad + w..].fill(0.0);
+            d[pad..pad + w].copy_from_slice(&x[(c * h + yi as usize) * w..][..w]);
+        }
+        dst[hb * wp..].fill(0.0);
+    }
+    xp[cin * xp_plane..].fill(0.0);
 }
 
 /// The im2col block of output rows `y0..y0+rows`: `col (kk, rows·wo)`,

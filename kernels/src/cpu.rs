@@ -180,7 +180,10 @@ unsafe fn fma_chains_512(iters: u64) -> f32 {
 /// once; without `std` every optimisation is on). For before/after
 /// measurements only: every setting gives the reference's results within
 /// the parity tolerances. Names: `pool_peak` ([`crate::scratch`]'s
-/// peak-bounded residency), and the model's (`trackon_model::layers::parallel`).
+/// peak-bounded residency), `conv_bands` and `conv_taps` ([`crate::conv`]'s
+/// banded im2col and tap-shifted paths), `resize_rows` (bilinear resizing
+/// row by row within each channel), and the model's
+/// (`trackon_model::layers::parallel`).
 pub fn opt_enabled(name: &str) -> bool {
     #[cfg(feature = "std")]
     {

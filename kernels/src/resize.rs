@@ -8,6 +8,26 @@ fn src_index(scale: f32, d: usize, cubic: bool) -> f32 {
     if !cubic && s < 0.0 { 0.0 } else { s }
 }
 
+/// The two source indices and the weight of the second for destination
+/// index `d` of an axis resized from `inp` to `outp` (see
+/// [`resize_bilinear`] for `align_corners`).
+#[inline]
+fn bilinear_taps(align_corners: bool, inp: usize, outp: usize, d: usize) -> (usize, usize, f32) {
+    let s = if align_corners {
+        let scale = if outp > 1 {
+            (inp - 1) as f32 / (outp - 1) as f32
+        } else {
+            0.0
+        };
+        scale * d as f32
+    } else {
+        src_index(inp as f32 / outp as f32, d, false)
+    };
+    let i0 = (s as usize).min(inp - 1);
+    let i1 = if i0 < inp - 1 { i0 + 1 } else { i0 };
+    (i0, i1, s - i0 as f32)
+}
+
 /// Bilinear resize of a channel-major map `x (c, h, w)` to `out (c, ho, wo)`.
 /// `align_corners=false`: half-pixel centres, negative source clamped to 0;
 /// `true`: corners aligned, scale `(in−1)/(out−1)`.
@@ -22,21 +42,54 @@ pub fn resize_bilinear(
     align_corners: bool,
     out: &mut [f32],
 ) {
-    let axis = |inp: usize, outp: usize, d: usize| -> (usize, usize, f32) {
-        let s = if align_corners {
-            let scale = if outp > 1 {
-                (inp - 1) as f32 / (outp - 1) as f32
-            } else {
-                0.0
-            };
-            scale * d as f32
-        } else {
-            src_index(inp as f32 / outp as f32, d, false)
-        };
-        let i0 = (s as usize).min(inp - 1);
-        let i1 = if i0 < inp - 1 { i0 + 1 } else { i0 };
-        (i0, i1, s - i0 as f32)
-    };
+    let axis = |inp: usize, outp: usize, d: usize| bilinear_taps(align_corners, inp, outp, d);
+    if ho == 0 || wo == 0 {
+        return;
+    }
+    if !crate::cpu::opt_enabled("resize_rows") {
+        return resize_bilinear_pixel_major(x, c, h, w, ho, wo, align_corners, out);
+    }
+    // Channel by channel within blocks of output columns whose source
+    // columns are computed once (a stack table), so that reads and writes
+    // run along rows: the same formula gives the same values.
+    const XB: usize = 256;
+    let mut xt = [(0usize, 0usize, 0.0f32); XB];
+    for xb in (0..wo).step_by(XB) {
+        let nx = (wo - xb).min(XB);
+        for (i, t) in xt[..nx].iter_mut().enumerate() {
+            *t = axis(w, wo, xb + i);
+        }
+        for ch in 0..c {
+            let m = &x[ch * h * w..(ch + 1) * h * w];
+            let o = &mut out[ch * ho * wo..(ch + 1) * ho * wo];
+            for (yo, orow) in o.chunks_exact_mut(wo).enumerate() {
+                let (y0, y1, ly) = axis(h, ho, yo);
+                let (r0, r1) = (&m[y0 * w..(y0 + 1) * w], &m[y1 * w..(y1 + 1) * w]);
+                for (ov, &(x0, x1, lx)) in orow[xb..xb + nx].iter_mut().zip(&xt[..nx]) {
+                    *ov = (1.0 - ly) * ((1.0 - lx) * r0[x0] + lx * r0[x1])
+                        + ly * ((1.0 - lx) * r1[x0] + lx * r1[x1]);
+                }
+            }
+        }
+    }
+}
+
+/// [`resize_bilinear`]'s earlier loop order (`TRACKON_NO_OPT=resize_rows`):
+/// pixel by pixel with the channels innermost, one source coordinate pair
+/// per pixel (every channel's read strides a whole plane). The same
+/// formula: the same values, bit for bit.
+#[allow(clippy::too_many_arguments)]
+fn resize_bilinear_pixel_major(
+    x: &[f32],
+    c: usize,
+    h: usize,
+    w: usize,
+    ho: usize,
+    wo: usize,
+    align_corners: bool,
+    out: &mut [f32],
+) {
+    let axis = |inp: usize, outp: usize, d: usize| bilinear_taps(align_corners, inp, outp, d);
     for yo in 0..ho {
         let (y0, y1, ly) = axis(h, ho, yo);
         for xo in 0..wo {
@@ -132,6 +185,41 @@ pub fn resize_nearest(
             let sy = src(sh, y, h);
             for xo in 0..wo {
                 out[(ch * ho + y) * wo + xo] = x[(ch * h + sy) * w + src(sw, xo, w)];
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use alloc::vec;
+    use alloc::vec::Vec;
+
+    /// The row-major loop order gives the pixel-major one's values bit for
+    /// bit (up, down, odd sizes, one row, wider than a column block).
+    #[test]
+    fn row_order_matches_pixel_order_bit_for_bit() {
+        for (c, h, w, ho, wo) in [
+            (3, 5, 7, 11, 13),
+            (4, 24, 32, 96, 128),
+            (2, 9, 6, 4, 3),
+            (1, 1, 1, 2, 300),
+            (2, 3, 301, 5, 517),
+        ] {
+            let x: Vec<f32> = (0..c * h * w)
+                .map(|i| ((i * 7919) % 1013) as f32 / 97.0 - 5.0)
+                .collect();
+            for ac in [false, true] {
+                let mut got = vec![f32::NAN; c * ho * wo];
+                resize_bilinear(&x, c, h, w, ho, wo, ac, &mut got);
+                let mut want = vec![f32::NAN; c * ho * wo];
+                resize_bilinear_pixel_major(&x, c, h, w, ho, wo, ac, &mut want);
+                let same = got
+                    .iter()
+                    .zip(&want)
+                    .all(|(a, b)| a.to_bits() == b.to_bits());
+                assert!(same, "{c}x{h}x{w} -> {ho}x{wo}, align_corners {ac}");
             }
         }
     }

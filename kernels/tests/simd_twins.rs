@@ -9,7 +9,8 @@ mod common;
 use common::{rand_vec, rel_err};
 use trackon_kernels::Par;
 use trackon_kernels::activation::{
-    gelu, gelu_slice_scalar, relu, relu_scalar, softmax_rows, softmax_rows_scalar,
+    gelu, gelu_slice_scalar, relu, relu_scalar, silu_mul, silu_mul_scalar, softmax_rows,
+    softmax_rows_scalar,
 };
 use trackon_kernels::gemm::{
     Act, MatMut, MatRef, gemm, gemm_blocked, gemm_blocked_avx2, gemm_faer, gemm_scalar, linear,
@@ -285,6 +286,34 @@ fn linear_fused_epilogue_matches_scalar() {
                     );
                 }
             }
+        }
+    }
+}
+
+#[test]
+fn silu_mul_matches_libm_exp() {
+    // gates swept over [-100, 100] (both ends of e^x's range) plus specials,
+    // each multiplying a random value; element by element within 1e-6
+    // relative, or 1e-30 absolute: below g ≈ −87.3 the vector e^x's range
+    // ends (e^−g = +inf, the product −0) where libm's still gives a value
+    // under 1e-36
+    let mut g: Vec<f32> = (-200_000..=200_000).map(|i| i as f32 * 5e-4).collect();
+    g.extend([
+        0.0, -0.0, 1e-30, -1e-30, 87.3, -87.3, 88.4, -88.4, 89.0, -89.0,
+    ]);
+    let h: Vec<f32> = rand_vec(g.len(), 77).iter().map(|v| v * 3.0).collect();
+    for len in [g.len(), 1, 7, 8, 9, 1023] {
+        let mut got = h[..len].to_vec();
+        silu_mul(&mut got, &g[..len]);
+        let mut want = h[..len].to_vec();
+        silu_mul_scalar(&mut want, &g[..len]);
+        for (i, (&a, &b)) in got.iter().zip(&want).enumerate() {
+            assert!(
+                (a - b).abs() <= 1e-6 * b.abs() + 1e-30,
+                "silu_mul(h = {}, g = {}) = {a}, libm {b}",
+                h[i],
+                g[i]
+            );
         }
     }
 }
@@ -616,6 +645,12 @@ fn conv2d_matches_scalar() {
         (65, 65, 3, 1, 1, 65, 3, 64),
         (8, 4, 3, 2, 1, 2, 11, 11),
         (64, 64, 3, 1, 1, 1, 24, 32),
+        // stride 1 (the tap-shifted path): 5x5, no padding (the row slack),
+        // many bands, one row
+        (9, 12, 5, 1, 2, 1, 13, 11),
+        (7, 9, 3, 1, 0, 1, 6, 8),
+        (33, 70, 3, 1, 1, 1, 40, 9),
+        (4, 5, 3, 1, 1, 1, 1, 6),
     ];
     for (cin, cout, kk, stride, pad, groups, h, w) in cases {
         let cv = Conv2d {

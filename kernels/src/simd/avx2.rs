@@ -237,6 +237,39 @@ pub(crate) fn gelu(x: &mut [f32]) {
     }
 }
 
+/// `h ← h · g / (1 + e^(−g))` (SiLU-gated product) per lane pair.
+#[target_feature(enable = "avx2,fma")]
+pub(crate) fn silu_mul(h: &mut [f32], g: &[f32]) {
+    let one = _mm256_set1_ps(1.0);
+    let body = |hv: __m256, gv: __m256| -> __m256 {
+        let e = exp_ps(_mm256_sub_ps(_mm256_setzero_ps(), gv));
+        _mm256_mul_ps(hv, _mm256_div_ps(gv, _mm256_add_ps(one, e)))
+    };
+    let n = h.len().min(g.len());
+    let (h, g) = (&mut h[..n], &g[..n]);
+    let mut hc = h.chunks_exact_mut(8);
+    let mut gc = g.chunks_exact(8);
+    for (hh, gg) in (&mut hc).zip(&mut gc) {
+        // SAFETY: hh and gg hold exactly 8 floats each.
+        unsafe {
+            let v = body(_mm256_loadu_ps(hh.as_ptr()), _mm256_loadu_ps(gg.as_ptr()));
+            _mm256_storeu_ps(hh.as_mut_ptr(), v);
+        }
+    }
+    let (hr, gr) = (hc.into_remainder(), gc.remainder());
+    if !hr.is_empty() {
+        let (mut hb, mut gb) = ([0.0f32; 8], [0.0f32; 8]);
+        hb[..hr.len()].copy_from_slice(hr);
+        gb[..gr.len()].copy_from_slice(gr);
+        // SAFETY: hb and gb hold 8 floats each.
+        unsafe {
+            let v = body(_mm256_loadu_ps(hb.as_ptr()), _mm256_loadu_ps(gb.as_ptr()));
+            _mm256_storeu_ps(hb.as_mut_ptr(), v);
+        }
+        hr.copy_from_slice(&hb[..hr.len()]);
+    }
+}
+
 /// `max(x, 0)` in place.
 #[target_feature(enable = "avx2,fma")]
 pub(crate) fn relu(x: &mut [f32]) {

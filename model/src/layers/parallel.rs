@@ -9,7 +9,8 @@ use trackon_kernels::scratch::Buf;
 /// (query-chunked parallel memory attention, deformable blocks, MSDA and
 /// correlation), `last_layer` (only the current token through the last
 /// memory block of the query decoder), `pyr_proj` (value projection of
-/// pyramid level 0 only, pooled for the others).
+/// pyramid level 0 only, pooled for the others), `silu_par` (DINOv3's
+/// SwiGLU gate vectorised on all threads).
 pub use trackon_kernels::cpu::opt_enabled;
 
 /// Calls `f(start, end, inner)` for consecutive ranges of at most `chunk`

@@ -275,14 +275,29 @@ impl Backbone2 {
         par: Par,
         mut each: impl FnMut(usize, &AdapterState),
     ) -> AdapterMaps {
+        let prof = crate::backbone::profile_on();
+        let t0 = std::time::Instant::now();
         let (h, w) = self.dims.input_hw;
         let spm = self.spm.forward(frame, h, w, par);
+        let t1 = std::time::Instant::now();
         let mut s = self.initial_state(frame, [&spm.c2, &spm.c3, &spm.c4], par);
+        let t2 = std::time::Instant::now();
         for (i, block) in self.interactions.iter().enumerate() {
             block.forward(&mut s, &self.geometry, par);
             each(i, &s);
         }
-        self.adapter_maps(&s.c, &spm.c1, par)
+        let t3 = std::time::Instant::now();
+        let maps = self.adapter_maps(&s.c, &spm.c1, par);
+        if prof {
+            eprintln!(
+                "backbone2: spm {:.3} s, embeddings {:.3} s, interactions {:.3} s, maps {:.3} s",
+                (t1 - t0).as_secs_f64(),
+                (t2 - t1).as_secs_f64(),
+                (t3 - t2).as_secs_f64(),
+                t3.elapsed().as_secs_f64()
+            );
+        }
+        maps
     }
 
     /// Final adapter tokens `c (Nc, C)` and SPM `c1 (C, H/4, W/4)` →

@@ -10,9 +10,11 @@ use crate::backbone::dims::Grid;
 use crate::backbone::vit::add_scaled;
 use crate::layers::linear::Linear;
 use crate::layers::norm::LayerNorm;
+use crate::layers::parallel::{chunk_size, for_each_rows_mut, opt_enabled};
 use crate::weights::{WeightError, Weights};
 use std::sync::Arc;
 use trackon_kernels::Par;
+use trackon_kernels::activation::{silu_mul, silu_mul_scalar};
 use trackon_kernels::attention::{AttnShape, attention};
 use trackon_kernels::gemm::Act;
 use trackon_kernels::scratch::Buf;
@@ -244,9 +246,15 @@ impl TokenLayer for Dinov3Layer {
             Some(gate) => {
                 let g = gate.apply(&y, n, par);
                 self.mlp.up.forward(&y, n, &mut h, par);
-                for (hi, gi) in h.iter_mut().zip(&g) {
-                    // silu(g) · u
-                    *hi *= gi / (1.0 + (-gi).exp());
+                // silu(g) · u, vectorised, rows dealt out to the threads
+                // (`TRACKON_NO_OPT=silu_par`: libm's `expf`, one thread)
+                if opt_enabled("silu_par") {
+                    let rows = chunk_size(par, n, 16, n);
+                    for_each_rows_mut(par, &mut h, hidden, rows, |r0, hr, _| {
+                        silu_mul(hr, &g[r0 * hidden..]);
+                    });
+                } else {
+                    silu_mul_scalar(&mut h, &g);
                 }
             }
             None => self.mlp.up.forward_act(&y, n, Act::Gelu, &mut h, par),

@@ -197,9 +197,26 @@ impl TrackOn2Model {
 
     /// Raw RGB frame → its features (`extract_frame_features`).
     pub fn encode(&self, raw: &[u8], hraw: usize, wraw: usize, par: Par) -> FrameFeatures {
+        let prof = crate::backbone::profile_on();
+        let t0 = std::time::Instant::now();
         let frame = self.preprocess(raw, hraw, wraw);
-        let levels = self.backbone.encode_frame(&frame, par);
+        let t1 = std::time::Instant::now();
+        let maps = self.backbone.adapter_with(&frame, par, |_, _| {});
+        let t2 = std::time::Instant::now();
+        let levels = self.backbone.project(&maps, par);
+        // the adapter maps (≈ 25 MB at the released size) go before the FPN
+        drop(maps);
+        let t3 = std::time::Instant::now();
         let f_fused = self.fpn.forward(&levels, par);
+        if prof {
+            eprintln!(
+                "encode2: preprocess {:.3} s, adapter {:.3} s, projections {:.3} s, fpn {:.3} s",
+                (t1 - t0).as_secs_f64(),
+                (t2 - t1).as_secs_f64(),
+                (t3 - t2).as_secs_f64(),
+                t3.elapsed().as_secs_f64()
+            );
+        }
         FrameFeatures::new(levels, f_fused, self.cfg.d)
     }
 
