@@ -165,17 +165,12 @@ fn conv2d_gemm_bands(
     let plane = ho * wo;
     let by_bytes = BAND_BYTES / 4 / (kk * wo).max(1);
     let band = by_bytes.max(BAND_MIN_COLS.div_ceil(wo.max(1))).clamp(1, ho);
-    // whole rounds of bands over the threads, then rows spread evenly
-    let bands = ho.div_ceil(band).div_ceil(threads) * threads;
-    let band = ho.div_ceil(bands.min(ho));
-    let bands = ho.div_ceil(band);
-    let t = threads.min(bands);
+    let (band, bands, t, last) = band_rounds(ho, band, threads);
     let col_len = kk * band * wo;
     // Each band's GEMM packs into its own part of the one pooled buffer,
     // taken here: scratch taken inside the jobs would depend on how many
     // ran at once, and a pool warmed by jobs that happened to run one after
     // another would miss when they overlap.
-    let last = ho - (bands - 1) * band;
     let gemm_len =
         crate::gemm::gemm_seq_scratch_len(cv.cout, band * wo, kk, crate::gemm::Tile::Best).max(
             crate::gemm::gemm_seq_scratch_len(cv.cout, last * wo, kk, crate::gemm::Tile::Best),
@@ -223,6 +218,16 @@ fn conv2d_gemm_bands(
     crate::par::run_chunks_mut(t, &mut cols, chunk, &job);
 }
 
+/// Bands of at most `band` (≥ 1) of `ho` output rows for `threads` threads:
+/// whole rounds of bands over the threads, then the rows spread evenly.
+/// Returns `(band, bands, workers, rows of the last band)`.
+fn band_rounds(ho: usize, band: usize, threads: usize) -> (usize, usize, usize, usize) {
+    let bands = ho.div_ceil(band).div_ceil(threads) * threads;
+    let band = ho.div_ceil(bands.min(ho));
+    let bands = ho.div_ceil(band);
+    (band, bands, threads.min(bands), ho - (bands - 1) * band)
+}
+
 /// Bytes of the wide output block one band of [`conv2d_taps`] accumulates
 /// in (kept in L2 across the `kh·kw` tap products).
 const TAPS_C_BYTES: usize = 512 << 10;
@@ -255,13 +260,7 @@ fn conv2d_taps(
     let plane = ho * wo;
     let wp = w + 2 * cv.pad;
     let by_bytes = TAPS_C_BYTES / 4 / (cout * wp).max(1);
-    let band = by_bytes.clamp(1, ho);
-    // whole rounds of bands over the threads, then rows spread evenly
-    let bands = ho.div_ceil(band).div_ceil(threads) * threads;
-    let band = ho.div_ceil(bands.min(ho));
-    let bands = ho.div_ceil(band);
-    let t = threads.min(bands);
-    let last = ho - (bands - 1) * band;
+    let (band, bands, t, last) = band_rounds(ho, by_bytes.clamp(1, ho), threads);
     let xp_plane = (band + cv.kh - 1) * wp;
     let xp_len = cin * xp_plane + cv.kw - 1;
     let c_len = cout * band * wp;
