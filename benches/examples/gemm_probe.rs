@@ -39,6 +39,10 @@ fn main() {
         (4032, 384, 384),
         (19845, 256, 1024),
         (405, 256, 256),
+        // Track-On2's memory attention: 405 queries x 73 rows, D = 256
+        (29565, 256, 768),
+        (29565, 256, 1024),
+        (29565, 1024, 256),
     ] {
         let x = rand_vec(m * k, 1);
         let w = rand_vec(n * k, 2);

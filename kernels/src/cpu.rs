@@ -182,7 +182,9 @@ unsafe fn fma_chains_512(iters: u64) -> f32 {
 /// the parity tolerances. Names: `pool_peak` ([`crate::scratch`]'s
 /// peak-bounded residency), `conv_bands` and `conv_taps` ([`crate::conv`]'s
 /// banded im2col and tap-shifted paths), `resize_rows` (bilinear resizing
-/// row by row within each channel), and the model's
+/// row by row within each channel), `transpose_tiled`
+/// ([`crate::layout::transpose`]'s tiles), `gn_par` (GroupNorm's groups
+/// on all threads), and the model's
 /// (`trackon_model::layers::parallel`).
 pub fn opt_enabled(name: &str) -> bool {
     #[cfg(feature = "std")]

@@ -41,6 +41,7 @@ pub mod cpu;
 #[cfg(feature = "std")]
 pub mod file_map;
 pub mod gemm;
+pub mod layout;
 pub mod norm;
 pub mod par;
 pub mod resize;

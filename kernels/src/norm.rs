@@ -86,7 +86,8 @@ pub fn l2_normalize_rows(x: &mut [f32], d: usize, eps: f32) {
 /// GroupNorm on a `(C, HW)` map, in place (PyTorch `nn.GroupNorm`):
 /// per group of `C / groups` channels, `(x − mean)/sqrt(var + eps)` with
 /// the biased variance over the group's `C/groups · HW` values (accumulated
-/// in f64), then `·gamma[c] + beta[c]`.
+/// in f64), then `·gamma[c] + beta[c]`. The groups run on `par`'s threads,
+/// each exactly as on one (`TRACKON_NO_OPT=gn_par`: one thread).
 ///
 /// # Panics
 /// If `c` is not a multiple of `groups` or the slices are short.
@@ -97,6 +98,7 @@ pub fn group_norm_chw(
     gamma: &[f32],
     beta: &[f32],
     eps: f32,
+    par: crate::Par,
 ) {
     assert!(
         groups > 0 && c.is_multiple_of(groups) && gamma.len() >= c && beta.len() >= c,
@@ -104,8 +106,7 @@ pub fn group_norm_chw(
     );
     let hw = x.len() / c;
     let cg = c / groups;
-    for g in 0..groups {
-        let block = &mut x[g * cg * hw..(g + 1) * cg * hw];
+    let group = |g: usize, block: &mut [f32]| {
         let n = block.len() as f64;
         let mean = block.iter().map(|&v| v as f64).sum::<f64>() / n;
         let var = block
@@ -122,6 +123,14 @@ pub fn group_norm_chw(
             for v in ch {
                 *v = ((*v as f64 - mean) * inv) as f32 * w + b;
             }
+        }
+    };
+    let x = &mut x[..groups * cg * hw];
+    if par.threads() > 1 && crate::cpu::opt_enabled("gn_par") {
+        par.install(|| crate::par::run_chunks_mut(groups, x, cg * hw, &group));
+    } else {
+        for (g, block) in x.chunks_exact_mut(cg * hw).enumerate() {
+            group(g, block);
         }
     }
 }

@@ -190,6 +190,67 @@ pub fn resize_nearest(
     }
 }
 
+/// `acc (c, ho, wo) += nearest(x (c, h, w))`, the FPN's top-down sum: the
+/// values of [`resize_nearest`] followed by an elementwise add, bit for bit
+/// (each sum is `acc + up`, as before), without the upsampled map. The
+/// source columns are tabled once (at most 4096 on the stack; wider maps
+/// take the per-pixel index). The row's work is spread over `par`'s threads
+/// by channel.
+///
+/// # Panics
+/// If the slices are short.
+#[allow(clippy::too_many_arguments)]
+pub fn add_resize_nearest(
+    x: &[f32],
+    c: usize,
+    h: usize,
+    w: usize,
+    ho: usize,
+    wo: usize,
+    acc: &mut [f32],
+    par: crate::Par,
+) {
+    assert!(
+        x.len() >= c * h * w && acc.len() >= c * ho * wo,
+        "add_resize_nearest: shapes"
+    );
+    if c == 0 || ho == 0 || wo == 0 {
+        return;
+    }
+    let (sh, sw) = (h as f32 / ho as f32, w as f32 / wo as f32);
+    let src = |scale: f32, d: usize, n: usize| ((scale * d as f32) as usize).min(n - 1);
+    let plane = |ch: usize, out: &mut [f32]| {
+        let xp = &x[ch * h * w..(ch + 1) * h * w];
+        let mut table = [0usize; 4096];
+        let tabled = wo <= table.len();
+        if tabled {
+            for (xo, t) in table[..wo].iter_mut().enumerate() {
+                *t = src(sw, xo, w);
+            }
+        }
+        for (y, row) in out.chunks_exact_mut(wo).enumerate() {
+            let srow = &xp[src(sh, y, h) * w..][..w];
+            if tabled {
+                for (a, &sx) in row.iter_mut().zip(&table[..wo]) {
+                    *a += srow[sx];
+                }
+            } else {
+                for (xo, a) in row.iter_mut().enumerate() {
+                    *a += srow[src(sw, xo, w)];
+                }
+            }
+        }
+    };
+    let acc = &mut acc[..c * ho * wo];
+    if par.threads() > 1 && c > 1 {
+        par.install(|| crate::par::run_chunks_mut(c, acc, ho * wo, &|ch, out| plane(ch, out)));
+    } else {
+        for (ch, out) in acc.chunks_exact_mut(ho * wo).enumerate() {
+            plane(ch, out);
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -220,6 +281,37 @@ mod tests {
                     .zip(&want)
                     .all(|(a, b)| a.to_bits() == b.to_bits());
                 assert!(same, "{c}x{h}x{w} -> {ho}x{wo}, align_corners {ac}");
+            }
+        }
+    }
+
+    /// The fused nearest add equals `resize_nearest` then `+=`, bit for bit
+    /// (up by 2, uneven factors, down, wider than the column table).
+    #[test]
+    fn add_resize_nearest_matches_resize_then_add() {
+        for (c, h, w, ho, wo) in [
+            (3, 4, 5, 8, 10),
+            (2, 5, 7, 11, 13),
+            (2, 9, 6, 4, 3),
+            (1, 2, 3000, 3, 5000),
+        ] {
+            let x: Vec<f32> = (0..c * h * w)
+                .map(|i| ((i * 7919) % 1013) as f32 / 97.0 - 5.0)
+                .collect();
+            let base: Vec<f32> = (0..c * ho * wo)
+                .map(|i| ((i * 104729) % 877) as f32 / 31.0 - 13.0)
+                .collect();
+            let mut up = vec![f32::NAN; c * ho * wo];
+            resize_nearest(&x, c, h, w, ho, wo, &mut up);
+            let want: Vec<f32> = base.iter().zip(&up).map(|(a, b)| a + b).collect();
+            for par in [crate::Par::Seq, crate::Par::Rayon(2)] {
+                let mut got = base.clone();
+                add_resize_nearest(&x, c, h, w, ho, wo, &mut got, par);
+                let same = got
+                    .iter()
+                    .zip(&want)
+                    .all(|(a, b)| a.to_bits() == b.to_bits());
+                assert!(same, "{c}x{h}x{w} -> {ho}x{wo} {par:?}");
             }
         }
     }

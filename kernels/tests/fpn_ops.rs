@@ -1,6 +1,7 @@
 //! GroupNorm and nearest resize (Track-On2's SimpleFPN) against values
 //! computed by hand from their PyTorch definitions.
 
+use trackon_kernels::Par;
 use trackon_kernels::norm::group_norm_chw;
 use trackon_kernels::resize::resize_nearest;
 
@@ -14,7 +15,7 @@ fn group_norm_matches_its_definition() {
     let beta = [0.0, 0.1, -0.2, 0.3];
     let eps = 1e-5f32;
     let mut y = x.clone();
-    group_norm_chw(&mut y, 4, 2, &gamma, &beta, eps);
+    group_norm_chw(&mut y, 4, 2, &gamma, &beta, eps, Par::Seq);
     for g in 0..2 {
         let v: Vec<f64> = x[g * 6..(g + 1) * 6].iter().map(|&a| a as f64).collect();
         let mean = v.iter().sum::<f64>() / 6.0;
@@ -31,10 +32,33 @@ fn group_norm_matches_its_definition() {
     }
     // one group per channel is InstanceNorm: every channel has mean beta
     let mut z = x.clone();
-    group_norm_chw(&mut z, 4, 4, &[1.0; 4], &[0.0; 4], eps);
+    group_norm_chw(&mut z, 4, 4, &[1.0; 4], &[0.0; 4], eps, Par::Seq);
     for ch in z.chunks_exact(3) {
         let m: f32 = ch.iter().sum::<f32>() / 3.0;
         assert!(m.abs() < 1e-5 && ch.iter().all(|v| v.is_finite()));
+    }
+}
+
+#[test]
+fn group_norm_on_threads_is_bit_identical() {
+    // 32 groups of 8 channels, as in the FPN, over 5x7 positions
+    let (c, hw) = (256, 35);
+    let x: Vec<f32> = (0..c * hw)
+        .map(|i| ((i * 7919) % 1013) as f32 / 97.0 - 5.0)
+        .collect();
+    let gamma: Vec<f32> = (0..c).map(|i| 0.5 + i as f32 / 300.0).collect();
+    let beta: Vec<f32> = (0..c).map(|i| i as f32 / 100.0 - 1.0).collect();
+    let mut want = x.clone();
+    group_norm_chw(&mut want, c, 32, &gamma, &beta, 1e-5, Par::Seq);
+    for par in [Par::Rayon(2), Par::Rayon(3)] {
+        let mut got = x.clone();
+        group_norm_chw(&mut got, c, 32, &gamma, &beta, 1e-5, par);
+        assert!(
+            got.iter()
+                .zip(&want)
+                .all(|(a, b)| a.to_bits() == b.to_bits()),
+            "{par:?}"
+        );
     }
 }
 

@@ -279,11 +279,10 @@ impl<B: TokenLayer> InteractionBlock<B> {
     pub fn forward(&self, s: &mut AdapterState, geo: &AdapterGeometry, par: Par) {
         let cdim = self.injector.gamma.len();
         let n_prefix = s.cls.len();
-        let prof = super::profile_on();
-        let t0 = std::time::Instant::now();
+        let mut timer = super::StageTimer::start("  interaction");
         self.injector
             .forward(&mut s.x, &s.c, &geo.vit_refs, &geo.c_levels, par);
-        let t1 = std::time::Instant::now();
+        timer.mark("injector");
         // (n_prefix + Hv·Wv, C) prefix tokens first
         let n = (n_prefix + s.x.len()) / cdim;
         let mut t = Buf::with_capacity(n * cdim);
@@ -294,7 +293,7 @@ impl<B: TokenLayer> InteractionBlock<B> {
         }
         s.cls.copy_from_slice(&t[..n_prefix]);
         s.x.copy_from_slice(&t[n_prefix..]);
-        let t2 = std::time::Instant::now();
+        timer.mark("vit blocks");
         for e in std::iter::once(&self.extractor).chain(&self.extra_extractors) {
             e.forward(
                 &mut s.c,
@@ -305,13 +304,6 @@ impl<B: TokenLayer> InteractionBlock<B> {
                 par,
             );
         }
-        if prof {
-            eprintln!(
-                "  interaction: injector {:.3} s, vit blocks {:.3} s, extractors {:.3} s",
-                (t1 - t0).as_secs_f64(),
-                (t2 - t1).as_secs_f64(),
-                t2.elapsed().as_secs_f64()
-            );
-        }
+        timer.finish("extractors");
     }
 }

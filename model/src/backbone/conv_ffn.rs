@@ -2,12 +2,12 @@
 //! grid, GELU, Linear.
 
 use super::dims::Grid;
-use super::pos_embed::transpose;
 use crate::layers::linear::Linear;
 use crate::weights::{WeightError, Weights};
 use trackon_kernels::Par;
 use trackon_kernels::activation::gelu;
 use trackon_kernels::conv::{Conv2d, conv2d, depthwise3x3_hwc};
+use trackon_kernels::layout::transpose;
 use trackon_kernels::scratch::Buf;
 
 /// `fc2(GELU(DWConv(fc1(x))))` over the concatenated c2, c3, c4 tokens.
@@ -90,7 +90,7 @@ impl ConvFfn {
             for g in grids {
                 let rows = &mut h[start * hid..(start + g.len()) * hid];
                 // (hidden, gh, gw) map of this level, zero-padded on its own
-                let chw = transpose(rows, g.len(), hid);
+                let chw = transpose(rows, g.len(), hid, par);
                 let mut out = Buf::<f32>::for_overwrite(hid * g.len());
                 conv2d(
                     &chw,
@@ -102,7 +102,7 @@ impl ConvFfn {
                     &mut out,
                     par,
                 );
-                rows.copy_from_slice(&transpose(&out, hid, g.len()));
+                rows.copy_from_slice(&transpose(&out, hid, g.len(), par));
                 start += g.len();
             }
         }

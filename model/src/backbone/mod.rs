@@ -13,6 +13,7 @@ pub mod dims;
 pub mod output;
 pub mod pos_embed;
 pub mod preprocess;
+pub(crate) mod profile;
 pub mod spm;
 pub mod vit;
 
@@ -24,6 +25,7 @@ use crate::weights::{WeightError, Weights};
 use adapter::{AdapterGeometry, InteractionBlock};
 use output::{F1Head, TokenProjection};
 use pos_embed::PosEmbed;
+pub(crate) use profile::StageTimer;
 use spm::Spm;
 use trackon_kernels::Par;
 use trackon_kernels::scratch::Buf;
@@ -34,13 +36,6 @@ use vit::PatchEmbed;
 const PREFIX: &str = "backbone";
 /// Checkpoint prefix of the ViT-Adapter.
 const VIT_PREFIX: &str = "backbone.vit_encoder";
-
-/// Whether `TRACKON_PROFILE_BACKBONE` asks for sub-stage timings of the
-/// backbone on stderr (debugging aid).
-pub(crate) fn profile_on() -> bool {
-    static ON: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
-    *ON.get_or_init(|| std::env::var_os("TRACKON_PROFILE_BACKBONE").is_some())
-}
 
 /// The whole frame encoder with its weights.
 #[derive(Clone, Debug)]
@@ -113,30 +108,21 @@ impl Backbone {
 
     /// Normalised frame `(3, Hin, Win)` → `f1 (C, Hin/4, Win/4)`.
     pub fn adapter(&self, frame: &[f32], par: Par) -> Buf<f32> {
-        let prof = profile_on();
-        let t0 = std::time::Instant::now();
+        let mut timer = StageTimer::start("backbone");
         let spm = self.spm(frame, par);
-        let t1 = std::time::Instant::now();
+        timer.mark("spm");
         let mut s = AdapterState {
             x: self.vit_tokens(frame, par),
             c: self.adapter_tokens(&spm),
             cls: Buf::from_slice(self.cls_in()),
         };
-        let t2 = std::time::Instant::now();
+        timer.mark("patch embed");
         for i in 0..self.interactions.len() {
             self.interaction(i, &mut s, par);
         }
-        let t3 = std::time::Instant::now();
+        timer.mark("interactions");
         let f1 = self.f1(&s.c, &spm.c1, par);
-        if prof {
-            eprintln!(
-                "backbone: spm {:.3} s, patch embed {:.3} s, interactions {:.3} s, f1 {:.3} s",
-                (t1 - t0).as_secs_f64(),
-                (t2 - t1).as_secs_f64(),
-                (t3 - t2).as_secs_f64(),
-                t3.elapsed().as_secs_f64()
-            );
-        }
+        timer.finish("f1");
         f1
     }
 

@@ -2,13 +2,13 @@
 //! tokens `f_t`.
 
 use super::dims::{BackboneDims, Grid};
-use super::pos_embed::transpose;
 use super::spm::conv1x1_tokens;
 use crate::layers::linear::Linear;
 use crate::layers::parallel::opt_enabled;
 use crate::weights::{WeightError, Weights};
 use trackon_kernels::Par;
 use trackon_kernels::conv::{conv_transpose2x2_s2, conv_transpose2x2_s2_tokens};
+use trackon_kernels::layout::transpose;
 use trackon_kernels::norm::{BatchNorm, batch_norm_chw};
 use trackon_kernels::scratch::Buf;
 
@@ -89,7 +89,7 @@ impl F1Head {
             return f1;
         }
         // (C, H/8, W/8)
-        let c2 = transpose(&c[..g.len() * self.c], g.len(), self.c);
+        let c2 = transpose(&c[..g.len() * self.c], g.len(), self.c, par);
         // (C, H/4, W/4)
         let mut f1 = Buf::<f32>::zeros(self.c * 4 * g.len());
         conv_transpose2x2_s2(
@@ -129,7 +129,7 @@ impl TokenProjection {
         let pos = w.get(&format!("{prefix}.frame_pos_embedding"), &[1, d, g.h, g.w])?;
         Ok(Self {
             proj: Linear::new_conv1x1(w, &format!("{prefix}.token_projection"), c, d)?,
-            pos: transpose(pos, d, g.len()).into_vec(),
+            pos: transpose(pos, d, g.len(), Par::Seq).into_vec(),
             p: g.len(),
         })
     }

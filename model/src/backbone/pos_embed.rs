@@ -2,6 +2,8 @@
 
 use super::dims::{BackboneDims, Grid};
 use crate::weights::{WeightError, Weights};
+use trackon_kernels::Par;
+use trackon_kernels::layout::transpose;
 use trackon_kernels::resize::resize_bicubic;
 use trackon_kernels::scratch::Buf;
 
@@ -44,21 +46,10 @@ impl PosEmbed {
 /// Bicubic resize of a token grid `(h·w, c)` to `(to.h·to.w, c)`.
 pub fn resize_tokens_bicubic(tokens: &[f32], h: usize, w: usize, c: usize, to: Grid) -> Vec<f32> {
     // (c, h, w)
-    let chw = transpose(tokens, h * w, c);
+    let chw = transpose(tokens, h * w, c, Par::Seq);
     // (c, Hv, Wv)
     let mut out = Buf::<f32>::zeros(c * to.len());
     resize_bicubic(&chw, c, h, w, to.h, to.w, &mut out);
     // (Hv·Wv, c)
-    transpose(&out, c, to.len()).into_vec()
-}
-
-/// Transpose of a row-major `(rows, cols)` matrix.
-pub fn transpose(x: &[f32], rows: usize, cols: usize) -> Buf<f32> {
-    let mut y = Buf::<f32>::zeros(rows * cols);
-    for (r, row) in x.chunks_exact(cols).enumerate() {
-        for (c, &v) in row.iter().enumerate() {
-            y[c * rows + r] = v;
-        }
-    }
-    y
+    transpose(&out, c, to.len(), Par::Seq).into_vec()
 }

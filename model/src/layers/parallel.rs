@@ -10,7 +10,8 @@ use trackon_kernels::scratch::Buf;
 /// correlation), `last_layer` (only the current token through the last
 /// memory block of the query decoder), `pyr_proj` (value projection of
 /// pyramid level 0 only, pooled for the others), `silu_par` (DINOv3's
-/// SwiGLU gate vectorised on all threads).
+/// SwiGLU gate vectorised on all threads), `fpn_add` (Track-On2's FPN
+/// top-down sums without the upsampled maps).
 pub use trackon_kernels::cpu::opt_enabled;
 
 /// Calls `f(start, end, inner)` for consecutive ranges of at most `chunk`

@@ -12,14 +12,14 @@ use super::dinov3::{Dinov3Layer, Rope};
 use crate::backbone::adapter::{AdapterGeometry, AdapterState, InteractionBlock};
 use crate::backbone::dims::{BackboneDims, Grid};
 use crate::backbone::output::F1Head;
-use crate::backbone::pos_embed::transpose;
-use crate::backbone::preprocess;
 use crate::backbone::spm::{Spm, conv1x1_tokens};
 use crate::backbone::vit::PatchEmbed;
+use crate::backbone::{StageTimer, preprocess};
 use crate::layers::linear::Linear;
 use crate::weights::{WeightError, Weights};
 use std::sync::Arc;
 use trackon_kernels::Par;
+use trackon_kernels::layout::transpose;
 use trackon_kernels::norm::{BatchNorm, batch_norm_chw};
 use trackon_kernels::resize::resize_bilinear;
 use trackon_kernels::scratch::Buf;
@@ -196,7 +196,7 @@ impl Backbone2 {
             // exactly, so it equals the size-based mapping), `model/backbone.py`.
             let mut m = Buf::<f32>::zeros(cfg.d * g.len());
             resize_bilinear(pe, cfg.d, grids[0].h, grids[0].w, g.h, g.w, false, &mut m);
-            transpose(&m, cfg.d, g.len()).into_vec()
+            transpose(&m, cfg.d, g.len(), Par::Seq).into_vec()
         });
         let projections =
             [0, 1, 2, 3].map(|i| Linear::new(w, &format!("backbone.projections.{i}.0"), c, cfg.d));
@@ -275,28 +275,19 @@ impl Backbone2 {
         par: Par,
         mut each: impl FnMut(usize, &AdapterState),
     ) -> AdapterMaps {
-        let prof = crate::backbone::profile_on();
-        let t0 = std::time::Instant::now();
+        let mut timer = StageTimer::start("backbone2");
         let (h, w) = self.dims.input_hw;
         let spm = self.spm.forward(frame, h, w, par);
-        let t1 = std::time::Instant::now();
+        timer.mark("spm");
         let mut s = self.initial_state(frame, [&spm.c2, &spm.c3, &spm.c4], par);
-        let t2 = std::time::Instant::now();
+        timer.mark("embeddings");
         for (i, block) in self.interactions.iter().enumerate() {
             block.forward(&mut s, &self.geometry, par);
             each(i, &s);
         }
-        let t3 = std::time::Instant::now();
+        timer.mark("interactions");
         let maps = self.adapter_maps(&s.c, &spm.c1, par);
-        if prof {
-            eprintln!(
-                "backbone2: spm {:.3} s, embeddings {:.3} s, interactions {:.3} s, maps {:.3} s",
-                (t1 - t0).as_secs_f64(),
-                (t2 - t1).as_secs_f64(),
-                (t3 - t2).as_secs_f64(),
-                t3.elapsed().as_secs_f64()
-            );
-        }
+        timer.finish("maps");
         maps
     }
 
@@ -308,7 +299,7 @@ impl Backbone2 {
         let mut start = 0;
         let rest: [Buf<f32>; 3] = std::array::from_fn(|l| {
             let g = self.grids[l + 1];
-            let mut m = transpose(&c[start * cd..(start + g.len()) * cd], g.len(), cd);
+            let mut m = transpose(&c[start * cd..(start + g.len()) * cd], g.len(), cd, par);
             start += g.len();
             self.norms[l].apply(&mut m, cd);
             m
@@ -333,7 +324,8 @@ impl Backbone2 {
         }
     }
 
-    /// Normalised frame → projected levels.
+    /// Normalised frame → projected levels; the adapter maps (≈ 25 MB at
+    /// the released size) are freed on return, before the caller's FPN.
     pub fn encode_frame(&self, frame: &[f32], par: Par) -> Levels {
         let maps = self.adapter_with(frame, par, |_, _| {});
         self.project(&maps, par)

@@ -222,7 +222,8 @@ impl TokenLayer for Dinov3Layer {
                 self.rope.rotate(head, p);
             }
         }
-        let mut att = Buf::<f32>::zeros(n * c);
+        // every element written by the attention
+        let mut att = Buf::<f32>::for_overwrite(n * c);
         let shape = AttnShape {
             batch: 1,
             nq: n,
@@ -241,7 +242,8 @@ impl TokenLayer for Dinov3Layer {
         add_scaled(x, &o, &self.ls1);
         let y = self.norm2.apply(x);
         let hidden = self.mlp.up.d_out;
-        let mut h = Buf::<f32>::zeros(n * hidden);
+        // every element written by `up` (beta = 0)
+        let mut h = Buf::<f32>::for_overwrite(n * hidden);
         match &self.mlp.gate {
             Some(gate) => {
                 let g = gate.apply(&y, n, par);

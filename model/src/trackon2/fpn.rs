@@ -4,13 +4,13 @@
 //! Conv3x3` gives `f_fused (P, D)`.
 
 use super::backbone::Levels;
-use crate::backbone::pos_embed::transpose;
 use crate::weights::{WeightError, Weights};
 use trackon_kernels::Par;
 use trackon_kernels::activation::relu;
 use trackon_kernels::conv::{Conv2d, conv2d};
+use trackon_kernels::layout::transpose;
 use trackon_kernels::norm::group_norm_chw;
-use trackon_kernels::resize::resize_nearest;
+use trackon_kernels::resize::{add_resize_nearest, resize_nearest};
 use trackon_kernels::scratch::Buf;
 
 /// GroupNorm groups of the FPN.
@@ -62,6 +62,29 @@ impl ConvW {
     }
 }
 
+/// `acc (d, to) += nearest(prev (d, from))`: the top-down sum
+/// (`lateral + F.interpolate(mode="nearest")`, `SimpleFPN.forward`,
+/// `model/modules.py`),
+/// fused; `TRACKON_NO_OPT=fpn_add` upsamples into a map first.
+fn add_upsampled(
+    prev: &[f32],
+    d: usize,
+    from: (usize, usize),
+    to: (usize, usize),
+    acc: &mut [f32],
+    par: Par,
+) {
+    if crate::layers::parallel::opt_enabled("fpn_add") {
+        add_resize_nearest(prev, d, from.0, from.1, to.0, to.1, acc, par);
+    } else {
+        let mut up = Buf::<f32>::zeros(d * to.0 * to.1);
+        resize_nearest(prev, d, from.0, from.1, to.0, to.1, &mut up);
+        for (a, b) in acc.iter_mut().zip(&up) {
+            *a += b;
+        }
+    }
+}
+
 /// GroupNorm affine parameters.
 #[derive(Clone, Debug)]
 struct Gn {
@@ -77,8 +100,8 @@ impl Gn {
         })
     }
 
-    fn apply_relu(&self, x: &mut [f32], d: usize) {
-        group_norm_chw(x, d, GROUPS, &self.gamma, &self.beta, GN_EPS);
+    fn apply_relu(&self, x: &mut [f32], d: usize, par: Par) {
+        group_norm_chw(x, d, GROUPS, &self.gamma, &self.beta, GN_EPS, par);
         relu(x);
     }
 }
@@ -116,7 +139,8 @@ impl SimpleFpn {
     /// The four levels → `f_fused (P, D)`.
     pub fn forward(&self, lv: &Levels, par: Par) -> Buf<f32> {
         let d = self.d;
-        let chw = |l: usize| transpose(&lv.f[l], lv.grids[l].len(), d);
+        let mut timer = crate::backbone::StageTimer::start("  fpn");
+        let chw = |l: usize| transpose(&lv.f[l], lv.grids[l].len(), d, par);
         // top-down: f32 → f16 → f8, each lateral plus the nearest-upsampled
         // coarser sum
         let mut acc: Option<(Buf<f32>, usize, usize)> = None;
@@ -124,28 +148,27 @@ impl SimpleFpn {
             let g = lv.grids[l];
             let (conv, gn) = &self.laterals[k];
             let mut x = conv.forward(&chw(l), g.h, g.w, par);
-            gn.apply_relu(&mut x, d);
+            gn.apply_relu(&mut x, d, par);
             if let Some((prev, ph, pw)) = &acc {
-                let mut up = Buf::<f32>::zeros(d * g.len());
-                resize_nearest(prev, d, *ph, *pw, g.h, g.w, &mut up);
-                for (a, b) in x.iter_mut().zip(&up) {
-                    *a += b;
-                }
+                add_upsampled(prev, d, (*ph, *pw), (g.h, g.w), &mut x, par);
             }
             acc = Some((x, g.h, g.w));
         }
+        timer.mark("laterals");
         let g = lv.grids[0];
         let mut f4 = chw(0);
         if let Some((prev, ph, pw)) = &acc {
-            let mut up = Buf::<f32>::zeros(d * g.len());
-            resize_nearest(prev, d, *ph, *pw, g.h, g.w, &mut up);
-            for (a, b) in f4.iter_mut().zip(&up) {
-                *a += b;
-            }
+            add_upsampled(prev, d, (*ph, *pw), (g.h, g.w), &mut f4, par);
         }
+        timer.mark("f4 sum");
         let mut y = self.out0.forward(&f4, g.h, g.w, par);
-        self.out_gn.apply_relu(&mut y, d);
+        timer.mark("conv0");
+        self.out_gn.apply_relu(&mut y, d, par);
+        timer.mark("gn");
         let y = self.out3.forward(&y, g.h, g.w, par);
-        transpose(&y, d, g.len())
+        timer.mark("conv3");
+        let out = transpose(&y, d, g.len(), par);
+        timer.finish("transpose");
+        out
     }
 }

@@ -94,7 +94,7 @@ impl Mlp2 {
     }
 
     fn forward(&self, x: &[f32], n: usize, par: Par) -> Buf<f32> {
-        let mut h = Buf::<f32>::zeros(n * self.l0.d_out);
+        let mut h = Buf::<f32>::for_overwrite(n * self.l0.d_out);
         self.l0.forward_act(x, n, Act::Relu, &mut h, par);
         self.l2.apply(&h, n, par)
     }
@@ -193,8 +193,10 @@ impl Head2 {
         assert_eq!(q_init.len(), n * d, "decode: q_init shape");
         assert_eq!(memory.len(), n * m * d, "decode: memory shape");
         assert_eq!(mask.len(), n * m, "decode: mask shape");
-        // (n, M_i + 1, D) [memory, q] and its (n, M_i + 1) mask
-        let mut qkv = Buf::<f32>::zeros(n * (m + 1) * d);
+        // (n, M_i + 1, D) [memory, q] and its (n, M_i + 1) mask; the memory
+        // rows are copied here, the q rows at the top of every layer, before
+        // any read
+        let mut qkv = Buf::<f32>::for_overwrite(n * (m + 1) * d);
         let mut full_mask = Vec::with_capacity(n * (m + 1));
         for i in 0..n {
             qkv[i * (m + 1) * d..][..m * d].copy_from_slice(&memory[i * m * d..][..m * d]);

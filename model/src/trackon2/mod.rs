@@ -22,6 +22,7 @@ pub use fpn::SimpleFpn;
 pub use head::{FrameFeatures, FrameOut, Head2};
 pub use tracker::Tracker2;
 
+use crate::backbone::StageTimer;
 use crate::tracker::query_init::QueryInit;
 use crate::weights::Weights;
 use config::DINOV3_PREFIX;
@@ -197,26 +198,13 @@ impl TrackOn2Model {
 
     /// Raw RGB frame → its features (`extract_frame_features`).
     pub fn encode(&self, raw: &[u8], hraw: usize, wraw: usize, par: Par) -> FrameFeatures {
-        let prof = crate::backbone::profile_on();
-        let t0 = std::time::Instant::now();
+        let mut timer = StageTimer::start("encode2");
         let frame = self.preprocess(raw, hraw, wraw);
-        let t1 = std::time::Instant::now();
-        let maps = self.backbone.adapter_with(&frame, par, |_, _| {});
-        let t2 = std::time::Instant::now();
-        let levels = self.backbone.project(&maps, par);
-        // the adapter maps (≈ 25 MB at the released size) go before the FPN
-        drop(maps);
-        let t3 = std::time::Instant::now();
+        timer.mark("preprocess");
+        let levels = self.backbone.encode_frame(&frame, par);
+        timer.mark("adapter + projections");
         let f_fused = self.fpn.forward(&levels, par);
-        if prof {
-            eprintln!(
-                "encode2: preprocess {:.3} s, adapter {:.3} s, projections {:.3} s, fpn {:.3} s",
-                (t1 - t0).as_secs_f64(),
-                (t2 - t1).as_secs_f64(),
-                (t3 - t2).as_secs_f64(),
-                t3.elapsed().as_secs_f64()
-            );
-        }
+        timer.finish("fpn");
         FrameFeatures::new(levels, f_fused, self.cfg.d)
     }
 
