@@ -227,19 +227,13 @@ impl MhaBlock {
         let mut x = self
             .mha
             .forward(q, k, v, batch, nq, nk, key_padding_mask, par);
-        for (xi, qi) in x.iter_mut().zip(&q[..m * d]) {
-            *xi += qi;
-        }
-        self.norm1.forward_inplace(&mut x);
+        self.norm1.add_forward_par(&mut x, &q[..m * d], par);
         // (m, 4D) hidden
         let mut h = Buf::<f32>::for_overwrite(m * self.linear1.d_out);
         self.linear1.forward_act(&x, m, Act::Relu, &mut h, par);
         // (m, D) feed-forward output
         let y = self.linear2.apply(&h, m, par);
-        for (xi, yi) in x.iter_mut().zip(&y) {
-            *xi += yi;
-        }
-        self.norm2.forward_inplace(&mut x);
+        self.norm2.add_forward_par(&mut x, &y, par);
         x
     }
 }

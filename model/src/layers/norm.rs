@@ -65,6 +65,35 @@ impl LayerNorm {
         });
         y
     }
+
+    /// `x = norm(x + residual)` row by row, in place (a post-norm block's
+    /// residual step), the rows in bands over `par`'s threads when `x` is
+    /// large (`TRACKON_NO_OPT=ln_par`: one thread). Every element takes the
+    /// same operations as the add followed by [`LayerNorm::forward_inplace`].
+    ///
+    /// # Panics
+    /// If `residual` is shorter than `x`.
+    pub fn add_forward_par(&self, x: &mut [f32], residual: &[f32], par: Par) {
+        let d = self.dim();
+        let add_norm = |xs: &mut [f32], rs: &[f32]| {
+            for (a, b) in xs.iter_mut().zip(rs) {
+                *a += b;
+            }
+            self.forward_inplace(xs);
+        };
+        let residual = &residual[..x.len()];
+        let t = par.threads();
+        if t == 1 || x.len() < PAR_MIN_LEN || !crate::layers::parallel::opt_enabled("ln_par") {
+            add_norm(x, residual);
+            return;
+        }
+        let band = (x.len() / d).div_ceil(t) * d;
+        par.install(|| {
+            trackon_kernels::par::run_bands_mut(x, band, &|i, xs: &mut [f32]| {
+                add_norm(xs, &residual[i * band..][..xs.len()]);
+            })
+        });
+    }
 }
 
 #[cfg(test)]
@@ -95,6 +124,22 @@ mod tests {
                     .zip(want.iter())
                     .all(|(a, b)| a.to_bits() == b.to_bits());
                 assert!(same, "rows {rows}, {par:?}");
+            }
+            // the residual step: add then normalise, bit for bit
+            let r: Vec<f32> = x.iter().map(|v| v * 0.25 - 1.0).collect();
+            let mut want = x.clone();
+            for (a, b) in want.iter_mut().zip(&r) {
+                *a += b;
+            }
+            ln.forward_inplace(&mut want);
+            for par in [Par::Seq, Par::Rayon(2), Par::Rayon(3)] {
+                let mut got = x.clone();
+                ln.add_forward_par(&mut got, &r, par);
+                let same = got
+                    .iter()
+                    .zip(&want)
+                    .all(|(a, b)| a.to_bits() == b.to_bits());
+                assert!(same, "add_forward_par rows {rows}, {par:?}");
             }
         }
     }
