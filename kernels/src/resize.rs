@@ -257,6 +257,18 @@ mod tests {
     use alloc::vec;
     use alloc::vec::Vec;
 
+    /// `n` deterministic values in about [−5, 5.5).
+    fn probe(n: usize) -> Vec<f32> {
+        (0..n)
+            .map(|i| ((i * 7919) % 1013) as f32 / 97.0 - 5.0)
+            .collect()
+    }
+
+    /// Whether `a` and `b` hold the same bits.
+    fn same_bits(a: &[f32], b: &[f32]) -> bool {
+        a.len() == b.len() && a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits())
+    }
+
     /// The row-major loop order gives the pixel-major one's values bit for
     /// bit (up, down, odd sizes, one row, wider than a column block).
     #[test]
@@ -268,19 +280,16 @@ mod tests {
             (1, 1, 1, 2, 300),
             (2, 3, 301, 5, 517),
         ] {
-            let x: Vec<f32> = (0..c * h * w)
-                .map(|i| ((i * 7919) % 1013) as f32 / 97.0 - 5.0)
-                .collect();
+            let x = probe(c * h * w);
             for ac in [false, true] {
                 let mut got = vec![f32::NAN; c * ho * wo];
                 resize_bilinear(&x, c, h, w, ho, wo, ac, &mut got);
                 let mut want = vec![f32::NAN; c * ho * wo];
                 resize_bilinear_pixel_major(&x, c, h, w, ho, wo, ac, &mut want);
-                let same = got
-                    .iter()
-                    .zip(&want)
-                    .all(|(a, b)| a.to_bits() == b.to_bits());
-                assert!(same, "{c}x{h}x{w} -> {ho}x{wo}, align_corners {ac}");
+                assert!(
+                    same_bits(&got, &want),
+                    "{c}x{h}x{w} -> {ho}x{wo}, align_corners {ac}"
+                );
             }
         }
     }
@@ -295,9 +304,7 @@ mod tests {
             (2, 9, 6, 4, 3),
             (1, 2, 3000, 3, 5000),
         ] {
-            let x: Vec<f32> = (0..c * h * w)
-                .map(|i| ((i * 7919) % 1013) as f32 / 97.0 - 5.0)
-                .collect();
+            let x = probe(c * h * w);
             let base: Vec<f32> = (0..c * ho * wo)
                 .map(|i| ((i * 104729) % 877) as f32 / 31.0 - 13.0)
                 .collect();
