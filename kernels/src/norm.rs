@@ -125,12 +125,10 @@ pub fn group_norm_chw(
             }
         }
     };
-    let x = &mut x[..groups * cg * hw];
-    if par.threads() > 1 && crate::cpu::opt_enabled("gn_par") {
-        par.install(|| crate::par::run_chunks_mut(groups, x, cg * hw, &group));
+    let par = if crate::cpu::opt_enabled("gn_par") {
+        par
     } else {
-        for (g, block) in x.chunks_exact_mut(cg * hw).enumerate() {
-            group(g, block);
-        }
-    }
+        crate::Par::Seq
+    };
+    crate::par::run_chunks_on(par, groups, &mut x[..groups * cg * hw], cg * hw, &group);
 }

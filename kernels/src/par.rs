@@ -81,6 +81,25 @@ pub fn run_chunks_mut<T: Send>(
     split_chunks(0, n, &mut data[..total], len, job);
 }
 
+/// [`run_chunks_mut`] on `par`'s threads: in the current rayon pool when
+/// `par` allows more than one thread, else one chunk after another on the
+/// calling thread (`rayon::join` outside a pool would use the global one).
+pub fn run_chunks_on<T: Send>(
+    par: Par,
+    n: usize,
+    data: &mut [T],
+    len: usize,
+    job: &(dyn Fn(usize, &mut [T]) + Sync),
+) {
+    if par.threads() > 1 {
+        par.install(|| run_chunks_mut(n, data, len, job));
+    } else {
+        for (i, chunk) in data[..n * len].chunks_mut(len.max(1)).take(n).enumerate() {
+            job(i, chunk);
+        }
+    }
+}
+
 /// Calls `job(i, band)` for every band of `data`: runs of `len` elements,
 /// the last one shorter when `len` does not divide `data.len()` (rows of a
 /// map dealt out to threads, `len` = rows per band × row length), spread

@@ -193,9 +193,8 @@ pub fn resize_nearest(
 /// `acc (c, ho, wo) += nearest(x (c, h, w))`, the FPN's top-down sum: the
 /// values of [`resize_nearest`] followed by an elementwise add, bit for bit
 /// (each sum is `acc + up`, as before), without the upsampled map. The
-/// source columns are tabled once (at most 4096 on the stack; wider maps
-/// take the per-pixel index). The row's work is spread over `par`'s threads
-/// by channel.
+/// source columns are tabled once for all channels; the channels are spread
+/// over `par`'s threads.
 ///
 /// # Panics
 /// If the slices are short.
@@ -219,36 +218,18 @@ pub fn add_resize_nearest(
     }
     let (sh, sw) = (h as f32 / ho as f32, w as f32 / wo as f32);
     let src = |scale: f32, d: usize, n: usize| ((scale * d as f32) as usize).min(n - 1);
+    // (wo) source column of every output column
+    let cols = crate::scratch::Buf::collect(wo, (0..wo).map(|xo| src(sw, xo, w)));
     let plane = |ch: usize, out: &mut [f32]| {
         let xp = &x[ch * h * w..(ch + 1) * h * w];
-        let mut table = [0usize; 4096];
-        let tabled = wo <= table.len();
-        if tabled {
-            for (xo, t) in table[..wo].iter_mut().enumerate() {
-                *t = src(sw, xo, w);
-            }
-        }
         for (y, row) in out.chunks_exact_mut(wo).enumerate() {
             let srow = &xp[src(sh, y, h) * w..][..w];
-            if tabled {
-                for (a, &sx) in row.iter_mut().zip(&table[..wo]) {
-                    *a += srow[sx];
-                }
-            } else {
-                for (xo, a) in row.iter_mut().enumerate() {
-                    *a += srow[src(sw, xo, w)];
-                }
+            for (a, &sx) in row.iter_mut().zip(cols.iter()) {
+                *a += srow[sx];
             }
         }
     };
-    let acc = &mut acc[..c * ho * wo];
-    if par.threads() > 1 && c > 1 {
-        par.install(|| crate::par::run_chunks_mut(c, acc, ho * wo, &|ch, out| plane(ch, out)));
-    } else {
-        for (ch, out) in acc.chunks_exact_mut(ho * wo).enumerate() {
-            plane(ch, out);
-        }
-    }
+    crate::par::run_chunks_on(par, c, &mut acc[..c * ho * wo], ho * wo, &plane);
 }
 
 #[cfg(test)]
@@ -314,11 +295,7 @@ mod tests {
             for par in [crate::Par::Seq, crate::Par::Rayon(2)] {
                 let mut got = base.clone();
                 add_resize_nearest(&x, c, h, w, ho, wo, &mut got, par);
-                let same = got
-                    .iter()
-                    .zip(&want)
-                    .all(|(a, b)| a.to_bits() == b.to_bits());
-                assert!(same, "{c}x{h}x{w} -> {ho}x{wo} {par:?}");
+                assert!(same_bits(&got, &want), "{c}x{h}x{w} -> {ho}x{wo} {par:?}");
             }
         }
     }

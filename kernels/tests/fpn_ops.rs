@@ -1,6 +1,9 @@
 //! GroupNorm and nearest resize (Track-On2's SimpleFPN) against values
 //! computed by hand from their PyTorch definitions.
 
+mod common;
+
+use common::rand_vec;
 use trackon_kernels::Par;
 use trackon_kernels::norm::group_norm_chw;
 use trackon_kernels::resize::resize_nearest;
@@ -43,9 +46,7 @@ fn group_norm_matches_its_definition() {
 fn group_norm_on_threads_is_bit_identical() {
     // 32 groups of 8 channels, as in the FPN, over 5x7 positions
     let (c, hw) = (256, 35);
-    let x: Vec<f32> = (0..c * hw)
-        .map(|i| ((i * 7919) % 1013) as f32 / 97.0 - 5.0)
-        .collect();
+    let x = rand_vec(c * hw, 5);
     let gamma: Vec<f32> = (0..c).map(|i| 0.5 + i as f32 / 300.0).collect();
     let beta: Vec<f32> = (0..c).map(|i| i as f32 / 100.0 - 1.0).collect();
     let mut want = x.clone();

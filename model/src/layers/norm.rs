@@ -50,15 +50,11 @@ impl LayerNorm {
     /// large (`TRACKON_NO_OPT=ln_par`: one thread). Every row takes the
     /// same operations as in [`LayerNorm::apply`].
     pub fn apply_par(&self, x: &[f32], par: Par) -> Buf<f32> {
-        let d = self.dim();
-        let t = par.threads();
-        if t == 1 || x.len() < PAR_MIN_LEN || !crate::layers::parallel::opt_enabled("ln_par") {
+        let Some(band) = self.par_band(x.len(), par) else {
             return self.apply(x);
-        }
-        let rows = x.len() / d;
-        let band = rows.div_ceil(t) * d;
+        };
         // (rows, d), every row written by its band
-        let mut y = Buf::<f32>::for_overwrite(rows * d);
+        let mut y = Buf::<f32>::for_overwrite(x.len());
         trackon_kernels::par::run_bands_mut(&mut y, band, &|i, dst: &mut [f32]| {
             dst.copy_from_slice(&x[i * band..][..dst.len()]);
             self.forward_inplace(dst);
@@ -74,7 +70,6 @@ impl LayerNorm {
     /// # Panics
     /// If `residual` is shorter than `x`.
     pub fn add_forward_par(&self, x: &mut [f32], residual: &[f32], par: Par) {
-        let d = self.dim();
         let add_norm = |xs: &mut [f32], rs: &[f32]| {
             for (a, b) in xs.iter_mut().zip(rs) {
                 *a += b;
@@ -82,23 +77,35 @@ impl LayerNorm {
             self.forward_inplace(xs);
         };
         let residual = &residual[..x.len()];
-        let t = par.threads();
-        if t == 1 || x.len() < PAR_MIN_LEN || !crate::layers::parallel::opt_enabled("ln_par") {
+        let Some(band) = self.par_band(x.len(), par) else {
             add_norm(x, residual);
             return;
-        }
-        let band = (x.len() / d).div_ceil(t) * d;
+        };
         par.install(|| {
             trackon_kernels::par::run_bands_mut(x, band, &|i, xs: &mut [f32]| {
                 add_norm(xs, &residual[i * band..][..xs.len()]);
             })
         });
     }
+
+    /// Floats per band (whole rows, one band per thread) when `len` floats
+    /// of rows are worth spreading over `par`'s threads (`ln_par` on);
+    /// `None`: one thread.
+    fn par_band(&self, len: usize, par: Par) -> Option<usize> {
+        let t = par.threads();
+        (t > 1 && len >= PAR_MIN_LEN && crate::layers::parallel::opt_enabled("ln_par"))
+            .then(|| (len / self.dim()).div_ceil(t) * self.dim())
+    }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Whether `a` and `b` hold the same bits.
+    fn same_bits(a: &[f32], b: &[f32]) -> bool {
+        a.len() == b.len() && a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits())
+    }
 
     /// `apply_par` gives `apply`'s values bit for bit, over row counts that
     /// the threads divide and do not (a short last band).
@@ -119,11 +126,7 @@ mod tests {
             for par in [Par::Rayon(2), Par::Rayon(3)] {
                 let got = ln.apply_par(&x, par);
                 assert_eq!(got.len(), want.len(), "rows {rows}");
-                let same = got
-                    .iter()
-                    .zip(want.iter())
-                    .all(|(a, b)| a.to_bits() == b.to_bits());
-                assert!(same, "rows {rows}, {par:?}");
+                assert!(same_bits(&got, &want), "rows {rows}, {par:?}");
             }
             // the residual step: add then normalise, bit for bit
             let r: Vec<f32> = x.iter().map(|v| v * 0.25 - 1.0).collect();
@@ -135,11 +138,10 @@ mod tests {
             for par in [Par::Seq, Par::Rayon(2), Par::Rayon(3)] {
                 let mut got = x.clone();
                 ln.add_forward_par(&mut got, &r, par);
-                let same = got
-                    .iter()
-                    .zip(&want)
-                    .all(|(a, b)| a.to_bits() == b.to_bits());
-                assert!(same, "add_forward_par rows {rows}, {par:?}");
+                assert!(
+                    same_bits(&got, &want),
+                    "add_forward_par rows {rows}, {par:?}"
+                );
             }
         }
     }

@@ -62,10 +62,10 @@ impl ConvW {
     }
 }
 
-/// `acc (d, to) += nearest(prev (d, from))`: the top-down sum
+/// `acc (d, to) += nearest(prev (d, from))`, fused: the top-down sum
 /// (`lateral + F.interpolate(mode="nearest")`, `SimpleFPN.forward`,
-/// `model/modules.py`),
-/// fused; `TRACKON_NO_OPT=fpn_add` upsamples into a map first.
+/// `model/modules.py`); `TRACKON_NO_OPT=fpn_add` upsamples into a map
+/// first.
 fn add_upsampled(
     prev: &[f32],
     d: usize,
