@@ -7,6 +7,14 @@ pub fn gelu(x: &mut [f32]) {
     crate::simd::gelu_slice(x);
 }
 
+/// [`gelu`] with its `erf` form chosen here rather than by
+/// `TRACKON_NO_OPT=erf_fused`: `fused` picks the one-rational form (the
+/// default), else the form that evaluates every range and blends. The two
+/// agree bit for bit (tested); without AVX2 both are the scalar twin.
+pub fn gelu_erf_form(x: &mut [f32], fused: bool) {
+    crate::simd::gelu_slice_with(x, fused);
+}
+
 /// Scalar twin of [`gelu`] (libm `erff`).
 pub fn gelu_slice_scalar(x: &mut [f32]) {
     for v in x {

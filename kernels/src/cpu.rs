@@ -175,6 +175,21 @@ unsafe fn fma_chains_512(iters: u64) -> f32 {
     _mm512_reduce_add_ps(s)
 }
 
+/// [`opt_enabled`]`("erf_fused")`, read once and cached in an atomic: it is
+/// asked on every GELU call (one per GEMM tile row), where scanning the
+/// environment string each time would cost more than the GELU.
+pub fn erf_fused() -> bool {
+    static FUSED: AtomicU8 = AtomicU8::new(UNKNOWN);
+    match FUSED.load(Ordering::Relaxed) {
+        UNKNOWN => {
+            let on = opt_enabled("erf_fused");
+            FUSED.store(if on { 1 } else { 2 }, Ordering::Relaxed);
+            on
+        }
+        v => v == 1,
+    }
+}
+
 /// Whether the optimisation `name` is on: all are, unless the environment
 /// variable `TRACKON_NO_OPT` lists it (comma-separated, or `all`; read
 /// once; without `std` every optimisation is on). For before/after
@@ -184,7 +199,8 @@ unsafe fn fma_chains_512(iters: u64) -> f32 {
 /// banded im2col and tap-shifted paths), `resize_rows` (bilinear resizing
 /// row by row within each channel), `transpose_tiled`
 /// ([`crate::layout::transpose`]'s tiles), `gn_par` (GroupNorm's groups
-/// on all threads), and the model's
+/// on all threads), `erf_fused` (GELU's one-rational `erf`, see
+/// [`erf_fused`]), and the model's
 /// (`trackon_model::layers::parallel`).
 pub fn opt_enabled(name: &str) -> bool {
     #[cfg(feature = "std")]

@@ -9,8 +9,8 @@ mod common;
 use common::{rand_vec, rel_err};
 use trackon_kernels::Par;
 use trackon_kernels::activation::{
-    gelu, gelu_slice_scalar, relu, relu_scalar, silu_mul, silu_mul_scalar, softmax_rows,
-    softmax_rows_scalar,
+    gelu, gelu_erf_form, gelu_slice_scalar, relu, relu_scalar, silu_mul, silu_mul_scalar,
+    softmax_rows, softmax_rows_scalar,
 };
 use trackon_kernels::gemm::{
     Act, MatMut, MatRef, gemm, gemm_blocked, gemm_blocked_avx2, gemm_faer, gemm_scalar, linear,
@@ -348,6 +348,48 @@ fn gelu_matches_libm_erf() {
     let mut n = [f32::NAN, f32::INFINITY, f32::NEG_INFINITY];
     gelu(&mut n);
     assert!(n[0].is_nan() && n[1] == f32::INFINITY);
+}
+
+#[test]
+fn gelu_fused_erf_is_bit_identical_to_blended() {
+    // every range boundary and its neighbours, a dense sweep, every
+    // exponent's extremes, the specials, and mixed-range vectors
+    let mut x: Vec<f32> = (-400_000..=400_000).map(|i| i as f32 * 2.5e-5).collect();
+    for b in [0.84375f32, 1.25, 1.0 / 0.35, 6.0] {
+        let b = b * core::f32::consts::SQRT_2;
+        let mut lo = b;
+        let mut hi = b;
+        for _ in 0..8 {
+            x.extend([lo, hi, -lo, -hi]);
+            lo = f32::from_bits(lo.to_bits() - 1);
+            hi = f32::from_bits(hi.to_bits() + 1);
+        }
+    }
+    for e in 0u32..255 {
+        for m in [0u32, 1, 0x40_0000, 0x7f_ffff] {
+            let v = f32::from_bits((e << 23) | m);
+            x.extend([v, -v]);
+        }
+    }
+    x.extend([
+        f32::INFINITY,
+        f32::NEG_INFINITY,
+        f32::NAN,
+        -0.0,
+        f32::MIN_POSITIVE,
+    ]);
+    x.extend(rand_vec(4099, 77).iter().map(|t| t * 6.0));
+    let mut fused = x.clone();
+    let mut blend = x.clone();
+    gelu_erf_form(&mut fused, true);
+    gelu_erf_form(&mut blend, false);
+    for (i, (f, b)) in fused.iter().zip(&blend).enumerate() {
+        assert!(
+            f.to_bits() == b.to_bits() || (f.is_nan() && b.is_nan()),
+            "gelu({:e}): fused {f:e}, blended {b:e}",
+            x[i]
+        );
+    }
 }
 
 #[test]

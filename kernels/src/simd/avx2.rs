@@ -79,21 +79,19 @@ fn poly(s: __m256, c: &[f32]) -> __m256 {
     acc
 }
 
-/// `erf(x)` per lane: the FreeBSD/musl `erff` algorithm (same coefficients
-/// and intervals) with every branch evaluated and blended; within 1e-6
-/// relative of libm's `erff`.
-#[inline]
-#[target_feature(enable = "avx2,fma")]
+// The FreeBSD/musl `erff` coefficients: `PP/QQ` for |x| < 0.84375 (in x²),
+// `PA/QA` for |x| < 1.25 (in |x| − 1), `RA/SA` for |x| < 1/0.35 and `RB/SB`
+// up to 6 (in 1/x²); `ERX` is erf(1) rounded.
 #[allow(clippy::excessive_precision)] // libm's own decimal literals
-pub(crate) fn erf_ps(x: __m256) -> __m256 {
-    const PP: [f32; 5] = [
+mod erf_coef {
+    pub(super) const PP: [f32; 5] = [
         1.2837916613e-01,
         -3.2504209876e-01,
         -2.8481749818e-02,
         -5.7702702470e-03,
         -2.3763017452e-05,
     ];
-    const QQ: [f32; 6] = [
+    pub(super) const QQ: [f32; 6] = [
         1.0,
         3.9791721106e-01,
         6.5022252500e-02,
@@ -101,7 +99,7 @@ pub(crate) fn erf_ps(x: __m256) -> __m256 {
         1.3249473704e-04,
         -3.9602282413e-06,
     ];
-    const PA: [f32; 7] = [
+    pub(super) const PA: [f32; 7] = [
         -2.3621185683e-03,
         4.1485610604e-01,
         -3.7220788002e-01,
@@ -110,7 +108,7 @@ pub(crate) fn erf_ps(x: __m256) -> __m256 {
         3.5478305072e-02,
         -2.1663755178e-03,
     ];
-    const QA: [f32; 7] = [
+    pub(super) const QA: [f32; 7] = [
         1.0,
         1.0642088205e-01,
         5.4039794207e-01,
@@ -119,7 +117,7 @@ pub(crate) fn erf_ps(x: __m256) -> __m256 {
         1.3637083583e-02,
         1.1984500103e-02,
     ];
-    const RA: [f32; 8] = [
+    pub(super) const RA: [f32; 8] = [
         -9.8649440333e-03,
         -6.9385856390e-01,
         -1.0558626175e+01,
@@ -129,7 +127,7 @@ pub(crate) fn erf_ps(x: __m256) -> __m256 {
         -8.1287437439e+01,
         -9.8143291473e+00,
     ];
-    const SA: [f32; 9] = [
+    pub(super) const SA: [f32; 9] = [
         1.0,
         1.9651271820e+01,
         1.3765776062e+02,
@@ -140,7 +138,7 @@ pub(crate) fn erf_ps(x: __m256) -> __m256 {
         6.5702495575e+00,
         -6.0424413532e-02,
     ];
-    const RB: [f32; 7] = [
+    pub(super) const RB: [f32; 7] = [
         -9.8649431020e-03,
         -7.9928326607e-01,
         -1.7757955551e+01,
@@ -149,7 +147,7 @@ pub(crate) fn erf_ps(x: __m256) -> __m256 {
         -1.0250950928e+03,
         -4.8351919556e+02,
     ];
-    const SB: [f32; 8] = [
+    pub(super) const SB: [f32; 8] = [
         1.0,
         3.0338060379e+01,
         3.2579251099e+02,
@@ -159,7 +157,16 @@ pub(crate) fn erf_ps(x: __m256) -> __m256 {
         4.7452853394e+02,
         -2.2440952301e+01,
     ];
-    const ERX: f32 = 8.4506291151e-01;
+    pub(super) const ERX: f32 = 8.4506291151e-01;
+}
+use erf_coef::*;
+
+/// `erf(x)` per lane: the FreeBSD/musl `erff` algorithm (same coefficients
+/// and intervals) with every branch evaluated and blended; within 1e-6
+/// relative of libm's `erff`.
+#[inline]
+#[target_feature(enable = "avx2,fma")]
+pub(crate) fn erf_ps_blend(x: __m256) -> __m256 {
     let sign_mask = _mm256_set1_ps(-0.0);
     let ax = _mm256_andnot_ps(sign_mask, x);
     let sign = _mm256_and_ps(sign_mask, x);
@@ -205,11 +212,174 @@ pub(crate) fn erf_ps(x: __m256) -> __m256 {
     _mm256_blendv_ps(out, x, _mm256_cmp_ps::<_CMP_UNORD_Q>(x, x))
 }
 
-/// Exact GELU `0.5·x·(1 + erf(x/√2))` per lane.
+/// Range tables of the fused `erf`: row `k` holds coefficient `k` of the
+/// four ranges' polynomials, lanes `[|x| < 0.84375, < 1.25, < 1/0.35, ≥]`
+/// (the rest zero), shorter polynomials padded with zero leading terms.
+struct ErfTables {
+    /// Numerators `PP, PA, RA, RB`, coefficient `k` in row `k`.
+    num: [[f32; 8]; 8],
+    /// Denominators `QQ, QA, SA, SB`.
+    den: [[f32; 8]; 9],
+}
+
+/// Row `k` of four coefficient lists, zero past a list's end.
+const fn erf_rows<const R: usize>(lists: [&[f32]; 4]) -> [[f32; 8]; R] {
+    let mut out = [[0.0f32; 8]; R];
+    let mut r = 0;
+    while r < 4 {
+        let mut k = 0;
+        while k < lists[r].len() {
+            out[k][r] = lists[r][k];
+            k += 1;
+        }
+        r += 1;
+    }
+    out
+}
+
+static ERF_TABLES: ErfTables = ErfTables {
+    num: erf_rows::<8>([&PP, &PA, &RA, &RB]),
+    den: erf_rows::<9>([&QQ, &QA, &SA, &SB]),
+};
+
+/// `c[0] + t·(c[1] + …)` with lane `i`'s coefficients taken from range
+/// `idx[i]` of `rows` (Horner from the highest row, as [`poly`]: a zero
+/// leading term leaves the accumulator +0 until the range's own first
+/// coefficient, so each lane gets [`poly`]'s exact result for its range),
+/// for `N` vectors at once: their Horner chains are interleaved step by
+/// step, so that one vector's FMA latency hides behind the others'.
+#[inline]
+#[target_feature(enable = "avx2,fma")]
+fn poly_ranged<const N: usize>(
+    t: &[__m256; N],
+    idx: &[__m256i; N],
+    rows: &[[f32; 8]],
+) -> [__m256; N] {
+    let row = |k: usize| {
+        // SAFETY: each row holds 8 floats.
+        unsafe { _mm256_loadu_ps(rows[k].as_ptr()) }
+    };
+    let last = row(rows.len() - 1);
+    let mut acc: [__m256; N] = core::array::from_fn(|i| _mm256_permutevar8x32_ps(last, idx[i]));
+    for k in (0..rows.len() - 1).rev() {
+        let r = row(k);
+        for i in 0..N {
+            acc[i] = _mm256_fmadd_ps(acc[i], t[i], _mm256_permutevar8x32_ps(r, idx[i]));
+        }
+    }
+    acc
+}
+
+/// [`erf_ps_blend`], bit for bit, on `N` vectors at once, with one rational
+/// function per lane instead of four: each lane's range picks its
+/// polynomials' coefficients (a lane permute), so the 8 polynomials and 4
+/// divisions of the blended form become 2 polynomials and 1 division, and
+/// the tail's `1/x²` division and two exponentials run only when a lane is
+/// in `1.25 ≤ |x| < 6`. The `N` vectors' dependency chains (≈ 150 cycles
+/// of latency each with the tail) are interleaved.
+#[inline]
+#[target_feature(enable = "avx2,fma")]
+pub(crate) fn erf_ps_fused<const N: usize>(x: [__m256; N]) -> [__m256; N] {
+    let sign_mask = _mm256_set1_ps(-0.0);
+    let one = _mm256_set1_ps(1.0);
+    let ax: [__m256; N] = core::array::from_fn(|i| _mm256_andnot_ps(sign_mask, x[i]));
+    let lt = |v: &[__m256; N], b: f32| -> [__m256; N] {
+        core::array::from_fn(|i| _mm256_cmp_ps::<_CMP_LT_OQ>(v[i], _mm256_set1_ps(b)))
+    };
+    let is_small = lt(&ax, 0.84375);
+    let is_mid = lt(&ax, 1.25);
+    let is_near = lt(&ax, 1.0 / 0.35);
+    let below_six = lt(&ax, 6.0);
+    let mut tail_bits = 0;
+    for i in 0..N {
+        tail_bits |= _mm256_movemask_ps(_mm256_andnot_ps(is_mid[i], below_six[i]));
+    }
+    let any_tail = tail_bits != 0;
+    // range 3 − (small) − (mid) − (near): each true compare is −1
+    let idx: [__m256i; N] = core::array::from_fn(|i| {
+        _mm256_add_epi32(
+            _mm256_set1_epi32(3),
+            _mm256_add_epi32(
+                _mm256_castps_si256(is_small[i]),
+                _mm256_add_epi32(
+                    _mm256_castps_si256(is_mid[i]),
+                    _mm256_castps_si256(is_near[i]),
+                ),
+            ),
+        )
+    });
+    let t: [__m256; N] = core::array::from_fn(|i| {
+        let z = _mm256_mul_ps(x[i], x[i]);
+        let s1 = _mm256_sub_ps(ax[i], one);
+        // 1/x² only where a tail lane needs it (other lanes are overwritten)
+        let s_tail = if any_tail {
+            _mm256_div_ps(one, _mm256_mul_ps(ax[i], ax[i]))
+        } else {
+            s1
+        };
+        _mm256_blendv_ps(_mm256_blendv_ps(s_tail, s1, is_mid[i]), z, is_small[i])
+    });
+    let num = poly_ranged(&t, &idx, &ERF_TABLES.num);
+    let den = poly_ranged(&t, &idx, &ERF_TABLES.den);
+    // a loop rather than `from_fn`: a closure this large is not inlined
+    let mut out = x;
+    for i in 0..N {
+        let q = _mm256_div_ps(num[i], den[i]);
+        // |x| < 0.84375: x + x·P/Q
+        let small = _mm256_fmadd_ps(x[i], q, x[i]);
+        // 0.84375 ≤ |x| < 1.25: erx + P/Q
+        let mid = _mm256_add_ps(_mm256_set1_ps(ERX), q);
+        // 1.25 ≤ |x| < 6: 1 − exp(−z²−0.5625)·exp((z−x)(z+x) + R/S)/x
+        let far = if any_tail {
+            let zt = _mm256_castsi256_ps(_mm256_and_si256(
+                _mm256_castps_si256(ax[i]),
+                _mm256_set1_epi32(0xffff_e000_u32 as i32),
+            ));
+            let e1 = exp_ps(_mm256_fnmadd_ps(zt, zt, _mm256_set1_ps(-0.5625)));
+            let e2 = exp_ps(_mm256_fmadd_ps(
+                _mm256_sub_ps(zt, ax[i]),
+                _mm256_add_ps(zt, ax[i]),
+                q,
+            ));
+            _mm256_sub_ps(one, _mm256_div_ps(_mm256_mul_ps(e1, e2), ax[i]))
+        } else {
+            one
+        };
+        let mut y = _mm256_blendv_ps(far, mid, is_mid[i]);
+        y = _mm256_blendv_ps(
+            y,
+            one,
+            _mm256_cmp_ps::<_CMP_GE_OQ>(ax[i], _mm256_set1_ps(6.0)),
+        );
+        y = _mm256_or_ps(y, _mm256_and_ps(sign_mask, x[i]));
+        let v = _mm256_blendv_ps(y, small, is_small[i]);
+        // NaN in → NaN out
+        out[i] = _mm256_blendv_ps(v, x[i], _mm256_cmp_ps::<_CMP_UNORD_Q>(x[i], x[i]));
+    }
+    out
+}
+
+/// Exact GELU `0.5·x·(1 + erf(x/√2))` on `N` vectors with
+/// [`erf_ps_fused`].
+#[inline]
+#[target_feature(enable = "avx2,fma")]
+fn gelu_ps_fused<const N: usize>(x: [__m256; N]) -> [__m256; N] {
+    let e = erf_ps_fused::<N>(core::array::from_fn(|i| {
+        _mm256_mul_ps(x[i], _mm256_set1_ps(core::f32::consts::FRAC_1_SQRT_2))
+    }));
+    core::array::from_fn(|i| {
+        _mm256_mul_ps(
+            _mm256_mul_ps(_mm256_set1_ps(0.5), x[i]),
+            _mm256_add_ps(_mm256_set1_ps(1.0), e[i]),
+        )
+    })
+}
+
+/// Exact GELU `0.5·x·(1 + erf(x/√2))` per lane, with [`erf_ps_blend`].
 #[inline]
 #[target_feature(enable = "avx2,fma")]
 pub(crate) fn gelu_ps(x: __m256) -> __m256 {
-    let e = erf_ps(_mm256_mul_ps(
+    let e = erf_ps_blend(_mm256_mul_ps(
         x,
         _mm256_set1_ps(core::f32::consts::FRAC_1_SQRT_2),
     ));
@@ -219,9 +389,53 @@ pub(crate) fn gelu_ps(x: __m256) -> __m256 {
     )
 }
 
-/// GELU in place over a slice.
+/// GELU in place over a slice, with [`erf_ps_fused`] or (`fused` false)
+/// [`erf_ps_blend`].
 #[target_feature(enable = "avx2,fma")]
-pub(crate) fn gelu(x: &mut [f32]) {
+pub(crate) fn gelu(x: &mut [f32], fused: bool) {
+    if !fused {
+        return gelu_blended(x);
+    }
+    let mut pairs = x.chunks_exact_mut(16);
+    for c in &mut pairs {
+        // SAFETY: c holds exactly 16 floats.
+        unsafe {
+            let y = gelu_ps_fused([
+                _mm256_loadu_ps(c.as_ptr()),
+                _mm256_loadu_ps(c.as_ptr().add(8)),
+            ]);
+            _mm256_storeu_ps(c.as_mut_ptr(), y[0]);
+            _mm256_storeu_ps(c.as_mut_ptr().add(8), y[1]);
+        }
+    }
+    let mut chunks = pairs.into_remainder().chunks_exact_mut(8);
+    for c in &mut chunks {
+        // SAFETY: c holds exactly 8 floats.
+        unsafe {
+            _mm256_storeu_ps(
+                c.as_mut_ptr(),
+                gelu_ps_fused([_mm256_loadu_ps(c.as_ptr())])[0],
+            )
+        };
+    }
+    let rest = chunks.into_remainder();
+    if !rest.is_empty() {
+        let mut buf = [0.0f32; 8];
+        buf[..rest.len()].copy_from_slice(rest);
+        // SAFETY: buf holds 8 floats.
+        unsafe {
+            _mm256_storeu_ps(
+                buf.as_mut_ptr(),
+                gelu_ps_fused([_mm256_loadu_ps(buf.as_ptr())])[0],
+            )
+        };
+        rest.copy_from_slice(&buf[..rest.len()]);
+    }
+}
+
+/// [`gelu`] with [`erf_ps_blend`] (`TRACKON_NO_OPT=erf_fused`).
+#[target_feature(enable = "avx2,fma")]
+fn gelu_blended(x: &mut [f32]) {
     let mut chunks = x.chunks_exact_mut(8);
     for c in &mut chunks {
         // SAFETY: c holds exactly 8 floats.
