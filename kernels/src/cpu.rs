@@ -175,19 +175,31 @@ unsafe fn fma_chains_512(iters: u64) -> f32 {
     _mm512_reduce_add_ps(s)
 }
 
-/// [`opt_enabled`]`("erf_fused")`, read once and cached in an atomic: it is
-/// asked on every GELU call (one per GEMM tile row), where scanning the
-/// environment string each time would cost more than the GELU.
-pub fn erf_fused() -> bool {
-    static FUSED: AtomicU8 = AtomicU8::new(UNKNOWN);
-    match FUSED.load(Ordering::Relaxed) {
+/// [`opt_enabled`]`(name)`, read once into `cell` (`UNKNOWN` until then):
+/// for switches asked on every call of a small kernel, where scanning the
+/// environment string each time would cost more than the work.
+fn cached_opt(cell: &AtomicU8, name: &str) -> bool {
+    match cell.load(Ordering::Relaxed) {
         UNKNOWN => {
-            let on = opt_enabled("erf_fused");
-            FUSED.store(if on { 1 } else { 2 }, Ordering::Relaxed);
+            let on = opt_enabled(name);
+            cell.store(if on { 1 } else { 2 }, Ordering::Relaxed);
             on
         }
         v => v == 1,
     }
+}
+
+/// [`opt_enabled`]`("erf_fused")`, cached: asked on every GELU call (one
+/// per GEMM tile row).
+pub fn erf_fused() -> bool {
+    static FUSED: AtomicU8 = AtomicU8::new(UNKNOWN);
+    cached_opt(&FUSED, "erf_fused")
+}
+
+/// [`opt_enabled`]`("gemm_shared_b")`, cached: asked on every threaded GEMM.
+pub fn gemm_shared_b() -> bool {
+    static SHARED: AtomicU8 = AtomicU8::new(UNKNOWN);
+    cached_opt(&SHARED, "gemm_shared_b")
 }
 
 /// Whether the optimisation `name` is on: all are, unless the environment
@@ -200,7 +212,8 @@ pub fn erf_fused() -> bool {
 /// row by row within each channel), `transpose_tiled`
 /// ([`crate::layout::transpose`]'s tiles), `gn_par` (GroupNorm's groups
 /// on all threads), `erf_fused` (GELU's one-rational `erf`, see
-/// [`erf_fused`]), and the model's
+/// [`erf_fused`]), `gemm_shared_b` (row bands of a threaded GEMM share one
+/// packed B, see [`gemm_shared_b`]), and the model's
 /// (`trackon_model::layers::parallel`).
 pub fn opt_enabled(name: &str) -> bool {
     #[cfg(feature = "std")]

@@ -348,6 +348,11 @@ fn split_run<K: MicroKernel>(
         let hi = (units * (idx + 1) / t * unit).min(len);
         (lo, hi)
     };
+    if !by_cols && k > 0 && crate::cpu::gemm_shared_b() {
+        // SAFETY: forwarded contract (C addressed, exclusively ours, no
+        // self-overlap when t > 1).
+        return unsafe { rows_shared_b(kern, alpha, a, b, beta, c, m, n, epi, t, &band) };
+    }
     let per = (0..t)
         .map(|idx| {
             let (lo, hi) = band(idx);
@@ -396,6 +401,85 @@ fn split_run<K: MicroKernel>(
         }
     };
     crate::par::run_chunks_mut(t, &mut scratch, per, &job);
+}
+
+/// [`split_run`]'s row bands with one packed B for all of them (each band
+/// packing all of B itself costs `t` times the packing): the threads first
+/// pack a share of B's panels each into one pooled buffer, then each runs
+/// its band of rows against the whole of it. Bit-identical to the bands
+/// packing B themselves (the same packed values, the same loops);
+/// `TRACKON_NO_OPT=gemm_shared_b` turns it off.
+///
+/// # Safety
+/// As [`gemm_cptr`] with `threads == t > 1`; `band(i)` gives disjoint row
+/// ranges covering `0..m`.
+#[allow(clippy::too_many_arguments)]
+unsafe fn rows_shared_b<K: MicroKernel>(
+    kern: &K,
+    alpha: f32,
+    a: &MatRef<'_>,
+    b: &MatRef<'_>,
+    beta: f32,
+    c: CPtr,
+    m: usize,
+    n: usize,
+    epi: &Epilogue<'_>,
+    t: usize,
+    band: &(dyn Fn(usize) -> (usize, usize) + Sync),
+) {
+    let k = a.cols;
+    let blen = blocked::shared_b_len::<K>(n, k);
+    let alen = blocked::shared_b_a_len::<K>(m, n, k).max(1);
+    // one buffer: the shared B, then each band's A-packing scratch
+    let mut scratch = Buf::<f32>::scratch(blen + alen * t);
+    let (bbuf, apacks) = scratch.split_at_mut(blen);
+    let boff = ((bbuf.as_ptr() as usize).wrapping_neg() & 63) / 4;
+    let bshared = &mut bbuf[boff..boff + blen - 16];
+    let dst = CPtr {
+        ptr: bshared.as_mut_ptr(),
+        rs: 0,
+        cs: 0,
+    };
+    let pack = |part: usize| {
+        // (`dst.offset(0)` captures the whole CPtr, which is Sync, rather
+        // than its raw pointer field.)
+        // SAFETY: dst is 64-byte aligned and spans shared_b_len − 16 floats;
+        // parts write disjoint panels.
+        unsafe { blocked::pack_b_part(kern, b, n, dst.offset(0).ptr, part, t) };
+    };
+    crate::par::run_indexed(t, &pack);
+    let bshared: &[f32] = bshared;
+    let job = |idx: usize, apack: &mut [f32]| {
+        let (lo, hi) = band(idx);
+        if lo >= hi {
+            return;
+        }
+        let asub = MatRef {
+            data: &a.data[lo * a.rs..],
+            rows: hi - lo,
+            cols: a.cols,
+            rs: a.rs,
+            cs: a.cs,
+        };
+        let cs = c.offset(lo * c.rs);
+        // SAFETY: rows [lo, hi) of C, disjoint between bands; bshared holds
+        // all of B packed (the pack phase above has finished).
+        unsafe {
+            blocked::gemm_seq_shared_b(
+                kern,
+                alpha,
+                &asub,
+                bshared,
+                beta,
+                cs,
+                hi - lo,
+                n,
+                epi,
+                apack,
+            )
+        };
+    };
+    crate::par::run_chunks_mut(t, apacks, alen, &job);
 }
 
 /// The same contract as [`gemm`], computed by faer's

@@ -893,3 +893,57 @@ mod rel_err_tests {
         rel_err(&[1.0], &[1.0, 2.0]);
     }
 }
+
+#[test]
+fn threaded_row_bands_are_bit_identical_to_one_thread() {
+    // Row bands (m > n) share one packed B (`gemm_shared_b`); their results
+    // must be those of the sequential product bit for bit: bands start at
+    // whole register tiles, so every element sees the same depth blocks and
+    // the same tile kind. Shapes: n off the panel width, several depth
+    // blocks (k > 256), several column blocks (k · n > 2^20), and the
+    // linear layer with its epilogue.
+    for (m, k, n) in [
+        (405, 256, 256),
+        (997, 300, 33),
+        (1300, 1024, 1100),
+        (64, 7, 5),
+        (4032, 384, 384),
+    ] {
+        let a = rand_vec(m * k, (m + k) as u64);
+        let b = rand_vec(k * n, (k + n) as u64);
+        let bias = rand_vec(n, 3);
+        for beta in [0.0f32, 0.5] {
+            let c0 = rand_vec(m * n, 11);
+            let mut seq = c0.clone();
+            let mut par = c0.clone();
+            gemm(
+                1.25,
+                MatRef::row_major(&a, m, k),
+                MatRef::row_major(&b, k, n),
+                beta,
+                MatMut::row_major(&mut seq, m, n),
+                Par::Seq,
+            );
+            gemm(
+                1.25,
+                MatRef::row_major(&a, m, k),
+                MatRef::row_major(&b, k, n),
+                beta,
+                MatMut::row_major(&mut par, m, n),
+                Par::Rayon(2),
+            );
+            assert!(same_bits_f32(&seq, &par), "gemm {m}x{k}x{n} beta {beta}");
+        }
+        for act in [Act::None, Act::Gelu] {
+            let mut seq = vec![0.0f32; m * n];
+            let mut par = vec![0.0f32; m * n];
+            linear(&a, m, k, &b, n, Some(&bias), act, &mut seq, Par::Seq);
+            linear(&a, m, k, &b, n, Some(&bias), act, &mut par, Par::Rayon(2));
+            assert!(same_bits_f32(&seq, &par), "linear {m}x{k}x{n} {act:?}");
+        }
+    }
+}
+
+fn same_bits_f32(a: &[f32], b: &[f32]) -> bool {
+    a.len() == b.len() && a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits())
+}

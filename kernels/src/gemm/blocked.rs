@@ -367,7 +367,7 @@ pub(crate) unsafe fn gemm_seq<K: MicroKernel>(
         }
         return;
     }
-    let (kc_max, mc_max, nc_max) = blocks::<K>(m, n, k);
+    let (kc_max, _, nc_max) = blocks::<K>(m, n, k);
     // Packing scratch, contents stale: pack_a / pack_b write every element
     // the micro-kernel then reads. The packed B block starts 64-byte (cache
     // line) aligned, so that no 512-bit load of B straddles two lines: 16
@@ -398,40 +398,175 @@ pub(crate) unsafe fn gemm_seq<K: MicroKernel>(
                 &mut bpack[pc * ncp..(pc + kc) * ncp],
             );
         }
-        for ic in (0..m).step_by(mc_max) {
-            let mc = (m - ic).min(mc_max);
-            for pc in (0..k).step_by(kc_max) {
-                let kc = (k - pc).min(kc_max);
-                if !K::A_PANEL_OUTER {
-                    pack_a(kern, a, ic, mc, pc, kc, apack);
-                }
-                let blk = Block {
-                    ic,
-                    mc,
-                    jc,
-                    nc,
-                    kc,
-                    first: pc == 0,
-                    last: pc + kc == k,
-                };
-                // SAFETY: forwarded contract; the packed B block (and the
-                // A block, unless block_tiles packs A panel by panel) was
-                // written above.
-                unsafe {
-                    block_tiles(
-                        kern,
-                        &blk,
-                        a,
-                        pc,
-                        apack,
-                        &bpack[pc * ncp..],
-                        alpha,
-                        beta,
-                        c,
-                        epi,
-                    )
-                };
+        // SAFETY: forwarded contract; bpack holds this column block packed.
+        unsafe { column_block(kern, alpha, a, bpack, beta, c, m, n, jc, epi, apack) };
+    }
+}
+
+/// Floats of the B that [`pack_b_part`] packs for every thread of a
+/// row-banded product at once (all of `k × n`, in whole panels), plus 16 to
+/// align it.
+pub(crate) fn shared_b_len<K: MicroKernel>(n: usize, k: usize) -> usize {
+    k * n.div_ceil(K::NR) * K::NR + 16
+}
+
+/// Floats of A-packing scratch one band of [`gemm_seq_shared_b`] needs.
+pub(crate) fn shared_b_a_len<K: MicroKernel>(m: usize, n: usize, k: usize) -> usize {
+    if m == 0 || n == 0 || k == 0 {
+        return 0;
+    }
+    let (kc_max, _, _) = blocks::<K>(m, n, k);
+    a_rows::<K>() * kc_max
+}
+
+/// Part `part` of `parts` of packing all of B (`k × n`) for a product whose
+/// row bands share it: column block `jc` (of [`gemm_seq`]'s width) at
+/// `dst + jc·k`, laid out exactly as [`gemm_seq`] packs that block; this
+/// part packs panels `[P·part/parts, P·(part+1)/parts)` of the `P` panels of
+/// every block and depth block.
+///
+/// # Safety
+/// `dst` must be 64-byte aligned and address [`shared_b_len`]` − 16`
+/// floats, with no other access to this part's panels while it runs
+/// (distinct parts write disjoint floats).
+pub(crate) unsafe fn pack_b_part<K: MicroKernel>(
+    kern: &K,
+    b: &MatRef<'_>,
+    n: usize,
+    dst: *mut f32,
+    part: usize,
+    parts: usize,
+) {
+    let k = b.rows;
+    let nr = K::NR;
+    if n == 0 || k == 0 {
+        return;
+    }
+    let (kc_max, _, nc_max) = blocks::<K>(1, n, k);
+    let panels = n.div_ceil(nr);
+    let (g0, g1) = (panels * part / parts, panels * (part + 1) / parts);
+    for jc in (0..n).step_by(nc_max) {
+        let nc = (n - jc).min(nc_max);
+        let ncp = nc.div_ceil(nr) * nr;
+        let first = jc / nr;
+        let (lo, hi) = (g0.max(first), g1.min(first + ncp / nr));
+        if lo >= hi {
+            continue;
+        }
+        let cols = (hi * nr).min(n) - lo * nr;
+        for pc in (0..k).step_by(kc_max) {
+            let kc = (k - pc).min(kc_max);
+            let off = jc * k + pc * ncp + (lo - first) * nr * kc;
+            // SAFETY: panels [lo, hi) of block (jc, pc) are this part's
+            // alone and lie inside the buffer (the caller's contract).
+            let d = unsafe { core::slice::from_raw_parts_mut(dst.add(off), (hi - lo) * nr * kc) };
+            pack_b(kern, b, pc, kc, lo * nr, cols, d);
+        }
+    }
+}
+
+/// [`gemm_seq`] on rows `m` of C with all of B already packed by
+/// [`pack_b_part`] into `bshared` (64-byte aligned, [`shared_b_len`]` − 16`
+/// floats); `apack` holds [`shared_b_a_len`] floats of any value.
+///
+/// # Safety
+/// As [`gemm_seq`]; `bshared` was packed for this `b` (`k × n`).
+#[allow(clippy::too_many_arguments)]
+pub(crate) unsafe fn gemm_seq_shared_b<K: MicroKernel>(
+    kern: &K,
+    alpha: f32,
+    a: &MatRef<'_>,
+    bshared: &[f32],
+    beta: f32,
+    c: CPtr,
+    m: usize,
+    n: usize,
+    epi: &Epilogue<'_>,
+    apack: &mut [f32],
+) {
+    let k = a.cols;
+    if m == 0 || n == 0 || k == 0 {
+        return;
+    }
+    let (_, _, nc_max) = blocks::<K>(m, n, k);
+    for jc in (0..n).step_by(nc_max) {
+        // SAFETY: forwarded contract; block jc of bshared starts at jc·k.
+        unsafe {
+            column_block(
+                kern,
+                alpha,
+                a,
+                &bshared[jc * k..],
+                beta,
+                c,
+                m,
+                n,
+                jc,
+                epi,
+                apack,
+            )
+        };
+    }
+}
+
+/// Every row block and depth block of column block `jc` (of width
+/// `min(n − jc, nc_max)`) of C, from its packed B `bpack` (depth block `pc`
+/// at `pc·ncp`, 64-byte aligned): the inner loops of [`gemm_seq`].
+///
+/// # Safety
+/// As [`gemm_seq`].
+#[allow(clippy::too_many_arguments)]
+unsafe fn column_block<K: MicroKernel>(
+    kern: &K,
+    alpha: f32,
+    a: &MatRef<'_>,
+    bpack: &[f32],
+    beta: f32,
+    c: CPtr,
+    m: usize,
+    n: usize,
+    jc: usize,
+    epi: &Epilogue<'_>,
+    apack: &mut [f32],
+) {
+    let k = a.cols;
+    let nr = K::NR;
+    let (kc_max, mc_max, nc_max) = blocks::<K>(m, n, k);
+    let nc = (n - jc).min(nc_max);
+    let ncp = nc.div_ceil(nr) * nr;
+    for ic in (0..m).step_by(mc_max) {
+        let mc = (m - ic).min(mc_max);
+        for pc in (0..k).step_by(kc_max) {
+            let kc = (k - pc).min(kc_max);
+            if !K::A_PANEL_OUTER {
+                pack_a(kern, a, ic, mc, pc, kc, apack);
             }
+            let blk = Block {
+                ic,
+                mc,
+                jc,
+                nc,
+                kc,
+                first: pc == 0,
+                last: pc + kc == k,
+            };
+            // SAFETY: forwarded contract; the packed B block (and the
+            // A block, unless block_tiles packs A panel by panel) was
+            // written.
+            unsafe {
+                block_tiles(
+                    kern,
+                    &blk,
+                    a,
+                    pc,
+                    apack,
+                    &bpack[pc * ncp..],
+                    alpha,
+                    beta,
+                    c,
+                    epi,
+                )
+            };
         }
     }
 }
