@@ -41,6 +41,17 @@ pub struct MatRef<'a> {
 }
 
 impl<'a> MatRef<'a> {
+    /// Rows `[lo, hi)` of this view.
+    fn rows_range(&self, lo: usize, hi: usize) -> MatRef<'a> {
+        MatRef {
+            data: &self.data[lo * self.rs..],
+            rows: hi - lo,
+            cols: self.cols,
+            rs: self.rs,
+            cs: self.cs,
+        }
+    }
+
     /// A contiguous row-major `(rows, cols)` view.
     pub fn row_major(data: &'a [f32], rows: usize, cols: usize) -> Self {
         Self {
@@ -388,13 +399,7 @@ fn split_run<K: MicroKernel>(
             // overlap itself (checked), so no other job touches them.
             unsafe { blocked::gemm_seq(kern, alpha, a, &bs, beta, cs, m, hi - lo, &e, scratch) };
         } else {
-            let asub = MatRef {
-                data: &a.data[lo * a.rs..],
-                rows: hi - lo,
-                cols: a.cols,
-                rs: a.rs,
-                cs: a.cs,
-            };
+            let asub = a.rows_range(lo, hi);
             let cs = c.offset(lo * c.rs);
             // SAFETY: rows [lo, hi) of C; disjoint as above.
             unsafe { blocked::gemm_seq(kern, alpha, &asub, b, beta, cs, hi - lo, n, epi, scratch) };
@@ -433,7 +438,7 @@ unsafe fn rows_shared_b<K: MicroKernel>(
     // one buffer: the shared B, then each band's A-packing scratch
     let mut scratch = Buf::<f32>::scratch(blen + alen * t);
     let (bbuf, apacks) = scratch.split_at_mut(blen);
-    let boff = ((bbuf.as_ptr() as usize).wrapping_neg() & 63) / 4;
+    let boff = blocked::to_line(bbuf);
     let bshared = &mut bbuf[boff..boff + blen - 16];
     let dst = CPtr {
         ptr: bshared.as_mut_ptr(),
@@ -454,13 +459,7 @@ unsafe fn rows_shared_b<K: MicroKernel>(
         if lo >= hi {
             return;
         }
-        let asub = MatRef {
-            data: &a.data[lo * a.rs..],
-            rows: hi - lo,
-            cols: a.cols,
-            rs: a.rs,
-            cs: a.cs,
-        };
+        let asub = a.rows_range(lo, hi);
         let cs = c.offset(lo * c.rs);
         // SAFETY: rows [lo, hi) of C, disjoint between bands; bshared holds
         // all of B packed (the pack phase above has finished).
@@ -647,7 +646,7 @@ pub fn avx512_tile_probe(kc: usize, reps: usize) -> Option<f32> {
         let a = vec![0.5f32; 12 * kc];
         // 16 spare floats: the panel starts on a cache line, as in the driver.
         let b = vec![0.25f32; 32 * kc + 16];
-        let boff = ((b.as_ptr() as usize).wrapping_neg() & 63) / 4;
+        let boff = blocked::to_line(&b);
         let mut c = vec![0.0f32; 12 * 32];
         for _ in 0..reps {
             // SAFETY: AVX-512F was detected; `a` holds 12·kc floats, `b`

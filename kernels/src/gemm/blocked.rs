@@ -378,7 +378,7 @@ pub(crate) unsafe fn gemm_seq<K: MicroKernel>(
         "gemm: scratch too short"
     );
     let (bbuf, apack) = scratch.split_at_mut(blen + 16);
-    let boff = ((bbuf.as_ptr() as usize).wrapping_neg() & 63) / 4;
+    let boff = to_line(bbuf);
     let bpack = &mut bbuf[boff..boff + blen];
 
     for jc in (0..n).step_by(nc_max) {
@@ -401,6 +401,12 @@ pub(crate) unsafe fn gemm_seq<K: MicroKernel>(
         // SAFETY: forwarded contract; bpack holds this column block packed.
         unsafe { column_block(kern, alpha, a, bpack, beta, c, m, n, jc, epi, apack) };
     }
+}
+
+/// Floats from the start of `buf` to its first 64-byte (cache line)
+/// aligned element (0–15).
+pub(crate) fn to_line(buf: &[f32]) -> usize {
+    ((buf.as_ptr() as usize).wrapping_neg() & 63) / 4
 }
 
 /// Floats of the B that [`pack_b_part`] packs for every thread of a
