@@ -434,7 +434,7 @@ unsafe fn rows_shared_b<K: MicroKernel>(
 ) {
     let k = a.cols;
     let blen = blocked::shared_b_len::<K>(n, k);
-    let alen = blocked::shared_b_a_len::<K>(m, n, k).max(1);
+    let alen = blocked::a_pack_len::<K>(m, n, k).max(1);
     // one buffer: the shared B, then each band's A-packing scratch
     let mut scratch = Buf::<f32>::scratch(blen + alen * t);
     let (bbuf, apacks) = scratch.split_at_mut(blen);

@@ -3,7 +3,7 @@
 
 mod common;
 
-use common::rand_vec;
+use common::{rand_vec, same_bits};
 use trackon_kernels::Par;
 use trackon_kernels::norm::group_norm_chw;
 use trackon_kernels::resize::resize_nearest;
@@ -54,12 +54,7 @@ fn group_norm_on_threads_is_bit_identical() {
     for par in [Par::Rayon(2), Par::Rayon(3)] {
         let mut got = x.clone();
         group_norm_chw(&mut got, c, 32, &gamma, &beta, 1e-5, par);
-        assert!(
-            got.iter()
-                .zip(&want)
-                .all(|(a, b)| a.to_bits() == b.to_bits()),
-            "{par:?}"
-        );
+        assert!(same_bits(&got, &want), "{par:?}");
     }
 }
 

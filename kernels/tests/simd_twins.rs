@@ -6,7 +6,7 @@
 
 mod common;
 
-use common::{rand_vec, rel_err};
+use common::{rand_vec, rel_err, same_bits};
 use trackon_kernels::Par;
 use trackon_kernels::activation::{
     gelu, gelu_erf_form, gelu_slice_scalar, relu, relu_scalar, silu_mul, silu_mul_scalar,
@@ -932,18 +932,14 @@ fn threaded_row_bands_are_bit_identical_to_one_thread() {
                 MatMut::row_major(&mut par, m, n),
                 Par::Rayon(2),
             );
-            assert!(same_bits_f32(&seq, &par), "gemm {m}x{k}x{n} beta {beta}");
+            assert!(same_bits(&seq, &par), "gemm {m}x{k}x{n} beta {beta}");
         }
         for act in [Act::None, Act::Gelu] {
             let mut seq = vec![0.0f32; m * n];
             let mut par = vec![0.0f32; m * n];
             linear(&a, m, k, &b, n, Some(&bias), act, &mut seq, Par::Seq);
             linear(&a, m, k, &b, n, Some(&bias), act, &mut par, Par::Rayon(2));
-            assert!(same_bits_f32(&seq, &par), "linear {m}x{k}x{n} {act:?}");
+            assert!(same_bits(&seq, &par), "linear {m}x{k}x{n} {act:?}");
         }
     }
-}
-
-fn same_bits_f32(a: &[f32], b: &[f32]) -> bool {
-    a.len() == b.len() && a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits())
 }

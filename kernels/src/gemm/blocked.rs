@@ -302,8 +302,8 @@ pub(crate) fn scratch_len<K: MicroKernel>(m: usize, n: usize, k: usize) -> usize
     if m == 0 || n == 0 || k == 0 {
         return 0;
     }
-    let (kc_max, _, nc_max) = blocks::<K>(m, n, k);
-    k * nc_max + 16 + a_rows::<K>() * kc_max
+    let (_, _, nc_max) = blocks::<K>(m, n, k);
+    k * nc_max + 16 + a_pack_len::<K>(m, n, k)
 }
 
 /// Rows of packed A [`gemm_seq`] holds at once: one panel when the kernel
@@ -416,8 +416,9 @@ pub(crate) fn shared_b_len<K: MicroKernel>(n: usize, k: usize) -> usize {
     k * n.div_ceil(K::NR) * K::NR + 16
 }
 
-/// Floats of A-packing scratch one band of [`gemm_seq_shared_b`] needs.
-pub(crate) fn shared_b_a_len<K: MicroKernel>(m: usize, n: usize, k: usize) -> usize {
+/// Floats of A-packing scratch an `m × n × k` product needs (the tail of
+/// [`scratch_len`]; all of a band's scratch in [`gemm_seq_shared_b`]).
+pub(crate) fn a_pack_len<K: MicroKernel>(m: usize, n: usize, k: usize) -> usize {
     if m == 0 || n == 0 || k == 0 {
         return 0;
     }
@@ -448,6 +449,7 @@ pub(crate) unsafe fn pack_b_part<K: MicroKernel>(
     if n == 0 || k == 0 {
         return;
     }
+    // (the depth and column blocks do not depend on the row count)
     let (kc_max, _, nc_max) = blocks::<K>(1, n, k);
     let panels = n.div_ceil(nr);
     let (g0, g1) = (panels * part / parts, panels * (part + 1) / parts);
@@ -473,7 +475,7 @@ pub(crate) unsafe fn pack_b_part<K: MicroKernel>(
 
 /// [`gemm_seq`] on rows `m` of C with all of B already packed by
 /// [`pack_b_part`] into `bshared` (64-byte aligned, [`shared_b_len`]` − 16`
-/// floats); `apack` holds [`shared_b_a_len`] floats of any value.
+/// floats); `apack` holds [`a_pack_len`] floats of any value.
 ///
 /// # Safety
 /// As [`gemm_seq`]; `bshared` was packed for this `b` (`k × n`).

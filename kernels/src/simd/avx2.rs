@@ -393,60 +393,36 @@ pub(crate) fn gelu_ps(x: __m256) -> __m256 {
 /// [`erf_ps_blend`].
 #[target_feature(enable = "avx2,fma")]
 pub(crate) fn gelu(x: &mut [f32], fused: bool) {
-    if !fused {
-        return gelu_blended(x);
-    }
-    let mut pairs = x.chunks_exact_mut(16);
-    for c in &mut pairs {
-        // SAFETY: c holds exactly 16 floats.
-        unsafe {
-            let y = gelu_ps_fused([
-                _mm256_loadu_ps(c.as_ptr()),
-                _mm256_loadu_ps(c.as_ptr().add(8)),
-            ]);
-            _mm256_storeu_ps(c.as_mut_ptr(), y[0]);
-            _mm256_storeu_ps(c.as_mut_ptr().add(8), y[1]);
-        }
-    }
-    let mut chunks = pairs.into_remainder().chunks_exact_mut(8);
-    for c in &mut chunks {
-        // SAFETY: c holds exactly 8 floats.
-        unsafe {
-            _mm256_storeu_ps(
-                c.as_mut_ptr(),
-                gelu_ps_fused([_mm256_loadu_ps(c.as_ptr())])[0],
-            )
-        };
-    }
-    let rest = chunks.into_remainder();
-    if !rest.is_empty() {
-        let mut buf = [0.0f32; 8];
-        buf[..rest.len()].copy_from_slice(rest);
-        // SAFETY: buf holds 8 floats.
-        unsafe {
-            _mm256_storeu_ps(
-                buf.as_mut_ptr(),
-                gelu_ps_fused([_mm256_loadu_ps(buf.as_ptr())])[0],
-            )
-        };
-        rest.copy_from_slice(&buf[..rest.len()]);
+    if fused {
+        map_vectors::<2>(x, |v| gelu_ps_fused(v));
+    } else {
+        map_vectors::<1>(x, |v| [gelu_ps(v[0])]);
     }
 }
 
-/// [`gelu`] with [`erf_ps_blend`] (`TRACKON_NO_OPT=erf_fused`).
+/// `x ← f(x)` in place, `N` vectors (`8·N` floats, `N ≤ 4`) per call of
+/// `f`, the tail zero-padded to a whole call (each lane's result depends on
+/// its own input only).
+#[inline]
 #[target_feature(enable = "avx2,fma")]
-fn gelu_blended(x: &mut [f32]) {
-    let mut chunks = x.chunks_exact_mut(8);
-    for c in &mut chunks {
-        // SAFETY: c holds exactly 8 floats.
-        unsafe { _mm256_storeu_ps(c.as_mut_ptr(), gelu_ps(_mm256_loadu_ps(c.as_ptr()))) };
+fn map_vectors<const N: usize>(x: &mut [f32], f: impl Fn([__m256; N]) -> [__m256; N]) {
+    const { assert!(N >= 1 && N <= 4) };
+    // SAFETY (both uses): `p` addresses 8·N floats.
+    let apply = |p: *mut f32| unsafe {
+        let y = f(core::array::from_fn(|i| _mm256_loadu_ps(p.add(8 * i))));
+        for (i, v) in y.iter().enumerate() {
+            _mm256_storeu_ps(p.add(8 * i), *v);
+        }
+    };
+    let mut blocks = x.chunks_exact_mut(8 * N);
+    for c in &mut blocks {
+        apply(c.as_mut_ptr());
     }
-    let rest = chunks.into_remainder();
+    let rest = blocks.into_remainder();
     if !rest.is_empty() {
-        let mut buf = [0.0f32; 8];
+        let mut buf = [0.0f32; 32];
         buf[..rest.len()].copy_from_slice(rest);
-        // SAFETY: buf holds 8 floats.
-        unsafe { _mm256_storeu_ps(buf.as_mut_ptr(), gelu_ps(_mm256_loadu_ps(buf.as_ptr()))) };
+        apply(buf.as_mut_ptr());
         rest.copy_from_slice(&buf[..rest.len()]);
     }
 }

@@ -39,6 +39,11 @@ pub fn rel_err(got: &[f32], want: &[f32]) -> f32 {
     d / maxmag
 }
 
+/// Whether `a` and `b` hold the same values bit for bit (same length).
+pub fn same_bits(a: &[f32], b: &[f32]) -> bool {
+    a.len() == b.len() && a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits())
+}
+
 /// `(c, h, w)` → `(h, w, c)`.
 pub fn chw_to_hwc(x: &[f32], c: usize, h: usize, w: usize) -> Vec<f32> {
     let mut o = vec![0.0; c * h * w];
