@@ -74,6 +74,83 @@ pub fn resize_bilinear(
     }
 }
 
+/// `out (c, ho, wo) += weight · up`, `up` being [`resize_bilinear`]`(x (c,
+/// h, w))`: bit for bit `resize_bilinear` into a map followed by
+/// `*o += weight * v`, without the map. Separable: every source row an
+/// output row needs is interpolated along x once (`(1 − lx)·r[x0] +
+/// lx·r[x1]`, the two inner terms of `resize_bilinear`'s formula) and kept
+/// while output rows use it; each output row then blends its two rows,
+/// `(1 − ly)·h0 + ly·h1`, in one contiguous (vectorised) pass. The same
+/// operations on the same values, so the same bits; on an upsample by `f`
+/// a source row serves `f` output rows, and the four gathers and ten
+/// operations per output value become about three.
+///
+/// # Panics
+/// If the slices are short.
+#[allow(clippy::too_many_arguments)]
+pub fn add_resize_bilinear_scaled(
+    x: &[f32],
+    c: usize,
+    h: usize,
+    w: usize,
+    ho: usize,
+    wo: usize,
+    align_corners: bool,
+    weight: f32,
+    out: &mut [f32],
+) {
+    assert!(
+        x.len() >= c * h * w && out.len() >= c * ho * wo,
+        "add_resize_bilinear_scaled: shapes"
+    );
+    if c == 0 || ho == 0 || wo == 0 {
+        return;
+    }
+    let taps = |inp: usize, outp: usize, d: usize| bilinear_taps(align_corners, inp, outp, d);
+    // (wo) source columns and weight of every output column
+    let col = |xo: usize| taps(w, wo, xo);
+    let x0s = crate::scratch::Buf::collect(wo, (0..wo).map(|xo| col(xo).0));
+    let x1s = crate::scratch::Buf::collect(wo, (0..wo).map(|xo| col(xo).1));
+    let lxs = crate::scratch::Buf::collect(wo, (0..wo).map(|xo| col(xo).2));
+    // (2, wo) two x-interpolated source rows; `held[s]` is the source row
+    // in slot s
+    let mut hr = crate::scratch::Buf::<f32>::for_overwrite(2 * wo);
+    for ch in 0..c {
+        let m = &x[ch * h * w..(ch + 1) * h * w];
+        let o = &mut out[ch * ho * wo..(ch + 1) * ho * wo];
+        let mut held = [usize::MAX; 2];
+        for (yo, orow) in o.chunks_exact_mut(wo).enumerate() {
+            let (y0, y1, ly) = taps(h, ho, yo);
+            let mut slot = [0usize; 2];
+            for (k, y) in [y0, y1].into_iter().enumerate() {
+                slot[k] = match held.iter().position(|&hy| hy == y) {
+                    Some(s) => s,
+                    None => {
+                        // keep the slot the other row of this pair is in
+                        let s = match k {
+                            0 => usize::from(held[0] == y1),
+                            _ => 1 - slot[0],
+                        };
+                        let r = &m[y * w..(y + 1) * w];
+                        let hv = &mut hr[s * wo..(s + 1) * wo];
+                        let cols = x0s.iter().zip(x1s.iter()).zip(lxs.iter());
+                        for (v, ((&x0, &x1), &lx)) in hv.iter_mut().zip(cols) {
+                            *v = (1.0 - lx) * r[x0] + lx * r[x1];
+                        }
+                        held[s] = y;
+                        s
+                    }
+                };
+            }
+            let (h0, h1) = (&hr[slot[0] * wo..][..wo], &hr[slot[1] * wo..][..wo]);
+            let gy = 1.0 - ly;
+            for ((ov, &a), &b) in orow.iter_mut().zip(h0).zip(h1) {
+                *ov += weight * (gy * a + ly * b);
+            }
+        }
+    }
+}
+
 /// [`resize_bilinear`]'s earlier loop order (`TRACKON_NO_OPT=resize_rows`):
 /// pixel by pixel with the channels innermost, one source coordinate pair
 /// per pixel (every channel's read strides a whole plane). The same
@@ -271,6 +348,44 @@ mod tests {
                     same_bits(&got, &want),
                     "{c}x{h}x{w} -> {ho}x{wo}, align_corners {ac}"
                 );
+            }
+        }
+    }
+
+    /// The fused bilinear add equals `resize_bilinear` then
+    /// `+= weight · v`, bit for bit (up by 2, 4 and 8 as the correlation
+    /// levels, uneven factors, down, one row or column, both corner modes).
+    #[test]
+    fn add_resize_bilinear_scaled_matches_resize_then_add() {
+        for (c, h, w, ho, wo) in [
+            (3, 24, 32, 48, 64),
+            (2, 12, 16, 48, 64),
+            (2, 6, 8, 48, 64),
+            (3, 5, 7, 11, 13),
+            (2, 9, 6, 4, 3),
+            (1, 1, 1, 2, 300),
+            (2, 1, 5, 3, 9),
+            (2, 7, 1, 9, 3),
+        ] {
+            let x = probe(c * h * w);
+            let base: Vec<f32> = (0..c * ho * wo)
+                .map(|i| ((i * 104729) % 877) as f32 / 31.0 - 13.0)
+                .collect();
+            for ac in [false, true] {
+                for weight in [1.0f32, 0.37, -2.5] {
+                    let mut up = vec![f32::NAN; c * ho * wo];
+                    resize_bilinear(&x, c, h, w, ho, wo, ac, &mut up);
+                    let mut want = base.clone();
+                    for (o, v) in want.iter_mut().zip(&up) {
+                        *o += weight * v;
+                    }
+                    let mut got = base.clone();
+                    add_resize_bilinear_scaled(&x, c, h, w, ho, wo, ac, weight, &mut got);
+                    assert!(
+                        same_bits(&got, &want),
+                        "{c}x{h}x{w} -> {ho}x{wo}, align_corners {ac}, weight {weight}"
+                    );
+                }
             }
         }
     }

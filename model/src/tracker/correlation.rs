@@ -7,13 +7,13 @@
 //! (`align_corners=False`); a 1x1 convolution without bias (one learned
 //! weight per level) sums them into `(N, P)`.
 
-use crate::layers::parallel::{chunk_size, for_each_rows_mut};
+use crate::layers::parallel::{chunk_size, for_each_rows_mut, opt_enabled};
 use crate::tracker::levels::{HeadDims, Pyramid};
 use crate::weights::{WeightError, Weights};
 use trackon_kernels::Par;
 use trackon_kernels::gemm::{Act, linear};
 use trackon_kernels::norm::l2_normalize_rows;
-use trackon_kernels::resize::resize_bilinear;
+use trackon_kernels::resize::{add_resize_bilinear_scaled, resize_bilinear};
 use trackon_kernels::scratch::Buf;
 use trackon_kernels::select::{argmax, topk_desc};
 
@@ -240,7 +240,9 @@ impl Correlation {
         // (c, D) unit queries
         let mut qn = Buf::from_slice(q);
         l2_normalize_rows(&mut qn, d, NORM_EPS);
-        let mut up = Buf::<f32>::zeros(c * p);
+        // (c, h, w) upsampled level, only with `TRACKON_NO_OPT=corr_resize`
+        let fused = opt_enabled("corr_resize");
+        let mut up = Buf::<f32>::zeros(if fused { 0 } else { c * p });
         let mut cl = Buf::<f32>::with_capacity(c * p);
         out.fill(0.0);
         for (l, lv) in target.pyramid.levels.iter().enumerate() {
@@ -263,6 +265,11 @@ impl Correlation {
             let wl = self.weight[l];
             let src: &[f32] = if lv.h == h && lv.w == w {
                 &cl
+            } else if fused {
+                // out += wl · upsampled level, without the upsampled map
+                // (the same bits as the two steps below)
+                add_resize_bilinear_scaled(&cl, c, lv.h, lv.w, h, w, false, wl, out);
+                continue;
             } else {
                 // (c, H', W') upsampled
                 resize_bilinear(&cl, c, lv.h, lv.w, h, w, false, &mut up);
