@@ -4,6 +4,7 @@
 pub mod deform_block;
 pub mod flops;
 pub mod linear;
+pub mod memory_attention;
 pub mod mha;
 pub mod msda;
 pub mod norm;

@@ -16,8 +16,9 @@
 //! Then `q = projection1(q)`.
 
 use crate::layers::linear::Linear;
+use crate::layers::memory_attention::{MemorySeqs, memory_layer};
 use crate::layers::mha::MhaBlock;
-use crate::layers::parallel::{chunk_size, for_each_rows_mut2, opt_enabled};
+use crate::layers::parallel::{chunk_size, opt_enabled};
 use crate::weights::{WeightError, Weights};
 use trackon_kernels::Par;
 use trackon_kernels::scratch::Buf;
@@ -377,7 +378,14 @@ impl QueryDecoder {
         // Memory blocks run per chunk of active queries, chunks in parallel
         // (each sequence is independent): the working set stays
         // `O(chunk·(Kc+1)·4D)` whatever the number of queries.
-        let chunk = chunk_size(par, u, 2, MEMORY_CHUNK);
+        let seqs = MemorySeqs {
+            time: &time.rows,
+            mask: &mask,
+            rows: Some(&active),
+            slots: kc,
+            dim: d,
+            chunk: chunk_size(par, u, 2, MEMORY_CHUNK),
+        };
         // (n, D) running queries
         let mut q = Buf::from_slice(&q_init_t[..n * d]);
         for layer in 0..layers {
@@ -389,49 +397,14 @@ impl QueryDecoder {
             // The last layer's transformed memory is never read: only the
             // current token runs through the block (as the only query).
             let last = layer + 1 == layers && opt_enabled("last_layer");
-            let block = &self.memory_to_query[layer];
             // (u, D) the active queries' new current tokens
-            let mut q_act = Buf::<f32>::zeros(u * d);
-            let qr = &q;
-            for_each_rows_mut2(
-                par,
+            let q_act = memory_layer(
+                &self.memory_to_query[layer],
+                &seqs,
                 &mut memory[..u * kc * d],
-                kc * d,
-                &mut q_act,
-                d,
-                chunk,
-                |a0, mem, q_out, inner| {
-                    let c = q_out.len() / d;
-                    // (c, Kc + 1, D) values [mem…, q] and q/k sides + γc
-                    let mut seq = Buf::with_capacity(c * s * d);
-                    for (a, &i) in active[a0..a0 + c].iter().enumerate() {
-                        seq.extend_from_slice(&mem[a * kc * d..(a + 1) * kc * d]);
-                        seq.extend_from_slice(&qr[i * d..(i + 1) * d]);
-                    }
-                    let mut qk = seq.clone();
-                    for row in qk.chunks_exact_mut(s * d) {
-                        for (x, g) in row.iter_mut().zip(&time.rows) {
-                            *x += g;
-                        }
-                    }
-                    let cm = &mask[a0 * s..(a0 + c) * s];
-                    if last {
-                        // (c, D) the current tokens (+ γc[Kc]) as queries
-                        let qlast = Buf::collect(
-                            c * d,
-                            qk.chunks_exact(s * d)
-                                .flat_map(|r| r[kc * d..].iter().copied()),
-                        );
-                        let out = block.forward(&qlast, &qk, &seq, c, 1, s, Some(cm), inner);
-                        q_out.copy_from_slice(&out);
-                    } else {
-                        let out = block.forward(&qk, &qk, &seq, c, s, s, Some(cm), inner);
-                        for (j, o) in out.chunks_exact(s * d).enumerate() {
-                            mem[j * kc * d..(j + 1) * kc * d].copy_from_slice(&o[..kc * d]);
-                            q_out[j * d..(j + 1) * d].copy_from_slice(&o[kc * d..]);
-                        }
-                    }
-                },
+                &q,
+                last,
+                par,
             );
             for (a, &i) in active.iter().enumerate() {
                 q[i * d..(i + 1) * d].copy_from_slice(&q_act[a * d..(a + 1) * d]);

@@ -9,10 +9,13 @@ use super::backbone::Levels;
 use super::config::TrackOn2Config;
 use crate::engine::{Stage, Stopwatch};
 use crate::layers::linear::Linear;
+use crate::layers::memory_attention::{MemorySeqs, memory_layer};
 use crate::layers::mha::MhaBlock;
+use crate::layers::parallel::{chunk_size, opt_enabled};
 use crate::tracker::correlation::{CorrTarget, Correlation};
 use crate::tracker::levels::{HeadDims, Pyramid};
 use crate::tracker::offset_head::OffsetHead;
+use crate::tracker::query_decoder::MEMORY_CHUNK;
 use crate::tracker::rerank::{Rerank, RerankLayout};
 use crate::weights::{WeightError, Weights};
 use trackon_kernels::Par;
@@ -193,16 +196,24 @@ impl Head2 {
         assert_eq!(q_init.len(), n * d, "decode: q_init shape");
         assert_eq!(memory.len(), n * m * d, "decode: memory shape");
         assert_eq!(mask.len(), n * m, "decode: mask shape");
-        // (n, M_i + 1, D) [memory, q] and its (n, M_i + 1) mask; the memory
-        // rows are copied here, the q rows at the top of every layer, before
-        // any read
-        let mut qkv = Buf::<f32>::for_overwrite(n * (m + 1) * d);
-        let mut full_mask = Vec::with_capacity(n * (m + 1));
+        // (n, M_i, D) working copy of the memory, which each layer but the
+        // last transforms; (n, M_i + 1) the mask of [memory, q]
+        let mut work = Buf::from_slice(memory);
+        let mut full_mask = Buf::with_capacity(n * (m + 1));
         for i in 0..n {
-            qkv[i * (m + 1) * d..][..m * d].copy_from_slice(&memory[i * m * d..][..m * d]);
             full_mask.extend_from_slice(&mask[i * m..(i + 1) * m]);
             full_mask.push(false);
         }
+        // The sequences run per chunk of queries, as v1's memory blocks
+        // (`layers::memory_attention`).
+        let seqs = MemorySeqs {
+            time: &self.t_embedding,
+            mask: &full_mask,
+            rows: None,
+            slots: m,
+            dim: d,
+            chunk: chunk_size(par, n, 2, MEMORY_CHUNK),
+        };
         let mut q = Buf::from_slice(q_init);
         let layers = self
             .feature_attention
@@ -214,36 +225,12 @@ impl Head2 {
         {
             q = feature_attention.forward(&q, &f.f_fused, &f.f_fused, 1, n, p, None, par);
             q = query_attention.forward(&q, &q, &q, 1, n, n, None, par);
-            for r in 0..n {
-                qkv[(r * (m + 1) + m) * d..][..d].copy_from_slice(&q[r * d..(r + 1) * d]);
-            }
-            // (n·(M_i + 1), D) q and k inputs with the temporal embedding
-            let mut qk = qkv.clone();
-            for row in qk.chunks_exact_mut((m + 1) * d) {
-                for (a, b) in row.iter_mut().zip(&self.t_embedding) {
-                    *a += b;
-                }
-            }
-            if layer + 1 == n_layers && crate::layers::parallel::opt_enabled("last_layer") {
-                // The last layer's memory rows are never read (the reference
-                // keeps only the query row, `model/trackon.py` track_frame):
-                // only the query rows (+ their temporal embedding) run through
-                // the block, as the only queries of their sequences; every
-                // kept output takes the same operations as in the full block
-                // (`TRACKON_NO_OPT=last_layer`: all M_i + 1 rows).
-                // (n, D) the query rows of qk
-                let qlast = Buf::collect(
-                    n * d,
-                    qk.chunks_exact((m + 1) * d)
-                        .flat_map(|r| r[m * d..].iter().copied()),
-                );
-                q = memory_attention.forward(&qlast, &qk, &qkv, n, 1, m + 1, Some(&full_mask), par);
-                break;
-            }
-            qkv = memory_attention.forward(&qk, &qk, &qkv, n, m + 1, m + 1, Some(&full_mask), par);
-            for r in 0..n {
-                q[r * d..(r + 1) * d].copy_from_slice(&qkv[(r * (m + 1) + m) * d..][..d]);
-            }
+            // The last layer's memory rows are never read (the reference
+            // keeps only the query row, `model/trackon.py` track_frame):
+            // only the query rows run through the block
+            // (`TRACKON_NO_OPT=last_layer`: all M_i + 1 rows).
+            let last = layer + 1 == n_layers && opt_enabled("last_layer");
+            q = memory_layer(memory_attention, &seqs, &mut work, &q, last, par);
         }
         self.projection1.apply(&q, n, par)
     }
