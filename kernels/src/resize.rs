@@ -322,6 +322,14 @@ mod tests {
             .collect()
     }
 
+    /// `n` deterministic values in about [−13, 15.3) for an accumulator to
+    /// start from.
+    fn start_values(n: usize) -> Vec<f32> {
+        (0..n)
+            .map(|i| ((i * 104729) % 877) as f32 / 31.0 - 13.0)
+            .collect()
+    }
+
     /// Whether `a` and `b` hold the same bits.
     fn same_bits(a: &[f32], b: &[f32]) -> bool {
         a.len() == b.len() && a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits())
@@ -368,9 +376,7 @@ mod tests {
             (2, 7, 1, 9, 3),
         ] {
             let x = probe(c * h * w);
-            let base: Vec<f32> = (0..c * ho * wo)
-                .map(|i| ((i * 104729) % 877) as f32 / 31.0 - 13.0)
-                .collect();
+            let base = start_values(c * ho * wo);
             for ac in [false, true] {
                 for weight in [1.0f32, 0.37, -2.5] {
                     let mut up = vec![f32::NAN; c * ho * wo];
@@ -401,9 +407,7 @@ mod tests {
             (1, 2, 3000, 3, 5000),
         ] {
             let x = probe(c * h * w);
-            let base: Vec<f32> = (0..c * ho * wo)
-                .map(|i| ((i * 104729) % 877) as f32 / 31.0 - 13.0)
-                .collect();
+            let base = start_values(c * ho * wo);
             let mut up = vec![f32::NAN; c * ho * wo];
             resize_nearest(&x, c, h, w, ho, wo, &mut up);
             let want: Vec<f32> = base.iter().zip(&up).map(|(a, b)| a + b).collect();
