@@ -107,11 +107,17 @@ pub fn add_resize_bilinear_scaled(
         return;
     }
     let taps = |inp: usize, outp: usize, d: usize| bilinear_taps(align_corners, inp, outp, d);
-    // (wo) source columns and weight of every output column
-    let col = |xo: usize| taps(w, wo, xo);
-    let x0s = crate::scratch::Buf::collect(wo, (0..wo).map(|xo| col(xo).0));
-    let x1s = crate::scratch::Buf::collect(wo, (0..wo).map(|xo| col(xo).1));
-    let lxs = crate::scratch::Buf::collect(wo, (0..wo).map(|xo| col(xo).2));
+    // (wo) source columns and weight of every output column, each column's
+    // taps computed once
+    let mut x0s = crate::scratch::Buf::<usize>::with_capacity(wo);
+    let mut x1s = crate::scratch::Buf::<usize>::with_capacity(wo);
+    let mut lxs = crate::scratch::Buf::<f32>::with_capacity(wo);
+    for xo in 0..wo {
+        let (x0, x1, lx) = taps(w, wo, xo);
+        x0s.push(x0);
+        x1s.push(x1);
+        lxs.push(lx);
+    }
     // (2, wo) two x-interpolated source rows; `held[s]` is the source row
     // in slot s
     let mut hr = crate::scratch::Buf::<f32>::for_overwrite(2 * wo);

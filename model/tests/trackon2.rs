@@ -354,7 +354,7 @@ fn decoder_rerank_and_head() {
         let q1 = m.head.decode(
             f.g(&format!("f{t}.q_init")),
             n,
-            f.g(&format!("f{t}.memory_in")),
+            Buf::from_slice(f.g(&format!("f{t}.memory_in"))),
             &mask,
             &feats,
             Par::Seq,

@@ -43,13 +43,8 @@ pub struct MemorySeqs<'a> {
 
 impl MemorySeqs<'_> {
     /// Number of sequences `u`.
-    pub fn len(&self) -> usize {
+    fn len(&self) -> usize {
         self.mask.len() / (self.slots + 1)
-    }
-
-    /// Whether there is no sequence.
-    pub fn is_empty(&self) -> bool {
-        self.len() == 0
     }
 
     /// The query row of sequence `a`.

@@ -176,6 +176,8 @@ impl Head2 {
 
     /// The query decoder: `q_init (n, D)`, `memory (n, M_i, D)` and its
     /// `mask (n, M_i)` (`true` = empty) → `(n, D)` after `projection1`.
+    /// `memory` is taken by value: it is the working copy that each layer
+    /// but the last transforms.
     ///
     /// Per layer: attention to `f_fused`, to the other queries (unmasked),
     /// then to `[memory, q] + t_embedding` (q and k; the values without it)
@@ -185,7 +187,7 @@ impl Head2 {
         &self,
         q_init: &[f32],
         n: usize,
-        memory: &[f32],
+        mut memory: Buf<f32>,
         mask: &[bool],
         f: &FrameFeatures,
         par: Par,
@@ -196,9 +198,7 @@ impl Head2 {
         assert_eq!(q_init.len(), n * d, "decode: q_init shape");
         assert_eq!(memory.len(), n * m * d, "decode: memory shape");
         assert_eq!(mask.len(), n * m, "decode: mask shape");
-        // (n, M_i, D) working copy of the memory, which each layer but the
-        // last transforms; (n, M_i + 1) the mask of [memory, q]
-        let mut work = Buf::from_slice(memory);
+        // (n, M_i + 1) the mask of [memory, q]
         let mut full_mask = Buf::with_capacity(n * (m + 1));
         for i in 0..n {
             full_mask.extend_from_slice(&mask[i * m..(i + 1) * m]);
@@ -230,7 +230,7 @@ impl Head2 {
             // only the query rows run through the block
             // (`TRACKON_NO_OPT=last_layer`: all M_i + 1 rows).
             let last = layer + 1 == n_layers && opt_enabled("last_layer");
-            q = memory_layer(memory_attention, &seqs, &mut work, &q, last, par);
+            q = memory_layer(memory_attention, &seqs, &mut memory, &q, last, par);
         }
         self.projection1.apply(&q, n, par)
     }

@@ -186,7 +186,10 @@ impl Tracker2 {
                 &mut occ,
             );
         }
-        let q1 = model.head.decode(&self.q_init, n, &mem, &mask, &f, par);
+        // the decoder transforms its memory in place: a recorded frame keeps
+        // a copy of what went in
+        let memory_in = self.record.then(|| Buf::from_slice(&mem));
+        let q1 = model.head.decode(&self.q_init, n, mem, &mask, &f, par);
         sw.lap(Stage::QueryDecoder);
         let out = model.head.predict_timed(q1, n, &f, par, &mut sw);
         let flags = Buf::filled(n, false);
@@ -210,10 +213,10 @@ impl Tracker2 {
                 });
             }
         }
-        if self.record {
+        if let Some(memory_in) = memory_in {
             self.last = Some(FrameRecord {
                 q_init: Buf::from_slice(&self.q_init),
-                memory_in: mem,
+                memory_in,
                 mask_in: mask,
                 out,
                 points: raw,
