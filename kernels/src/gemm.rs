@@ -23,6 +23,7 @@ use crate::Par;
 use crate::scratch::Buf;
 use blocked::MicroKernel;
 pub(crate) use blocked::{CPtr, Epilogue};
+pub use prepacked::{PackedWeight, linear_prepacked};
 
 /// A read-only strided matrix view: element `(i, j)` is
 /// `data[i * rs + j * cs]`.
@@ -258,6 +259,9 @@ macro_rules! with_kernel {
     };
 }
 
+// (after the macro, which it uses)
+mod prepacked;
+
 /// `C = alpha·A·B + beta·C` (then the epilogue) on `threads` bands, into a
 /// raw destination: the body of [`gemm_epilogue`], for callers that own
 /// disjoint parts of one buffer from several threads (the banded
@@ -453,7 +457,43 @@ unsafe fn rows_shared_b<K: MicroKernel>(
         unsafe { blocked::pack_b_part(kern, b, n, dst.offset(0).ptr, part, t) };
     };
     crate::par::run_indexed(t, &pack);
-    let bshared: &[f32] = bshared;
+    let packed = blocked::PackedCols {
+        data: bshared,
+        n,
+        j0: 0,
+    };
+    // SAFETY: forwarded contract; bshared holds all of B packed (the pack
+    // phase above has finished).
+    unsafe {
+        row_bands(
+            kern, alpha, a, packed, beta, c, n, epi, t, band, apacks, alen,
+        )
+    };
+}
+
+/// Runs the `t` row bands `band(0..t)` of C, each sequentially against the
+/// already packed B `b` ([`blocked::gemm_seq_packed`]), band `i` packing
+/// its A into `apacks[i·alen..]`, fanned out with
+/// [`crate::par::run_chunks_mut`].
+///
+/// # Safety
+/// As [`gemm_cptr`] with `threads > 1`; `band(i)` gives disjoint row ranges
+/// covering `0..m`; `b` was packed for `kern`.
+#[allow(clippy::too_many_arguments)]
+unsafe fn row_bands<K: MicroKernel>(
+    kern: &K,
+    alpha: f32,
+    a: &MatRef<'_>,
+    b: blocked::PackedCols<'_>,
+    beta: f32,
+    c: CPtr,
+    n: usize,
+    epi: &Epilogue<'_>,
+    t: usize,
+    band: &(dyn Fn(usize) -> (usize, usize) + Sync),
+    apacks: &mut [f32],
+    alen: usize,
+) {
     let job = |idx: usize, apack: &mut [f32]| {
         let (lo, hi) = band(idx);
         if lo >= hi {
@@ -461,24 +501,12 @@ unsafe fn rows_shared_b<K: MicroKernel>(
         }
         let asub = a.rows_range(lo, hi);
         let cs = c.offset(lo * c.rs);
-        // SAFETY: rows [lo, hi) of C, disjoint between bands; bshared holds
-        // all of B packed (the pack phase above has finished).
+        // SAFETY: rows [lo, hi) of C, disjoint between bands.
         unsafe {
-            blocked::gemm_seq_shared_b(
-                kern,
-                alpha,
-                &asub,
-                bshared,
-                beta,
-                cs,
-                hi - lo,
-                n,
-                epi,
-                apack,
-            )
+            blocked::gemm_seq_packed(kern, alpha, &asub, b, beta, cs, hi - lo, n, epi, apack)
         };
     };
-    crate::par::run_chunks_mut(t, apacks, alen, &job);
+    crate::par::run_chunks_mut(t, &mut apacks[..t * alen], alen, &job);
 }
 
 /// The same contract as [`gemm`], computed by faer's

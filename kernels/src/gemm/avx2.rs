@@ -9,6 +9,7 @@ pub(crate) struct Avx2Kernel;
 
 impl MicroKernel for Avx2Kernel {
     const MR: usize = 6;
+    const NAME: &'static str = "avx2";
     const NR: usize = 16;
     #[inline]
     unsafe fn run(

@@ -22,6 +22,7 @@ const NR: usize = 32;
 
 impl MicroKernel for Avx512Kernel {
     const MR: usize = MR;
+    const NAME: &'static str = "avx512";
     const NR: usize = NR;
     // A depth of 256 keeps k = 256 products in one pass over C (measured
     // 30 % faster at 19845×256×1024 than 2 × 128); the A panel (12 KiB)

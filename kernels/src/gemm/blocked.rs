@@ -41,6 +41,10 @@ pub(crate) trait MicroKernel: Sync {
     const MR: usize;
     /// Tile columns.
     const NR: usize;
+    /// Which tile this is (`"avx512"`, `"avx2"`, `"portable"`): weights
+    /// packed for one tile ([`crate::gemm::PackedWeight`]) are only read by
+    /// the same tile.
+    const NAME: &'static str;
     /// Runs the kernel.
     ///
     /// # Safety
@@ -276,7 +280,7 @@ const C_BLOCK: usize = 1 << 17;
 /// Block sizes of an `m × n × k` product with micro-kernel `K`:
 /// `(kc_max, mc_max, nc_max)`, balanced (k = 384 runs as 2 × 192 rather
 /// than 256 + 128).
-fn blocks<K: MicroKernel>(m: usize, n: usize, k: usize) -> (usize, usize, usize) {
+pub(crate) fn blocks<K: MicroKernel>(m: usize, n: usize, k: usize) -> (usize, usize, usize) {
     let (mr, nr) = (K::MR, K::NR);
     let kc_max = k.div_ceil(k.div_ceil(K::KC));
     let nc_cap = (B_BLOCK / k.max(1)).clamp(nr, NC) / nr * nr;
@@ -399,7 +403,7 @@ pub(crate) unsafe fn gemm_seq<K: MicroKernel>(
             );
         }
         // SAFETY: forwarded contract; bpack holds this column block packed.
-        unsafe { column_block(kern, alpha, a, bpack, beta, c, m, n, jc, epi, apack) };
+        unsafe { column_block(kern, alpha, a, bpack, ncp, 0, beta, c, m, n, jc, epi, apack) };
     }
 }
 
@@ -473,18 +477,38 @@ pub(crate) unsafe fn pack_b_part<K: MicroKernel>(
     }
 }
 
-/// [`gemm_seq`] on rows `m` of C with all of B already packed by
-/// [`pack_b_part`] into `bshared` (64-byte aligned, [`shared_b_len`]` − 16`
-/// floats); `apack` holds [`a_pack_len`] floats of any value.
+/// All of a `k × n` B packed by [`pack_b_part`] (64-byte aligned,
+/// [`shared_b_len`]` − 16` floats), and which of its columns a product
+/// reads: `[j0, j0 + n')` for the product's width `n'`.
+#[derive(Clone, Copy)]
+pub(crate) struct PackedCols<'a> {
+    /// The packed floats.
+    pub data: &'a [f32],
+    /// Columns packed (`n` of the packed B).
+    pub n: usize,
+    /// First column the product reads.
+    pub j0: usize,
+}
+
+/// [`gemm_seq`] on rows `m` of C with B already packed (`b`, by
+/// [`pack_b_part`]): all of it (`b.j0 == 0`, `n == b.n`), or columns
+/// `[b.j0, b.j0 + n)` of it, which needs the packed B to be one column block
+/// (`b.n` within [`blocks`]' `nc_max`) and `b.j0` on a panel boundary (a
+/// multiple of `NR`): a depth block's panels then lie side by side and the
+/// slice's are a run of them. `apack` holds [`a_pack_len`] floats of any
+/// value. Bit-identical to [`gemm_seq`] packing the same columns itself:
+/// the panels hold the same values (a slice ending inside a panel reads
+/// the columns after it where [`gemm_seq`] would read zeros, into edge
+/// tiles that keep only the slice's columns), and the loops are the same.
 ///
 /// # Safety
-/// As [`gemm_seq`]; `bshared` was packed for this `b` (`k × n`).
+/// As [`gemm_seq`]; `b` was packed for this kernel from a `k × b.n` B.
 #[allow(clippy::too_many_arguments)]
-pub(crate) unsafe fn gemm_seq_shared_b<K: MicroKernel>(
+pub(crate) unsafe fn gemm_seq_packed<K: MicroKernel>(
     kern: &K,
     alpha: f32,
     a: &MatRef<'_>,
-    bshared: &[f32],
+    b: PackedCols<'_>,
     beta: f32,
     c: CPtr,
     m: usize,
@@ -493,33 +517,68 @@ pub(crate) unsafe fn gemm_seq_shared_b<K: MicroKernel>(
     apack: &mut [f32],
 ) {
     let k = a.cols;
+    let nr = K::NR;
     if m == 0 || n == 0 || k == 0 {
         return;
     }
     let (_, _, nc_max) = blocks::<K>(m, n, k);
-    for jc in (0..n).step_by(nc_max) {
-        // SAFETY: forwarded contract; block jc of bshared starts at jc·k.
-        unsafe {
-            column_block(
-                kern,
-                alpha,
-                a,
-                &bshared[jc * k..],
-                beta,
-                c,
-                m,
-                n,
-                jc,
-                epi,
-                apack,
-            )
-        };
+    if b.j0 == 0 && n == b.n {
+        for jc in (0..n).step_by(nc_max) {
+            let ncp = (n - jc).min(nc_max).div_ceil(nr) * nr;
+            // SAFETY: forwarded contract; block jc of the packed B starts at
+            // jc·k, its depth blocks ncp panels wide.
+            unsafe {
+                column_block(
+                    kern,
+                    alpha,
+                    a,
+                    &b.data[jc * k..],
+                    ncp,
+                    0,
+                    beta,
+                    c,
+                    m,
+                    n,
+                    jc,
+                    epi,
+                    apack,
+                )
+            };
+        }
+        return;
     }
+    let (_, _, nc_full) = blocks::<K>(1, b.n, k);
+    assert!(
+        b.n <= nc_full && b.j0.is_multiple_of(nr) && b.j0 + n <= b.n,
+        "gemm: packed column slice"
+    );
+    // The slice is one column block of its own (n ≤ b.n ≤ its nc_max).
+    let ld = b.n.div_ceil(nr) * nr;
+    // SAFETY: forwarded contract; depth block pc of the packed B starts at
+    // pc·ld, and the slice's panels at panel j0/NR of it.
+    unsafe {
+        column_block(
+            kern,
+            alpha,
+            a,
+            b.data,
+            ld,
+            b.j0 / nr,
+            beta,
+            c,
+            m,
+            n,
+            0,
+            epi,
+            apack,
+        )
+    };
 }
 
 /// Every row block and depth block of column block `jc` (of width
 /// `min(n − jc, nc_max)`) of C, from its packed B `bpack` (depth block `pc`
-/// at `pc·ncp`, 64-byte aligned): the inner loops of [`gemm_seq`].
+/// at `pc·ld`, its panels from panel `panel0` on, 64-byte aligned): the
+/// inner loops of [`gemm_seq`].
 ///
 /// # Safety
 /// As [`gemm_seq`].
@@ -529,6 +588,8 @@ unsafe fn column_block<K: MicroKernel>(
     alpha: f32,
     a: &MatRef<'_>,
     bpack: &[f32],
+    ld: usize,
+    panel0: usize,
     beta: f32,
     c: CPtr,
     m: usize,
@@ -541,7 +602,6 @@ unsafe fn column_block<K: MicroKernel>(
     let nr = K::NR;
     let (kc_max, mc_max, nc_max) = blocks::<K>(m, n, k);
     let nc = (n - jc).min(nc_max);
-    let ncp = nc.div_ceil(nr) * nr;
     for ic in (0..m).step_by(mc_max) {
         let mc = (m - ic).min(mc_max);
         for pc in (0..k).step_by(kc_max) {
@@ -568,7 +628,7 @@ unsafe fn column_block<K: MicroKernel>(
                     a,
                     pc,
                     apack,
-                    &bpack[pc * ncp..],
+                    &bpack[pc * ld + panel0 * nr * kc..],
                     alpha,
                     beta,
                     c,
@@ -805,6 +865,7 @@ pub(crate) struct Portable;
 impl MicroKernel for Portable {
     const MR: usize = 4;
     const NR: usize = 8;
+    const NAME: &'static str = "portable";
     unsafe fn run(
         &self,
         kc: usize,

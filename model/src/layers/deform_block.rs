@@ -49,7 +49,7 @@ pub struct DeformBlock {
 impl DeformBlock {
     /// Loads the block under `prefix`.
     pub fn new(w: &Weights, prefix: &str, d: &DeformDims) -> Result<Self, WeightError> {
-        Ok(Self {
+        let mut block = Self {
             mha: Msda::new(
                 w,
                 &format!("{prefix}.mha"),
@@ -62,7 +62,20 @@ impl DeformBlock {
             linear2: Linear::new(w, &format!("{prefix}.linear2"), d.hidden, d.dim)?,
             norm1: LayerNorm::new(w, &format!("{prefix}.norm1"), d.dim, d.eps)?,
             norm2: LayerNorm::new(w, &format!("{prefix}.norm2"), d.dim, d.eps)?,
-        })
+        };
+        // The query-side layers run once per chunk of queries: packed once
+        // here, not per chunk (`value_proj` runs once per frame on the
+        // frame's tokens, where packing is a small share of the product).
+        for l in [
+            &mut block.mha.sampling_offsets,
+            &mut block.mha.attention_weights,
+            &mut block.mha.output_proj,
+            &mut block.linear1,
+            &mut block.linear2,
+        ] {
+            l.prepack();
+        }
+        Ok(block)
     }
 
     /// Embedding width.

@@ -14,7 +14,7 @@ use half::f16;
 use half::slice::HalfFloatSliceExt;
 use std::cell::{Cell, RefCell};
 use trackon_kernels::Par;
-use trackon_kernels::gemm::{Act, linear};
+use trackon_kernels::gemm::{Act, PackedWeight, linear, linear_prepacked};
 use trackon_kernels::scratch::Buf;
 
 /// Storage precision of the weight matrices of linear layers.
@@ -58,6 +58,10 @@ pub enum WeightStore {
     F32(Vec<f32>),
     /// f16, converted per use.
     F16(Vec<f16>),
+    /// f32 packed once for the GEMM's micro-kernel ([`Linear::prepack`]),
+    /// in place of the f32 matrix (which is unpacked per use, exactly, for
+    /// the rare caller that needs the matrix itself).
+    Packed(PackedWeight),
 }
 
 impl WeightStore {
@@ -74,6 +78,7 @@ impl WeightStore {
         match self {
             WeightStore::F32(v) => v.len(),
             WeightStore::F16(v) => v.len(),
+            WeightStore::Packed(p) => p.rows() * p.cols(),
         }
     }
 
@@ -87,32 +92,44 @@ impl WeightStore {
         match self {
             WeightStore::F32(v) => 4 * v.len(),
             WeightStore::F16(v) => 2 * v.len(),
+            WeightStore::Packed(p) => p.bytes(),
         }
     }
 
     /// Calls `f` with elements `[a, b)` as f32 (converted into a reused
-    /// per-thread scratch when stored as f16).
+    /// per-thread scratch when stored as f16 or packed; a packed matrix
+    /// takes whole rows only).
     pub fn with_f32<R>(&self, a: usize, b: usize, f: impl FnOnce(&[f32]) -> R) -> R {
-        match self {
-            WeightStore::F32(v) => f(&v[a..b]),
-            WeightStore::F16(v) => {
-                // Take the buffer out so that a nested use (rayon work
-                // stealing on this thread) gets its own instead of panicking.
-                let mut buf = SCRATCH.with(|s| std::mem::take(&mut *s.borrow_mut()));
-                if buf.len() < b - a {
-                    buf.resize(b - a, 0.0);
-                }
-                v[a..b].convert_to_f32_slice(&mut buf[..b - a]);
-                let r = f(&buf[..b - a]);
-                SCRATCH.with(|s| {
-                    let mut s = s.borrow_mut();
-                    if s.capacity() < buf.capacity() {
-                        *s = buf;
-                    }
-                });
-                r
+        let convert = |buf: &mut [f32]| match self {
+            WeightStore::F16(v) => v[a..b].convert_to_f32_slice(buf),
+            WeightStore::Packed(p) => {
+                let k = p.cols();
+                assert!(
+                    a.is_multiple_of(k) && b.is_multiple_of(k),
+                    "packed weight: whole rows only"
+                );
+                p.unpack_rows(a / k, b / k, buf);
             }
+            WeightStore::F32(_) => unreachable!("used in place"),
+        };
+        if let WeightStore::F32(v) = self {
+            return f(&v[a..b]);
         }
+        // Take the buffer out so that a nested use (rayon work stealing on
+        // this thread) gets its own instead of panicking.
+        let mut buf = SCRATCH.with(|s| std::mem::take(&mut *s.borrow_mut()));
+        if buf.len() < b - a {
+            buf.resize(b - a, 0.0);
+        }
+        convert(&mut buf[..b - a]);
+        let r = f(&buf[..b - a]);
+        SCRATCH.with(|s| {
+            let mut s = s.borrow_mut();
+            if s.capacity() < buf.capacity() {
+                *s = buf;
+            }
+        });
+        r
     }
 }
 
@@ -184,6 +201,20 @@ impl Linear {
         ))
     }
 
+    /// Packs an f32 weight once for the GEMM's micro-kernel, in place of the
+    /// matrix (the same bytes, rounded up to whole panels), so that
+    /// [`Linear::forward_rows`] skips packing it on every call: for the
+    /// layers that run once per chunk of queries. Bit-identical results.
+    /// Does nothing for f16 storage, or under `TRACKON_NO_OPT=prepack`.
+    pub fn prepack(&mut self) {
+        if !crate::layers::parallel::opt_enabled("prepack") {
+            return;
+        }
+        if let WeightStore::F32(w) = &self.weight {
+            self.weight = WeightStore::Packed(PackedWeight::new(w, self.d_out, self.d_in));
+        }
+    }
+
     /// Calls `f` with the whole `(d_out, d_in)` weight as f32.
     pub fn with_weight<R>(&self, f: impl FnOnce(&[f32]) -> R) -> R {
         self.weight.with_f32(0, self.d_in * self.d_out, f)
@@ -206,6 +237,11 @@ impl Linear {
         let n = r1 - r0;
         flops::gemm(m, n, k);
         let bias = self.bias.as_deref().map(|b| &b[r0..r1]);
+        if let WeightStore::Packed(p) = &self.weight
+            && p.covers(r0, r1)
+        {
+            return linear_prepacked(x, m, p, r0, r1, bias, act, y, par);
+        }
         self.weight
             .with_f32(r0 * k, r1 * k, |w| linear(x, m, k, w, n, bias, act, y, par));
     }
@@ -225,5 +261,45 @@ impl Linear {
         let mut y = Buf::<f32>::for_overwrite(m * self.d_out);
         self.forward(x, m, &mut y, par);
         y
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn layer(d_in: usize, d_out: usize) -> Linear {
+        let w = (0..d_in * d_out)
+            .map(|i| ((i * 7919) % 997) as f32 / 997.0 - 0.5)
+            .collect();
+        let b = (0..d_out).map(|i| i as f32 * 0.01 - 0.3).collect();
+        Linear::from_parts(w, Some(b), d_in, d_out)
+    }
+
+    #[test]
+    fn a_prepacked_layer_gives_the_same_bits_and_keeps_its_matrix() {
+        let (d_in, d_out, m) = (64, 192, 37);
+        let plain = layer(d_in, d_out);
+        let mut packed = plain.clone();
+        packed.prepack();
+        if !crate::layers::parallel::opt_enabled("prepack") {
+            return;
+        }
+        assert!(matches!(packed.weight, WeightStore::Packed(_)));
+        plain.with_weight(|w0| packed.with_weight(|w1| assert_eq!(w0, w1)));
+        let x: Vec<f32> = (0..m * d_in).map(|i| (i % 13) as f32 * 0.1 - 0.6).collect();
+        // whole, an in-projection-style slice, and one the packing does not
+        // cover (not on a panel boundary: the unpacked fallback)
+        for (r0, r1) in [(0, d_out), (64, 192), (5, 70)] {
+            let n = r1 - r0;
+            let (mut a, mut b) = (vec![0.0; m * n], vec![f32::NAN; m * n]);
+            plain.forward_rows(&x, m, r0, r1, Act::Relu, &mut a, Par::Seq);
+            packed.forward_rows(&x, m, r0, r1, Act::Relu, &mut b, Par::Rayon(2));
+            assert_eq!(
+                a.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+                b.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+                "rows {r0}..{r1}"
+            );
+        }
     }
 }

@@ -186,13 +186,24 @@ impl MhaBlock {
     /// for width `dim` and `heads` heads.
     pub fn new(w: &Weights, prefix: &str, dim: usize, heads: usize) -> Result<Self, WeightError> {
         let hidden = MHA_BLOCK_FFN_MULT * dim;
-        Ok(Self {
+        let mut block = Self {
             mha: MultiheadAttention::new(w, &format!("{prefix}.mha"), dim, heads)?,
             linear1: Linear::new(w, &format!("{prefix}.linear1"), dim, hidden)?,
             linear2: Linear::new(w, &format!("{prefix}.linear2"), hidden, dim)?,
             norm1: LayerNorm::new(w, &format!("{prefix}.norm1"), dim, MHA_BLOCK_LN_EPS)?,
             norm2: LayerNorm::new(w, &format!("{prefix}.norm2"), dim, MHA_BLOCK_LN_EPS)?,
-        })
+        };
+        // Every MHA_Block runs once per chunk of queries (memory attention,
+        // re-rank): its weights are packed once here, not per chunk.
+        for l in [
+            &mut block.mha.in_proj,
+            &mut block.mha.out_proj,
+            &mut block.linear1,
+            &mut block.linear2,
+        ] {
+            l.prepack();
+        }
+        Ok(block)
     }
 
     /// The attention part of the block.

@@ -11,7 +11,9 @@ use trackon_kernels::scratch::Buf;
 /// memory block of the query decoder), `pyr_proj` (value projection of
 /// pyramid level 0 only, pooled for the others), `silu_par` (DINOv3's
 /// SwiGLU gate vectorised on all threads), `fpn_add` (Track-On2's FPN
-/// top-down sums without the upsampled maps).
+/// top-down sums without the upsampled maps), `prepack` (the weights of
+/// every `MHA_Block` and deformable block packed once at load for the GEMM
+/// instead of on every call).
 pub use trackon_kernels::cpu::opt_enabled;
 
 /// Calls `f(start, end, inner)` for consecutive ranges of at most `chunk`
