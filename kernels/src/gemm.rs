@@ -358,11 +358,7 @@ fn split_run<K: MicroKernel>(
         unsafe { blocked::gemm_seq(kern, alpha, a, b, beta, c, m, n, epi, &mut scratch) };
         return;
     }
-    let band = |idx: usize| -> (usize, usize) {
-        let lo = units * idx / t * unit;
-        let hi = (units * (idx + 1) / t * unit).min(len);
-        (lo, hi)
-    };
+    let band = |idx: usize| band_of(len, unit, t, idx);
     if !by_cols && k > 0 && crate::cpu::gemm_shared_b() {
         // SAFETY: forwarded contract (C addressed, exclusively ours, no
         // self-overlap when t > 1).
@@ -410,6 +406,16 @@ fn split_run<K: MicroKernel>(
         }
     };
     crate::par::run_chunks_mut(t, &mut scratch, per, &job);
+}
+
+/// Band `idx` of `t` over `len` rows (or columns) in whole units of
+/// `unit` (the tile's MR or NR): `[lo, hi)`, the units dealt out as evenly
+/// as they go, the last band ending at `len`.
+fn band_of(len: usize, unit: usize, t: usize, idx: usize) -> (usize, usize) {
+    let units = len.div_ceil(unit);
+    let lo = units * idx / t * unit;
+    let hi = (units * (idx + 1) / t * unit).min(len);
+    (lo, hi)
 }
 
 /// [`split_run`]'s row bands with one packed B for all of them (each band

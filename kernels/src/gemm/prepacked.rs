@@ -239,11 +239,7 @@ fn run<K: MicroKernel>(
         return;
     }
     // the row bands split_run would make
-    let band = |idx: usize| -> (usize, usize) {
-        let lo = units * idx / t * K::MR;
-        let hi = (units * (idx + 1) / t * K::MR).min(m);
-        (lo, hi)
-    };
+    let band = |idx: usize| super::band_of(m, K::MR, t, idx);
     // SAFETY: as above; the bands are disjoint rows covering 0..m, and the
     // contiguous C does not overlap itself.
     unsafe {
