@@ -743,8 +743,62 @@ pub fn conv_transpose2x2_s2_tokens(
 }
 
 /// Max-pool 3x3, stride 2, padding 1 (padding acts as −inf) of
-/// `x (c, h, w)` into `out (c, (h−1)/2+1, (w−1)/2+1)`.
-pub fn max_pool3x3_s2_p1(x: &[f32], c: usize, h: usize, w: usize, out: &mut [f32]) {
+/// `x (c, h, w)` into `out (c, (h−1)/2+1, (w−1)/2+1)`, channels spread over
+/// `par`'s threads, each output row from its three input rows without
+/// per-tap bounds checks (switch `pool_rows`; off, the per-tap
+/// [`max_pool3x3_s2_p1_scalar`]). Both take the taps in the same order
+/// (row by row, left to right, from −inf), so they agree bit for bit.
+pub fn max_pool3x3_s2_p1(x: &[f32], c: usize, h: usize, w: usize, out: &mut [f32], par: Par) {
+    if h == 0 || w == 0 || c == 0 {
+        return;
+    }
+    if !crate::cpu::opt_enabled("pool_rows") {
+        return max_pool3x3_s2_p1_scalar(x, c, h, w, out);
+    }
+    let ho = (h - 1) / 2 + 1;
+    let wo = (w - 1) / 2 + 1;
+    assert!(x.len() >= c * h * w, "max_pool: input too short");
+    assert!(out.len() >= c * ho * wo, "max_pool: output too short");
+    let job = |ch: usize, o: &mut [f32]| {
+        let plane = &x[ch * h * w..(ch + 1) * h * w];
+        for (yo, orow) in o.chunks_exact_mut(wo).enumerate() {
+            orow.fill(f32::NEG_INFINITY);
+            // input rows 2yo−1, 2yo, 2yo+1 inside the map
+            let lo = (2 * yo).saturating_sub(1);
+            let hi = (2 * yo + 2).min(h);
+            for row in plane[lo * w..hi * w].chunks_exact(w) {
+                max3_s2_into(row, orow);
+            }
+        }
+    };
+    crate::par::run_chunks_on(par, c, &mut out[..c * ho * wo], ho * wo, &job);
+}
+
+/// `m[xo] ← max(m[xo], row[2xo−1], row[2xo], row[2xo+1])`, the taps inside
+/// the row, left to right (`m.len() = (row.len()−1)/2+1`).
+fn max3_s2_into(row: &[f32], m: &mut [f32]) {
+    let w = row.len();
+    let wo = m.len();
+    m[0] = m[0].max(row[0]);
+    if w > 1 {
+        m[0] = m[0].max(row[1]);
+    }
+    // interior outputs 1..w/2: all three taps inside (2xo + 1 < w)
+    let full = w / 2;
+    for (xo, mv) in m.iter_mut().enumerate().take(full).skip(1) {
+        let t = &row[2 * xo - 1..2 * xo + 2];
+        *mv = mv.max(t[0]).max(t[1]).max(t[2]);
+    }
+    // odd w: the last output's right tap falls off the row
+    if full < wo && wo > 1 {
+        let xo = wo - 1;
+        m[xo] = m[xo].max(row[2 * xo - 1]).max(row[2 * xo]);
+    }
+}
+
+/// Per-tap max-pool 3x3, stride 2, padding 1: the reference the row-wise
+/// [`max_pool3x3_s2_p1`] is tested against.
+pub fn max_pool3x3_s2_p1_scalar(x: &[f32], c: usize, h: usize, w: usize, out: &mut [f32]) {
     let ho = (h - 1) / 2 + 1;
     let wo = (w - 1) / 2 + 1;
     for ch in 0..c {

@@ -176,7 +176,7 @@ fn max_pool2d_3x3_s2_p1() {
         panic!()
     };
     let mut got = vec![f32::NAN; want.data.len()];
-    max_pool3x3_s2_p1(&input.data, c, h, w, &mut got);
+    max_pool3x3_s2_p1(&input.data, c, h, w, &mut got, trackon_kernels::Par::Seq);
     assert_close(case, &got, &want.data, 0.0);
 }
 

@@ -164,29 +164,38 @@ impl Spm {
 
     /// `x (3, H, W)` normalised frame → c1 map and c2..c4 tokens.
     pub fn forward(&self, x: &[f32], h: usize, w: usize, par: Par) -> SpmOut {
+        let mut timer = super::StageTimer::start("  spm");
         // (I, H/2, W/2) → (I, H/2, W/2) ×2
         let (s, sh, sw) = self.stem[0].forward(x, h, w, par);
+        timer.mark("stem0");
         let (s, sh, sw) = self.stem[1].forward(&s, sh, sw, par);
+        timer.mark("stem1");
         let (s, sh, sw) = self.stem[2].forward(&s, sh, sw, par);
+        timer.mark("stem2");
         // (I, H/4, W/4)
         let (h1, w1) = ((sh - 1) / 2 + 1, (sw - 1) / 2 + 1);
-        let mut m1 = Buf::<f32>::zeros(self.stem[2].conv.cout * h1 * w1);
-        max_pool3x3_s2_p1(&s, self.stem[2].conv.cout, sh, sw, &mut m1);
+        // every element written by the pool
+        let mut m1 = Buf::<f32>::for_overwrite(self.stem[2].conv.cout * h1 * w1);
+        max_pool3x3_s2_p1(&s, self.stem[2].conv.cout, sh, sw, &mut m1, par);
+        timer.mark("pool");
         // (2I, H/8, W/8), (4I, H/16, W/16), (4I, H/32, W/32)
         let (m2, h2, w2) = self.convs[0].forward(&m1, h1, w1, par);
         let (m3, h3, w3) = self.convs[1].forward(&m2, h2, w2, par);
         let (m4, h4, w4) = self.convs[2].forward(&m3, h3, w3, par);
+        timer.mark("conv2-4");
         debug_assert_eq!(
             [(h1, w1), (h2, w2), (h3, w3), (h4, w4)],
             self.grids.map(|g| (g.h, g.w)),
             "SPM grids"
         );
-        SpmOut {
+        let out = SpmOut {
             c1: conv1x1_chw(&self.fcs[0], &m1, h1 * w1, par),
             c2: conv1x1_tokens(&self.fcs[1], &m2, h2 * w2, par),
             c3: conv1x1_tokens(&self.fcs[2], &m3, h3 * w3, par),
             c4: conv1x1_tokens(&self.fcs[3], &m4, h4 * w4, par),
-        }
+        };
+        timer.finish("fc1-4");
+        out
     }
 }
 
