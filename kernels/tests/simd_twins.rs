@@ -620,12 +620,30 @@ fn msda_matches_scalar() {
     ];
     let nv = 1020;
     for (heads, dh) in [(8, 32), (6, 16), (8, 8), (2, 7), (1, 65), (4, 64)] {
-        for (nl, points, nq) in [(4, 4, 37), (1, 4, 5), (3, 1, 1)] {
+        // items per head: 16, 4 (the adapter's extractor), 3, 12 (its
+        // injector), 9 and 1, so that 8-item groups start and end inside
+        // heads and straddle head boundaries
+        for (nl, points, nq) in [
+            (4, 4, 37),
+            (1, 4, 5),
+            (3, 1, 1),
+            (3, 4, 9),
+            (3, 3, 4),
+            (1, 1, 3),
+        ] {
             let ld = heads * dh;
             let value = rand_vec(nv * ld, 5);
             let n = nq * heads * nl * points;
-            // locations spread over [-0.2, 1.2] so some taps fall outside
-            let loc: Vec<f32> = rand_vec(2 * n, 6).iter().map(|x| 0.5 + 0.7 * x).collect();
+            // locations spread over [-0.2, 1.2] so some taps fall outside,
+            // and a few that are not finite
+            let mut loc: Vec<f32> = rand_vec(2 * n, 6).iter().map(|x| 0.5 + 0.7 * x).collect();
+            for (i, v) in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY, 1e30]
+                .into_iter()
+                .enumerate()
+            {
+                let at = (i * 11 + 3) % loc.len();
+                loc[at] = v;
+            }
             let attn: Vec<f32> = rand_vec(n, 7).iter().map(|x| x.abs()).collect();
             let mut want = vec![f32::NAN; nq * ld];
             msda_sample_scalar(

@@ -36,68 +36,93 @@ pub(crate) unsafe fn msda_sample(
     let cap = heads * per_head * 4;
     let mut taps = [Taps::with_capacity(cap), Taps::with_capacity(cap)];
     let mut ends = [Buf::<usize>::zeros(heads), Buf::<usize>::zeros(heads)];
-    // item k (level k / points, point k % points) of a head
+    // Item j of a query (its items are contiguous in `loc` / `attn`, head
+    // by head): head j / per_head, level (j % per_head) / points. Groups of
+    // 8 run over the query's items across head boundaries, so that heads
+    // with fewer than 8 items (the adapter's extractor: 1 level × 4 points)
+    // are formed 8 lanes at a time too; each head's taps stay in item order
+    // (switch `msda_form_flat`; off, groups stay inside a head).
+    let flat = crate::cpu::opt_enabled("msda_form_flat");
     let form = |q: usize, taps: &mut Taps, ends: &mut [usize]| {
         taps.clear();
-        for (hd, end) in ends.iter_mut().enumerate() {
-            let base = (q * heads + hd) * per_head;
-            let mut k = 0;
-            while k + 8 <= per_head {
-                // levels of items k..k + 8 (one division per group)
-                let (mut l, mut r) = (k / points, k % points);
-                let mut lv = [levels[l]; 8];
-                for v in &mut lv {
-                    *v = levels[l];
+        if per_head == 0 {
+            ends.fill(0);
+            return;
+        }
+        let total = heads * per_head;
+        let base = q * total;
+        let mut j = 0;
+        // head, level, point of item j
+        let (mut hd, mut l, mut r) = (0, 0, 0);
+        while j < total {
+            // the group must not cross a head boundary unless `flat`
+            let room = if flat {
+                total - j
+            } else {
+                (hd + 1) * per_head - j
+            };
+            if room >= 8 {
+                let mut lv = [levels[0]; 8];
+                let mut c0 = [0; 8];
+                for k in 0..8 {
+                    lv[k] = levels[l];
+                    c0[k] = hd * dh;
                     r += 1;
                     if r == points {
                         (l, r) = (l + 1, 0);
+                        if l == nl {
+                            (hd, l) = (hd + 1, 0);
+                        }
                     }
                 }
-                // SAFETY: items base + k .. base + k + 8 exist in loc / attn
+                let mut after = [0; 8];
+                // SAFETY: items base + j .. base + j + 8 exist in loc / attn
                 // (bounds checked on the slices inside).
                 unsafe {
                     form8(
                         value,
                         ld,
-                        hd * dh,
+                        c0,
                         dh,
                         lv,
-                        &loc[2 * (base + k)..2 * (base + k + 8)],
-                        &attn[base + k..base + k + 8],
+                        &loc[2 * (base + j)..2 * (base + j + 8)],
+                        &attn[base + j..base + j + 8],
                         taps,
+                        &mut after,
                     )
                 };
-                k += 8;
-            }
-            for kk in k..per_head {
-                let lv = levels[kk / points];
-                let i = base + kk;
-                let gx = 2.0 * loc[2 * i] - 1.0;
-                let gy = 2.0 * loc[2 * i + 1] - 1.0;
-                let ix = ((gx + 1.0) * lv.w as f32 - 1.0) / 2.0;
-                let iy = ((gy + 1.0) * lv.h as f32 - 1.0) / 2.0;
-                if !(ix.is_finite() && iy.is_finite()) {
-                    continue;
-                }
-                let x0 = libm::floorf(ix);
-                let y0 = libm::floorf(iy);
-                let fx = ix - x0;
-                let fy = iy - y0;
-                let a = attn[i];
-                for (tx, ty, tw) in [
-                    (x0, y0, (1.0 - fx) * (1.0 - fy)),
-                    (x0 + 1.0, y0, fx * (1.0 - fy)),
-                    (x0, y0 + 1.0, (1.0 - fx) * fy),
-                    (x0 + 1.0, y0 + 1.0, fx * fy),
-                ] {
-                    if tx < 0.0 || ty < 0.0 || tx >= lv.w as f32 || ty >= lv.h as f32 {
-                        continue;
+                // heads whose last item fell in the group
+                for (k, &n) in after.iter().enumerate() {
+                    if (j + k + 1) % per_head == 0 {
+                        ends[(j + k) / per_head] = n;
                     }
-                    let row = lv.start + ty as usize * lv.w + tx as usize;
-                    push_tap(value, row * ld + hd * dh, dh, tw * a, taps);
+                }
+                j += 8;
+                continue;
+            }
+            // fewer than 8 items left (in the head, or in the query)
+            let stop = j + room;
+            for jj in j..stop {
+                let lv = levels[(jj % per_head) / points];
+                let i = base + jj;
+                let c0 = (jj / per_head) * dh;
+                form1(
+                    value,
+                    ld,
+                    c0,
+                    dh,
+                    lv,
+                    loc[2 * i],
+                    loc[2 * i + 1],
+                    attn[i],
+                    taps,
+                );
+                if (jj + 1) % per_head == 0 {
+                    ends[jj / per_head] = taps.len();
                 }
             }
-            *end = taps.len();
+            j = stop;
+            (hd, l, r) = (j / per_head, (j % per_head) / points, j % points);
         }
     };
     if nq > 0 {
@@ -161,6 +186,48 @@ pub(crate) unsafe fn msda_sample(
     }
 }
 
+/// Bilinear taps of one (level, point) item at `loc (x, y)` with attention
+/// weight `a`, pushing the in-range ones (the scalar twin of [`form8`]'s
+/// lanes).
+#[allow(clippy::too_many_arguments)]
+#[inline]
+#[target_feature(enable = "avx2,fma")]
+fn form1(
+    value: &[f32],
+    ld: usize,
+    c0: usize,
+    dh: usize,
+    lv: Level,
+    x: f32,
+    y: f32,
+    a: f32,
+    taps: &mut Taps,
+) {
+    let gx = 2.0 * x - 1.0;
+    let gy = 2.0 * y - 1.0;
+    let ix = ((gx + 1.0) * lv.w as f32 - 1.0) / 2.0;
+    let iy = ((gy + 1.0) * lv.h as f32 - 1.0) / 2.0;
+    if !(ix.is_finite() && iy.is_finite()) {
+        return;
+    }
+    let x0 = libm::floorf(ix);
+    let y0 = libm::floorf(iy);
+    let fx = ix - x0;
+    let fy = iy - y0;
+    for (tx, ty, tw) in [
+        (x0, y0, (1.0 - fx) * (1.0 - fy)),
+        (x0 + 1.0, y0, fx * (1.0 - fy)),
+        (x0, y0 + 1.0, (1.0 - fx) * fy),
+        (x0 + 1.0, y0 + 1.0, fx * fy),
+    ] {
+        if tx < 0.0 || ty < 0.0 || tx >= lv.w as f32 || ty >= lv.h as f32 {
+            continue;
+        }
+        let row = lv.start + ty as usize * lv.w + tx as usize;
+        push_tap(value, row * ld + c0, dh, tw * a, taps);
+    }
+}
+
 /// Taps as two parallel pooled lists: offset of the tap's head block in
 /// `value`, and weight.
 struct Taps {
@@ -203,9 +270,11 @@ fn push_tap(value: &[f32], off: usize, dh: usize, w: f32, taps: &mut Taps) {
     taps.w.push(w);
 }
 
-/// Bilinear taps of 8 consecutive (level, point) items of one head, formed
-/// with 8-lane arithmetic in exactly the scalar path's operation order
-/// (no contraction), pushing only the in-range taps.
+/// Bilinear taps of 8 consecutive (level, point) items, item `k` of head
+/// block `c0[k]` (its column offset in `value`), formed with 8-lane
+/// arithmetic in exactly [`form1`]'s operation order (no contraction),
+/// pushing only the in-range taps, item by item; `after[k]` gets the tap
+/// count once item `k`'s are pushed.
 ///
 /// # Safety
 /// AVX2+FMA must be available; `loc.len() == 16`, `attn.len() == 8`.
@@ -214,12 +283,13 @@ fn push_tap(value: &[f32], off: usize, dh: usize, w: f32, taps: &mut Taps) {
 unsafe fn form8(
     value: &[f32],
     ld: usize,
-    c0: usize,
+    c0: [usize; 8],
     dh: usize,
     lv: [Level; 8],
     loc: &[f32],
     attn: &[f32],
     taps: &mut Taps,
+    after: &mut [usize; 8],
 ) {
     assert!(loc.len() == 16 && attn.len() == 8);
     let wf: [f32; 8] = core::array::from_fn(|k| lv[k].w as f32);
@@ -286,6 +356,7 @@ unsafe fn form8(
         _mm256_movemask_ps(_mm256_and_ps(mx1, my1)),
     ];
     if masks.iter().all(|&m| m == 0) {
+        *after = [taps.len(); 8];
         return;
     }
     let mut w4 = [[0.0f32; 8]; 4];
@@ -308,12 +379,13 @@ unsafe fn form8(
                 let (tx, ty) = (xs[t & 1][k] as usize, ys[t >> 1][k] as usize);
                 push_tap(
                     value,
-                    (l.start + ty * l.w + tx) * ld + c0,
+                    (l.start + ty * l.w + tx) * ld + c0[k],
                     dh,
                     w4[t][k],
                     taps,
                 );
             }
         }
+        after[k] = taps.len();
     }
 }
