@@ -139,19 +139,25 @@ impl Extractor {
         c_grids: &[Grid],
         par: Par,
     ) {
+        let mut timer = super::StageTimer::start("    extractor");
         let nc = c.len() / self.query_norm.dim();
         let q = self.query_norm.apply_par(c, par);
         let f = self.feat_norm.apply_par(x, par);
+        timer.mark("norms");
         // (nc, C) attn + LNq(c)
         let a = self.attn.forward(&q, nc, &f, &[vit], refs, 1, None, par);
+        timer.mark("msda");
         for (ci, ai) in c.iter_mut().zip(&a) {
             *ci += ai;
         }
         let y = self.ffn_norm.apply_par(c, par);
+        timer.mark("res+ln");
         let o = self.ffn.forward(&y, c_grids, par);
+        timer.mark("conv ffn");
         for (ci, oi) in c.iter_mut().zip(&o) {
             *ci += oi;
         }
+        timer.finish("res");
     }
 }
 

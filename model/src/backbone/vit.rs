@@ -201,9 +201,12 @@ impl VitBlock {
         let c = self.proj.d_out;
         let dh = c / self.heads;
         // (n, C) LN1 x
+        let mut timer = crate::backbone::StageTimer::start("    vit");
         let y = self.norm1.apply_par(x, par);
+        timer.mark("ln1");
         // (n, 3C) packed q | k | v
         let qkv = self.qkv.apply(&y, n, par);
+        timer.mark("qkv");
         // (n, C) attention, heads concatenated
         let mut att = Buf::<f32>::for_overwrite(n * c);
         let shape = AttnShape {
@@ -221,15 +224,21 @@ impl VitBlock {
         };
         crate::layers::flops::attention(1, n, n, c);
         attention(&qkv, &qkv[c..], &qkv[2 * c..], None, &shape, &mut att, par);
+        timer.mark("attn");
         let o = self.proj.apply(&att, n, par);
+        timer.mark("proj");
         add_residual(x, &o, self.ls1.as_deref());
         let y = self.norm2.apply_par(x, par);
+        timer.mark("res+ln2");
         let o = match self.mlp {
             MlpKind::Gelu => {
                 // (n, hidden) MLP hidden
                 let mut hdn = Buf::<f32>::for_overwrite(n * self.fc1.d_out);
                 self.fc1.forward_act(&y, n, Act::Gelu, &mut hdn, par);
-                self.fc2.apply(&hdn, n, par)
+                timer.mark("fc1");
+                let o = self.fc2.apply(&hdn, n, par);
+                timer.mark("fc2");
+                o
             }
             MlpKind::SwiGlu => {
                 // (n, 2·hidden) packed a | b
@@ -247,6 +256,7 @@ impl VitBlock {
             }
         };
         add_residual(x, &o, self.ls2.as_deref());
+        timer.finish("res");
     }
 }
 

@@ -63,16 +63,9 @@ impl DeformBlock {
             norm1: LayerNorm::new(w, &format!("{prefix}.norm1"), d.dim, d.eps)?,
             norm2: LayerNorm::new(w, &format!("{prefix}.norm2"), d.dim, d.eps)?,
         };
-        // The query-side layers run once per chunk of queries: packed once
-        // here, not per chunk (`value_proj` runs once per frame on the
-        // frame's tokens, where packing is a small share of the product).
-        for l in [
-            &mut block.mha.sampling_offsets,
-            &mut block.mha.attention_weights,
-            &mut block.mha.output_proj,
-            &mut block.linear1,
-            &mut block.linear2,
-        ] {
+        // The FFN runs once per chunk of queries: packed once here, not per
+        // chunk (the MSDA packs its own query-side projections).
+        for l in [&mut block.linear1, &mut block.linear2] {
             l.prepack();
         }
         Ok(block)

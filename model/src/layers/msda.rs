@@ -54,7 +54,7 @@ impl Msda {
             )));
         }
         let hlp = heads * levels * points;
-        Ok(Self {
+        let mut msda = Self {
             sampling_offsets: Linear::new(w, &format!("{prefix}.sampling_offsets"), dim, hlp * 2)?,
             attention_weights: Linear::new(w, &format!("{prefix}.attention_weights"), dim, hlp)?,
             value_proj: Linear::new(w, &format!("{prefix}.value_proj"), dim, dim)?,
@@ -63,7 +63,19 @@ impl Msda {
             heads,
             levels,
             points,
-        })
+        };
+        // The query-side projections run once per chunk of queries
+        // ([`Msda::forward_projected`]): packed once here, not per chunk.
+        // `value_proj` runs once per call on all the value tokens, where
+        // packing is a small share of the product.
+        for l in [
+            &mut msda.sampling_offsets,
+            &mut msda.attention_weights,
+            &mut msda.output_proj,
+        ] {
+            l.prepack();
+        }
+        Ok(msda)
     }
 
     /// Projects value tokens: `(nv, dim) -> (nv, dim)`. Rows where
