@@ -41,32 +41,43 @@ impl FeatureDecoder {
             f.len() >= p * d,
             "feature decoder: input shorter than (p, D)"
         );
+        // The first layer reads `f` itself (`TRACKON_NO_OPT=fd_borrow`: a
+        // copy of it, as before)
+        let borrow = crate::layers::parallel::opt_enabled("fd_borrow");
         // (p, D) running activation
-        let mut a = Buf::from_slice(&f[..p * d]);
+        let mut a = if borrow {
+            Buf::<f32>::for_overwrite(p * d)
+        } else {
+            Buf::from_slice(&f[..p * d])
+        };
         let mut y = Buf::<f32>::for_overwrite(p * d);
         let t = par.threads();
         let fused = t > 1 && p > 0 && crate::layers::parallel::opt_enabled("fd_residual");
-        for l in &self.residual {
-            l.forward(&a, p, &mut y, par);
+        for (i, l) in self.residual.iter().enumerate() {
+            // (p, D) this layer's input
+            let x: &[f32] = if i == 0 && borrow { &f[..p * d] } else { &a };
+            l.forward(x, p, &mut y, par);
             if fused {
-                // y = relu(y + a) in one pass, rows dealt out to the
+                // y = relu(y + x) in one pass, rows dealt out to the
                 // threads (`TRACKON_NO_OPT=fd_residual`: two passes on the
                 // calling thread); the same two operations per element
                 let band = p.div_ceil(t) * d;
-                let ar = &a[..p * d];
                 let job = |i: usize, ys: &mut [f32]| {
-                    for (yi, ai) in ys.iter_mut().zip(&ar[i * band..]) {
-                        *yi = (*yi + ai).max(0.0);
+                    for (yi, xi) in ys.iter_mut().zip(&x[i * band..]) {
+                        *yi = (*yi + xi).max(0.0);
                     }
                 };
                 trackon_kernels::par::run_bands_mut(&mut y[..p * d], band, &job);
             } else {
-                for (yi, ai) in y.iter_mut().zip(&a) {
-                    *yi += ai;
+                for (yi, xi) in y.iter_mut().zip(x) {
+                    *yi += xi;
                 }
                 relu(&mut y);
             }
             std::mem::swap(&mut a, &mut y);
+        }
+        if self.residual.is_empty() && borrow {
+            return self.out.apply(&f[..p * d], p, par);
         }
         self.out.apply(&a, p, par)
     }
