@@ -74,6 +74,36 @@ fn grid_sample_impl(
     }
 }
 
+/// The four bilinear taps `(x, y, weight)` of pixel coordinates `(ix, iy)`
+/// on a `w × h` grid, in the reference's order (x0 y0, x1 y0, x0 y1, x1 y1),
+/// `None` for a tap outside the grid (zero padding); all `None` when a
+/// coordinate is not finite.
+#[inline]
+pub(crate) fn bilinear_taps(
+    ix: f32,
+    iy: f32,
+    w: usize,
+    h: usize,
+) -> [Option<(usize, usize, f32)>; 4] {
+    if !(ix.is_finite() && iy.is_finite()) {
+        return [None; 4];
+    }
+    let x0 = libm::floorf(ix);
+    let y0 = libm::floorf(iy);
+    let fx = ix - x0;
+    let fy = iy - y0;
+    [
+        (x0, y0, (1.0 - fx) * (1.0 - fy)),
+        (x0 + 1.0, y0, fx * (1.0 - fy)),
+        (x0, y0 + 1.0, (1.0 - fx) * fy),
+        (x0 + 1.0, y0 + 1.0, fx * fy),
+    ]
+    .map(|(tx, ty, tw)| {
+        let inside = tx >= 0.0 && ty >= 0.0 && tx < w as f32 && ty < h as f32;
+        inside.then_some((tx as usize, ty as usize, tw))
+    })
+}
+
 /// Adds `weight ·` the bilinear sample at pixel coordinates `(ix, iy)` of
 /// channels `[c0, c0 + o.len())` of the `(h, w, ld)` row map `input` to `o`;
 /// taps outside the map contribute 0.
@@ -92,24 +122,8 @@ fn accumulate_bilinear(
     o: &mut [f32],
     simd: bool,
 ) {
-    if !(ix.is_finite() && iy.is_finite()) {
-        return;
-    }
-    let x0 = libm::floorf(ix);
-    let y0 = libm::floorf(iy);
-    let fx = ix - x0;
-    let fy = iy - y0;
-    let taps = [
-        (x0, y0, (1.0 - fx) * (1.0 - fy)),
-        (x0 + 1.0, y0, fx * (1.0 - fy)),
-        (x0, y0 + 1.0, (1.0 - fx) * fy),
-        (x0 + 1.0, y0 + 1.0, fx * fy),
-    ];
-    for (tx, ty, tw) in taps {
-        if tx < 0.0 || ty < 0.0 || tx >= w as f32 || ty >= h as f32 {
-            continue;
-        }
-        let row = (ty as usize * w + tx as usize) * ld + c0;
+    for (tx, ty, tw) in bilinear_taps(ix, iy, w, h).into_iter().flatten() {
+        let row = (ty * w + tx) * ld + c0;
         let src = &input[row..row + o.len()];
         if simd {
             crate::simd::axpy(tw * weight, src, o);

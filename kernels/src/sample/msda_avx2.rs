@@ -207,23 +207,11 @@ fn form1(
     let gy = 2.0 * y - 1.0;
     let ix = ((gx + 1.0) * lv.w as f32 - 1.0) / 2.0;
     let iy = ((gy + 1.0) * lv.h as f32 - 1.0) / 2.0;
-    if !(ix.is_finite() && iy.is_finite()) {
-        return;
-    }
-    let x0 = libm::floorf(ix);
-    let y0 = libm::floorf(iy);
-    let fx = ix - x0;
-    let fy = iy - y0;
-    for (tx, ty, tw) in [
-        (x0, y0, (1.0 - fx) * (1.0 - fy)),
-        (x0 + 1.0, y0, fx * (1.0 - fy)),
-        (x0, y0 + 1.0, (1.0 - fx) * fy),
-        (x0 + 1.0, y0 + 1.0, fx * fy),
-    ] {
-        if tx < 0.0 || ty < 0.0 || tx >= lv.w as f32 || ty >= lv.h as f32 {
-            continue;
-        }
-        let row = lv.start + ty as usize * lv.w + tx as usize;
+    for (tx, ty, tw) in super::bilinear_taps(ix, iy, lv.w, lv.h)
+        .into_iter()
+        .flatten()
+    {
+        let row = lv.start + ty * lv.w + tx;
         push_tap(value, row * ld + c0, dh, tw * a, taps);
     }
 }
