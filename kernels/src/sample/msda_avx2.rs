@@ -52,16 +52,17 @@ pub(crate) unsafe fn msda_sample(
         let total = heads * per_head;
         let base = q * total;
         let mut j = 0;
-        // head, level, point of item j
-        let (mut hd, mut l, mut r) = (0, 0, 0);
         while j < total {
+            // head, level, point of item j
+            let (hd0, l0, r0) = (j / per_head, (j % per_head) / points, j % points);
             // the group must not cross a head boundary unless `flat`
             let room = if flat {
                 total - j
             } else {
-                (hd + 1) * per_head - j
+                (hd0 + 1) * per_head - j
             };
             if room >= 8 {
+                let (mut hd, mut l, mut r) = (hd0, l0, r0);
                 let mut lv = [levels[0]; 8];
                 let mut c0 = [0; 8];
                 for k in 0..8 {
@@ -92,10 +93,10 @@ pub(crate) unsafe fn msda_sample(
                     )
                 };
                 // heads whose last item fell in the group
-                for (k, &n) in after.iter().enumerate() {
-                    if (j + k + 1) % per_head == 0 {
-                        ends[(j + k) / per_head] = n;
-                    }
+                let mut h = hd0;
+                while (h + 1) * per_head <= j + 8 {
+                    ends[h] = after[(h + 1) * per_head - j - 1];
+                    h += 1;
                 }
                 j += 8;
                 continue;
@@ -122,7 +123,6 @@ pub(crate) unsafe fn msda_sample(
                 }
             }
             j = stop;
-            (hd, l, r) = (j / per_head, (j % per_head) / points, j % points);
         }
     };
     if nq > 0 {

@@ -252,7 +252,9 @@ impl VitBlock {
                         *h = a / (1.0 + (-a).exp()) * b;
                     }
                 }
-                self.fc2.apply(&hdn, n, par)
+                let o = self.fc2.apply(&hdn, n, par);
+                timer.mark("mlp");
+                o
             }
         };
         add_residual(x, &o, self.ls2.as_deref());

@@ -53,9 +53,13 @@ impl FeatureDecoder {
         let mut y = Buf::<f32>::for_overwrite(p * d);
         let t = par.threads();
         let fused = t > 1 && p > 0 && crate::layers::parallel::opt_enabled("fd_residual");
-        for (i, l) in self.residual.iter().enumerate() {
+        for (layer, l) in self.residual.iter().enumerate() {
             // (p, D) this layer's input
-            let x: &[f32] = if i == 0 && borrow { &f[..p * d] } else { &a };
+            let x: &[f32] = if layer == 0 && borrow {
+                &f[..p * d]
+            } else {
+                &a
+            };
             l.forward(x, p, &mut y, par);
             if fused {
                 // y = relu(y + x) in one pass, rows dealt out to the
