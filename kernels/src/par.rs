@@ -112,8 +112,71 @@ pub fn run_bands_mut<T: Send>(data: &mut [T], len: usize, job: &(dyn Fn(usize, &
     split_chunks(0, data.len().div_ceil(len), data, len, job);
 }
 
+/// A job of [`run_bands_scratch_mut`]: `(band index, band, its scratch)`.
+pub type BandScratchJob<'a, T, S> = dyn Fn(usize, &mut [T], &mut [S]) + Sync + 'a;
+
+/// [`run_bands_mut`] with a scratch run per band: `job(i, band, scratch)`
+/// gets band `i` of `data` (runs of `len` elements, the last one shorter)
+/// and the `i`-th run of `slen` elements of `scratch`, a buffer the caller
+/// took once (so that no job allocates). Panics if `len` is 0 and `data` is
+/// not empty, or if `scratch` holds fewer than `bands · slen` elements.
+pub fn run_bands_scratch_mut<T: Send, S: Send>(
+    data: &mut [T],
+    len: usize,
+    scratch: &mut [S],
+    slen: usize,
+    job: &BandScratchJob<'_, T, S>,
+) {
+    if data.is_empty() {
+        return;
+    }
+    assert!(len > 0, "run_bands_scratch_mut: empty bands");
+    let bands = data.len().div_ceil(len);
+    let total = bands
+        .checked_mul(slen)
+        .expect("run_bands_scratch_mut: bands · slen overflows");
+    assert!(
+        scratch.len() >= total,
+        "run_bands_scratch_mut: scratch shorter than bands · slen"
+    );
+    split_pairs(0, bands, data, len, &mut scratch[..total], slen, job);
+}
+
+/// Jobs `lo..hi` over the bands of `data` and the runs of `scratch`,
+/// halved by `rayon::join`.
+fn split_pairs<T: Send, S: Send>(
+    lo: usize,
+    hi: usize,
+    data: &mut [T],
+    len: usize,
+    scratch: &mut [S],
+    slen: usize,
+    job: &BandScratchJob<'_, T, S>,
+) {
+    match hi - lo {
+        0 => {}
+        1 => job(lo, data, scratch),
+        cnt => {
+            let mid = lo + cnt / 2;
+            let (l, r) = data.split_at_mut((mid - lo) * len);
+            let (ls, rs) = scratch.split_at_mut((mid - lo) * slen);
+            #[cfg(feature = "rayon")]
+            rayon::join(
+                || split_pairs(lo, mid, l, len, ls, slen, job),
+                || split_pairs(mid, hi, r, len, rs, slen, job),
+            );
+            #[cfg(not(feature = "rayon"))]
+            {
+                split_pairs(lo, mid, l, len, ls, slen, job);
+                split_pairs(mid, hi, r, len, rs, slen, job);
+            }
+        }
+    }
+}
+
 /// Jobs `lo..hi` over `data`, the runs of `len` elements from job `lo` on
-/// (the last run may be shorter), halved by `rayon::join`.
+/// (the last run may be shorter), halved by `rayon::join`: [`split_pairs`]
+/// with no scratch.
 fn split_chunks<T: Send>(
     lo: usize,
     hi: usize,
@@ -121,24 +184,7 @@ fn split_chunks<T: Send>(
     len: usize,
     job: &(dyn Fn(usize, &mut [T]) + Sync),
 ) {
-    match hi - lo {
-        0 => {}
-        1 => job(lo, data),
-        cnt => {
-            let mid = lo + cnt / 2;
-            let (l, r) = data.split_at_mut((mid - lo) * len);
-            #[cfg(feature = "rayon")]
-            rayon::join(
-                || split_chunks(lo, mid, l, len, job),
-                || split_chunks(mid, hi, r, len, job),
-            );
-            #[cfg(not(feature = "rayon"))]
-            {
-                split_chunks(lo, mid, l, len, job);
-                split_chunks(mid, hi, r, len, job);
-            }
-        }
-    }
+    split_pairs(lo, hi, data, len, &mut [(); 0], 0, &|i, d, _| job(i, d));
 }
 
 #[cfg(test)]
@@ -172,6 +218,34 @@ mod tests {
                 assert_eq!(v, j / len + 1, "n = {n}, len = {len}");
             }
             assert_eq!(data[n * len], 0, "past n · len untouched");
+        }
+    }
+
+    #[test]
+    fn run_bands_scratch_mut_pairs_each_band_with_its_own_scratch() {
+        for (total, len, slen) in [
+            (0usize, 3usize, 2usize),
+            (1, 4, 1),
+            (9, 3, 2),
+            (10, 3, 0),
+            (17, 5, 3),
+        ] {
+            let mut data = alloc::vec![0usize; total];
+            let bands = total.div_ceil(len);
+            let mut scratch = alloc::vec![0usize; bands * slen + 1];
+            run_bands_scratch_mut(&mut data, len, &mut scratch, slen, &|i, c, s| {
+                assert_eq!(c.len(), len.min(total - i * len), "band {i}");
+                assert_eq!(s.len(), slen, "scratch of band {i}");
+                c.fill(i + 1);
+                s.fill(i + 1);
+            });
+            for (j, &v) in data.iter().enumerate() {
+                assert_eq!(v, j / len + 1, "total = {total}, len = {len}");
+            }
+            for (j, &v) in scratch[..bands * slen].iter().enumerate() {
+                assert_eq!(v, j / slen + 1, "scratch, total = {total}");
+            }
+            assert_eq!(scratch[bands * slen], 0, "past bands · slen untouched");
         }
     }
 

@@ -215,6 +215,12 @@ impl Linear {
         }
     }
 
+    /// Whether the weight is held packed ([`Linear::prepack`]), so that a
+    /// call on a few rows packs nothing but those rows.
+    pub fn is_prepacked(&self) -> bool {
+        matches!(self.weight, WeightStore::Packed(_))
+    }
+
     /// Calls `f` with the whole `(d_out, d_in)` weight as f32.
     pub fn with_weight<R>(&self, f: impl FnOnce(&[f32]) -> R) -> R {
         self.weight.with_f32(0, self.d_in * self.d_out, f)
