@@ -215,7 +215,8 @@ pub fn gemm_shared_b() -> bool {
 /// ([`crate::layout::transpose`]'s tiles), `gn_par` (GroupNorm's groups
 /// on all threads), `erf_fused` (GELU's one-rational `erf`, see
 /// [`erf_fused`]), `gemm_shared_b` (row bands of a threaded GEMM share one
-/// packed B, see [`gemm_shared_b`]), and the model's
+/// packed B, see [`gemm_shared_b`]), `edge_rows` (a GEMM edge tile
+/// finished a row at a time, not element by element), and the model's
 /// (`trackon_model::layers::parallel`).
 pub fn opt_enabled(name: &str) -> bool {
     #[cfg(feature = "std")]

@@ -813,18 +813,40 @@ unsafe fn tile<K: MicroKernel>(
             false,
         );
     }
+    // Rows of C with unit column stride are finished a whole row at a time
+    // (vectorisable loops, the same operations in the same order as the
+    // element loop; `TRACKON_NO_OPT=edge_rows`: the element loop).
+    let by_rows = c.cs == 1 && crate::cpu::opt_enabled("edge_rows");
     for r in 0..rows {
-        for cc in 0..cols {
-            let p = c.at(i + r, j + cc);
-            // SAFETY: (i+r, j+cc) is inside the block.
-            unsafe {
-                let old = if beta_eff == 0.0 { 0.0 } else { beta_eff * *p };
-                let v = alpha * tmp[r * nr + cc] + old;
-                *p = if last {
-                    finish_no_gelu(v, j + cc, epi)
-                } else {
-                    v
-                };
+        if by_rows {
+            // SAFETY: row i + r, columns [j, j + cols) are inside the block,
+            // contiguous (unit column stride) and ours alone.
+            let row = unsafe { core::slice::from_raw_parts_mut(c.at(i + r, j), cols) };
+            let bias = match (last, epi.bias) {
+                (true, Some(b)) => Some(&b[j..j + cols]),
+                _ => None,
+            };
+            finish_edge_row(
+                row,
+                &tmp[r * nr..r * nr + cols],
+                alpha,
+                beta_eff,
+                bias,
+                last && relu,
+            );
+        } else {
+            for cc in 0..cols {
+                let p = c.at(i + r, j + cc);
+                // SAFETY: (i+r, j+cc) is inside the block.
+                unsafe {
+                    let old = if beta_eff == 0.0 { 0.0 } else { beta_eff * *p };
+                    let v = alpha * tmp[r * nr + cc] + old;
+                    *p = if last {
+                        finish_no_gelu(v, j + cc, epi)
+                    } else {
+                        v
+                    };
+                }
             }
         }
         if last && gelu {
@@ -835,6 +857,39 @@ unsafe fn tile<K: MicroKernel>(
                     *p = crate::activation::gelu_scalar(*p);
                 }
             }
+        }
+    }
+}
+
+/// One row of an edge tile: `row = alpha·t + beta·row` (`beta == 0`: C is
+/// not read), then `+ bias`, then ReLU — the element loop's operations in
+/// its order, a pass each over the row.
+#[inline]
+fn finish_edge_row(
+    row: &mut [f32],
+    t: &[f32],
+    alpha: f32,
+    beta: f32,
+    bias: Option<&[f32]>,
+    relu: bool,
+) {
+    if beta == 0.0 {
+        for (p, &x) in row.iter_mut().zip(t) {
+            *p = alpha * x + 0.0;
+        }
+    } else {
+        for (p, &x) in row.iter_mut().zip(t) {
+            *p = alpha * x + beta * *p;
+        }
+    }
+    if let Some(b) = bias {
+        for (p, &bj) in row.iter_mut().zip(b) {
+            *p += bj;
+        }
+    }
+    if relu {
+        for p in row.iter_mut() {
+            *p = p.max(0.0);
         }
     }
 }
@@ -916,5 +971,60 @@ impl MicroKernel for Portable {
     }
     fn pack_a_panel(&self, src: &[f32], rs: usize, kc: usize, dst: &mut [f32]) {
         pack_rows_fixed::<4>(src, rs, kc, dst);
+    }
+}
+
+#[cfg(test)]
+mod edge_row_tests {
+    use super::*;
+
+    /// The row pass gives the element loop's bits: both beta cases, with
+    /// and without bias and ReLU, over NaN, ±inf, ±0 and ordinary values.
+    #[test]
+    fn finish_edge_row_matches_the_element_loop() {
+        let special = [
+            f32::NAN,
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+            0.0,
+            -0.0,
+            1e-39,
+            -3.5,
+        ];
+        let val = |i: usize, s: usize| {
+            if (i + s).is_multiple_of(5) {
+                special[(i / 5 + s) % special.len()]
+            } else {
+                ((i * 37 + s * 11) % 97) as f32 / 13.0 - 3.7
+            }
+        };
+        for cols in [1usize, 7, 16, 31, 32] {
+            let t: alloc::vec::Vec<f32> = (0..cols).map(|i| val(i, 1)).collect();
+            let c0: alloc::vec::Vec<f32> = (0..cols).map(|i| val(i, 2)).collect();
+            let bias: alloc::vec::Vec<f32> = (0..cols).map(|i| val(i, 3)).collect();
+            for (alpha, beta) in [(1.0f32, 0.0f32), (1.0, 1.0), (0.5, -2.0), (-1.5, 0.0)] {
+                for with_bias in [false, true] {
+                    for act in [Act::None, Act::Relu] {
+                        let epi = Epilogue {
+                            bias: with_bias.then_some(&bias[..]),
+                            act,
+                        };
+                        let want: alloc::vec::Vec<u32> = (0..cols)
+                            .map(|cc| {
+                                let old = if beta == 0.0 { 0.0 } else { beta * c0[cc] };
+                                finish_no_gelu(alpha * t[cc] + old, cc, &epi).to_bits()
+                            })
+                            .collect();
+                        let mut row = c0.clone();
+                        finish_edge_row(&mut row, &t, alpha, beta, epi.bias, act == Act::Relu);
+                        let got: alloc::vec::Vec<u32> = row.iter().map(|v| v.to_bits()).collect();
+                        assert_eq!(
+                            got, want,
+                            "cols {cols}, alpha {alpha}, beta {beta}, bias {with_bias}, {act:?}"
+                        );
+                    }
+                }
+            }
+        }
     }
 }
