@@ -118,10 +118,7 @@ impl FeatureDecoder {
         for (layer, l) in self.residual.iter().enumerate() {
             let input: &[f32] = if layer == 0 { x } else { cur };
             l.forward(input, rows, next, Par::Seq);
-            // the whole-map path's two operations, in its order
-            for (yi, xi) in next.iter_mut().zip(input) {
-                *yi = (*yi + xi).max(0.0);
-            }
+            add_relu(next, input);
             core::mem::swap(&mut cur, &mut next);
         }
         let last: &[f32] = if self.residual.is_empty() { x } else { cur };
@@ -160,11 +157,7 @@ impl FeatureDecoder {
                 // threads (`TRACKON_NO_OPT=fd_residual`: two passes on the
                 // calling thread); the same two operations per element
                 let band = p.div_ceil(t) * d;
-                let job = |i: usize, ys: &mut [f32]| {
-                    for (yi, xi) in ys.iter_mut().zip(&x[i * band..]) {
-                        *yi = (*yi + xi).max(0.0);
-                    }
-                };
+                let job = |i: usize, ys: &mut [f32]| add_relu(ys, &x[i * band..]);
                 trackon_kernels::par::run_bands_mut(&mut y[..p * d], band, &job);
             } else {
                 for (yi, xi) in y.iter_mut().zip(x) {
@@ -178,6 +171,15 @@ impl FeatureDecoder {
             return self.out.apply(&f[..p * d], p, par);
         }
         self.out.apply(&a, p, par)
+    }
+}
+
+/// `y = relu(y + x)` element by element (over `y`'s length): the residual
+/// step of the chunked and the threaded whole-map paths, one definition so
+/// that both give the same bits.
+fn add_relu(y: &mut [f32], x: &[f32]) {
+    for (yi, xi) in y.iter_mut().zip(x) {
+        *yi = (*yi + xi).max(0.0);
     }
 }
 
