@@ -76,6 +76,18 @@ fn engine_matches_reference_stage_by_stage_and_end_to_end() {
     let c2m = &g["margins.c2_top1_top2"];
     let c1m = &g["margins.c1_top16_top17"];
     let vism = &g["margins.vis_abs"];
+    // Query q's decisions are stable over frames s0..=s1 when every margin
+    // (argmax, visibility, top-k set) clears its bound in each: one
+    // definition for every check below. A top-k set that flips (the tiny
+    // case's smallest c1 gap, 8.2e-8, does on AVX2-only CPUs) changes the
+    // re-ranked query and all that follows from it.
+    let stable_over = |q: usize, s0: usize, s1: usize| {
+        (s0..=s1).all(|s| {
+            c2m.data[s * n_all + q] > STABLE_C2
+                && vism.data[s * n_all + q] > STABLE_VIS
+                && c1m.data[s * n_all + q] > STABLE_C1
+        })
+    };
 
     for &t in &[0usize, 1, 9] {
         let fi = &run.frames[t];
@@ -95,16 +107,7 @@ fn engine_matches_reference_stage_by_stage_and_end_to_end() {
             1e-4,
         );
         // A query is "stable" at t if every decision up to t has margin.
-        let stable: Vec<bool> = idx
-            .iter()
-            .map(|&q| {
-                (0..=t).all(|s| {
-                    c2m.data[s * n_all + q] > STABLE_C2
-                        && vism.data[s * n_all + q] > STABLE_VIS
-                        && c1m.data[s * n_all + q] > STABLE_C1
-                })
-            })
-            .collect();
+        let stable: Vec<bool> = idx.iter().map(|&q| stable_over(q, 0, t)).collect();
         let sel: Vec<usize> = (0..idx.len()).filter(|&a| stable[a]).collect();
         let gsel: Vec<usize> = sel.iter().map(|&a| idx[a]).collect();
         let pick = |v: &[f32], width: usize| -> Vec<f32> {
@@ -238,10 +241,7 @@ fn engine_matches_reference_stage_by_stage_and_end_to_end() {
                     0,
                     "f{t} query {q} slot {j}: started but masked"
                 );
-                let stable = (0..=s).all(|r| {
-                    vism.data[r * n_all + q] > STABLE_VIS && c2m.data[r * n_all + q] > STABLE_C2
-                });
-                if !stable {
+                if !stable_over(q, 0, s) {
                     continue;
                 }
                 let occ = trackon_kernels::activation::sigmoid(fs.vis_logit[b]) < 0.8;
@@ -290,10 +290,7 @@ fn engine_matches_reference_stage_by_stage_and_end_to_end() {
                 continue;
             }
             let p = p.expect("started query has a point");
-            let ok = (starts[q]..=t).all(|s| {
-                c2m.data[s * n_all + q] > STABLE_C2 && vism.data[s * n_all + q] > STABLE_VIS
-            });
-            if !ok {
+            if !stable_over(q, starts[q], t) {
                 continue;
             }
             let (gx, gy) = (pts.data[(t * nu + q) * 2], pts.data[(t * nu + q) * 2 + 1]);
@@ -324,10 +321,7 @@ fn engine_matches_reference_stage_by_stage_and_end_to_end() {
     let mut checked = 0;
     for (t, fi) in run.frames.iter().enumerate() {
         for (a, &q) in fi.golden_index.iter().enumerate() {
-            let ok = (0..=t).all(|s| {
-                c2m.data[s * n_all + q] > STABLE_C2 && vism.data[s * n_all + q] > STABLE_VIS
-            });
-            if !ok {
+            if !stable_over(q, 0, t) {
                 continue;
             }
             let at = t * n_all + q;
