@@ -848,11 +848,46 @@ pub fn avg_pool_chw(x: &[f32], c: usize, h: usize, w: usize, k: usize, out: &mut
 /// map `x (h, w, c)` into `out (h/k, w/k, c)`.
 pub fn avg_pool_hwc(x: &[f32], h: usize, w: usize, c: usize, k: usize, out: &mut [f32]) {
     let (ho, wo) = (h / k, w / k);
+    avg_pool_hwc_rows(x, w, c, k, 0, &mut out[..ho * wo * c]);
+}
+
+/// [`avg_pool_hwc`] with its output rows dealt out in bands to `par`'s
+/// threads (switch `pool_hwc_par`): each output is the same sum in the same
+/// order, so the bits are those of the one-thread pool.
+#[allow(clippy::too_many_arguments)]
+pub fn avg_pool_hwc_on(
+    x: &[f32],
+    h: usize,
+    w: usize,
+    c: usize,
+    k: usize,
+    out: &mut [f32],
+    par: Par,
+) {
+    let (ho, wo) = (h / k, w / k);
+    let row = wo * c;
+    let t = par.threads().min(ho);
+    if t <= 1 || row == 0 || !crate::cpu::opt_enabled("pool_hwc_par") {
+        return avg_pool_hwc(x, h, w, c, k, out);
+    }
+    // bands of whole output rows, one per thread
+    let rows_per = ho.div_ceil(t);
+    let job = |band: usize, o: &mut [f32]| avg_pool_hwc_rows(x, w, c, k, band * rows_per, o);
+    par.install(|| crate::par::run_bands_mut(&mut out[..ho * row], rows_per * row, &job));
+}
+
+/// Output rows `y0..` of [`avg_pool_hwc`] (as many as `out` holds, `out`
+/// a whole number of `(w/k, c)` rows) from the `(·, w, c)` map `x`.
+fn avg_pool_hwc_rows(x: &[f32], w: usize, c: usize, k: usize, y0: usize, out: &mut [f32]) {
+    let wo = w / k;
     let inv = 1.0 / (k * k) as f32;
-    let _ = h;
-    for yo in 0..ho {
+    if wo == 0 || c == 0 {
+        return;
+    }
+    for (r, orow) in out.chunks_exact_mut(wo * c).enumerate() {
+        let yo = y0 + r;
         for xo in 0..wo {
-            let o = &mut out[(yo * wo + xo) * c..][..c];
+            let o = &mut orow[xo * c..][..c];
             o.fill(0.0);
             for ky in 0..k {
                 for kx in 0..k {

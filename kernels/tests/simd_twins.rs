@@ -468,8 +468,8 @@ use trackon_kernels::attention::{
     AttnShape, attention, attention_avx2, attention_avx512, attention_scalar,
 };
 use trackon_kernels::conv::{
-    Conv2d, avg_pool_hwc, conv_transpose2x2_s2, conv_transpose2x2_s2_tokens, conv2d, conv2d_scalar,
-    depthwise3x3_hwc,
+    Conv2d, avg_pool_hwc, avg_pool_hwc_on, conv_transpose2x2_s2, conv_transpose2x2_s2_tokens,
+    conv2d, conv2d_scalar, depthwise3x3_hwc,
 };
 use trackon_kernels::sample::{
     Level, Padding, grid_sample_hwc, grid_sample_hwc_scalar, msda_sample, msda_sample_scalar,
@@ -873,6 +873,34 @@ fn conv_transpose_and_avg_pool_match_naive() {
                     assert!((g - s / 16.0).abs() < 1e-6);
                 }
             }
+        }
+    }
+}
+
+#[test]
+fn avg_pool_hwc_on_threads_gives_the_one_thread_bits() {
+    // output heights that split unevenly over 2 and 3 threads, 1 row, none
+    for (h, w, c, k) in [
+        (13, 18, 7, 2),
+        (96, 128, 65, 2),
+        (96, 128, 16, 8),
+        (2, 9, 3, 2),
+        (1, 8, 4, 2),
+        (25, 10, 64, 4),
+    ] {
+        let mut x = rand_vec(h * w * c, 17);
+        x[0] = f32::NAN;
+        x[(h * w * c) / 2] = f32::INFINITY;
+        let len = (h / k) * (w / k) * c;
+        let mut want = vec![f32::NAN; len];
+        avg_pool_hwc(&x, h, w, c, k, &mut want);
+        for par in [Par::Seq, Par::Rayon(1), Par::Rayon(2), Par::Rayon(3)] {
+            let mut got = vec![-1.0f32; len];
+            avg_pool_hwc_on(&x, h, w, c, k, &mut got, par);
+            assert!(
+                same_bits(&got, &want),
+                "avg_pool_hwc_on {h}x{w}x{c}/{k} {par:?}"
+            );
         }
     }
 }

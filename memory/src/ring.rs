@@ -157,6 +157,11 @@ impl<'a> RingView<'a> {
         &r.data[at..at + r.dim]
     }
 
+    /// Slots in the window (`K`).
+    pub fn k(&self) -> usize {
+        self.k
+    }
+
     /// `past_mask` of query `q` at slot `j`.
     pub fn mask(&self, q: usize, j: usize) -> bool {
         self.ring.past_mask[q * self.ring.capacity + self.phys(j)]

@@ -119,7 +119,7 @@ fn pyramid_layout() {
     }
     let g = golden();
     let h = &g.get("f0.h_t").data;
-    let p = Pyramid::of_map(h, &g.dims);
+    let p = Pyramid::of_map(h, &g.dims, Par::Seq);
     let geo: Vec<_> = p.levels.iter().map(|l| (l.h, l.w, l.start)).collect();
     assert_eq!(
         geo,
@@ -155,7 +155,7 @@ fn correlation_kernel_case() {
     );
     let corr = Correlation::new(&ws, "corr", 4).expect("corr weight");
     let (n, c) = (q.shape[1], q.shape[2]);
-    let target = CorrTarget::new(&f.data, 8, 16, c, 4);
+    let target = CorrTarget::new(&f.data, 8, 16, c, 4, Par::Seq);
     let out = corr.forward(&q.data, n, &target, Par::Seq);
     check(
         "kern.correlation4",
@@ -175,7 +175,7 @@ fn correlation_c1_c2() {
     let corr = Correlation::new(&g.weights, "corr_layer", g.dims.levels).expect("corr_layer");
     for t in FRAMES {
         let act = g.active(t);
-        let target = CorrTarget::of_map(&g.get(&format!("f{t}.h_t")).data, &g.dims);
+        let target = CorrTarget::of_map(&g.get(&format!("f{t}.h_t")).data, &g.dims, Par::Seq);
         for (qname, cname) in [("q_proj1", "c1"), ("q_t_corr", "c2")] {
             let q = rows(&g.get(&format!("f{t}.{qname}")).data, d, &act);
             let got = corr.forward(&q, act.len(), &target, Par::Seq);
@@ -201,7 +201,7 @@ fn rerank() {
         let n = act.len();
         let q = rows(&g.get(&format!("f{t}.q_proj1")).data, d, &act);
         let c1 = rows(&g.get(&format!("f{t}.c1")).data, p, &act);
-        let h = rerank_pyramid(&g.get(&format!("f{t}.h_t")).data, &g.dims);
+        let h = rerank_pyramid(&g.get(&format!("f{t}.h_t")).data, &g.dims, Par::Seq);
         let out = module.forward(&q, n, &c1, &h, Par::Seq);
 
         let gidx = &g.get(&format!("f{t}.rerank.topk_idx")).ints;
@@ -278,7 +278,7 @@ fn offset_head() {
         let n = act.len();
         let qc = rows(&g.get(&format!("f{t}.q_t_corr")).data, d, &act);
         let pp = rows(&g.get(&format!("f{t}.p_head_patch")).data, 2, &act);
-        let h = Pyramid::of_map(&g.get(&format!("f{t}.h_t")).data, &g.dims);
+        let h = Pyramid::of_map(&g.get(&format!("f{t}.h_t")).data, &g.dims, Par::Seq);
         let out = head.forward(&qc, n, &h, &pp, Par::Seq);
         let go = &g.get(&format!("f{t}.offsets")).data;
         let want: Vec<f32> = (0..g.dims.offset_layers)
@@ -305,7 +305,7 @@ fn visibility_head() {
         let act = g.active(t);
         let q = rows(&g.get(&format!("f{t}.rerank.q_t")).data, d, &act);
         let p = rows(&g.get(&format!("f{t}.p_head")).data, 2, &act);
-        let h = Pyramid::of_map(&g.get(&format!("f{t}.h_t")).data, &g.dims);
+        let h = Pyramid::of_map(&g.get(&format!("f{t}.h_t")).data, &g.dims, Par::Seq);
         let out = head.forward(&q, act.len(), &h, &p, Par::Seq);
         check(
             &format!("f{t}.vis_logit"),
@@ -336,7 +336,7 @@ fn memory_write() {
         let q = rows(&g.get(&format!("f{t}.rerank.q_t")).data, d, &act);
         let qi = rows(&g.get("q_init").data, d, &act);
         let p = rows(&g.get(&format!("f{t}.p_head")).data, 2, &act);
-        let f = Pyramid::of_map(&g.get(&format!("f{t}.f_t")).data, &g.dims);
+        let f = Pyramid::of_map(&g.get(&format!("f{t}.f_t")).data, &g.dims, Par::Seq);
         let got = writer.forward(&q, &qi, act.len(), &f, &p, Par::Seq);
         check(
             &format!("f{t}.q_aug"),

@@ -4,7 +4,7 @@
 
 use super::conv_ffn::ConvFfn;
 use super::dims::{BackboneDims, Grid};
-use super::vit::{VitBlock, add_scaled};
+use super::vit::{VitBlock, add_residual_on};
 use crate::layers::msda::Msda;
 use crate::layers::norm::LayerNorm;
 use crate::weights::{WeightError, Weights};
@@ -87,7 +87,7 @@ impl Injector {
         let f = self.feat_norm.apply_par(c, par);
         // (nv, C) attn + LNq(x)
         let a = self.attn.forward(&q, nv, &f, levels, refs, 1, None, par);
-        add_scaled(x, &a, &self.gamma);
+        add_residual_on(x, &a, Some(&self.gamma), self.gamma.len(), par);
     }
 }
 
@@ -147,16 +147,12 @@ impl Extractor {
         // (nc, C) attn + LNq(c)
         let a = self.attn.forward(&q, nc, &f, &[vit], refs, 1, None, par);
         timer.mark("msda");
-        for (ci, ai) in c.iter_mut().zip(&a) {
-            *ci += ai;
-        }
+        add_residual_on(c, &a, None, self.query_norm.dim(), par);
         let y = self.ffn_norm.apply_par(c, par);
         timer.mark("res+ln");
         let o = self.ffn.forward(&y, c_grids, par);
         timer.mark("conv ffn");
-        for (ci, oi) in c.iter_mut().zip(&o) {
-            *ci += oi;
-        }
+        add_residual_on(c, &o, None, self.query_norm.dim(), par);
         timer.finish("res");
     }
 }

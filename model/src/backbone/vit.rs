@@ -4,6 +4,7 @@
 use super::dims::{BackboneDims, Grid};
 use crate::layers::linear::Linear;
 use crate::layers::norm::LayerNorm;
+use crate::layers::parallel::{chunk_size, for_each_rows_mut, opt_enabled};
 use crate::weights::{WeightError, Weights};
 use trackon_kernels::Par;
 use trackon_kernels::attention::{AttnShape, attention};
@@ -227,7 +228,7 @@ impl VitBlock {
         timer.mark("attn");
         let o = self.proj.apply(&att, n, par);
         timer.mark("proj");
-        add_residual(x, &o, self.ls1.as_deref());
+        add_residual_on(x, &o, self.ls1.as_deref(), c, par);
         let y = self.norm2.apply_par(x, par);
         timer.mark("res+ln2");
         let o = match self.mlp {
@@ -257,7 +258,7 @@ impl VitBlock {
                 o
             }
         };
-        add_residual(x, &o, self.ls2.as_deref());
+        add_residual_on(x, &o, self.ls2.as_deref(), c, par);
         timer.finish("res");
     }
 }
@@ -274,12 +275,61 @@ fn add_residual(x: &mut [f32], y: &[f32], gamma: Option<&[f32]>) {
     }
 }
 
+/// [`add_residual`] of `(n, dim)` maps (`dim = gamma.len()` when given) in
+/// row chunks on `par`'s threads when `res_par` is on: the residual steps
+/// of the ViT blocks, the injectors and the extractors were one thread's
+/// pass over the tokens while the other waited. Each element gets the same
+/// operation either way, so the bits do not depend on the split.
+pub fn add_residual_on(x: &mut [f32], y: &[f32], gamma: Option<&[f32]>, dim: usize, par: Par) {
+    assert_eq!(x.len(), y.len(), "residual of unequal maps");
+    if dim == 0 || par.threads() <= 1 || !opt_enabled("res_par") {
+        return add_residual(x, y, gamma);
+    }
+    let per = chunk_size(par, x.len() / dim, 64, 1024);
+    for_each_rows_mut(par, x, dim, per, |row0, piece, _| {
+        add_residual(piece, &y[row0 * dim..][..piece.len()], gamma)
+    });
+}
+
 /// `x (n, C) += gamma (C) ⊙ y (n, C)`, row by row.
-pub fn add_scaled(x: &mut [f32], y: &[f32], gamma: &[f32]) {
+fn add_scaled(x: &mut [f32], y: &[f32], gamma: &[f32]) {
     let c = gamma.len();
     for (xr, yr) in x.chunks_exact_mut(c).zip(y.chunks_exact(c)) {
         for ((a, b), g) in xr.iter_mut().zip(yr).zip(gamma) {
             *a += g * b;
+        }
+    }
+}
+
+#[cfg(test)]
+mod residual_tests {
+    use super::*;
+
+    /// The threaded residual step gives the one-thread bits, with and
+    /// without a layer scale, over row counts that split unevenly.
+    #[test]
+    fn threaded_residual_gives_the_one_thread_bits() {
+        for (rows, dim) in [(1usize, 3usize), (65, 8), (973, 48), (4032, 40)] {
+            let x: Vec<f32> = (0..rows * dim)
+                .map(|i| (i % 97) as f32 * 0.37 - 11.0)
+                .collect();
+            let y: Vec<f32> = (0..rows * dim)
+                .map(|i| (i % 89) as f32 * 1e-3 + 0.1)
+                .collect();
+            let g: Vec<f32> = (0..dim).map(|i| 0.5 + i as f32 * 0.01).collect();
+            for gamma in [None, Some(&g[..])] {
+                let mut want = x.clone();
+                add_residual(&mut want, &y, gamma);
+                for par in [Par::Seq, Par::Rayon(2), Par::Rayon(3)] {
+                    let mut got = x.clone();
+                    add_residual_on(&mut got, &y, gamma, dim, par);
+                    let same = got
+                        .iter()
+                        .zip(&want)
+                        .all(|(a, b)| a.to_bits() == b.to_bits());
+                    assert!(same, "{rows} x {dim}, gamma {}, {par:?}", gamma.is_some());
+                }
+            }
         }
     }
 }

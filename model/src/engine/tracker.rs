@@ -357,6 +357,66 @@ pub struct Tracker<'m> {
     last_times: StageTimes,
 }
 
+/// Copies the memory windows of the ring rows `order` (in that order) into
+/// `feat (n, K, D)` and their flags into `flags (n, K)`: `past_mask`, or
+/// `past_mask | past_occ` with `with_occ` (the spatial read's ignore
+/// flags), `K` the view's width. Every element of both is written. Rows are
+/// gathered in chunks on `par`'s threads (switch `gather_par`): the two
+/// 20 MiB windows of the official setting were one thread's copy while the
+/// other waited; the values are the same copies either way.
+fn gather_windows(
+    view: &trackon_memory::RingView<'_>,
+    order: &[usize],
+    with_occ: bool,
+    feat: &mut [f32],
+    flags: &mut [bool],
+    par: Par,
+) {
+    let (n, k) = (order.len(), view.k());
+    if n == 0 || k == 0 {
+        return;
+    }
+    let d = feat.len() / (n * k);
+    assert_eq!(feat.len(), n * k * d, "gather: window shape");
+    assert_eq!(flags.len(), n * k, "gather: flag shape");
+    if d == 0 {
+        // no features to copy (a zero-width model): the flags alone
+        for (a, &r) in order.iter().enumerate() {
+            for j in 0..k {
+                flags[a * k + j] = view.mask(r, j) || (with_occ && view.occ(r, j));
+            }
+        }
+        return;
+    }
+    let par = if crate::layers::parallel::opt_enabled("gather_par") {
+        par
+    } else {
+        Par::Seq
+    };
+    let per = crate::layers::parallel::chunk_size(par, n, 8, 64);
+    crate::layers::parallel::for_each_rows_mut2(
+        par,
+        feat,
+        k * d,
+        flags,
+        k,
+        per,
+        |a0, fc, bc, _| {
+            for (i, (fw, bw)) in fc
+                .chunks_exact_mut(k * d)
+                .zip(bc.chunks_exact_mut(k))
+                .enumerate()
+            {
+                let r = order[a0 + i];
+                for (j, (slot, flag)) in fw.chunks_exact_mut(d).zip(bw.iter_mut()).enumerate() {
+                    slot.copy_from_slice(view.slot(r, j));
+                    *flag = view.mask(r, j) || (with_occ && view.occ(r, j));
+                }
+            }
+        },
+    );
+}
+
 impl<'m> Tracker<'m> {
     /// A tracker over `model` with no query yet.
     pub fn new(model: &'m Model, opts: TrackerOptions) -> Self {
@@ -574,22 +634,11 @@ impl<'m> Tracker<'m> {
         let q_init_t = if t == 0 {
             q_init.clone()
         } else {
-            let mut smem = Buf::<f32>::zeros(n * ks * d);
+            // every slot of every row written by the gather
+            let mut smem = Buf::<f32>::for_overwrite(n * ks * d);
             let mut ignore = Buf::filled(n * ks, true);
             let sv = self.spatial.view(ks);
-            let mut occ_s = Buf::filled(ks, false);
-            let mut mask_s = Buf::filled(ks, false);
-            for (a, &r) in self.order.iter().enumerate() {
-                sv.gather(
-                    r,
-                    &mut smem[a * ks * d..(a + 1) * ks * d],
-                    &mut mask_s,
-                    &mut occ_s,
-                );
-                for j in 0..ks {
-                    ignore[a * ks + j] = mask_s[j] || occ_s[j];
-                }
-            }
+            gather_windows(&sv, &self.order, true, &mut smem, &mut ignore, par);
             m.spatial_read
                 .forward_with(&self.spatial_time, &q_init, n, &smem, &ignore, ks, par)
         };
@@ -599,18 +648,11 @@ impl<'m> Tracker<'m> {
         sw.lap(Stage::FeatureDecoder);
         // Query decoder with the context memory, then projection1.
         let qd = {
-            let mut cmem = Buf::<f32>::zeros(n * kc * d);
+            // every slot of every row written by the gather
+            let mut cmem = Buf::<f32>::for_overwrite(n * kc * d);
             let mut cmask = Buf::filled(n * kc, true);
             let cv = self.context.view(kc);
-            let mut occ_c = Buf::filled(kc, false);
-            for (a, &r) in self.order.iter().enumerate() {
-                cv.gather(
-                    r,
-                    &mut cmem[a * kc * d..(a + 1) * kc * d],
-                    &mut cmask[a * kc..(a + 1) * kc],
-                    &mut occ_c,
-                );
-            }
+            gather_windows(&cv, &self.order, false, &mut cmem, &mut cmask, par);
             m.query_decoder.forward_owned(
                 &self.context_time,
                 &q_init_t,
@@ -628,7 +670,9 @@ impl<'m> Tracker<'m> {
         // Correlation on h_t and re-ranking.
         let heads = &m.dims.heads;
         // (P, D) fused correlation target of h_t, shared by c1 and c2
-        let fused = m.correlation.fuse(&CorrTarget::of_map(&h_t, heads), par);
+        let fused = m
+            .correlation
+            .fuse(&CorrTarget::of_map(&h_t, heads, par), par);
         // The (n, P) maps are kept only when recording; otherwise each chunk
         // of rows is reduced to its top-k / argmax as it is computed.
         let (c1, topk) = if self.record {
@@ -644,7 +688,7 @@ impl<'m> Tracker<'m> {
         };
         sw.lap(Stage::Correlation);
         // The re-ranker's pyramid has the reference's quirky coarsest level.
-        let rr_pyr = rerank_pyramid(&h_t, heads);
+        let rr_pyr = rerank_pyramid(&h_t, heads, par);
         let rr = m.rerank.forward_topk(&qd.projected, n, topk, &rr_pyr, par);
         drop(rr_pyr);
         sw.lap(Stage::Rerank);
@@ -663,7 +707,7 @@ impl<'m> Tracker<'m> {
         drop(fused);
         let p_patch = Buf::collect(n * 2, c2_argmax.iter().flat_map(|&k| heads.patch_centre(k)));
         sw.lap(Stage::Correlation);
-        let h_pyr = Pyramid::of_map(&h_t, heads);
+        let h_pyr = Pyramid::of_map(&h_t, heads, par);
         // Offset head → final points (n, 2) in model pixels.
         let off = m.offset_head.forward(&qc, n, &h_pyr, &p_patch, par);
         sw.lap(Stage::OffsetHead);
@@ -672,7 +716,7 @@ impl<'m> Tracker<'m> {
         sw.lap(Stage::Visibility);
         drop(h_pyr);
         // Memory write over f_t's pyramid.
-        let f_pyr = Pyramid::of_map(&f_t, heads);
+        let f_pyr = Pyramid::of_map(&f_t, heads, par);
         let q_aug = m
             .memory_writer
             .forward(&rr.q, &q_init, n, &f_pyr, &off.p, par);

@@ -33,10 +33,11 @@ pub struct CorrTarget {
 }
 
 impl CorrTarget {
-    /// Pools `map (h·w, d)` into `n_levels` levels and normalises each token.
-    pub fn new(map: &[f32], h: usize, w: usize, d: usize, n_levels: usize) -> Self {
-        let mut pyramid = Pyramid::new(map, h, w, d, n_levels);
-        l2_normalize_rows(&mut pyramid.tokens, d, NORM_EPS);
+    /// Pools `map (h·w, d)` into `n_levels` levels (on `par`'s threads) and
+    /// normalises each token.
+    pub fn new(map: &[f32], h: usize, w: usize, d: usize, n_levels: usize, par: Par) -> Self {
+        let mut pyramid = Pyramid::new(map, h, w, d, n_levels, par);
+        normalize_tokens(&mut pyramid.tokens, d, par);
         Self { pyramid, h, w }
     }
 
@@ -51,9 +52,30 @@ impl CorrTarget {
     }
 
     /// The target of a `(P, D)` map on the heads' grid.
-    pub fn of_map(map: &[f32], dims: &HeadDims) -> Self {
-        Self::new(map, dims.h_prime(), dims.w_prime(), dims.dim, dims.levels)
+    pub fn of_map(map: &[f32], dims: &HeadDims, par: Par) -> Self {
+        Self::new(
+            map,
+            dims.h_prime(),
+            dims.w_prime(),
+            dims.dim,
+            dims.levels,
+            par,
+        )
     }
+}
+
+/// `l2_normalize_rows` of the `(·, d)` tokens, in row chunks on `par`'s
+/// threads (switch `l2_par`; each row is normalised on its own, so the bits
+/// do not depend on the split).
+fn normalize_tokens(tokens: &mut [f32], d: usize, par: Par) {
+    if d == 0 || par.threads() <= 1 || !opt_enabled("l2_par") {
+        return l2_normalize_rows(tokens, d, NORM_EPS);
+    }
+    let rows = tokens.len() / d;
+    let per = chunk_size(par, rows, 256, 4096);
+    for_each_rows_mut(par, tokens, d, per, |_, piece, _| {
+        l2_normalize_rows(piece, d, NORM_EPS)
+    });
 }
 
 /// The learned per-level weights of the correlation (`corr_layer`).
@@ -312,4 +334,35 @@ fn topk_by_chunks(
         }
     });
     idx
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Threaded normalisation gives the one-thread bits, over row counts
+    /// that split unevenly into chunks, a zero row and a NaN row.
+    #[test]
+    fn threaded_normalisation_gives_the_one_thread_bits() {
+        for (rows, d) in [(1usize, 8usize), (257, 16), (3000, 32), (12288 + 3, 4)] {
+            let mut x: Vec<f32> = (0..rows * d)
+                .map(|i| ((i * 2654435761usize) % 1000) as f32 / 250.0 - 2.0)
+                .collect();
+            x[..d].fill(0.0);
+            if rows > 1 {
+                x[d] = f32::NAN;
+            }
+            let mut want = x.clone();
+            l2_normalize_rows(&mut want, d, NORM_EPS);
+            for par in [Par::Rayon(2), Par::Rayon(3)] {
+                let mut got = x.clone();
+                normalize_tokens(&mut got, d, par);
+                let same = got
+                    .iter()
+                    .zip(&want)
+                    .all(|(a, b)| a.to_bits() == b.to_bits());
+                assert!(same, "{rows} x {d} on {par:?}");
+            }
+        }
+    }
 }

@@ -12,7 +12,7 @@ use crate::layers::deform_block::DeformDims;
 use crate::layers::linear::Linear;
 use crate::weights::WeightError;
 use trackon_kernels::Par;
-use trackon_kernels::conv::avg_pool_hwc;
+use trackon_kernels::conv::avg_pool_hwc_on;
 use trackon_kernels::sample::Level;
 use trackon_kernels::scratch::Buf;
 
@@ -166,6 +166,23 @@ impl HeadDims {
     }
 }
 
+/// `dst ← src` (equal lengths, rows of `d`), in row bands on `par`'s threads
+/// when `pyr_par` is on: a 12 MiB level-0 copy is otherwise one thread's
+/// stream of page faults and stores while the other waits.
+fn copy_rows_on(dst: &mut [f32], src: &[f32], d: usize, par: Par) {
+    assert_eq!(dst.len(), src.len(), "pyramid: copy of unequal maps");
+    let t = par.threads();
+    if t <= 1 || d == 0 || !crate::layers::parallel::opt_enabled("pyr_par") {
+        return dst.copy_from_slice(src);
+    }
+    let band = (dst.len() / d).div_ceil(t) * d;
+    par.install(|| {
+        trackon_kernels::par::run_bands_mut(dst, band.max(1), &|i, b| {
+            b.copy_from_slice(&src[i * band..][..b.len()])
+        })
+    });
+}
+
 /// The pooled levels of a token map, concatenated as MSDA value tokens.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Pyramid {
@@ -182,8 +199,9 @@ pub struct Pyramid {
 
 impl Pyramid {
     /// Builds `n_levels` levels of `map (h·w, d)` on an `h×w` grid: the map
-    /// and its average pools with kernel = stride `2^l` (floor).
-    pub fn new(map: &[f32], h: usize, w: usize, d: usize, n_levels: usize) -> Self {
+    /// and its average pools with kernel = stride `2^l` (floor), pooled on
+    /// `par`'s threads.
+    pub fn new(map: &[f32], h: usize, w: usize, d: usize, n_levels: usize, par: Par) -> Self {
         assert_eq!(map.len(), h * w * d, "pyramid: map shape");
         let mut levels = Buf::with_capacity(n_levels);
         let mut total = 0;
@@ -197,12 +215,13 @@ impl Pyramid {
             total += lv.h * lv.w;
             levels.push(lv);
         }
-        // (total, d) all levels
-        let mut tokens = Buf::<f32>::zeros(total * d);
-        tokens[..h * w * d].copy_from_slice(map);
+        // (total, d) all levels; every row written below (level 0 copied,
+        // the others filled by the pool), so no zero fill first
+        let mut tokens = Buf::<f32>::for_overwrite(total * d);
+        copy_rows_on(&mut tokens[..h * w * d], map, d, par);
         for (l, lv) in levels.iter().enumerate().skip(1) {
             let out = &mut tokens[lv.start * d..(lv.start + lv.h * lv.w) * d];
-            avg_pool_hwc(map, h, w, d, 1 << l, out);
+            avg_pool_hwc_on(map, h, w, d, 1 << l, out, par);
         }
         Self {
             tokens,
@@ -236,7 +255,7 @@ impl Pyramid {
         for (l, lv) in self.levels.iter().enumerate().skip(1) {
             let out = &mut rest[(lv.start - p) * dout..(lv.start - p + lv.h * lv.w) * dout];
             if self.pooled[l] && crate::layers::parallel::opt_enabled("pyr_proj") {
-                avg_pool_hwc(v0, l0.h, l0.w, dout, 1 << l, out);
+                avg_pool_hwc_on(v0, l0.h, l0.w, dout, 1 << l, out, par);
             } else {
                 lin.forward(self.level(l), lv.h * lv.w, out, par);
             }
@@ -268,8 +287,15 @@ impl Pyramid {
     }
 
     /// The pyramid of a `(P, D)` map on the heads' `H'×W'` grid.
-    pub fn of_map(map: &[f32], dims: &HeadDims) -> Self {
-        Self::new(map, dims.h_prime(), dims.w_prime(), dims.dim, dims.levels)
+    pub fn of_map(map: &[f32], dims: &HeadDims, par: Par) -> Self {
+        Self::new(
+            map,
+            dims.h_prime(),
+            dims.w_prime(),
+            dims.dim,
+            dims.levels,
+            par,
+        )
     }
 
     /// Number of value tokens (all levels).

@@ -44,9 +44,10 @@ fn quirk_level_fits(dims: &HeadDims) -> bool {
 /// token matrix `X` is average-pooled in `k×k` blocks (`k = 8`,
 /// `Y[i][j] = mean X[k·i + a][k·j + b]`, `(P/k, D/k)` row-major), that
 /// buffer is read as `(D, P_L)` (`P_L` = cells of the coarsest grid) and
-/// transposed into `P_L` tokens of width `D`.
-pub fn rerank_pyramid(h_t: &[f32], dims: &HeadDims) -> Pyramid {
-    let mut pyr = Pyramid::of_map(h_t, dims);
+/// transposed into `P_L` tokens of width `D`. The usual levels are pooled
+/// on `par`'s threads.
+pub fn rerank_pyramid(h_t: &[f32], dims: &HeadDims, par: Par) -> Pyramid {
+    let mut pyr = Pyramid::of_map(h_t, dims, par);
     if dims.levels != QUIRK_LEVELS {
         return pyr;
     }

@@ -7,7 +7,7 @@
 use super::config::Dinov3Config;
 use crate::backbone::adapter::TokenLayer;
 use crate::backbone::dims::Grid;
-use crate::backbone::vit::add_scaled;
+use crate::backbone::vit::add_residual_on;
 use crate::layers::linear::Linear;
 use crate::layers::norm::LayerNorm;
 use crate::layers::parallel::{chunk_size, for_each_rows_mut, opt_enabled};
@@ -239,7 +239,7 @@ impl TokenLayer for Dinov3Layer {
         crate::layers::flops::attention(1, n, n, c);
         attention(&qkv, &qkv[c..], &qkv[2 * c..], None, &shape, &mut att, par);
         let o = self.o_proj.apply(&att, n, par);
-        add_scaled(x, &o, &self.ls1);
+        add_residual_on(x, &o, Some(&self.ls1), self.ls1.len(), par);
         let y = self.norm2.apply(x);
         let hidden = self.mlp.up.d_out;
         // every element written by `up` (beta = 0)
@@ -262,6 +262,6 @@ impl TokenLayer for Dinov3Layer {
             None => self.mlp.up.forward_act(&y, n, Act::Gelu, &mut h, par),
         }
         let o = self.mlp.down.apply(&h, n, par);
-        add_scaled(x, &o, &self.ls2);
+        add_residual_on(x, &o, Some(&self.ls2), self.ls2.len(), par);
     }
 }
