@@ -53,14 +53,10 @@ impl CorrTarget {
 
     /// The target of a `(P, D)` map on the heads' grid.
     pub fn of_map(map: &[f32], dims: &HeadDims, par: Par) -> Self {
-        Self::new(
-            map,
-            dims.h_prime(),
-            dims.w_prime(),
-            dims.dim,
-            dims.levels,
-            par,
-        )
+        let mut pyramid = Pyramid::of_map(map, dims, par);
+        normalize_tokens(&mut pyramid.tokens, dims.dim, par);
+        let (h, w) = (dims.h_prime(), dims.w_prime());
+        Self { pyramid, h, w }
     }
 }
 
