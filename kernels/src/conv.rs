@@ -854,7 +854,6 @@ pub fn avg_pool_hwc(x: &[f32], h: usize, w: usize, c: usize, k: usize, out: &mut
 /// [`avg_pool_hwc`] with its output rows dealt out in bands to `par`'s
 /// threads (switch `pool_hwc_par`): each output is the same sum in the same
 /// order, so the bits are those of the one-thread pool.
-#[allow(clippy::too_many_arguments)]
 pub fn avg_pool_hwc_on(
     x: &[f32],
     h: usize,

@@ -1,6 +1,9 @@
 //! The ring buffer of per-query memory slots.
 
 use alloc::vec::Vec;
+use trackon_kernels::Par;
+use trackon_kernels::cpu::opt_enabled;
+use trackon_kernels::par::run_bands_mut;
 
 /// Per-query ring buffer of `capacity` slots of `dim` floats plus the
 /// `past_mask` / `past_occ` flags.
@@ -157,11 +160,6 @@ impl<'a> RingView<'a> {
         &r.data[at..at + r.dim]
     }
 
-    /// Slots in the window (`K`).
-    pub fn k(&self) -> usize {
-        self.k
-    }
-
     /// `past_mask` of query `q` at slot `j`.
     pub fn mask(&self, q: usize, j: usize) -> bool {
         self.ring.past_mask[q * self.ring.capacity + self.phys(j)]
@@ -175,11 +173,60 @@ impl<'a> RingView<'a> {
     /// Copies the window of query `q` into `feat (k, dim)`, `mask (k)` and
     /// `occ (k)`, oldest first.
     pub fn gather(&self, q: usize, feat: &mut [f32], mask: &mut [bool], occ: &mut [bool]) {
-        let d = self.ring.dim;
+        self.copy_window(q, &mut feat[..self.k * self.ring.dim]);
         for j in 0..self.k {
-            feat[j * d..(j + 1) * d].copy_from_slice(self.slot(q, j));
             mask[j] = self.mask(q, j);
             occ[j] = self.occ(q, j);
+        }
+    }
+
+    /// The windows of the queries `rows`, in that order, into
+    /// `feat (rows.len(), K, dim)` and `flags (rows.len(), K)`: `past_mask`,
+    /// or `past_mask | past_occ` with `with_occ` (the spatial read's ignore
+    /// flags). Every element of both is written. The features are copied in
+    /// row bands on `par`'s threads (`TRACKON_NO_OPT=gather_par`: on the
+    /// calling thread): the same copies either way.
+    ///
+    /// # Panics
+    /// If `feat` or `flags` is not that size, or a row is not a query.
+    pub fn gather_rows(
+        &self,
+        rows: &[usize],
+        with_occ: bool,
+        feat: &mut [f32],
+        flags: &mut [bool],
+        par: Par,
+    ) {
+        let (k, win) = (self.k, self.k * self.ring.dim);
+        assert_eq!(feat.len(), rows.len() * win, "gather_rows: feat shape");
+        assert_eq!(flags.len(), rows.len() * k, "gather_rows: flags shape");
+        for (f, &q) in flags.chunks_exact_mut(k).zip(rows) {
+            for (j, flag) in f.iter_mut().enumerate() {
+                *flag = self.mask(q, j) || (with_occ && self.occ(q, j));
+            }
+        }
+        let t = if opt_enabled("gather_par") {
+            par.threads().min(rows.len())
+        } else {
+            1
+        };
+        // (rows of one band, that band's windows)
+        let band = |b: usize, per: usize, w: &mut [f32]| {
+            for (i, win) in w.chunks_exact_mut(win).enumerate() {
+                self.copy_window(rows[b * per + i], win);
+            }
+        };
+        if t <= 1 {
+            return band(0, rows.len(), feat);
+        }
+        let per = rows.len().div_ceil(t);
+        par.install(|| run_bands_mut(feat, per * win, &|b, w| band(b, per, w)));
+    }
+
+    /// Query `q`'s window into `w (K, dim)`, oldest first.
+    fn copy_window(&self, q: usize, w: &mut [f32]) {
+        for (j, s) in w.chunks_exact_mut(self.ring.dim).enumerate() {
+            s.copy_from_slice(self.slot(q, j));
         }
     }
 }
@@ -203,6 +250,41 @@ mod tests {
             for j in 0..4 {
                 assert_eq!(v.slot(q, j), &[0.0; 3]);
                 assert!(v.mask(q, j) && v.occ(q, j));
+            }
+        }
+    }
+
+    /// `gather_rows` gives each listed query's `gather` (features, and the
+    /// mask or mask | occ flags) on one and several threads, with the ring
+    /// wrapped and rows out of order, repeated or left out.
+    #[test]
+    fn gather_rows_matches_gather_per_row() {
+        let (n, d, cap) = (7, 3, 5);
+        let mut r = QueryRing::new(cap, d);
+        r.add_queries(n);
+        for t in 0..8 {
+            let m: Vec<bool> = (0..n).map(|q| (q + t) % 2 == 0).collect();
+            let o: Vec<bool> = (0..n).map(|q| (q + t) % 3 == 0).collect();
+            r.push(&frame(n, d, t), &m, &o);
+        }
+        let rows = [6usize, 0, 3, 3, 1, 5];
+        for k in [1, 3, cap] {
+            let v = r.view(k);
+            let (mut f1, mut m1, mut o1) = (vec![0.0; k * d], vec![false; k], vec![false; k]);
+            for with_occ in [false, true] {
+                for par in [Par::Seq, Par::Rayon(2), Par::Rayon(3)] {
+                    let mut feat = vec![f32::NAN; rows.len() * k * d];
+                    let mut flags = vec![!with_occ; rows.len() * k];
+                    v.gather_rows(&rows, with_occ, &mut feat, &mut flags, par);
+                    for (a, &q) in rows.iter().enumerate() {
+                        v.gather(q, &mut f1, &mut m1, &mut o1);
+                        assert_eq!(&feat[a * k * d..(a + 1) * k * d], &f1[..], "k {k} row {a}");
+                        for j in 0..k {
+                            let want = m1[j] || (with_occ && o1[j]);
+                            assert_eq!(flags[a * k + j], want, "k {k} row {a} slot {j}");
+                        }
+                    }
+                }
             }
         }
     }

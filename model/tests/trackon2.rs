@@ -145,6 +145,7 @@ impl Fixture {
             self.golden_levels(t),
             Buf::from_slice(self.g(&format!("f{t}.f_fused"))),
             self.model.cfg.d,
+            Par::Seq,
         )
     }
 

@@ -357,66 +357,6 @@ pub struct Tracker<'m> {
     last_times: StageTimes,
 }
 
-/// Copies the memory windows of the ring rows `order` (in that order) into
-/// `feat (n, K, D)` and their flags into `flags (n, K)`: `past_mask`, or
-/// `past_mask | past_occ` with `with_occ` (the spatial read's ignore
-/// flags), `K` the view's width. Every element of both is written. Rows are
-/// gathered in chunks on `par`'s threads (switch `gather_par`): the two
-/// 20 MiB windows of the official setting were one thread's copy while the
-/// other waited; the values are the same copies either way.
-fn gather_windows(
-    view: &trackon_memory::RingView<'_>,
-    order: &[usize],
-    with_occ: bool,
-    feat: &mut [f32],
-    flags: &mut [bool],
-    par: Par,
-) {
-    let (n, k) = (order.len(), view.k());
-    if n == 0 || k == 0 {
-        return;
-    }
-    let d = feat.len() / (n * k);
-    assert_eq!(feat.len(), n * k * d, "gather: window shape");
-    assert_eq!(flags.len(), n * k, "gather: flag shape");
-    if d == 0 {
-        // no features to copy (a zero-width model): the flags alone
-        for (a, &r) in order.iter().enumerate() {
-            for j in 0..k {
-                flags[a * k + j] = view.mask(r, j) || (with_occ && view.occ(r, j));
-            }
-        }
-        return;
-    }
-    let par = if crate::layers::parallel::opt_enabled("gather_par") {
-        par
-    } else {
-        Par::Seq
-    };
-    let per = crate::layers::parallel::chunk_size(par, n, 8, 64);
-    crate::layers::parallel::for_each_rows_mut2(
-        par,
-        feat,
-        k * d,
-        flags,
-        k,
-        per,
-        |a0, fc, bc, _| {
-            for (i, (fw, bw)) in fc
-                .chunks_exact_mut(k * d)
-                .zip(bc.chunks_exact_mut(k))
-                .enumerate()
-            {
-                let r = order[a0 + i];
-                for (j, (slot, flag)) in fw.chunks_exact_mut(d).zip(bw.iter_mut()).enumerate() {
-                    slot.copy_from_slice(view.slot(r, j));
-                    *flag = view.mask(r, j) || (with_occ && view.occ(r, j));
-                }
-            }
-        },
-    );
-}
-
 impl<'m> Tracker<'m> {
     /// A tracker over `model` with no query yet.
     pub fn new(model: &'m Model, opts: TrackerOptions) -> Self {
@@ -638,7 +578,7 @@ impl<'m> Tracker<'m> {
             let mut smem = Buf::<f32>::for_overwrite(n * ks * d);
             let mut ignore = Buf::filled(n * ks, true);
             let sv = self.spatial.view(ks);
-            gather_windows(&sv, &self.order, true, &mut smem, &mut ignore, par);
+            sv.gather_rows(&self.order, true, &mut smem, &mut ignore, par);
             m.spatial_read
                 .forward_with(&self.spatial_time, &q_init, n, &smem, &ignore, ks, par)
         };
@@ -652,7 +592,7 @@ impl<'m> Tracker<'m> {
             let mut cmem = Buf::<f32>::for_overwrite(n * kc * d);
             let mut cmask = Buf::filled(n * kc, true);
             let cv = self.context.view(kc);
-            gather_windows(&cv, &self.order, false, &mut cmem, &mut cmask, par);
+            cv.gather_rows(&self.order, false, &mut cmem, &mut cmask, par);
             m.query_decoder.forward_owned(
                 &self.context_time,
                 &q_init_t,

@@ -43,10 +43,11 @@ impl CorrTarget {
 
     /// A target of given levels (Track-On2: `f4, f8, f16, f32`, level 0 the
     /// full `h×w` grid), each L2-normalised per position
-    /// (`multiscale_correlation` of the Track-On2 `model/trackon.py`).
-    pub fn from_levels(levels: &[(&[f32], usize, usize)], d: usize) -> Self {
+    /// (`multiscale_correlation` of the Track-On2 `model/trackon.py`),
+    /// normalised on `par`'s threads.
+    pub fn from_levels(levels: &[(&[f32], usize, usize)], d: usize, par: Par) -> Self {
         let mut pyramid = Pyramid::from_levels(levels, d);
-        l2_normalize_rows(&mut pyramid.tokens, d, NORM_EPS);
+        normalize_tokens(&mut pyramid.tokens, d, par);
         let (_, h, w) = levels[0];
         Self { pyramid, h, w }
     }

@@ -166,18 +166,18 @@ impl HeadDims {
     }
 }
 
-/// `dst ← src` (equal lengths, rows of `d`), in row bands on `par`'s threads
-/// when `pyr_par` is on: a 12 MiB level-0 copy is otherwise one thread's
-/// stream of page faults and stores while the other waits.
-fn copy_rows_on(dst: &mut [f32], src: &[f32], d: usize, par: Par) {
+/// `dst ← src` (equal lengths), in one band per thread of `par` when
+/// `pyr_par` is on: a 12 MiB level-0 copy is otherwise one thread's stream
+/// of page faults and stores while the other waits.
+fn copy_on(dst: &mut [f32], src: &[f32], par: Par) {
     assert_eq!(dst.len(), src.len(), "pyramid: copy of unequal maps");
     let t = par.threads();
-    if t <= 1 || d == 0 || !crate::layers::parallel::opt_enabled("pyr_par") {
+    if t <= 1 || dst.is_empty() || !crate::layers::parallel::opt_enabled("pyr_par") {
         return dst.copy_from_slice(src);
     }
-    let band = (dst.len() / d).div_ceil(t) * d;
+    let band = dst.len().div_ceil(t);
     par.install(|| {
-        trackon_kernels::par::run_bands_mut(dst, band.max(1), &|i, b| {
+        trackon_kernels::par::run_bands_mut(dst, band, &|i, b| {
             b.copy_from_slice(&src[i * band..][..b.len()])
         })
     });
@@ -218,7 +218,7 @@ impl Pyramid {
         // (total, d) all levels; every row written below (level 0 copied,
         // the others filled by the pool), so no zero fill first
         let mut tokens = Buf::<f32>::for_overwrite(total * d);
-        copy_rows_on(&mut tokens[..h * w * d], map, d, par);
+        copy_on(&mut tokens[..h * w * d], map, par);
         for (l, lv) in levels.iter().enumerate().skip(1) {
             let out = &mut tokens[lv.start * d..(lv.start + lv.h * lv.w) * d];
             avg_pool_hwc_on(map, h, w, d, 1 << l, out, par);

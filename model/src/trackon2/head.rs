@@ -37,8 +37,9 @@ pub struct FrameFeatures {
 }
 
 impl FrameFeatures {
-    /// Bundles the levels and `f_fused`.
-    pub fn new(levels: Levels, f_fused: Buf<f32>, d: usize) -> Self {
+    /// Bundles the levels and `f_fused` (the correlation target normalised
+    /// on `par`'s threads).
+    pub fn new(levels: Levels, f_fused: Buf<f32>, d: usize, par: Par) -> Self {
         let lv: Vec<(&[f32], usize, usize)> = levels
             .f
             .iter()
@@ -46,7 +47,7 @@ impl FrameFeatures {
             .map(|(f, g)| (&f[..], g.h, g.w))
             .collect();
         let pyramid = Pyramid::from_levels(&lv, d);
-        let corr = CorrTarget::from_levels(&lv, d);
+        let corr = CorrTarget::from_levels(&lv, d, par);
         Self {
             levels,
             f_fused,

@@ -205,7 +205,7 @@ impl TrackOn2Model {
         timer.mark("adapter + projections");
         let f_fused = self.fpn.forward(&levels, par);
         timer.finish("fpn");
-        FrameFeatures::new(levels, f_fused, self.cfg.d)
+        FrameFeatures::new(levels, f_fused, self.cfg.d, par)
     }
 
     /// `q_init (n, D)` sampled from `f_fused` at raw-pixel `points (n, 2)`

@@ -174,18 +174,13 @@ impl Tracker2 {
         let n = self.rows.len();
         let m = model.head.memory;
         // (n, M_i, D) memory oldest first and its mask
-        let mut mem = Buf::<f32>::zeros(n * m * d);
+        // every slot of every row written by the gather
+        let mut mem = Buf::<f32>::for_overwrite(n * m * d);
         let mut mask = Buf::filled(n * m, true);
-        let mut occ = Buf::filled(m, false);
-        let view = self.memory.view(m);
-        for q in 0..n {
-            view.gather(
-                q,
-                &mut mem[q * m * d..(q + 1) * m * d],
-                &mut mask[q * m..(q + 1) * m],
-                &mut occ,
-            );
-        }
+        let rows = Buf::collect(n, 0..n);
+        self.memory
+            .view(m)
+            .gather_rows(&rows, false, &mut mem, &mut mask, par);
         // the decoder transforms its memory in place: a recorded frame keeps
         // a copy of what went in
         let memory_in = self.record.then(|| Buf::from_slice(&mem));
