@@ -42,6 +42,13 @@ impl Conv2d {
 
 /// `out (cout, ho, wo) = conv(x (cin, h, w), weight (cout, cin/groups, kh, kw)) + bias`
 /// (PyTorch `F.conv2d` cross-correlation).
+///
+/// Dense 3×3 stride-1 padding-1 convolutions with 32 or more input and
+/// output channels run by Winograd F(2×2, 3×3) (16 products per output
+/// tile and channel pair instead of 36; its float32 error against a
+/// float64 direct sum is below the direct float32 sum's, see
+/// `tests/winograd.rs`); `TRACKON_NO_OPT=winograd` gives the tap-shifted
+/// GEMMs instead.
 #[allow(clippy::too_many_arguments)]
 pub fn conv2d(
     x: &[f32],
@@ -88,6 +95,23 @@ fn conv2d_gemm(
     let kk = cv.cin * cv.kh * cv.kw;
     let plane = ho * wo;
     let threads = par.threads().min(ho);
+    if cv.stride == 1
+        && (cv.kh, cv.kw, cv.pad) == (3, 3, 1)
+        && crate::winograd::serves(cv.cin, cv.cout)
+        && crate::cpu::opt_enabled("winograd")
+    {
+        return crate::winograd::conv3x3_s1(
+            x,
+            h,
+            w,
+            cv.cin,
+            cv.cout,
+            weight,
+            bias,
+            out,
+            threads.max(1),
+        );
+    }
     if cv.stride == 1 && cv.kh * cv.kw > 1 && plane > 0 && crate::cpu::opt_enabled("conv_taps") {
         return conv2d_taps(x, h, w, cv, weight, bias, out, threads.max(1));
     }
@@ -221,7 +245,7 @@ fn conv2d_gemm_bands(
 /// Bands of at most `band` (≥ 1) of `ho` output rows for `threads` threads:
 /// whole rounds of bands over the threads, then the rows spread evenly.
 /// Returns `(band, bands, workers, rows of the last band)`.
-fn band_rounds(ho: usize, band: usize, threads: usize) -> (usize, usize, usize, usize) {
+pub(crate) fn band_rounds(ho: usize, band: usize, threads: usize) -> (usize, usize, usize, usize) {
     let bands = ho.div_ceil(band).div_ceil(threads) * threads;
     let band = ho.div_ceil(bands.min(ho));
     let bands = ho.div_ceil(band);

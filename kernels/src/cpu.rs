@@ -207,9 +207,9 @@ pub fn gemm_shared_b() -> bool {
 /// once; without `std` every optimisation is on). For before/after
 /// measurements only: every setting gives the reference's results within
 /// the parity tolerances. Names: `pool_peak` ([`crate::scratch`]'s
-/// peak-bounded residency), `conv_bands`, `conv_taps` and `pool_rows`
-/// ([`crate::conv`]'s banded im2col, tap-shifted and row-wise max-pool
-/// paths), `msda_form_flat` (MSDA taps formed 8 items at a time across
+/// peak-bounded residency), `conv_bands`, `conv_taps`, `winograd` and
+/// `pool_rows` ([`crate::conv`]'s banded im2col, tap-shifted, Winograd
+/// F(2×2, 3×3) and row-wise max-pool paths), `msda_form_flat` (MSDA taps formed 8 items at a time across
 /// head boundaries, [`crate::sample`]), `resize_rows` (bilinear resizing
 /// row by row within each channel), `transpose_tiled`
 /// ([`crate::layout::transpose`]'s tiles), `gn_par` (GroupNorm's groups

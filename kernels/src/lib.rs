@@ -12,7 +12,9 @@
 //! 12×32 tile chosen on CPUs that have it), tiled online-softmax
 //! [`attention`] (with an AVX-512F path likewise), [`sample::msda_sample`], the `axpy` of
 //! [`sample::grid_sample_hwc`] and [`conv::avg_pool_hwc`], depthwise and
-//! im2col [`conv::conv2d`], [`norm::layer_norm`], [`activation::softmax_rows`],
+//! im2col [`conv::conv2d`] (3×3 stride-1 convolutions of 32 or more
+//! channels by Winograd F(2×2, 3×3), 16 GEMMs between plain-Rust
+//! transforms), [`norm::layer_norm`], [`activation::softmax_rows`],
 //! [`activation::gelu`] (libm's `erff` algorithm, vectorised) and
 //! [`activation::relu`]. Scalar twins are public (`*_scalar`) and tested
 //! against the vector paths in `tests/simd_twins.rs`.
@@ -49,5 +51,6 @@ pub mod sample;
 pub mod scratch;
 pub mod select;
 mod simd;
+mod winograd;
 
 pub use par::Par;

@@ -711,6 +711,13 @@ fn conv2d_matches_scalar() {
         (7, 9, 3, 1, 0, 1, 6, 8),
         (33, 70, 3, 1, 1, 1, 40, 9),
         (4, 5, 3, 1, 1, 1, 1, 6),
+        // 3x3 / 1 / pad 1 with 32 or more channels (Winograd F(2x2, 3x3)):
+        // odd heights and widths (a half tile), one pixel, many bands
+        (48, 40, 3, 1, 1, 1, 13, 27),
+        (32, 32, 3, 1, 1, 1, 1, 1),
+        (40, 33, 3, 1, 1, 1, 2, 3),
+        (256, 64, 3, 1, 1, 1, 9, 33),
+        (32, 48, 3, 1, 1, 1, 70, 5),
     ];
     for (cin, cout, kk, stride, pad, groups, h, w) in cases {
         let cv = Conv2d {
