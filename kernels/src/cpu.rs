@@ -209,8 +209,8 @@ pub fn gemm_shared_b() -> bool {
 /// the parity tolerances. Names: `pool_peak` ([`crate::scratch`]'s
 /// peak-bounded residency), `conv_bands`, `conv_taps`, `winograd` and
 /// `pool_rows` ([`crate::conv`]'s banded im2col, tap-shifted, Winograd
-/// F(2×2, 3×3) and row-wise max-pool paths), `msda_form_flat` (MSDA taps formed 8 items at a time across
-/// head boundaries, [`crate::sample`]), `resize_rows` (bilinear resizing
+/// F(2×2, 3×3) and row-wise max-pool paths), `msda_form_flat` (MSDA taps
+/// formed 8 items at a time across head boundaries, [`crate::sample`]), `resize_rows` (bilinear resizing
 /// row by row within each channel), `transpose_tiled`
 /// ([`crate::layout::transpose`]'s tiles), `gn_par` (GroupNorm's groups
 /// on all threads), `erf_fused` (GELU's one-rational `erf`, see

@@ -108,17 +108,17 @@ fn transform_input(
                 t3[q] = p1[q] - p3[q];
             }
             // (Bᵀ d) B by columns, tile j at columns 2j .. 2j + 4
+            // positions ξ = 4m .. 4m + 4 lie `cin · nt` apart
+            let stride = cin * nt;
             for (m, tm) in t.chunks_exact(wp).enumerate() {
-                let at = |l: usize| ((m * 4 + l) * cin + c) * nt + i * tw;
-                let (v0, rest) = v[at(0)..].split_at_mut(tw);
-                let v1 = &mut rest[at(1) - at(0) - tw..][..tw];
+                let from = (m * 4 * cin + c) * nt + i * tw;
+                let (v01, v23) = v[from..].split_at_mut(2 * stride);
+                let (v0, v1) = v01.split_at_mut(stride);
+                let (v2, v3) = v23.split_at_mut(stride);
+                let (v0, v1, v2, v3) = (&mut v0[..tw], &mut v1[..tw], &mut v2[..tw], &mut v3[..tw]);
                 for j in 0..tw {
                     v0[j] = tm[2 * j] - tm[2 * j + 2];
                     v1[j] = tm[2 * j + 1] + tm[2 * j + 2];
-                }
-                let (v2, rest) = v[at(2)..].split_at_mut(tw);
-                let v3 = &mut rest[at(3) - at(2) - tw..][..tw];
-                for j in 0..tw {
                     v2[j] = tm[2 * j + 2] - tm[2 * j + 1];
                     v3[j] = tm[2 * j + 1] - tm[2 * j + 3];
                 }
@@ -198,7 +198,7 @@ unsafe fn transform_output(
 /// bias`, stride 1, padding 1, by F(2×2, 3×3) on `threads` threads: the
 /// tile rows are dealt out in bands, each band transformed, multiplied (16
 /// one-thread GEMMs) and transformed back by one worker in its own part of
-/// one scratch buffer taken here.
+/// one scratch buffer taken here. `threads ≥ 1`.
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn conv3x3_s1(
     x: &[f32],
@@ -217,7 +217,7 @@ pub(crate) fn conv3x3_s1(
     }
     let per_row = XI * (cin + cout) * tw * 4;
     let band = (BAND_BYTES / per_row.max(1)).clamp(1, th);
-    let (band, bands, t, last) = crate::conv::band_rounds(th, band, threads.max(1));
+    let (band, bands, t, last) = crate::conv::band_rounds(th, band, threads);
     let nt = band * tw;
     let gemm_len = gemm_seq_scratch_len(cout, nt, cin, Tile::Best).max(gemm_seq_scratch_len(
         cout,

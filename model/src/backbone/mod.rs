@@ -96,20 +96,18 @@ impl Backbone {
     /// # Panics
     /// If `raw.len() != hraw·wraw·3`.
     pub fn encode(&self, raw: &[u8], hraw: usize, wraw: usize, par: Par) -> Buf<f32> {
-        let mut timer = StageTimer::start("encode");
         let frame = self.preprocess(raw, hraw, wraw);
-        timer.mark("preprocess");
-        let f1 = self.adapter(&frame, par);
-        timer.mark("adapter");
-        let f_t = self.project(&f1, par);
-        timer.finish("projection");
-        f_t
+        self.encode_frame(&frame, par)
     }
 
     /// Normalised frame `(3, Hin, Win)` → `f_t (P, D)`.
     pub fn encode_frame(&self, frame: &[f32], par: Par) -> Buf<f32> {
+        let mut timer = StageTimer::start("encode");
         let f1 = self.adapter(frame, par);
-        self.project(&f1, par)
+        timer.mark("adapter");
+        let f_t = self.project(&f1, par);
+        timer.finish("projection");
+        f_t
     }
 
     /// Normalised frame `(3, Hin, Win)` → `f1 (C, Hin/4, Win/4)`.
