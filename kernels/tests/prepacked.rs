@@ -92,3 +92,41 @@ fn prepacked_linear_is_bit_identical_to_linear() {
         }
     }
 }
+
+/// A per-frame operand packed into the scratch pool on one or two threads
+/// (`PackedWeight::pooled`, the correlation target's path) holds the same
+/// panels as the load-time packing, a clone of it too (which lands on its
+/// own alignment), and gives the same products, also at the correlation's
+/// shape (51 unit queries against 96 × 128 target tokens of D = 256).
+#[test]
+fn pooled_packing_is_the_load_time_packing() {
+    let shapes = SHAPES.iter().copied().chain([(12288, 256), (17, 5)]);
+    for (s, (n, k)) in shapes.enumerate() {
+        let w = rand_vec(n * k, 50 + s as u64);
+        let want = PackedWeight::new(&w, n, k);
+        let mut want_back = vec![f32::NAN; n * k];
+        want.unpack_rows(0, n, &mut want_back);
+        for par in [Par::Seq, Par::Rayon(2)] {
+            // the pool's recycled buffers hold the last user's values:
+            // poison one of this size first, so a float the packing skips
+            // would show
+            drop(trackon_kernels::scratch::Buf::filled(n * k + 64, f32::NAN));
+            let got = PackedWeight::pooled(&w, n, k, par);
+            assert_eq!((got.rows(), got.cols()), (n, k));
+            assert!(got.covers(0, n), "{n}x{k} {par:?}");
+            for p in [&got, &got.clone()] {
+                let mut back = vec![f32::NAN; n * k];
+                p.unpack_rows(0, n, &mut back);
+                assert!(same_bits(&back, &want_back), "{n}x{k} {par:?}");
+                for m in [1usize, 51] {
+                    let x = rand_vec(m * k, 60 + m as u64);
+                    let mut a = vec![f32::NAN; m * n];
+                    let mut b = vec![0.0f32; m * n];
+                    linear_prepacked(&x, m, p, 0, n, None, Act::None, &mut a, Par::Seq);
+                    linear(&x, m, k, &w, n, None, Act::None, &mut b, Par::Seq);
+                    assert!(same_bits(&a, &b), "{m}x{k} x {n} {par:?}");
+                }
+            }
+        }
+    }
+}

@@ -24,18 +24,26 @@ use alloc::vec::Vec;
 #[repr(C, align(64))]
 struct Line([f32; 16]);
 
+/// Where a [`PackedWeight`]'s panels live.
+enum Store {
+    /// A model weight's own vector, packed at load.
+    Lines(Vec<Line>),
+    /// A per-frame operand's pooled buffer ([`PackedWeight::pooled`]),
+    /// its panels from float `off` (the first 64-byte boundary) on.
+    Pooled { buf: Buf<f32>, off: usize },
+}
+
 /// A `(n, k)` row-major weight (PyTorch's `nn.Linear` layout) packed as the
 /// GEMM's B (`Wᵀ`, `k × n`) for the micro-kernel that was dispatched to when
 /// it was made. Its size is that of the weight, rounded up to whole panels.
-#[derive(Clone)]
 pub struct PackedWeight {
     /// The packed panels (`blocked::pack_b_part`'s layout).
-    lines: Vec<Line>,
+    store: Store,
     /// Output features (rows of W, columns of B).
     n: usize,
     /// Input features (columns of W, rows of B).
     k: usize,
-    /// Floats of `lines` that hold panels.
+    /// Floats of the store that hold panels.
     len: usize,
     /// The micro-kernel it was packed for (`MicroKernel::NAME`).
     kernel: &'static str,
@@ -45,6 +53,31 @@ pub struct PackedWeight {
     kc_max: usize,
     /// Columns per column block.
     nc_max: usize,
+}
+
+impl Clone for PackedWeight {
+    fn clone(&self) -> Self {
+        let store = match &self.store {
+            Store::Lines(l) => Store::Lines(l.clone()),
+            // (a copy lands on its own alignment: the panels move with it)
+            Store::Pooled { .. } => {
+                let mut buf = Buf::<f32>::scratch(self.len + 16);
+                let off = blocked::to_line(&buf);
+                buf[off..off + self.len].copy_from_slice(self.floats());
+                Store::Pooled { buf, off }
+            }
+        };
+        Self {
+            store,
+            n: self.n,
+            k: self.k,
+            len: self.len,
+            kernel: self.kernel,
+            nr: self.nr,
+            kc_max: self.kc_max,
+            nc_max: self.nc_max,
+        }
+    }
 }
 
 impl core::fmt::Debug for PackedWeight {
@@ -71,21 +104,32 @@ impl PackedWeight {
         with_kernel!(Tile::Best, kern => Self::pack_for(kern, w, n, k))
     }
 
-    fn pack_for<K: MicroKernel>(kern: &K, w: &[f32], n: usize, k: usize) -> Self {
-        let len = if n == 0 || k == 0 {
+    /// Packs `w (n, k)` (row-major) like [`PackedWeight::new`], into a
+    /// buffer of the scratch pool, its panels shared out over up to
+    /// `par.threads()` threads: for an operand made once per frame and
+    /// multiplied by many products (no heap allocation once the pool holds
+    /// such a buffer; the same packing, so the same products, as `new`).
+    ///
+    /// Panics if `w` holds fewer than `n·k` floats.
+    pub fn pooled(w: &[f32], n: usize, k: usize, par: Par) -> Self {
+        assert!(w.len() >= n * k, "PackedWeight: weight shorter than (n, k)");
+        with_kernel!(Tile::Best, kern => Self::pack_pooled(kern, w, n, k, par))
+    }
+
+    /// Floats of packed panels of a `(n, k)` weight on kernel `K`.
+    fn packed_len<K: MicroKernel>(n: usize, k: usize) -> usize {
+        if n == 0 || k == 0 {
             0
         } else {
             blocked::shared_b_len::<K>(n, k) - 16
-        };
-        let mut lines = vec![Line([0.0; 16]); len.div_ceil(16)];
+        }
+    }
+
+    /// This packing's description, around `store`.
+    fn described<K: MicroKernel>(store: Store, n: usize, k: usize, len: usize) -> Self {
         let (kc_max, _, nc_max) = blocked::blocks::<K>(1, n, k);
-        let b = MatRef::row_major(&w[..n * k], n, k).t();
-        // SAFETY: `lines` is 64-byte aligned (Line's alignment) and holds at
-        // least `len` = shared_b_len − 16 floats; one part packs them all,
-        // with nothing else touching them.
-        unsafe { blocked::pack_b_part(kern, &b, n, lines.as_mut_ptr().cast::<f32>(), 0, 1) };
         Self {
-            lines,
+            store,
             n,
             k,
             len,
@@ -96,12 +140,55 @@ impl PackedWeight {
         }
     }
 
+    fn pack_for<K: MicroKernel>(kern: &K, w: &[f32], n: usize, k: usize) -> Self {
+        let len = Self::packed_len::<K>(n, k);
+        let mut lines = vec![Line([0.0; 16]); len.div_ceil(16)];
+        let b = MatRef::row_major(&w[..n * k], n, k).t();
+        // SAFETY: `lines` is 64-byte aligned (Line's alignment) and holds at
+        // least `len` = shared_b_len − 16 floats; one part packs them all,
+        // with nothing else touching them.
+        unsafe { blocked::pack_b_part(kern, &b, n, lines.as_mut_ptr().cast::<f32>(), 0, 1) };
+        Self::described::<K>(Store::Lines(lines), n, k, len)
+    }
+
+    fn pack_pooled<K: MicroKernel>(kern: &K, w: &[f32], n: usize, k: usize, par: Par) -> Self {
+        let len = Self::packed_len::<K>(n, k);
+        let mut buf = Buf::<f32>::scratch(len + 16);
+        let off = blocked::to_line(&buf);
+        let t = par.threads().min(n.div_ceil(K::NR)).max(1);
+        let b = MatRef::row_major(&w[..n * k], n, k).t();
+        let dst = CPtr {
+            ptr: buf[off..].as_mut_ptr(),
+            rs: 0,
+            cs: 0,
+        };
+        let pack = |part: usize| {
+            // SAFETY: dst is 64-byte aligned (`off`) with `len` = shared_b_len
+            // − 16 floats after it; the parts write disjoint panels (every
+            // float of them, padding included) and nothing else touches the
+            // buffer until they are done. (`dst.offset(0)` captures the Sync
+            // CPtr rather than its raw pointer field.)
+            unsafe { blocked::pack_b_part(kern, &b, n, dst.offset(0).ptr, part, t) };
+        };
+        if t == 1 {
+            pack(0);
+        } else {
+            crate::par::run_indexed(t, &pack);
+        }
+        Self::described::<K>(Store::Pooled { buf, off }, n, k, len)
+    }
+
     /// The packed floats.
     fn floats(&self) -> &[f32] {
-        // SAFETY: Line is repr(C) around [f32; 16] with no padding (64 bytes
-        // at 64-byte alignment), so `lines` is 16·len() initialised floats,
-        // of which `self.len` are used.
-        unsafe { core::slice::from_raw_parts(self.lines.as_ptr().cast::<f32>(), self.len) }
+        match &self.store {
+            // SAFETY: Line is repr(C) around [f32; 16] with no padding (64
+            // bytes at 64-byte alignment), so `l` is 16·len() initialised
+            // floats, of which `self.len` are used.
+            Store::Lines(l) => unsafe {
+                core::slice::from_raw_parts(l.as_ptr().cast::<f32>(), self.len)
+            },
+            Store::Pooled { buf, off } => &buf[*off..*off + self.len],
+        }
     }
 
     /// Output features `n`.
@@ -116,7 +203,10 @@ impl PackedWeight {
 
     /// Bytes held.
     pub fn bytes(&self) -> usize {
-        64 * self.lines.len()
+        match &self.store {
+            Store::Lines(l) => 64 * l.len(),
+            Store::Pooled { buf, .. } => 4 * buf.len(),
+        }
     }
 
     /// Whether [`linear_prepacked`] can compute output features `[r0, r1)`

@@ -11,7 +11,7 @@ use crate::layers::parallel::{chunk_size, for_each_rows_mut, opt_enabled};
 use crate::tracker::levels::{HeadDims, Pyramid};
 use crate::weights::{WeightError, Weights};
 use trackon_kernels::Par;
-use trackon_kernels::gemm::{Act, linear};
+use trackon_kernels::gemm::{Act, PackedWeight, linear, linear_prepacked};
 use trackon_kernels::norm::l2_normalize_rows;
 use trackon_kernels::resize::{add_resize_bilinear_scaled, resize_bilinear};
 use trackon_kernels::scratch::Buf;
@@ -20,9 +20,70 @@ use trackon_kernels::select::{argmax, topk_desc};
 /// `F.normalize` epsilon.
 const NORM_EPS: f32 = 1e-12;
 
+/// The fused correlation target `G (P, D)` of [`Correlation::fuse`], held
+/// the way the correlation products read it.
+///
+/// Each chunk of queries is one product against all of `G`, and a product
+/// packs its B first: with the plain rows every chunk packed `G` again (at
+/// the official size 12 MiB, 8 chunks in each of the two correlations of a
+/// frame; 29 GFLOP/s instead of the 55 a thread reaches on packed operands).
+/// Packed once, into a pooled buffer on the frame's threads, the chunks
+/// read the panels they would have made: the same products, bit for bit
+/// (tested). `TRACKON_NO_OPT=corr_packed` keeps the plain rows.
+pub enum FusedTarget {
+    /// `Gᵀ` packed as the GEMM's B.
+    Packed(PackedWeight),
+    /// The `(P, D)` rows, and `D`.
+    Rows(Buf<f32>, usize),
+}
+
+impl FusedTarget {
+    /// `g (P, D)` held as [`FusedTarget::Packed`] unless
+    /// `TRACKON_NO_OPT=corr_packed` (or it is empty), packing on `par`'s
+    /// threads.
+    pub fn new(g: Buf<f32>, d: usize, par: Par) -> Self {
+        assert!(
+            d > 0 && g.len().is_multiple_of(d),
+            "correlation: fused target shape"
+        );
+        if opt_enabled("corr_packed") && !g.is_empty() {
+            Self::Packed(PackedWeight::pooled(&g, g.len() / d, d, par))
+        } else {
+            Self::Rows(g, d)
+        }
+    }
+
+    /// `(P, D)`.
+    pub fn shape(&self) -> (usize, usize) {
+        match self {
+            Self::Packed(w) => (w.rows(), w.cols()),
+            Self::Rows(g, d) => (g.len() / d, *d),
+        }
+    }
+
+    /// `out (c, P) = qn (c, D) · Gᵀ` on `par`.
+    fn product(&self, qn: &[f32], c: usize, out: &mut [f32], par: Par) {
+        let (p, d) = self.shape();
+        crate::layers::flops::gemm(c, p, d);
+        match self {
+            Self::Packed(w) if w.covers(0, p) => {
+                linear_prepacked(qn, c, w, 0, p, None, Act::None, out, par)
+            }
+            // (a packing for another kernel than the one dispatched to now:
+            // only if the dispatch changed since the frame began)
+            Self::Packed(w) => {
+                let mut g = Buf::<f32>::for_overwrite(p * d);
+                w.unpack_rows(0, p, &mut g);
+                linear(qn, c, d, &g, p, None, Act::None, out, par);
+            }
+            Self::Rows(g, _) => linear(qn, c, d, g, p, None, Act::None, out, par),
+        }
+    }
+}
+
 /// A feature map prepared for correlation: every level pooled and
 /// L2-normalised per position (compute once per frame, use for c1 and c2).
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug)]
 pub struct CorrTarget {
     /// The normalised levels; geometry as in [`Pyramid`].
     pub pyramid: Pyramid,
@@ -30,6 +91,10 @@ pub struct CorrTarget {
     pub h: usize,
     /// Full grid width `W'`.
     pub w: usize,
+    /// Each level's tokens packed as the correlation products' B
+    /// ([`CorrTarget::packed`]), or empty: the products pack them per
+    /// chunk of queries.
+    packed: Vec<PackedWeight>,
 }
 
 impl CorrTarget {
@@ -38,7 +103,35 @@ impl CorrTarget {
     pub fn new(map: &[f32], h: usize, w: usize, d: usize, n_levels: usize, par: Par) -> Self {
         let mut pyramid = Pyramid::new(map, h, w, d, n_levels, par);
         normalize_tokens(&mut pyramid.tokens, d, par);
-        Self { pyramid, h, w }
+        Self::unpacked(pyramid, h, w)
+    }
+
+    fn unpacked(pyramid: Pyramid, h: usize, w: usize) -> Self {
+        Self {
+            pyramid,
+            h,
+            w,
+            packed: Vec::new(),
+        }
+    }
+
+    /// The same target with every level's `(h_l·w_l, D)` tokens packed once
+    /// as the GEMM's B, on `par`'s threads, unless `TRACKON_NO_OPT` names
+    /// `corr_packed`. Each chunk of queries is one product per level, and a
+    /// product packs its B first: Track-On2's two correlations packed the
+    /// four levels (16 MiB at the released size) once per chunk of 64
+    /// queries. The same products, bit for bit ([`FusedTarget`]'s path).
+    pub fn packed(mut self, par: Par) -> Self {
+        if opt_enabled("corr_packed") {
+            let d = self.pyramid.dim;
+            self.packed = (0..self.pyramid.levels.len())
+                .map(|l| {
+                    let lv = &self.pyramid.levels[l];
+                    PackedWeight::pooled(self.pyramid.level(l), lv.h * lv.w, d, par)
+                })
+                .collect();
+        }
+        self
     }
 
     /// A target of given levels (Track-On2: `f4, f8, f16, f32`, level 0 the
@@ -49,7 +142,7 @@ impl CorrTarget {
         let mut pyramid = Pyramid::from_levels(levels, d);
         normalize_tokens(&mut pyramid.tokens, d, par);
         let (_, h, w) = levels[0];
-        Self { pyramid, h, w }
+        Self::unpacked(pyramid, h, w)
     }
 
     /// The target of a `(P, D)` map on the heads' grid.
@@ -57,7 +150,7 @@ impl CorrTarget {
         let mut pyramid = Pyramid::of_map(map, dims, par);
         normalize_tokens(&mut pyramid.tokens, dims.dim, par);
         let (h, w) = (dims.h_prime(), dims.w_prime());
-        Self { pyramid, h, w }
+        Self::unpacked(pyramid, h, w)
     }
 }
 
@@ -140,7 +233,7 @@ impl Correlation {
     /// (the same values up to rounding). Build once per frame, use for
     /// `c1` and `c2` with [`Correlation::forward_fused`] /
     /// [`Correlation::topk_fused`].
-    pub fn fuse(&self, target: &CorrTarget, par: Par) -> Buf<f32> {
+    pub fn fuse(&self, target: &CorrTarget, par: Par) -> FusedTarget {
         let d = target.pyramid.dim;
         let (h, w) = (target.h, target.w);
         let p = h * w;
@@ -195,19 +288,19 @@ impl Correlation {
                 }
             }
         });
-        g
+        FusedTarget::new(g, d, par)
     }
 
     /// `corr(q (n, D), ·)` → `(n, P)` from the fused target `g (P, D)` of
     /// [`Correlation::fuse`].
-    pub fn forward_fused(&self, q: &[f32], n: usize, g: &[f32], par: Par) -> Buf<f32> {
-        let d = self.fused_dim(q, n, g);
-        let p = g.len() / d;
+    pub fn forward_fused(&self, q: &[f32], n: usize, g: &FusedTarget, par: Par) -> Buf<f32> {
+        let p = self.fused_rows(q, n, g);
+        let d = g.shape().1;
         let mut out = Buf::<f32>::zeros(n * p);
         let chunk = chunk_size(par, n, 8, 64);
         for_each_rows_mut(par, &mut out, p, chunk, |r0, out, inner| {
             let c = out.len() / p;
-            Self::fused_block(&q[r0 * d..(r0 + c) * d], c, d, g, out, inner);
+            Self::fused_block(&q[r0 * d..(r0 + c) * d], c, g, out, inner);
         });
         if self.bias != 0.0 {
             out.iter_mut().for_each(|v| *v += self.bias);
@@ -217,33 +310,32 @@ impl Correlation {
 
     /// [`Correlation::topk`] from the fused target (the bias, a constant
     /// per row, does not change the order and is left out).
-    pub fn topk_fused(&self, q: &[f32], n: usize, g: &[f32], k: usize, par: Par) -> Buf<usize> {
-        let d = self.fused_dim(q, n, g);
-        let p = g.len() / d;
+    pub fn topk_fused(
+        &self,
+        q: &[f32],
+        n: usize,
+        g: &FusedTarget,
+        k: usize,
+        par: Par,
+    ) -> Buf<usize> {
+        let p = self.fused_rows(q, n, g);
+        let d = g.shape().1;
         topk_by_chunks(par, n, p, k, |a0, c, out, inner| {
-            Self::fused_block(&q[a0 * d..(a0 + c) * d], c, d, g, out, inner)
+            Self::fused_block(&q[a0 * d..(a0 + c) * d], c, g, out, inner)
         })
     }
 
-    fn fused_dim(&self, q: &[f32], n: usize, g: &[f32]) -> usize {
-        assert!(
-            n > 0 && q.len().is_multiple_of(n),
-            "correlation: query shape"
-        );
-        let d = q.len() / n;
-        assert!(
-            d > 0 && g.len().is_multiple_of(d),
-            "correlation: fused target shape"
-        );
-        d
+    /// `P` of the fused target, after checking `q` is `(n, D)`.
+    fn fused_rows(&self, q: &[f32], n: usize, g: &FusedTarget) -> usize {
+        let (p, d) = g.shape();
+        assert!(n > 0 && q.len() == n * d, "correlation: query shape");
+        p
     }
 
-    fn fused_block(q: &[f32], c: usize, d: usize, g: &[f32], out: &mut [f32], par: Par) {
-        let p = g.len() / d;
+    fn fused_block(q: &[f32], c: usize, g: &FusedTarget, out: &mut [f32], par: Par) {
         let mut qn = Buf::from_slice(q);
-        l2_normalize_rows(&mut qn, d, NORM_EPS);
-        crate::layers::flops::gemm(c, p, d);
-        linear(&qn, c, d, g, p, None, Act::None, out, par);
+        l2_normalize_rows(&mut qn, g.shape().1, NORM_EPS);
+        g.product(&qn, c, out, par);
     }
 
     /// `out (c, P) = corr(q (c, D), target)`.
@@ -270,17 +362,22 @@ impl Correlation {
             cl.clear();
             cl.resize(c * pl, 0.0);
             crate::layers::flops::gemm(c, pl, d);
-            linear(
-                &qn,
-                c,
-                d,
-                target.pyramid.level(l),
-                pl,
-                None,
-                Act::None,
-                &mut cl,
-                par,
-            );
+            match target.packed.get(l) {
+                Some(b) if b.covers(0, pl) => {
+                    linear_prepacked(&qn, c, b, 0, pl, None, Act::None, &mut cl, par)
+                }
+                _ => linear(
+                    &qn,
+                    c,
+                    d,
+                    target.pyramid.level(l),
+                    pl,
+                    None,
+                    Act::None,
+                    &mut cl,
+                    par,
+                ),
+            }
             let wl = self.weight[l];
             let src: &[f32] = if lv.h == h && lv.w == w {
                 &cl
@@ -360,6 +457,89 @@ mod tests {
                     .all(|(a, b)| a.to_bits() == b.to_bits());
                 assert!(same, "{rows} x {d} on {par:?}");
             }
+        }
+    }
+
+    /// The packed fused target gives the plain rows' products bit for bit
+    /// (chunks of 51 and 3 queries of an uneven 40 × 37 grid, one and two
+    /// threads), and the chunked top-k reads them the same way.
+    #[test]
+    fn packed_fused_target_gives_the_rows_products() {
+        let (p, d) = (40 * 37, 48);
+        let val = |i: usize, s: usize| ((i * 2654435761usize + s) % 1000) as f32 / 250.0 - 2.0;
+        let g: Vec<f32> = (0..p * d).map(|i| val(i, 7)).collect();
+        let rows = FusedTarget::Rows(Buf::from_slice(&g), d);
+        for par in [Par::Seq, Par::Rayon(2)] {
+            let packed = FusedTarget::Packed(PackedWeight::pooled(&g, p, d, par));
+            assert_eq!(packed.shape(), (p, d));
+            for c in [51usize, 3] {
+                let q: Vec<f32> = (0..c * d).map(|i| val(i, 11)).collect();
+                let mut want = vec![0.0f32; c * p];
+                let mut got = vec![f32::NAN; c * p];
+                rows.product(&q, c, &mut want, Par::Seq);
+                packed.product(&q, c, &mut got, par);
+                let same = got
+                    .iter()
+                    .zip(&want)
+                    .all(|(a, b)| a.to_bits() == b.to_bits());
+                assert!(same, "{c} queries on {par:?}");
+                let topk = |t: &FusedTarget| {
+                    topk_by_chunks(par, c, p, 4, |a0, n, out, inner| {
+                        Correlation::fused_block(&q[a0 * d..(a0 + n) * d], n, t, out, inner)
+                    })
+                };
+                assert_eq!(&*topk(&packed), &*topk(&rows), "{c} queries on {par:?}");
+            }
+        }
+    }
+
+    /// A target whose levels are packed once gives the per-chunk packing's
+    /// correlation maps and top-k bit for bit (Track-On2's four levels of
+    /// an uneven grid, 130 queries: chunks of 64, 64 and 2; one and two
+    /// threads).
+    #[test]
+    fn packed_levels_give_the_per_chunk_products() {
+        let d = 24;
+        let val = |i: usize, s: usize| ((i * 2654435761usize + s) % 1000) as f32 / 250.0 - 2.0;
+        let grids = [(22usize, 30usize), (11, 15), (6, 8), (3, 4)];
+        let maps: Vec<Vec<f32>> = grids
+            .iter()
+            .enumerate()
+            .map(|(l, &(h, w))| (0..h * w * d).map(|i| val(i, l)).collect())
+            .collect();
+        let lv: Vec<(&[f32], usize, usize)> = maps
+            .iter()
+            .zip(grids)
+            .map(|(m, (h, w))| (&m[..], h, w))
+            .collect();
+        let corr = Correlation {
+            weight: vec![0.7, -0.3, 0.25, 1.1],
+            bias: 0.125,
+        };
+        let n = 130;
+        let q: Vec<f32> = (0..n * d).map(|i| val(i, 9)).collect();
+        let plain = CorrTarget::from_levels(&lv, d, Par::Seq);
+        assert!(plain.packed.is_empty());
+        let want = corr.forward(&q, n, &plain, Par::Seq);
+        let want_k = corr.topk(&q, n, &plain, 3, Par::Seq);
+        for par in [Par::Seq, Par::Rayon(2)] {
+            let packed = CorrTarget::from_levels(&lv, d, par).packed(par);
+            // (none with TRACKON_NO_OPT=corr_packed)
+            assert_eq!(
+                packed.packed.len(),
+                if opt_enabled("corr_packed") { 4 } else { 0 }
+            );
+            let got = corr.forward(&q, n, &packed, par);
+            let same = got
+                .iter()
+                .zip(&*want)
+                .all(|(a, b)| a.to_bits() == b.to_bits());
+            assert!(same && got.len() == want.len(), "maps on {par:?}");
+            assert_eq!(
+                &*corr.topk(&q, n, &packed, 3, par),
+                &*want_k,
+                "top-k on {par:?}"
+            );
         }
     }
 }

@@ -47,7 +47,7 @@ impl FrameFeatures {
             .map(|(f, g)| (&f[..], g.h, g.w))
             .collect();
         let pyramid = Pyramid::from_levels(&lv, d);
-        let corr = CorrTarget::from_levels(&lv, d, par);
+        let corr = CorrTarget::from_levels(&lv, d, par).packed(par);
         Self {
             levels,
             f_fused,
