@@ -8,7 +8,7 @@
 //! back: the module returns `output_proj(attn) + query`.
 
 use crate::layers::linear::Linear;
-use crate::layers::parallel::map_query_chunks;
+use crate::layers::parallel::{map_query_chunks, opt_enabled};
 use crate::weights::{WeightError, Weights};
 use trackon_kernels::Par;
 use trackon_kernels::activation::softmax_rows;
@@ -164,8 +164,11 @@ impl Msda {
             "MSDA: reference shape"
         );
 
+        // Runs of identical query rows (the re-ranker's first block: one
+        // copy of each query per patch) are projected once.
+        let runs = QueryRuns::of(query, nq, d);
         // (nq, heads, levels, points, 2) offsets in level cells, then locations
-        let mut loc = self.sampling_offsets.apply(query, nq, par);
+        let mut loc = runs.project(&self.sampling_offsets, query, par);
         for q in 0..nq {
             for h in 0..nh {
                 for (l, lv) in levels.iter().enumerate() {
@@ -183,7 +186,7 @@ impl Msda {
         }
 
         // (nq, heads, levels·points) logits → softmax per head
-        let mut attn = self.attention_weights.apply(query, nq, par);
+        let mut attn = runs.project(&self.attention_weights, query, par);
         softmax_rows(&mut attn, nl * np);
 
         // (nq, dim) sampled, heads concatenated
@@ -227,5 +230,141 @@ impl Msda {
         let nv = value.len() / self.dim;
         let v = self.project_value(value, nv, key_padding_mask, par);
         self.forward_projected(query, nq, &v, levels, ref_points, ref_levels, par)
+    }
+}
+
+/// Where the runs of bitwise-identical consecutive rows of a `(nq, D)`
+/// query matrix start, when there are fewer runs than rows.
+///
+/// The re-ranker's first deformable block gets one copy of every query
+/// per candidate patch (16 identical rows each): its offset and weight
+/// projections ran on all `n·16` rows. Projecting each run's row once and
+/// copying the result out gives the same bits (a GEMM row does not depend
+/// on the other rows of the product) for 1/16 of the products.
+/// `TRACKON_NO_OPT=msda_runs` projects every row.
+struct QueryRuns {
+    /// First row of each run, ascending (empty: every row is its own run,
+    /// or the switch is off).
+    starts: Buf<usize>,
+    /// Rows `nq`.
+    rows: usize,
+    /// Row width `D`.
+    dim: usize,
+}
+
+impl QueryRuns {
+    /// The runs of `query (nq, D)`: each row is compared with the one
+    /// before it (bit patterns, so NaN rows are runs too), stopping at the
+    /// first differing value.
+    fn of(query: &[f32], nq: usize, d: usize) -> Self {
+        let mut starts = Buf::<usize>::with_capacity(0);
+        if nq > 1 && d > 0 && opt_enabled("msda_runs") {
+            let row = |r: usize| &query[r * d..(r + 1) * d];
+            let same =
+                |a: &[f32], b: &[f32]| a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits());
+            starts = Buf::collect(nq, (0..nq).filter(|&r| r == 0 || !same(row(r), row(r - 1))));
+            if starts.len() == nq {
+                starts.clear();
+            }
+        }
+        Self {
+            starts,
+            rows: nq,
+            dim: d,
+        }
+    }
+
+    /// `layer(query)` `(nq, d_out)`: on every row, or on each run's first
+    /// row, copied to the rest of its run.
+    fn project(&self, layer: &Linear, query: &[f32], par: Par) -> Buf<f32> {
+        if self.starts.is_empty() {
+            return layer.apply(query, self.rows, par);
+        }
+        let (d, o, u) = (self.dim, layer.d_out, self.starts.len());
+        // (u, D) one row per run, and its (u, d_out) projection
+        let uq = Buf::collect(
+            u * d,
+            self.starts
+                .iter()
+                .flat_map(|&r| query[r * d..(r + 1) * d].iter().copied()),
+        );
+        let up = layer.apply(&uq, u, par);
+        let mut out = Buf::<f32>::for_overwrite(self.rows * o);
+        for (i, &r0) in self.starts.iter().enumerate() {
+            let r1 = self.starts.get(i + 1).copied().unwrap_or(self.rows);
+            for r in r0..r1 {
+                out[r * o..(r + 1) * o].copy_from_slice(&up[i * o..(i + 1) * o]);
+            }
+        }
+        out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// `n` deterministic values in about [−2, 2).
+    fn probe(n: usize, seed: usize) -> Vec<f32> {
+        (0..n)
+            .map(|i| ((i * 2654435761usize + seed * 97) % 1000) as f32 / 250.0 - 2.0)
+            .collect()
+    }
+
+    /// Runs are found where consecutive rows repeat bit for bit (NaN rows
+    /// included, −0 apart from +0), and projecting each run's row once
+    /// gives every row's projection bit for bit: the re-ranker's 16 copies
+    /// per query, runs of other lengths, singletons, on a packed and an
+    /// unpacked layer, on one and two threads.
+    #[test]
+    fn runs_project_like_every_row() {
+        let (d, o) = (64, 72);
+        let mut layers = [
+            Linear::from_parts(probe(o * d, 1), Some(probe(o, 2)), d, o),
+            Linear::from_parts(probe(o * d, 3), Some(probe(o, 4)), d, o),
+        ];
+        layers[1].prepack();
+        // run lengths: 16 copies of 7 queries, then 1, 3, 1, 2, 16, 1
+        let lens = [16, 16, 16, 16, 16, 16, 16, 1, 3, 1, 2, 16, 1];
+        let mut q = Vec::new();
+        for (i, &len) in lens.iter().enumerate() {
+            let mut row = probe(d, 10 + i);
+            match i {
+                8 => row[5] = f32::NAN,
+                9 => row.fill(0.0),
+                10 => {
+                    row.fill(0.0);
+                    row[d - 1] = -0.0;
+                }
+                _ => {}
+            }
+            for _ in 0..len {
+                q.extend_from_slice(&row);
+            }
+        }
+        let nq: usize = lens.iter().sum();
+        let runs = QueryRuns::of(&q, nq, d);
+        if opt_enabled("msda_runs") {
+            let mut want = vec![0];
+            for &len in &lens[..lens.len() - 1] {
+                want.push(want.last().unwrap() + len);
+            }
+            assert_eq!(&*runs.starts, &want[..]);
+        }
+        // no repeats: no runs kept
+        let distinct = probe(5 * d, 30);
+        assert!(QueryRuns::of(&distinct, 5, d).starts.is_empty());
+        for layer in &layers {
+            for par in [Par::Seq, Par::Rayon(2)] {
+                let want = layer.apply(&q, nq, par);
+                let got = runs.project(layer, &q, par);
+                assert_eq!(got.len(), want.len());
+                let same = got
+                    .iter()
+                    .zip(&*want)
+                    .all(|(a, b)| a.to_bits() == b.to_bits());
+                assert!(same, "{par:?}");
+            }
+        }
     }
 }
