@@ -92,8 +92,8 @@ pub struct CorrTarget {
     /// Full grid width `W'`.
     pub w: usize,
     /// Each level's tokens packed as the correlation products' B
-    /// ([`CorrTarget::packed`]), or empty: the products pack them per
-    /// chunk of queries.
+    /// ([`CorrTarget::packed`]; `pyramid.tokens` is then empty), or empty:
+    /// the products pack `pyramid`'s tokens per chunk of queries.
     packed: Vec<PackedWeight>,
 }
 
@@ -121,6 +121,8 @@ impl CorrTarget {
     /// product packs its B first: Track-On2's two correlations packed the
     /// four levels (16 MiB at the released size) once per chunk of 64
     /// queries. The same products, bit for bit ([`FusedTarget`]'s path).
+    /// The packing replaces the tokens: `pyramid.tokens` is left empty
+    /// (its geometry stays), so that the frame holds one copy of them.
     pub fn packed(mut self, par: Par) -> Self {
         if opt_enabled("corr_packed") {
             let d = self.pyramid.dim;
@@ -130,6 +132,7 @@ impl CorrTarget {
                     PackedWeight::pooled(self.pyramid.level(l), lv.h * lv.w, d, par)
                 })
                 .collect();
+            self.pyramid.tokens = Buf::default();
         }
         self
     }
@@ -234,6 +237,10 @@ impl Correlation {
     /// `c1` and `c2` with [`Correlation::forward_fused`] /
     /// [`Correlation::topk_fused`].
     pub fn fuse(&self, target: &CorrTarget, par: Par) -> FusedTarget {
+        assert!(
+            target.packed.is_empty(),
+            "correlation: fuse reads the tokens of an unpacked target"
+        );
         let d = target.pyramid.dim;
         let (h, w) = (target.h, target.w);
         let p = h * w;
@@ -366,7 +373,14 @@ impl Correlation {
                 Some(b) if b.covers(0, pl) => {
                     linear_prepacked(&qn, c, b, 0, pl, None, Act::None, &mut cl, par)
                 }
-                _ => linear(
+                // (packed for another kernel than the one dispatched to
+                // now: only if the dispatch changed since the frame began)
+                Some(b) => {
+                    let mut g = Buf::<f32>::for_overwrite(pl * d);
+                    b.unpack_rows(0, pl, &mut g);
+                    linear(&qn, c, d, &g, pl, None, Act::None, &mut cl, par);
+                }
+                None => linear(
                     &qn,
                     c,
                     d,
