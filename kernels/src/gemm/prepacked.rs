@@ -170,11 +170,8 @@ impl PackedWeight {
             // CPtr rather than its raw pointer field.)
             unsafe { blocked::pack_b_part(kern, &b, n, dst.offset(0).ptr, part, t) };
         };
-        if t == 1 {
-            pack(0);
-        } else {
-            crate::par::run_indexed(t, &pack);
-        }
+        // (one part runs here, on the calling thread)
+        crate::par::run_indexed(t, &pack);
         Self::described::<K>(Store::Pooled { buf, off }, n, k, len)
     }
 

@@ -159,6 +159,18 @@ impl Linear {
         }
     }
 
+    /// A bias-free layer `d_in → d_out` on an already packed `(d_out,
+    /// d_in)` matrix (a per-frame operand such as a correlation target,
+    /// [`PackedWeight::pooled`]).
+    pub fn from_packed(weight: PackedWeight) -> Self {
+        Self {
+            d_in: weight.cols(),
+            d_out: weight.rows(),
+            weight: WeightStore::Packed(weight),
+            bias: None,
+        }
+    }
+
     /// Loads `{prefix}.weight (d_out, d_in)` and `{prefix}.bias (d_out)`.
     pub fn new(w: &Weights, prefix: &str, d_in: usize, d_out: usize) -> Result<Self, WeightError> {
         Ok(Self::from_parts(

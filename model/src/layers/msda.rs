@@ -246,10 +246,10 @@ struct QueryRuns {
     /// First row of each run, ascending (empty: every row is its own run,
     /// or the switch is off).
     starts: Buf<usize>,
+    /// `(runs, D)` each run's row (empty with `starts`).
+    unique: Buf<f32>,
     /// Rows `nq`.
     rows: usize,
-    /// Row width `D`.
-    dim: usize,
 }
 
 impl QueryRuns {
@@ -258,6 +258,7 @@ impl QueryRuns {
     /// first differing value.
     fn of(query: &[f32], nq: usize, d: usize) -> Self {
         let mut starts = Buf::<usize>::with_capacity(0);
+        let mut unique = Buf::<f32>::with_capacity(0);
         if nq > 1 && d > 0 && opt_enabled("msda_runs") {
             let row = |r: usize| &query[r * d..(r + 1) * d];
             let same =
@@ -265,12 +266,15 @@ impl QueryRuns {
             starts = Buf::collect(nq, (0..nq).filter(|&r| r == 0 || !same(row(r), row(r - 1))));
             if starts.len() == nq {
                 starts.clear();
+            } else {
+                let u = starts.len();
+                unique = Buf::collect(u * d, starts.iter().flat_map(|&r| row(r).iter().copied()));
             }
         }
         Self {
             starts,
+            unique,
             rows: nq,
-            dim: d,
         }
     }
 
@@ -280,15 +284,9 @@ impl QueryRuns {
         if self.starts.is_empty() {
             return layer.apply(query, self.rows, par);
         }
-        let (d, o, u) = (self.dim, layer.d_out, self.starts.len());
-        // (u, D) one row per run, and its (u, d_out) projection
-        let uq = Buf::collect(
-            u * d,
-            self.starts
-                .iter()
-                .flat_map(|&r| query[r * d..(r + 1) * d].iter().copied()),
-        );
-        let up = layer.apply(&uq, u, par);
+        let (o, u) = (layer.d_out, self.starts.len());
+        // (u, d_out) each run's projection
+        let up = layer.apply(&self.unique, u, par);
         let mut out = Buf::<f32>::for_overwrite(self.rows * o);
         for (i, &r0) in self.starts.iter().enumerate() {
             let r1 = self.starts.get(i + 1).copied().unwrap_or(self.rows);

@@ -7,11 +7,12 @@
 //! (`align_corners=False`); a 1x1 convolution without bias (one learned
 //! weight per level) sums them into `(N, P)`.
 
+use crate::layers::linear::Linear;
 use crate::layers::parallel::{chunk_size, for_each_rows_mut, opt_enabled};
 use crate::tracker::levels::{HeadDims, Pyramid};
 use crate::weights::{WeightError, Weights};
 use trackon_kernels::Par;
-use trackon_kernels::gemm::{Act, PackedWeight, linear, linear_prepacked};
+use trackon_kernels::gemm::{Act, PackedWeight, linear};
 use trackon_kernels::norm::l2_normalize_rows;
 use trackon_kernels::resize::{add_resize_bilinear_scaled, resize_bilinear};
 use trackon_kernels::scratch::Buf;
@@ -31,8 +32,8 @@ const NORM_EPS: f32 = 1e-12;
 /// read the panels they would have made: the same products, bit for bit
 /// (tested). `TRACKON_NO_OPT=corr_packed` keeps the plain rows.
 pub enum FusedTarget {
-    /// `Gᵀ` packed as the GEMM's B.
-    Packed(PackedWeight),
+    /// `Gᵀ` packed as the GEMM's B: a bias-free layer `D → P`.
+    Packed(Linear),
     /// The `(P, D)` rows, and `D`.
     Rows(Buf<f32>, usize),
 }
@@ -47,7 +48,12 @@ impl FusedTarget {
             "correlation: fused target shape"
         );
         if opt_enabled("corr_packed") && !g.is_empty() {
-            Self::Packed(PackedWeight::pooled(&g, g.len() / d, d, par))
+            Self::Packed(Linear::from_packed(PackedWeight::pooled(
+                &g,
+                g.len() / d,
+                d,
+                par,
+            )))
         } else {
             Self::Rows(g, d)
         }
@@ -56,27 +62,20 @@ impl FusedTarget {
     /// `(P, D)`.
     pub fn shape(&self) -> (usize, usize) {
         match self {
-            Self::Packed(w) => (w.rows(), w.cols()),
+            Self::Packed(l) => (l.d_out, l.d_in),
             Self::Rows(g, d) => (g.len() / d, *d),
         }
     }
 
     /// `out (c, P) = qn (c, D) · Gᵀ` on `par`.
     fn product(&self, qn: &[f32], c: usize, out: &mut [f32], par: Par) {
-        let (p, d) = self.shape();
-        crate::layers::flops::gemm(c, p, d);
         match self {
-            Self::Packed(w) if w.covers(0, p) => {
-                linear_prepacked(qn, c, w, 0, p, None, Act::None, out, par)
+            Self::Packed(l) => l.forward(qn, c, out, par),
+            Self::Rows(g, d) => {
+                let p = g.len() / d;
+                crate::layers::flops::gemm(c, p, *d);
+                linear(qn, c, *d, g, p, None, Act::None, out, par);
             }
-            // (a packing for another kernel than the one dispatched to now:
-            // only if the dispatch changed since the frame began)
-            Self::Packed(w) => {
-                let mut g = Buf::<f32>::for_overwrite(p * d);
-                w.unpack_rows(0, p, &mut g);
-                linear(qn, c, d, &g, p, None, Act::None, out, par);
-            }
-            Self::Rows(g, _) => linear(qn, c, d, g, p, None, Act::None, out, par),
         }
     }
 }
@@ -93,8 +92,9 @@ pub struct CorrTarget {
     pub w: usize,
     /// Each level's tokens packed as the correlation products' B
     /// ([`CorrTarget::packed`]; `pyramid.tokens` is then empty), or empty:
-    /// the products pack `pyramid`'s tokens per chunk of queries.
-    packed: Vec<PackedWeight>,
+    /// the products pack `pyramid`'s tokens per chunk of queries. Level
+    /// `l` as a bias-free layer `D → h_l·w_l`.
+    packed: Vec<Linear>,
 }
 
 impl CorrTarget {
@@ -129,7 +129,8 @@ impl CorrTarget {
             self.packed = (0..self.pyramid.levels.len())
                 .map(|l| {
                     let lv = &self.pyramid.levels[l];
-                    PackedWeight::pooled(self.pyramid.level(l), lv.h * lv.w, d, par)
+                    let w = PackedWeight::pooled(self.pyramid.level(l), lv.h * lv.w, d, par);
+                    Linear::from_packed(w)
                 })
                 .collect();
             self.pyramid.tokens = Buf::default();
@@ -368,29 +369,13 @@ impl Correlation {
             // (c, h_l·w_l) cosine map of level l
             cl.clear();
             cl.resize(c * pl, 0.0);
-            crate::layers::flops::gemm(c, pl, d);
             match target.packed.get(l) {
-                Some(b) if b.covers(0, pl) => {
-                    linear_prepacked(&qn, c, b, 0, pl, None, Act::None, &mut cl, par)
+                Some(lin) => lin.forward(&qn, c, &mut cl, par),
+                None => {
+                    crate::layers::flops::gemm(c, pl, d);
+                    let f = target.pyramid.level(l);
+                    linear(&qn, c, d, f, pl, None, Act::None, &mut cl, par);
                 }
-                // (packed for another kernel than the one dispatched to
-                // now: only if the dispatch changed since the frame began)
-                Some(b) => {
-                    let mut g = Buf::<f32>::for_overwrite(pl * d);
-                    b.unpack_rows(0, pl, &mut g);
-                    linear(&qn, c, d, &g, pl, None, Act::None, &mut cl, par);
-                }
-                None => linear(
-                    &qn,
-                    c,
-                    d,
-                    target.pyramid.level(l),
-                    pl,
-                    None,
-                    Act::None,
-                    &mut cl,
-                    par,
-                ),
             }
             let wl = self.weight[l];
             let src: &[f32] = if lv.h == h && lv.w == w {
@@ -484,7 +469,8 @@ mod tests {
         let g: Vec<f32> = (0..p * d).map(|i| val(i, 7)).collect();
         let rows = FusedTarget::Rows(Buf::from_slice(&g), d);
         for par in [Par::Seq, Par::Rayon(2)] {
-            let packed = FusedTarget::Packed(PackedWeight::pooled(&g, p, d, par));
+            let packed =
+                FusedTarget::Packed(Linear::from_packed(PackedWeight::pooled(&g, p, d, par)));
             assert_eq!(packed.shape(), (p, d));
             for c in [51usize, 3] {
                 let q: Vec<f32> = (0..c * d).map(|i| val(i, 11)).collect();
