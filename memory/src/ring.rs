@@ -80,6 +80,22 @@ impl QueryRing {
         self.past_occ.resize(self.n * self.capacity, true);
     }
 
+    /// Adds `count` queries whose every slot holds `fill (dim)`, masked and
+    /// occluded: for a ring kept beside another that holds a function of
+    /// each slot (what that function gives for an empty, all-zero slot).
+    /// This allocates, as [`add_queries`](Self::add_queries) does.
+    ///
+    /// # Panics
+    /// If `fill` is not `dim` floats.
+    pub fn add_queries_filled(&mut self, count: usize, fill: &[f32]) {
+        assert_eq!(fill.len(), self.dim, "QueryRing::add_queries_filled: fill");
+        let old = self.data.len();
+        self.add_queries(count);
+        for slot in self.data[old..].chunks_exact_mut(self.dim) {
+            slot.copy_from_slice(fill);
+        }
+    }
+
     /// Pushes one frame: for every query `q`, the newest slot becomes
     /// `features[q·dim..(q+1)·dim]` with flags `mask[q]`, `occ[q]`; the oldest
     /// slot is overwritten once the ring is full.
@@ -336,6 +352,24 @@ mod tests {
         assert_eq!(f, vec![0.0, 0.0, 20.0]);
         assert_eq!(m, vec![true, true, false]);
         assert_eq!(o, vec![true, true, true]);
+    }
+
+    #[test]
+    fn queries_added_filled_hold_the_fill_in_every_slot() {
+        let mut r = QueryRing::new(3, 2);
+        r.add_queries_filled(1, &[5.0, -0.0]);
+        r.push(&[1.0, 2.0], &[false], &[false]);
+        r.add_queries_filled(2, &[7.0, 8.0]);
+        let v = r.view(3);
+        assert_eq!(v.slot(0, 0), &[5.0, -0.0]);
+        assert_eq!(v.slot(0, 0)[1].to_bits(), (-0.0f32).to_bits());
+        assert_eq!(v.slot(0, 2), &[1.0, 2.0]);
+        for q in 1..3 {
+            for j in 0..3 {
+                assert_eq!(v.slot(q, j), &[7.0, 8.0]);
+                assert!(v.mask(q, j) && v.occ(q, j));
+            }
+        }
     }
 
     #[test]

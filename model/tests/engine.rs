@@ -25,6 +25,11 @@ struct Run {
 }
 
 fn run_tiny() -> Run {
+    run_tiny_with(true, trackon_kernels::Par::Seq)
+}
+
+/// The tiny case with the context ring's kept values on or off.
+fn run_tiny_with(value_cache: bool, par: trackon_kernels::Par) -> Run {
     let dir = golden_dir().join("tiny");
     let w = Weights::from_safetensors_file(&dir.join("weights.safetensors")).expect("weights");
     let cfg = std::fs::read_to_string(dir.join("config.json")).expect("config");
@@ -33,7 +38,14 @@ fn run_tiny() -> Run {
     let inputs = load("tiny/inputs.safetensors");
     let video = &inputs["video"];
     let (t_len, h, wd) = (video.shape[0], video.shape[1], video.shape[2]);
-    let mut tracker = Tracker::new(&model, TrackerOptions::default());
+    let mut tracker = Tracker::new(
+        &model,
+        TrackerOptions {
+            par,
+            ..TrackerOptions::default()
+        },
+    );
+    assert!(tracker.set_value_cache(value_cache), "before any query");
     tracker.record_internals(true);
     for q in inputs["queries"].data.chunks_exact(3) {
         tracker.add_query(q[0] as usize, q[1], q[2]).expect("query");
@@ -349,6 +361,29 @@ fn engine_matches_reference_stage_by_stage_and_end_to_end() {
         checked * 20 >= 406 * 10 * 19,
         "only {checked} (frame, query) pairs stable"
     );
+}
+
+/// The context ring's kept value projections
+/// (`trackon_model::layers::value_ring`) change no bit of any internal or
+/// output, with queries that start late, on one and two threads.
+#[test]
+fn kept_memory_values_change_no_bit() {
+    if !have_golden("tiny/internals.safetensors") {
+        return;
+    }
+    for par in [trackon_kernels::Par::Seq, trackon_kernels::Par::Rayon(2)] {
+        let (on, off) = (run_tiny_with(true, par), run_tiny_with(false, par));
+        assert!(on.frames.len() > 2, "several frames");
+        for (t, (a, b)) in on.frames.iter().zip(&off.frames).enumerate() {
+            // Debug prints every f32 exactly (shortest round trip, −0 and
+            // NaN apart), so equal strings are equal bits
+            assert!(
+                format!("{a:?}") == format!("{b:?}"),
+                "frame {t} ({par:?}): internals differ"
+            );
+        }
+        assert_eq!(on.results, off.results, "{par:?}: outputs");
+    }
 }
 
 /// `TrackerOptions::memory_size` gives what a model built with that memory

@@ -358,6 +358,7 @@ fn decoder_rerank_and_head() {
             Buf::from_slice(f.g(&format!("f{t}.memory_in"))),
             &mask,
             &feats,
+            None,
             Par::Seq,
         );
         assert_close(
@@ -426,6 +427,42 @@ fn decoder_rerank_and_head() {
                     &pts[2 * i..2 * i + 2]
                 );
             }
+        }
+    }
+}
+
+/// The point memory's kept value projections
+/// (`trackon_model::layers::value_ring`) change no bit of any recorded
+/// tensor or output, with queries that start late, on one and two threads.
+#[test]
+fn kept_memory_values_change_no_bit() {
+    let f = fixture_or_skip!();
+    let run = |keep: bool, par: Par| {
+        let opts = TrackerOptions {
+            par,
+            ..TrackerOptions::default()
+        };
+        let mut tr = Tracker2::new(Arc::clone(&f.model), opts);
+        assert!(tr.set_value_cache(keep), "before any query");
+        tr.record_internals(true);
+        for r in f.inputs["queries"].data.chunks_exact(3) {
+            tr.add_query(r[0] as usize, r[1], r[2]).expect("add query");
+        }
+        (0..f.inputs["video"].shape[0])
+            .map(|t| {
+                let (raw, h, w) = f.frame(t);
+                let res = tr.step(&raw, w, h).expect("step");
+                // Debug prints every f32 exactly: equal strings, equal bits
+                (res, format!("{:?}", tr.last_record()))
+            })
+            .collect::<Vec<_>>()
+    };
+    for par in [Par::Seq, Par::Rayon(2)] {
+        let (on, off) = (run(true, par), run(false, par));
+        assert!(on.len() > 2, "several frames");
+        for (t, (a, b)) in on.iter().zip(&off).enumerate() {
+            assert_eq!(a.0, b.0, "frame {t} ({par:?}): outputs");
+            assert!(a.1 == b.1, "frame {t} ({par:?}): records differ");
         }
     }
 }

@@ -20,7 +20,10 @@
 //! correlation is linear in the upsampled target: one fused `(P, D)`
 //! target per frame, one GEMM per correlation); the `(n, P)` maps `c1`,
 //! `c2` themselves unless recording (each chunk of rows is reduced to its
-//! top-k / argmax as computed). Independent queries run in chunks, chunks in parallel
+//! top-k / argmax as computed); the first `memory_to_query` block's value
+//! projection of context slots it projected at an earlier frame (each slot
+//! is projected once, when written: [`crate::layers::value_ring`]).
+//! Independent queries run in chunks, chunks in parallel
 //! (memory attention, deformable blocks, MSDA, correlation), which also
 //! bounds the working set.
 //!
@@ -31,7 +34,8 @@
 //! ```text
 //! weights                      W  (49.0 M parameters: 196 MB f32; with f16
 //!                                  storage of the linear layers ≈ 115 MB)
-//! + rings                      2·N·Ki·D + N·D
+//! + rings                      3·N·Ki·D + N·D (spatial, context, and the
+//!                                  context slots' kept layer-0 values)
 //! + max over the stages of
 //!     query decoder            N·Ki·D (gathered context = working copy)
 //!                              + 2·P·D (f_t, h_t) + 2·P·D (cross-attn K|V)
@@ -42,10 +46,11 @@
 //! ```
 //!
 //! e.g. `N = 405`, `Ki = 48`, `P = 12288`, `D = 256`: 193 MiB of model, the
-//! rest ≈ 200 MiB, measured 385 MiB peak (`trackon bench`); 311 MiB with
-//! f16 weights (112 MiB of model). Memory grows linearly in `N`
-//! (`4·(3·Ki·D + 64·D)` bytes ≈ 0.2 MiB per query at `Ki = 48`, measured
-//! 0.18 from 100 to 1000 queries) and in `N·Ki` (measured 0.86 MiB per
+//! rest ≈ 200 MiB, measured 394 MiB peak (`trackon bench`; 373 without the
+//! kept values, `TRACKON_NO_OPT=value_cache`); 311 MiB with f16 weights
+//! (112 MiB of model) before the kept values. Memory grows linearly in `N`
+//! (`4·(4·Ki·D + 64·D)` bytes ≈ 0.25 MiB per query at `Ki = 48`; measured
+//! 0.18 from 100 to 1000 queries before the kept values) and in `N·Ki` (measured 0.86 MiB per
 //! slot at `N = 405`, K from 12 to 96).
 //!
 //! # Allocations
@@ -79,6 +84,7 @@
 
 use super::model::Model;
 use super::timing::{Stage, StageTimes, Stopwatch};
+use crate::layers::value_ring::{CachedValues, ValuedRing};
 use crate::tracker::correlation::CorrTarget;
 use crate::tracker::levels::Pyramid;
 use crate::tracker::query_decoder::TimeEmbedding;
@@ -344,7 +350,9 @@ pub struct Tracker<'m> {
     q_init: Vec<f32>,
     /// `(rows, 2)` model-pixel start positions (only for the record).
     spatial: QueryRing,
-    context: QueryRing,
+    /// The context memory and the first `memory_to_query` block's values
+    /// of its slots.
+    context: ValuedRing,
     /// `γc` extended to this tracker's `Kc`.
     context_time: TimeEmbedding,
     /// `γs` extended to this tracker's `Ks`.
@@ -381,6 +389,8 @@ impl<'m> Tracker<'m> {
         let grid = opts.support_grid.unwrap_or(model.dims.support_grid);
         let context_time = model.query_decoder.time_embedding_for(kc);
         let spatial_time = model.spatial_read.time_embedding_for(ks);
+        let c_mha = model.query_decoder.first_memory_attention();
+        let context = ValuedRing::new(kc.max(ks), d, c_mha.is_some());
         Self {
             model,
             par: opts.par,
@@ -391,7 +401,7 @@ impl<'m> Tracker<'m> {
             order: Vec::new(),
             q_init: Vec::new(),
             spatial: QueryRing::new(kc.max(ks), d),
-            context: QueryRing::new(kc.max(ks), d),
+            context,
             context_time,
             spatial_time,
             next_frame: 0,
@@ -400,6 +410,25 @@ impl<'m> Tracker<'m> {
             last_internals: None,
             last_times: StageTimes::default(),
         }
+    }
+
+    /// Keeps (`on`) or drops the context ring's value projections of its
+    /// slots ([`crate::layers::value_ring`]; kept by default unless
+    /// `TRACKON_NO_OPT=value_cache`). The results are the same bits either
+    /// way: for tests and measurements. Takes effect only before the first
+    /// query starts; returns whether it did.
+    #[doc(hidden)]
+    pub fn set_value_cache(&mut self, on: bool) -> bool {
+        if !self.rows.is_empty() {
+            return false;
+        }
+        let keep = on && self.model.query_decoder.first_memory_attention().is_some();
+        let (cap, d) = (
+            self.context.memory().capacity(),
+            self.context.memory().dim(),
+        );
+        self.context = ValuedRing::new(cap, d, keep);
+        true
     }
 
     /// Keeps the per-stage tensors of each frame for [`Self::internals`].
@@ -439,12 +468,14 @@ impl<'m> Tracker<'m> {
             ((state >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
         };
         let cap = self.spatial.capacity();
+        let (par, m) = (self.par, self.model.clone());
+        let c_mha = m.query_decoder.first_memory_attention();
         let flags = Buf::filled(n, false);
         for _ in 0..cap {
             let s: Vec<f32> = (0..n * d).map(|_| rnd()).collect();
             let c: Vec<f32> = (0..n * d).map(|_| rnd()).collect();
             self.spatial.push(&s, &flags, &flags);
-            self.context.push(&c, &flags, &flags);
+            self.context.push(&c, &flags, &flags, c_mha, par);
         }
     }
 
@@ -554,7 +585,8 @@ impl<'m> Tracker<'m> {
                 self.rows.push(owner);
             }
             self.spatial.add_queries(new_owners.len());
-            self.context.add_queries(new_owners.len());
+            let c_mha = m.query_decoder.first_memory_attention();
+            self.context.add_queries(new_owners.len(), c_mha);
             let mut order: Vec<usize> = (0..self.rows.len()).collect();
             order.sort_by_key(|&r| self.rows[r]);
             self.order = order;
@@ -591,7 +623,7 @@ impl<'m> Tracker<'m> {
             // every slot of every row written by the gather
             let mut cmem = Buf::<f32>::for_overwrite(n * kc * d);
             let mut cmask = Buf::filled(n * kc, true);
-            let cv = self.context.view(kc);
+            let cv = self.context.memory().view(kc);
             cv.gather_rows(&self.order, false, &mut cmem, &mut cmask, par);
             m.query_decoder.forward_owned(
                 &self.context_time,
@@ -603,6 +635,10 @@ impl<'m> Tracker<'m> {
                 &cmask,
                 kc,
                 None,
+                self.context.values(kc).map(|view| CachedValues {
+                    view,
+                    rows: &self.order,
+                }),
                 par,
             )
         };
@@ -671,8 +707,9 @@ impl<'m> Tracker<'m> {
             occ[r] = sigmoid(vis.vis[a]) < self.threshold;
         }
         let started = Buf::filled(n, false);
+        let c_mha = m.query_decoder.first_memory_attention();
         self.spatial.push(&s_rows, &started, &occ);
-        self.context.push(&c_rows, &started, &occ);
+        self.context.push(&c_rows, &started, &occ, c_mha, par);
         sw.lap(Stage::MemoryWrite);
         self.last_times = sw.times;
 

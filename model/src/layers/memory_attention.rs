@@ -18,8 +18,9 @@
 //! share the call. `TRACKON_NO_OPT=chunks` runs the whole batch as one
 //! chunk on all threads.
 
-use crate::layers::mha::MhaBlock;
+use crate::layers::mha::{MhaBlock, Values};
 use crate::layers::parallel::for_each_rows_mut2;
+use crate::layers::value_ring::CachedValues;
 use trackon_kernels::Par;
 use trackon_kernels::scratch::Buf;
 
@@ -61,12 +62,18 @@ impl MemorySeqs<'_> {
 /// query rows run through the block, as the only queries of their
 /// sequences, against keys and values from all `K + 1` rows: every kept
 /// output takes the same operations as in the full block.
+///
+/// `cached`, if given, holds the block's value projections of the `K`
+/// memory rows of every sequence (the first layer's, whose memory rows are
+/// the ring's slots, [`crate::layers::value_ring`]): only the query rows'
+/// values are projected here. The same bits as projecting all of them.
 pub fn memory_layer(
     block: &MhaBlock,
     s: &MemorySeqs<'_>,
     memory: &mut [f32],
     q: &[f32],
     last: bool,
+    cached: Option<&CachedValues<'_>>,
     par: Par,
 ) -> Buf<f32> {
     let (k, d) = (s.slots, s.dim);
@@ -75,6 +82,9 @@ pub fn memory_layer(
     assert_eq!(s.time.len(), n1 * d, "memory attention: time embedding");
     if let Some(r) = s.rows {
         assert_eq!(r.len(), u, "memory attention: query rows");
+    }
+    if let Some(cv) = cached {
+        assert_eq!(cv.view.len(), k, "memory attention: kept values window");
     }
     // (u, D) the new query tokens
     let mut q_out = Buf::<f32>::for_overwrite(u * d);
@@ -104,6 +114,25 @@ pub fn memory_layer(
                 }
             }
             let cm = &s.mask[a0 * n1..(a0 + c) * n1];
+            // (c, K + 1, D) projected values: the kept ones of the memory
+            // rows, the query rows' projected now
+            let projected = cached.map(|cv| {
+                let rows = Buf::collect(
+                    c * d,
+                    (a0..a0 + c).flat_map(|a| q[s.row(a) * d..(s.row(a) + 1) * d].iter().copied()),
+                );
+                let qv = block.mha().values(&rows, c, inner);
+                let mut vp = Buf::with_capacity(c * n1 * d);
+                for (a, v) in qv.chunks_exact(d).enumerate() {
+                    cv.extend_row(s.row(a0 + a), &mut vp);
+                    vp.extend_from_slice(v);
+                }
+                vp
+            });
+            let values = match &projected {
+                Some(vp) => Values::Projected(vp),
+                None => Values::Raw(&seq),
+            };
             if last {
                 // (c, D) the query rows (+ time[K]) as the only queries
                 let qlast = Buf::collect(
@@ -111,10 +140,10 @@ pub fn memory_layer(
                     qk.chunks_exact(n1 * d)
                         .flat_map(|r| r[k * d..].iter().copied()),
                 );
-                let out = block.forward(&qlast, &qk, &seq, c, 1, n1, Some(cm), inner);
+                let out = block.forward_values(&qlast, &qk, values, c, 1, n1, Some(cm), inner);
                 q_out.copy_from_slice(&out);
             } else {
-                let out = block.forward(&qk, &qk, &seq, c, n1, n1, Some(cm), inner);
+                let out = block.forward_values(&qk, &qk, values, c, n1, n1, Some(cm), inner);
                 for (j, o) in out.chunks_exact(n1 * d).enumerate() {
                     mem[j * k * d..(j + 1) * k * d].copy_from_slice(&o[..k * d]);
                     q_out[j * d..(j + 1) * d].copy_from_slice(&o[k * d..]);
@@ -126,7 +155,7 @@ pub fn memory_layer(
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use crate::weights::{Tensor, Weights};
 
@@ -137,7 +166,8 @@ mod tests {
             .collect()
     }
 
-    fn block(d: usize, heads: usize) -> MhaBlock {
+    /// A block of width `d` with deterministic weights.
+    pub(crate) fn block(d: usize, heads: usize) -> MhaBlock {
         let mut w = Weights::new();
         let mut put = |name: &str, shape: Vec<usize>, seed: usize| {
             let n = shape.iter().product();
@@ -183,7 +213,7 @@ mod tests {
                 chunk: u,
             };
             let mut mem_w = mem0.clone();
-            let q_w = memory_layer(&b, &whole, &mut mem_w, &q, last, Par::Seq);
+            let q_w = memory_layer(&b, &whole, &mut mem_w, &q, last, None, Par::Seq);
             for (chunk, par) in [
                 (1, Par::Seq),
                 (3, Par::Seq),
@@ -192,7 +222,7 @@ mod tests {
             ] {
                 let s = MemorySeqs { chunk, ..whole };
                 let mut mem = mem0.clone();
-                let got = memory_layer(&b, &s, &mut mem, &q, last, par);
+                let got = memory_layer(&b, &s, &mut mem, &q, last, None, par);
                 let same = |a: &[f32], b: &[f32]| {
                     a.len() == b.len() && a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits())
                 };
@@ -205,6 +235,75 @@ mod tests {
                 assert_ne!(mem_w, mem0, "the memory rows are transformed");
             }
             assert!(q_w.iter().all(|v| v.is_finite()));
+        }
+    }
+
+    /// Values kept in a [`ValuedRing`](crate::layers::value_ring::ValuedRing)
+    /// give the bits of projecting them here: with and without `last`,
+    /// masked and empty slots, a query-row map and ring rows out of order,
+    /// chunks on 1 and 2 threads.
+    #[test]
+    fn kept_values_give_the_same_bits() {
+        use crate::layers::value_ring::ValuedRing;
+        let (d, heads, k, n) = (32, 4, 5, 9);
+        let b = block(d, heads);
+        let mut ring = ValuedRing::new(k + 2, d, true);
+        if !ring.keeps_values() {
+            return; // switched off
+        }
+        ring.add_queries(n - 2, Some(b.mha()));
+        for t in 0..4 {
+            if t == 2 {
+                ring.add_queries(2, Some(b.mha())); // two with empty slots left
+            }
+            let m = ring.memory().len();
+            let f = probe(m * d, 30 + t);
+            let flags: Vec<bool> = (0..m).map(|i| (i + t) % 4 == 0).collect();
+            ring.push(&f, &flags, &flags, Some(b.mha()), Par::Seq);
+        }
+        // sequences: query rows `rows`, whose ring rows are `ring_rows`
+        let rows: Vec<usize> = vec![3, 0, 7, 1, 8, 5];
+        let ring_rows: Vec<usize> = (0..n).map(|i| (i * 4) % n).collect();
+        let u = rows.len();
+        let mut mem0 = vec![0.0; u * k * d];
+        let mut flags = vec![true; u * k];
+        let order: Vec<usize> = rows.iter().map(|&i| ring_rows[i]).collect();
+        ring.memory()
+            .view(k)
+            .gather_rows(&order, false, &mut mem0, &mut flags, Par::Seq);
+        let mut mask = Vec::new();
+        for f in flags.chunks_exact(k) {
+            mask.extend_from_slice(f);
+            mask.push(false);
+        }
+        let time = probe((k + 1) * d, 40);
+        let q = probe(n * d, 41);
+        let cv = CachedValues {
+            view: ring.values(k).unwrap(),
+            rows: &ring_rows,
+        };
+        for last in [false, true] {
+            for (chunk, par) in [(u, Par::Seq), (2, Par::Seq), (2, Par::Rayon(2))] {
+                let s = MemorySeqs {
+                    time: &time,
+                    mask: &mask,
+                    rows: Some(&rows),
+                    slots: k,
+                    dim: d,
+                    chunk,
+                };
+                let (mut m_raw, mut m_kept) = (mem0.clone(), mem0.clone());
+                let q_raw = memory_layer(&b, &s, &mut m_raw, &q, last, None, par);
+                let q_kept = memory_layer(&b, &s, &mut m_kept, &q, last, Some(&cv), par);
+                let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                assert_eq!(bits(&q_raw), bits(&q_kept), "q, last {last}, chunk {chunk}");
+                assert_eq!(
+                    bits(&m_raw),
+                    bits(&m_kept),
+                    "memory, last {last}, chunk {chunk}"
+                );
+                assert!(q_raw.iter().all(|v| v.is_finite()));
+            }
         }
     }
 }

@@ -81,6 +81,15 @@ impl MultiheadAttention {
         y
     }
 
+    /// The value projection `x (m, D) → (m, D)` (in-projection rows
+    /// `[2D, 3D)`): the bits [`forward`](Self::forward) computes for those
+    /// rows as values, whatever rows share the call (a GEMM row does not
+    /// depend on the others), so a caller may keep them
+    /// ([`Values::Projected`]).
+    pub fn values(&self, x: &[f32], m: usize, par: Par) -> Buf<f32> {
+        self.project(x, m, 2, 3, par)
+    }
+
     /// Attention of `batch` independent sequences: `q (batch·nq, D)` attends
     /// to `k (batch·nk, D)` / `v (batch·nk, D)`; returns `(batch·nq, D)`
     /// after `out_proj` (no residual).
@@ -104,10 +113,29 @@ impl MultiheadAttention {
         key_padding_mask: Option<&[bool]>,
         par: Par,
     ) -> Buf<f32> {
+        self.forward_values(q, k, Values::Raw(v), batch, nq, nk, key_padding_mask, par)
+    }
+
+    /// [`forward`](Self::forward) with the values given raw (projected
+    /// here) or already projected ([`values`](Self::values)): the same
+    /// bits either way.
+    #[allow(clippy::too_many_arguments)]
+    pub fn forward_values(
+        &self,
+        q: &[f32],
+        k: &[f32],
+        v: Values<'_>,
+        batch: usize,
+        nq: usize,
+        nk: usize,
+        key_padding_mask: Option<&[bool]>,
+        par: Par,
+    ) -> Buf<f32> {
         let d = self.dim;
         let (mq, mk) = (batch * nq, batch * nk);
+        let (Values::Raw(vs) | Values::Projected(vs)) = v;
         assert!(
-            q.len() >= mq * d && k.len() >= mk * d && v.len() >= mk * d,
+            q.len() >= mq * d && k.len() >= mk * d && vs.len() >= mk * d,
             "mha: input too short"
         );
         if let Some(m) = key_padding_mask {
@@ -136,6 +164,23 @@ impl MultiheadAttention {
         let mask = key_padding_mask.map(|m| &m[..mk]);
         crate::layers::flops::attention(batch, nq, nk, d);
         let shared_qk = std::ptr::eq(q, k) && nq == nk;
+        let v = match v {
+            Values::Projected(vp) => {
+                if shared_qk {
+                    // (n, 2D) packed [q | k], the values as given
+                    let qk = self.project(q, mq, 0, 2, par);
+                    let s = shape(2 * d, 2 * d, d);
+                    attention(&qk, &qk[d..], vp, mask, &s, &mut attn, par);
+                } else {
+                    let qp = self.project(q, mq, 0, 1, par); // (nq, D)
+                    let kp = self.project(k, mk, 1, 2, par); // (nk, D)
+                    let s = shape(d, d, d);
+                    attention(&qp, &kp, vp, mask, &s, &mut attn, par);
+                }
+                return self.out_proj.apply(&attn, mq, par);
+            }
+            Values::Raw(v) => v,
+        };
         if shared_qk && std::ptr::eq(k, v) {
             // (n, 3D) packed [q | k | v]
             let qkv = self.project(q, mq, 0, 3, par);
@@ -162,6 +207,16 @@ impl MultiheadAttention {
         }
         self.out_proj.apply(&attn, mq, par)
     }
+}
+
+/// The values of an attention call: raw rows, projected by the call, or
+/// rows already projected by [`MultiheadAttention::values`].
+#[derive(Clone, Copy, Debug)]
+pub enum Values<'a> {
+    /// `(batch·nk, D)` value inputs.
+    Raw(&'a [f32]),
+    /// `(batch·nk, D)` their value projections.
+    Projected(&'a [f32]),
 }
 
 /// The reference's post-norm `MHA_Block`:
@@ -232,12 +287,29 @@ impl MhaBlock {
         key_padding_mask: Option<&[bool]>,
         par: Par,
     ) -> Buf<f32> {
+        self.forward_values(q, k, Values::Raw(v), batch, nq, nk, key_padding_mask, par)
+    }
+
+    /// [`forward`](Self::forward) with the values raw or already projected
+    /// ([`MultiheadAttention::values`]): the same bits either way.
+    #[allow(clippy::too_many_arguments)]
+    pub fn forward_values(
+        &self,
+        q: &[f32],
+        k: &[f32],
+        v: Values<'_>,
+        batch: usize,
+        nq: usize,
+        nk: usize,
+        key_padding_mask: Option<&[bool]>,
+        par: Par,
+    ) -> Buf<f32> {
         let d = self.dim();
         let m = batch * nq;
         // (m, D) attention + residual
         let mut x = self
             .mha
-            .forward(q, k, v, batch, nq, nk, key_padding_mask, par);
+            .forward_values(q, k, v, batch, nq, nk, key_padding_mask, par);
         self.norm1.add_forward_par(&mut x, &q[..m * d], par);
         // (m, 4D) hidden
         let mut h = Buf::<f32>::for_overwrite(m * self.linear1.d_out);

@@ -9,5 +9,6 @@ pub mod mha;
 pub mod msda;
 pub mod norm;
 pub mod parallel;
+pub mod value_ring;
 
 pub use linear::{Precision, with_weight_precision};

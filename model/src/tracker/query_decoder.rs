@@ -17,8 +17,9 @@
 
 use crate::layers::linear::Linear;
 use crate::layers::memory_attention::{MemorySeqs, memory_layer};
-use crate::layers::mha::MhaBlock;
+use crate::layers::mha::{MhaBlock, MultiheadAttention};
 use crate::layers::parallel::{chunk_size, opt_enabled};
+use crate::layers::value_ring::CachedValues;
 use crate::weights::{WeightError, Weights};
 use trackon_kernels::Par;
 use trackon_kernels::scratch::Buf;
@@ -241,6 +242,12 @@ impl QueryDecoder {
         })
     }
 
+    /// The attention of the first `memory_to_query` block, whose values
+    /// are the context memory's slots themselves (`None` without layers).
+    pub fn first_memory_attention(&self) -> Option<&MultiheadAttention> {
+        self.memory_to_query.first().map(MhaBlock::mha)
+    }
+
     /// The extended context time embedding `γc (Kc + 1, D)`.
     pub fn time_embedding(&self) -> &[f32] {
         &self.time_embedding.rows
@@ -283,6 +290,7 @@ impl QueryDecoder {
             past_mask,
             m,
             not_started,
+            None,
             par,
         )
     }
@@ -291,7 +299,11 @@ impl QueryDecoder {
     /// `slots` are the `Kc` read; [`QueryDecoder::time_embedding_for`]),
     /// taking the context memory by value: when every query is active and
     /// `m = Kc` it becomes the working copy itself (saves one `(n, Kc, D)`
-    /// buffer).
+    /// buffer). `cached`, if given, holds the first `memory_to_query`
+    /// block's value projections of the last `Kc` slots of every query row
+    /// ([`QueryDecoder::first_memory_attention`],
+    /// [`crate::layers::value_ring`]): that block projects only the current
+    /// tokens' values. The same bits.
     #[allow(clippy::too_many_arguments)]
     pub fn forward_owned(
         &self,
@@ -304,6 +316,7 @@ impl QueryDecoder {
         past_mask: &[bool],
         m: usize,
         not_started: Option<&[bool]>,
+        cached: Option<CachedValues<'_>>,
         par: Par,
     ) -> QueryDecoderOutput {
         self.forward_impl(
@@ -316,6 +329,7 @@ impl QueryDecoder {
             past_mask,
             m,
             not_started,
+            cached,
             par,
         )
     }
@@ -332,6 +346,7 @@ impl QueryDecoder {
         past_mask: &[bool],
         m: usize,
         not_started: Option<&[bool]>,
+        cached: Option<CachedValues<'_>>,
         par: Par,
     ) -> QueryDecoderOutput {
         let (d, kc) = (self.dim, time.slots);
@@ -404,6 +419,7 @@ impl QueryDecoder {
                 &mut memory[..u * kc * d],
                 &q,
                 last,
+                cached.as_ref().filter(|_| layer == 0),
                 par,
             );
             for (a, &i) in active.iter().enumerate() {

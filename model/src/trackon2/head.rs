@@ -10,8 +10,9 @@ use super::config::TrackOn2Config;
 use crate::engine::{Stage, Stopwatch};
 use crate::layers::linear::Linear;
 use crate::layers::memory_attention::{MemorySeqs, memory_layer};
-use crate::layers::mha::MhaBlock;
+use crate::layers::mha::{MhaBlock, MultiheadAttention};
 use crate::layers::parallel::{chunk_size, opt_enabled};
+use crate::layers::value_ring::CachedValues;
 use crate::tracker::correlation::{CorrTarget, Correlation};
 use crate::tracker::levels::{HeadDims, Pyramid};
 use crate::tracker::offset_head::OffsetHead;
@@ -184,6 +185,13 @@ impl Head2 {
     /// then to `[memory, q] + t_embedding` (q and k; the values without it)
     /// with the memory mask; the memory rows that layer outputs feed the next
     /// layer (`track_frame`, `model/trackon.py`).
+    ///
+    /// `cached`, if given, holds the first `memory_attention` layer's value
+    /// projections of every query's `M_i` slots
+    /// ([`Head2::first_memory_attention`],
+    /// [`crate::layers::value_ring`]): that layer projects only the current
+    /// tokens' values. The same bits.
+    #[allow(clippy::too_many_arguments)]
     pub fn decode(
         &self,
         q_init: &[f32],
@@ -191,6 +199,7 @@ impl Head2 {
         mut memory: Buf<f32>,
         mask: &[bool],
         f: &FrameFeatures,
+        cached: Option<CachedValues<'_>>,
         par: Par,
     ) -> Buf<f32> {
         let d = self.dims.dim;
@@ -231,9 +240,16 @@ impl Head2 {
             // only the query rows run through the block
             // (`TRACKON_NO_OPT=last_layer`: all M_i + 1 rows).
             let last = layer + 1 == n_layers && opt_enabled("last_layer");
-            q = memory_layer(memory_attention, &seqs, &mut memory, &q, last, par);
+            let kept = cached.as_ref().filter(|_| layer == 0);
+            q = memory_layer(memory_attention, &seqs, &mut memory, &q, last, kept, par);
         }
         self.projection1.apply(&q, n, par)
+    }
+
+    /// The attention of the first `memory_attention` layer, whose values
+    /// are the point memory's slots themselves (`None` without layers).
+    pub fn first_memory_attention(&self) -> Option<&MultiheadAttention> {
+        self.memory_attention.first().map(MhaBlock::mha)
     }
 
     /// Correlation, re-ranking, the second correlation and the prediction

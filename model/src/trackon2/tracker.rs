@@ -15,12 +15,12 @@ use crate::engine::timing::Stopwatch;
 use crate::engine::{
     EngineError, FrameResult, Method, PointTracker, Stage, StageTimes, TrackedPoint, TrackerOptions,
 };
+use crate::layers::value_ring::{CachedValues, ValuedRing};
 use crate::tracker::query_init::support_grid;
 use std::sync::Arc;
 use trackon_kernels::Par;
 use trackon_kernels::activation::sigmoid;
 use trackon_kernels::scratch::Buf;
-use trackon_memory::QueryRing;
 
 /// Who a tracked row belongs to.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -61,7 +61,9 @@ pub struct Tracker2 {
     users: Vec<UserQuery>,
     rows: Vec<Owner>,
     q_init: Vec<f32>,
-    memory: QueryRing,
+    /// The point memory and the first memory-attention layer's values of
+    /// its slots.
+    memory: ValuedRing,
     next_frame: usize,
     frame_wh: Option<(usize, usize)>,
     times: StageTimes,
@@ -81,7 +83,11 @@ impl Tracker2 {
             users: Vec::new(),
             rows: Vec::new(),
             q_init: Vec::new(),
-            memory: QueryRing::new(model.head.memory, cfg.d),
+            memory: ValuedRing::new(
+                model.head.memory,
+                cfg.d,
+                model.head.first_memory_attention().is_some(),
+            ),
             next_frame: 0,
             frame_wh: None,
             times: StageTimes::default(),
@@ -89,6 +95,21 @@ impl Tracker2 {
             last: None,
             model,
         }
+    }
+
+    /// Keeps (`on`) or drops the point memory's value projections of its
+    /// slots ([`crate::layers::value_ring`]; kept by default unless
+    /// `TRACKON_NO_OPT=value_cache`). The results are the same bits either
+    /// way: for tests and measurements. Takes effect only before the first
+    /// query starts; returns whether it did.
+    #[doc(hidden)]
+    pub fn set_value_cache(&mut self, on: bool) -> bool {
+        if !self.rows.is_empty() {
+            return false;
+        }
+        let keep = on && self.model.head.first_memory_attention().is_some();
+        self.memory = ValuedRing::new(self.model.head.memory, self.model.cfg.d, keep);
+        true
     }
 
     /// Keeps the tensors of each frame for [`Tracker2::last_record`].
@@ -123,7 +144,8 @@ impl Tracker2 {
         let flags = Buf::filled(n, false);
         for _ in 0..self.model.head.memory {
             let e: Vec<f32> = (0..n * d).map(|_| rnd()).collect();
-            self.memory.push(&e, &flags, &flags);
+            let mha = self.model.head.first_memory_attention();
+            self.memory.push(&e, &flags, &flags, mha, self.par);
         }
     }
 
@@ -168,7 +190,8 @@ impl Tracker2 {
         if !pts.is_empty() {
             let q0 = model.sample_queries(&f, &pts, raw_hw);
             self.q_init.extend_from_slice(&q0);
-            self.memory.add_queries(pts.len() / 2);
+            let mha = model.head.first_memory_attention();
+            self.memory.add_queries(pts.len() / 2, mha);
         }
         sw.lap(Stage::Backbone);
         let n = self.rows.len();
@@ -179,16 +202,25 @@ impl Tracker2 {
         let mut mask = Buf::filled(n * m, true);
         let rows = Buf::collect(n, 0..n);
         self.memory
+            .memory()
             .view(m)
             .gather_rows(&rows, false, &mut mem, &mut mask, par);
         // the decoder transforms its memory in place: a recorded frame keeps
         // a copy of what went in
         let memory_in = self.record.then(|| Buf::from_slice(&mem));
-        let q1 = model.head.decode(&self.q_init, n, mem, &mask, &f, par);
+        let cached = self
+            .memory
+            .values(m)
+            .map(|view| CachedValues { view, rows: &rows });
+        let q1 = model
+            .head
+            .decode(&self.q_init, n, mem, &mask, &f, cached, par);
         sw.lap(Stage::QueryDecoder);
         let out = model.head.predict_timed(q1, n, &f, par, &mut sw);
         let flags = Buf::filled(n, false);
-        self.memory.push(&out.projection2_out, &flags, &flags);
+        let mha = model.head.first_memory_attention();
+        self.memory
+            .push(&out.projection2_out, &flags, &flags, mha, par);
         sw.lap(Stage::MemoryWrite);
         self.times = sw.times;
         let mut points = vec![None; self.users.len()];
