@@ -84,12 +84,13 @@
 
 use super::model::Model;
 use super::timing::{Stage, StageTimes, Stopwatch};
+use crate::layers::parallel::opt_enabled;
 use crate::layers::value_ring::{CachedValues, ValuedRing};
 use crate::tracker::correlation::CorrTarget;
 use crate::tracker::levels::Pyramid;
 use crate::tracker::query_decoder::TimeEmbedding;
 use crate::tracker::query_init::{model_to_raw, raw_to_model, support_grid};
-use crate::tracker::rerank::rerank_pyramid;
+use crate::tracker::rerank::{rerank_pyramid, to_plain_levels, to_rerank_levels};
 use std::fmt;
 use std::num::NonZeroUsize;
 use std::sync::Arc;
@@ -664,9 +665,22 @@ impl<'m> Tracker<'m> {
         };
         sw.lap(Stage::Correlation);
         // The re-ranker's pyramid has the reference's quirky coarsest level.
-        let rr_pyr = rerank_pyramid(&h_t, heads, par);
-        let rr = m.rerank.forward_topk(&qd.projected, n, topk, &rr_pyr, par);
-        drop(rr_pyr);
+        // One pyramid of h_t serves the re-ranker (that level swapped in)
+        // and then the offset and visibility heads, and h_t itself is kept
+        // only when recording (`TRACKON_NO_OPT=shared_pyr`: a pyramid for
+        // each beside h_t, 29 MiB more at the re-ranker).
+        let (rr, h_pyr, h_t) = if opt_enabled("shared_pyr") {
+            let mut pyr = Pyramid::of_map(&h_t, heads, par);
+            let h_t = self.record.then_some(h_t);
+            let plain = to_rerank_levels(&mut pyr, heads);
+            let rr = m.rerank.forward_topk(&qd.projected, n, topk, &pyr, par);
+            to_plain_levels(&mut pyr, plain);
+            (rr, Some(pyr), h_t)
+        } else {
+            let rr_pyr = rerank_pyramid(&h_t, heads, par);
+            let rr = m.rerank.forward_topk(&qd.projected, n, topk, &rr_pyr, par);
+            (rr, None, Some(h_t))
+        };
         sw.lap(Stage::Rerank);
         // (n, D) projection2, second correlation, argmax patch centre
         let qc = m.projection2.apply(&rr.q, n, par);
@@ -683,7 +697,11 @@ impl<'m> Tracker<'m> {
         drop(fused);
         let p_patch = Buf::collect(n * 2, c2_argmax.iter().flat_map(|&k| heads.patch_centre(k)));
         sw.lap(Stage::Correlation);
-        let h_pyr = Pyramid::of_map(&h_t, heads, par);
+        let h_pyr = match (h_pyr, &h_t) {
+            (Some(pyr), _) => pyr,
+            (None, Some(h_t)) => Pyramid::of_map(h_t, heads, par),
+            (None, None) => unreachable!("h_t is kept without a shared pyramid"),
+        };
         // Offset head → final points (n, 2) in model pixels.
         let off = m.offset_head.forward(&qc, n, &h_pyr, &p_patch, par);
         sw.lap(Stage::OffsetHead);
@@ -748,7 +766,7 @@ impl<'m> Tracker<'m> {
                     })
                     .collect(),
                 f_t: f_t.into_vec(),
-                h_t: h_t.into_vec(),
+                h_t: h_t.map(Buf::into_vec).unwrap_or_default(),
                 q_init: q_init.into_vec(),
                 q_init_t: q_init_t.into_vec(),
                 qdec_out: qd.decoded.into_vec(),

@@ -171,3 +171,77 @@ impl DeformBlock {
         self.norm2.forward_inplace(x);
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::weights::Tensor;
+
+    /// `n` deterministic values in about [−0.5, 0.5).
+    fn probe(n: usize, seed: usize) -> Vec<f32> {
+        (0..n)
+            .map(|i| (((i + 41 * seed) * 7919) % 1013) as f32 / 1013.0 - 0.5)
+            .collect()
+    }
+
+    /// Chunks of queries one after the other on one thread, in parallel on
+    /// two, and one call on everything give the same bits.
+    #[test]
+    fn chunked_queries_equal_one_call() {
+        let d = DeformDims {
+            dim: 32,
+            heads: 4,
+            levels: 2,
+            points: 2,
+            hidden: 64,
+            eps: 1e-5,
+        };
+        let hlp = d.heads * d.levels * d.points;
+        let mut w = Weights::new();
+        let mut seed = 0;
+        let mut put = |name: &str, shape: Vec<usize>| {
+            seed += 1;
+            let n = shape.iter().product();
+            w.insert(format!("b.{name}"), Tensor::new(shape, probe(n, seed)));
+        };
+        for (name, out, inp) in [
+            ("mha.sampling_offsets", hlp * 2, d.dim),
+            ("mha.attention_weights", hlp, d.dim),
+            ("mha.value_proj", d.dim, d.dim),
+            ("mha.output_proj", d.dim, d.dim),
+            ("linear1", d.hidden, d.dim),
+            ("linear2", d.dim, d.hidden),
+        ] {
+            put(&format!("{name}.weight"), vec![out, inp]);
+            put(&format!("{name}.bias"), vec![out]);
+        }
+        for name in ["norm1", "norm2"] {
+            put(&format!("{name}.weight"), vec![d.dim]);
+            put(&format!("{name}.bias"), vec![d.dim]);
+        }
+        let block = DeformBlock::new(&w, "b", &d).expect("block");
+        let levels = [
+            Level {
+                h: 8,
+                w: 8,
+                start: 0,
+            },
+            Level {
+                h: 4,
+                w: 4,
+                start: 64,
+            },
+        ];
+        let v = block.project_value(&probe(80 * d.dim, 20), 80, Par::Seq);
+        let nq = 600; // chunks of 150 on one thread, of 75 on two
+        let q = probe(nq * d.dim, 21);
+        let refs: Vec<f32> = probe(nq * 2, 22).iter().map(|x| x + 0.5).collect();
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        let one = block.forward_projected_seq(&q, nq, &v, &levels, &refs, 1, Par::Seq);
+        assert!(one.iter().all(|x| x.is_finite()));
+        for par in [Par::Seq, Par::Rayon(2)] {
+            let got = block.forward_projected(&q, nq, &v, &levels, &refs, 1, par);
+            assert_eq!(bits(&got), bits(&one), "{par:?}");
+        }
+    }
+}

@@ -55,10 +55,15 @@ pub fn map_chunks<T: Send>(
 
 /// Runs `f(q, refs, c, inner)` over chunks of the `nq` queries `q (nq, d)`
 /// with their reference points `refs (nq, rl)`, returning the `(nq, d)`
-/// rows it gives, chunk after chunk. With one thread, or `nq` within one
-/// chunk (of `chunk_size(par, nq, min, max)`), or chunking switched off,
-/// `f` runs once on everything with `par`; otherwise chunks run in
-/// parallel, each with `Par::Seq`. `name` prefixes the shape panics.
+/// rows it gives, chunk after chunk. With `nq` within one chunk (of
+/// `chunk_size(par, nq, min, max)`), or chunking switched off, `f` runs
+/// once on everything with `par`; otherwise chunks run in parallel, each
+/// with `Par::Seq`, or one after the other on one thread: a chunk's
+/// working set (a deformable block's `(c, hidden)` FFN layer, its MSDA
+/// offsets and samples) stays that of `max` queries, where the re-ranker's
+/// 6480 rows at once peaked 24 MiB higher than two threads' chunks
+/// (`TRACKON_NO_OPT=seq_chunks`: one call on one thread). Every row takes
+/// the same operations either way. `name` prefixes the shape panics.
 #[allow(clippy::too_many_arguments)]
 pub fn map_query_chunks(
     par: Par,
@@ -72,7 +77,8 @@ pub fn map_query_chunks(
     f: impl Fn(&[f32], &[f32], usize, Par) -> Buf<f32> + Sync + Send,
 ) -> Buf<f32> {
     let chunk = chunk_size(par, nq, min, max);
-    if par.threads() == 1 || nq <= chunk || !opt_enabled("chunks") {
+    let one_call = par.threads() == 1 && !opt_enabled("seq_chunks");
+    if one_call || nq <= chunk || !opt_enabled("chunks") {
         return f(q, refs, nq, par);
     }
     assert_eq!(q.len(), nq * d, "{name}: query shape");

@@ -18,12 +18,53 @@
 use crate::layers::deform_block::DeformBlock;
 use crate::layers::linear::Linear;
 use crate::layers::mha::MhaBlock;
+use crate::layers::parallel::opt_enabled;
 use crate::tracker::levels::{HeadDims, Pyramid, concat_rows};
 use crate::weights::{WeightError, Weights};
 use trackon_kernels::Par;
 use trackon_kernels::sample::Level;
 use trackon_kernels::scratch::Buf;
 use trackon_kernels::select::topk_desc;
+
+/// Rows of `[q, patch]` pairs built and projected at a time
+/// ([`Rerank::forward_topk`]): 1 MiB of pairs at D = 256.
+const PAIR_CHUNK: usize = 512;
+
+/// `lin` of the `(n·K, 2D)` pairs `[q_i, local_r]` (`[local_r, q_i]`
+/// unless `query_first`) of each query row `q_i (n, D)`, repeated `k`
+/// times, and the rows `local (n·K, D)` (row `r` pairs with `i = r / k`)
+/// → `(n·K, d_out)`. The pairs are built and projected `chunk` rows at a
+/// time, so that neither the whole `(n·K, 2D)` matrix (13 MiB at 405 × 16
+/// queries) nor the repeated queries exist at once. A GEMM row does not
+/// depend on the other rows: the same bits for any `chunk`.
+pub fn project_pairs(
+    lin: &Linear,
+    q: &[f32],
+    local: &[f32],
+    k: usize,
+    query_first: bool,
+    chunk: usize,
+    par: Par,
+) -> Buf<f32> {
+    let d = lin.d_in / 2;
+    let nk = local.len() / d.max(1);
+    assert_eq!(q.len() * k, nk * d, "project_pairs: shapes");
+    let (dout, chunk) = (lin.d_out, chunk.max(1));
+    let mut out = Buf::<f32>::for_overwrite(nk * dout);
+    for (c, y) in out.chunks_mut(chunk * dout).enumerate() {
+        let (r0, rows) = (c * chunk, y.len() / dout);
+        // (rows, 2D) this chunk's pairs
+        let mut pairs = Buf::with_capacity(rows * 2 * d);
+        for r in r0..r0 + rows {
+            let (qr, pr) = (&q[(r / k) * d..(r / k + 1) * d], &local[r * d..(r + 1) * d]);
+            let (first, second) = if query_first { (qr, pr) } else { (pr, qr) };
+            pairs.extend_from_slice(first);
+            pairs.extend_from_slice(second);
+        }
+        lin.forward(&pairs, rows, y, par);
+    }
+    out
+}
 
 /// Levels of the re-ranking pyramid in the reference (`num_level = 4`);
 /// its coarsest one carries the token-matrix pooling quirk.
@@ -48,14 +89,31 @@ fn quirk_level_fits(dims: &HeadDims) -> bool {
 /// on `par`'s threads.
 pub fn rerank_pyramid(h_t: &[f32], dims: &HeadDims, par: Par) -> Pyramid {
     let mut pyr = Pyramid::of_map(h_t, dims, par);
+    let _plain = to_rerank_levels(&mut pyr, dims);
+    pyr
+}
+
+/// Turns the plain pyramid of `h_t` ([`Pyramid::of_map`], which holds
+/// `h_t` as its level 0) into the re-ranker's in place
+/// ([`rerank_pyramid`]): the coarsest level becomes the quirk's. Returns
+/// the plain level's `(P_L, D)` tokens, for [`to_plain_levels`], or `None`
+/// when no quirk applies (the plain pyramid is then the re-ranker's). The
+/// tracker shares one pyramid between the re-ranker and the heads this way
+/// instead of holding two (and `h_t` beside them).
+pub fn to_rerank_levels(pyr: &mut Pyramid, dims: &HeadDims) -> Option<Buf<f32>> {
     if dims.levels != QUIRK_LEVELS {
-        return pyr;
+        return None;
     }
     assert!(
         quirk_level_fits(dims),
         "rerank pyramid: sizes the reference cannot reshape"
     );
     let (p, d) = (dims.p(), dims.dim);
+    assert!(
+        pyr.levels.len() == dims.levels && pyr.tokens.len() >= p * d && pyr.pooled[dims.levels - 1],
+        "rerank pyramid: not the plain pyramid of a (P, D) map"
+    );
+    let h_t = &pyr.tokens[..p * d];
     let k = 1usize << (dims.levels - 1);
     let (rows, cols) = (p / k, d / k);
     let inv = (k * k) as f32;
@@ -74,15 +132,26 @@ pub fn rerank_pyramid(h_t: &[f32], dims: &HeadDims, par: Par) -> Pyramid {
     }
     let last: Level = pyr.levels[dims.levels - 1];
     let pl = last.h * last.w;
-    // (P_L, D) tokens: token q, channel c = y[c·P_L + q]
     pyr.pooled[dims.levels - 1] = false;
     let out = &mut pyr.tokens[last.start * d..(last.start + pl) * d];
+    let plain = Buf::from_slice(out);
+    // (P_L, D) tokens: token q, channel c = y[c·P_L + q]
     for q in 0..pl {
         for c in 0..d {
             out[q * d + c] = y[c * pl + q];
         }
     }
-    pyr
+    Some(plain)
+}
+
+/// Undoes [`to_rerank_levels`] with the tokens it returned: the plain
+/// pyramid again, bit for bit.
+pub fn to_plain_levels(pyr: &mut Pyramid, plain: Option<Buf<f32>>) {
+    let Some(plain) = plain else { return };
+    let l = pyr.levels.len() - 1;
+    let (last, d) = (pyr.levels[l], pyr.dim);
+    pyr.tokens[last.start * d..(last.start + last.h * last.w) * d].copy_from_slice(&plain);
+    pyr.pooled[l] = true;
 }
 
 /// Results of [`Rerank::forward`] for `n` queries.
@@ -221,6 +290,26 @@ impl Rerank {
         })
     }
 
+    /// `sample_projection` of the `(n·K, 2D)` pairs of `q (n, D)` and the
+    /// encoded patches `local (n·K, D)` ([`project_pairs`]), `PAIR_CHUNK`
+    /// rows at a time (`TRACKON_NO_OPT=pair_chunks`: all at once).
+    fn sample_projection_of(&self, q: &[f32], local: &[f32], nk: usize, par: Par) -> Buf<f32> {
+        let chunk = if opt_enabled("pair_chunks") {
+            PAIR_CHUNK
+        } else {
+            nk
+        };
+        project_pairs(
+            &self.sample_projection,
+            q,
+            local,
+            self.dims.top_k,
+            self.query_first,
+            chunk,
+            par,
+        )
+    }
+
     /// The `K` best patches of each row of `c1 (n, P)`: `(n, K)` indices,
     /// descending (ties: lower index first).
     pub fn topk(&self, c1: &[f32], n: usize) -> Buf<usize> {
@@ -263,26 +352,20 @@ impl Rerank {
         );
         let refs = self.dims.ref_points(&topk_coords);
 
-        // (n·K, D) one copy of each query per patch
-        let q_rep = Buf::collect(
+        // (n·K, D) one copy of each query per patch, the encoder's input
+        let mut local = Buf::collect(
             nk * d,
             q.chunks_exact(d)
                 .flat_map(|r| (0..k).flat_map(move |_| r.iter().copied())),
         );
-        let mut local = q_rep.clone();
         for block in &self.encoder {
             let v = h.project_value(&block.mha.value_proj, par);
             local = block.forward_projected(&local, nk, &v, &h.levels, &refs, 1, par);
         }
 
         // (n·K, D) s = sample_projection([q, patch])
-        let pairs = if self.query_first {
-            concat_rows(&q_rep, d, &local, d, nk)
-        } else {
-            concat_rows(&local, d, &q_rep, d, nk)
-        };
-        let s = self.sample_projection.apply(&pairs, nk, par);
-        drop((q_rep, local));
+        let s = self.sample_projection_of(q, &local, nk, par);
+        drop(local);
         // (n·K) uncertainty logits
         let topk_unc = self.sample_uncertainty.apply(&s, nk, par);
 
@@ -305,5 +388,79 @@ impl Rerank {
             topk_unc,
             q: q_out,
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// `n` deterministic values in about [−0.5, 0.5).
+    fn probe(n: usize, seed: usize) -> Vec<f32> {
+        (0..n)
+            .map(|i| (((i + 37 * seed) * 7919) % 1013) as f32 / 1013.0 - 0.5)
+            .collect()
+    }
+
+    fn bits(v: &[f32]) -> Vec<u32> {
+        v.iter().map(|x| x.to_bits()).collect()
+    }
+
+    /// Pairs projected a chunk at a time give the bits of the whole
+    /// `(n·K, 2D)` matrix through the layer, in both orders, for chunks
+    /// that do and do not divide the rows, on 1 and 2 threads.
+    #[test]
+    fn pairs_projected_by_chunks_equal_the_whole_matrix() {
+        let (d, k, n, dout) = (32, 16, 45, 24);
+        let lin = Linear::from_parts(probe(dout * 2 * d, 1), Some(probe(dout, 2)), 2 * d, dout);
+        let q = probe(n * d, 3);
+        let local = probe(n * k * d, 4);
+        for query_first in [true, false] {
+            let q_rep: Vec<f32> = q
+                .chunks_exact(d)
+                .flat_map(|r| (0..k).flat_map(move |_| r.iter().copied()))
+                .collect();
+            let whole = if query_first {
+                concat_rows(&q_rep, d, &local, d, n * k)
+            } else {
+                concat_rows(&local, d, &q_rep, d, n * k)
+            };
+            let want = lin.apply(&whole, n * k, Par::Seq);
+            for (chunk, par) in [(PAIR_CHUNK, Par::Seq), (7, Par::Seq), (100, Par::Rayon(2))] {
+                let got = project_pairs(&lin, &q, &local, k, query_first, chunk, par);
+                assert_eq!(
+                    bits(&got),
+                    bits(&want),
+                    "chunk {chunk}, q first {query_first}"
+                );
+            }
+        }
+    }
+
+    /// The plain pyramid turned into the re-ranker's is [`rerank_pyramid`]
+    /// bit for bit, and turned back it is the plain one again.
+    #[test]
+    fn the_shared_pyramid_switches_levels_exactly() {
+        let dims = HeadDims {
+            dim: 32,
+            input_hw: (64, 64),
+            ..HeadDims::official()
+        };
+        let h_t = probe(dims.p() * dims.dim, 5);
+        let plain = Pyramid::of_map(&h_t, &dims, Par::Seq);
+        let mut shared = Pyramid::of_map(&h_t, &dims, Par::Seq);
+        let saved = to_rerank_levels(&mut shared, &dims);
+        assert!(saved.is_some(), "four levels: the quirk applies");
+        let rr = rerank_pyramid(&h_t, &dims, Par::Seq);
+        assert_eq!(bits(&shared.tokens), bits(&rr.tokens), "re-ranker's levels");
+        assert_eq!(&shared.pooled[..], &rr.pooled[..]);
+        assert_ne!(
+            bits(&shared.tokens),
+            bits(&plain.tokens),
+            "the quirk differs"
+        );
+        to_plain_levels(&mut shared, saved);
+        assert_eq!(bits(&shared.tokens), bits(&plain.tokens), "plain again");
+        assert_eq!(&shared.pooled[..], &plain.pooled[..]);
     }
 }
