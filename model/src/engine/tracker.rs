@@ -40,15 +40,16 @@
 //!     query decoder            N·Ki·D (gathered context = working copy)
 //!                              + 2·P·D (f_t, h_t) + 2·P·D (cross-attn K|V)
 //!     correlation / re-rank    T·64·P (row chunks; 2·N·P when recording)
-//!                              + 4·N·16·D (re-ranked rows)
-//!                              + 2·P·D + 2·(4/3)·P·D (pyramid, its projection)
+//!                              + 2·N·16·D (re-ranked rows in and out)
+//!                              + P·D (f_t) + 2·(4/3)·P·D (the one pyramid
+//!                                of h_t, its projection) + fused target P·D
 //! + per thread                 16·(Ki+1)·10·D (one memory-attention chunk)
 //! ```
 //!
 //! e.g. `N = 405`, `Ki = 48`, `P = 12288`, `D = 256`: 193 MiB of model, the
-//! rest ≈ 200 MiB, measured 394 MiB peak (`trackon bench`; 373 without the
-//! kept values, `TRACKON_NO_OPT=value_cache`); 311 MiB with f16 weights
-//! (112 MiB of model) before the kept values. Memory grows linearly in `N`
+//! rest ≈ 190 MiB, measured 387 MiB peak (`trackon bench`, 2 threads; 374
+//! on 1 thread; 19 MiB of it the kept values, `TRACKON_NO_OPT=value_cache`
+//! drops them); 314 MiB with f16 weights (112 MiB of model). Memory grows linearly in `N`
 //! (`4·(4·Ki·D + 64·D)` bytes ≈ 0.25 MiB per query at `Ki = 48`; measured
 //! 0.18 from 100 to 1000 queries before the kept values) and in `N·Ki` (measured 0.86 MiB per
 //! slot at `N = 405`, K from 12 to 96).
