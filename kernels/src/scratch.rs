@@ -75,6 +75,10 @@ struct PoolState<T> {
     in_use: usize,
     /// High-water mark of `in_use`.
     peak_in_use: usize,
+    /// High-water mark of `in_use` since the last
+    /// [`take_stage_peak_bytes`] (a measurement only; the residency rule
+    /// reads `peak_in_use`).
+    stage_peak: usize,
     /// [`peak_policy`] and [`idle_budget`] for this pool (`None`: the
     /// process's; tests set them).
     rule: Option<(bool, usize)>,
@@ -107,6 +111,7 @@ impl<T> PoolState<T> {
     fn note_taken(&mut self, bytes: usize, grows: bool) {
         self.in_use += bytes;
         self.peak_in_use = self.peak_in_use.max(self.in_use);
+        self.stage_peak = self.stage_peak.max(self.in_use);
         if !grows || !self.peak_rule() {
             return;
         }
@@ -141,6 +146,7 @@ impl<T> Pool<T> {
                 idle_resident: 0,
                 in_use: 0,
                 peak_in_use: 0,
+                stage_peak: 0,
                 rule: None,
             }),
             #[cfg(not(feature = "std"))]
@@ -376,6 +382,15 @@ impl<T> Pool<T> {
     fn idle_resident_bytes(&self) -> usize {
         self.lock().idle_resident
     }
+
+    /// This pool's large bytes in use at most since the last call, then
+    /// the mark restarts from what is in use now.
+    fn take_stage_peak(&self) -> usize {
+        let mut st = self.lock();
+        let peak = st.stage_peak.max(st.in_use);
+        st.stage_peak = st.in_use;
+        peak
+    }
 }
 
 #[cfg(not(feature = "std"))]
@@ -399,6 +414,10 @@ impl<T> Pool<T> {
     fn idle_resident_bytes(&self) -> usize {
         0
     }
+
+    fn take_stage_peak(&self) -> usize {
+        0
+    }
 }
 
 /// The type-erased pool operations [`release`] and the byte counts run
@@ -407,6 +426,7 @@ trait AnyPool: Sync {
     fn release(&self);
     fn retained_bytes(&self) -> usize;
     fn idle_resident_bytes(&self) -> usize;
+    fn take_stage_peak(&self) -> usize;
 }
 
 impl<T: Send + Sync> AnyPool for Pool<T> {
@@ -418,6 +438,9 @@ impl<T: Send + Sync> AnyPool for Pool<T> {
     }
     fn idle_resident_bytes(&self) -> usize {
         Pool::idle_resident_bytes(self)
+    }
+    fn take_stage_peak(&self) -> usize {
+        Pool::take_stage_peak(self)
     }
 }
 
@@ -455,6 +478,16 @@ pub fn release() {
 /// Bytes the pools hold in free buffers.
 pub fn retained_bytes() -> usize {
     ALL_POOLS.iter().map(|p| p.retained_bytes()).sum()
+}
+
+/// The most bytes of large buffers in use since the last call (summed over
+/// the pools, each pool's own high-water mark, so an upper bound when the
+/// pools peak at different moments); the marks then restart from what is
+/// in use now. A measurement for `TRACKON_PROFILE_RSS` (which stage's
+/// working set sets the process's resident size); it changes nothing the
+/// pools do. 0 without `std`.
+pub fn take_stage_peak_bytes() -> usize {
+    ALL_POOLS.iter().map(|p| p.take_stage_peak()).sum()
 }
 
 /// Bytes of idle buffers the pools keep resident.
@@ -713,6 +746,10 @@ mod tests {
         assert!(st.in_use + st.idle_resident <= st.peak_in_use + budget);
         assert_eq!(st.peak_in_use, big.max(2 * one));
         drop(st);
+        // The stage mark saw the same high water, and restarts from the
+        // buffer still in use.
+        assert_eq!(pool.take_stage_peak(), big.max(2 * one));
+        assert_eq!(pool.take_stage_peak(), big);
         assert!(
             pool.idle_resident_bytes() < 2 * one,
             "some pages were released"

@@ -102,7 +102,9 @@ impl Stopwatch {
         self.t = now;
         self.f = f;
         if rss_profile_on() {
-            // Debugging aid: the peak RSS within this stage, then a reset.
+            // Debugging aid: the peak RSS within this stage and the scratch
+            // pool's large bytes in use at most (the stage's working set),
+            // then a reset of both.
             let hwm = std::fs::read_to_string("/proc/self/status")
                 .ok()
                 .and_then(|t| {
@@ -111,7 +113,11 @@ impl Stopwatch {
                         .map(str::to_string)
                 })
                 .unwrap_or_default();
-            eprintln!("{:<20} {hwm}", STAGE_NAMES[s as usize]);
+            let pool = trackon_kernels::scratch::take_stage_peak_bytes() as f64 / 1048576.0;
+            eprintln!(
+                "{:<20} {hwm}; scratch pool working set at most {pool:.1} MiB",
+                STAGE_NAMES[s as usize]
+            );
             let _ = std::fs::write("/proc/self/clear_refs", "5");
         }
     }
