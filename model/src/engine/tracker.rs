@@ -392,7 +392,7 @@ impl<'m> Tracker<'m> {
         let context_time = model.query_decoder.time_embedding_for(kc);
         let spatial_time = model.spatial_read.time_embedding_for(ks);
         let c_mha = model.query_decoder.first_memory_attention();
-        let context = ValuedRing::new(kc.max(ks), d, c_mha.is_some());
+        let context = ValuedRing::new(kc.max(ks), d, c_mha);
         Self {
             model,
             par: opts.par,
@@ -424,12 +424,12 @@ impl<'m> Tracker<'m> {
         if !self.rows.is_empty() {
             return false;
         }
-        let keep = on && self.model.query_decoder.first_memory_attention().is_some();
+        let layer = self.model.query_decoder.first_memory_attention();
         let (cap, d) = (
             self.context.memory().capacity(),
             self.context.memory().dim(),
         );
-        self.context = ValuedRing::new(cap, d, keep);
+        self.context = ValuedRing::new(cap, d, layer.filter(|_| on));
         true
     }
 
@@ -676,11 +676,12 @@ impl<'m> Tracker<'m> {
             let plain = to_rerank_levels(&mut pyr, heads);
             let rr = m.rerank.forward_topk(&qd.projected, n, topk, &pyr, par);
             to_plain_levels(&mut pyr, plain);
-            (rr, Some(pyr), h_t)
+            (rr, pyr, h_t)
         } else {
             let rr_pyr = rerank_pyramid(&h_t, heads, par);
             let rr = m.rerank.forward_topk(&qd.projected, n, topk, &rr_pyr, par);
-            (rr, None, Some(h_t))
+            drop(rr_pyr);
+            (rr, Pyramid::of_map(&h_t, heads, par), Some(h_t))
         };
         sw.lap(Stage::Rerank);
         // (n, D) projection2, second correlation, argmax patch centre
@@ -698,11 +699,6 @@ impl<'m> Tracker<'m> {
         drop(fused);
         let p_patch = Buf::collect(n * 2, c2_argmax.iter().flat_map(|&k| heads.patch_centre(k)));
         sw.lap(Stage::Correlation);
-        let h_pyr = match (h_pyr, &h_t) {
-            (Some(pyr), _) => pyr,
-            (None, Some(h_t)) => Pyramid::of_map(h_t, heads, par),
-            (None, None) => unreachable!("h_t is kept without a shared pyramid"),
-        };
         // Offset head → final points (n, 2) in model pixels.
         let off = m.offset_head.forward(&qc, n, &h_pyr, &p_patch, par);
         sw.lap(Stage::OffsetHead);

@@ -247,7 +247,7 @@ pub(crate) mod tests {
         use crate::layers::value_ring::ValuedRing;
         let (d, heads, k, n) = (32, 4, 5, 9);
         let b = block(d, heads);
-        let mut ring = ValuedRing::new(k + 2, d, true);
+        let mut ring = ValuedRing::new(k + 2, d, Some(b.mha()));
         if !ring.keeps_values() {
             return; // switched off
         }

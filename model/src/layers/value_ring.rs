@@ -1,8 +1,9 @@
 //! A memory ring with, beside it, the first memory-attention layer's value
 //! projection of every slot it holds.
 //!
-//! The first layer that reads a memory (v1's `memory_to_query.0` and
-//! `memory_to_memory.0`, Track-On2's `memory_attention.0`) takes the slots
+//! The first layer that reads a memory (v1's `memory_to_query.0`,
+//! Track-On2's `memory_attention.0`; v1's spatial `memory_to_memory.0`
+//! would too, but its ring would take v1 over its memory bound) takes the slots
 //! themselves as its values, without the temporal embedding (which goes to
 //! the q and k sides only). A slot does not change once written, so its
 //! value projection does not either: the reference projects all `K` slots of
@@ -30,11 +31,11 @@ pub struct ValuedRing {
 }
 
 impl ValuedRing {
-    /// An empty ring of `capacity` slots of `dim` floats; it keeps value
-    /// projections when `keep_values` (and `value_cache` is not switched
-    /// off). Every later call must then pass the same layer.
-    pub fn new(capacity: usize, dim: usize, keep_values: bool) -> Self {
-        let keep = keep_values && opt_enabled("value_cache");
+    /// An empty ring of `capacity` slots of `dim` floats; it keeps the
+    /// value projections of `layer` when one is given (and `value_cache` is
+    /// not switched off). Every later call must then pass that layer.
+    pub fn new(capacity: usize, dim: usize, layer: Option<&MultiheadAttention>) -> Self {
+        let keep = layer.is_some() && opt_enabled("value_cache");
         Self {
             memory: QueryRing::new(capacity, dim),
             values: keep.then(|| QueryRing::new(capacity, dim)),
@@ -139,7 +140,7 @@ mod tests {
         let (d, cap) = (32, 4);
         let a = mha(d);
         for par in [Par::Seq, Par::Rayon(2)] {
-            let mut r = ValuedRing::new(cap, d, true);
+            let mut r = ValuedRing::new(cap, d, Some(&a));
             if !r.keeps_values() {
                 return; // switched off
             }

@@ -86,7 +86,7 @@ impl Tracker2 {
             memory: ValuedRing::new(
                 model.head.memory,
                 cfg.d,
-                model.head.first_memory_attention().is_some(),
+                model.head.first_memory_attention(),
             ),
             next_frame: 0,
             frame_wh: None,
@@ -107,8 +107,8 @@ impl Tracker2 {
         if !self.rows.is_empty() {
             return false;
         }
-        let keep = on && self.model.head.first_memory_attention().is_some();
-        self.memory = ValuedRing::new(self.model.head.memory, self.model.cfg.d, keep);
+        let layer = self.model.head.first_memory_attention().filter(|_| on);
+        self.memory = ValuedRing::new(self.model.head.memory, self.model.cfg.d, layer);
         true
     }
 
