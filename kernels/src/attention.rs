@@ -10,7 +10,10 @@
 //! 32-key K blocks, 12-query × 32-key/column register tiles), for every
 //! shape: measured in one process, interleaved, it is at least as fast as
 //! the AVX2 path on every shape tried (49×49 sequences, 9×9, dh 7/8/16/32/
-//! 64, 405 × 12288), ~1.4× on the long and ViT shapes. The scalar
+//! 64, 405 × 12288), ~1.4× on the long and ViT shapes. Both are instances
+//! of one body (`flash_body::flash_kernel!`, over the vector type, lane
+//! count, query-tile height and intrinsics), so a further width is one
+//! more small module. The scalar
 //! twin [`attention_scalar`] is the portable path. Working memory comes
 //! from the [`crate::scratch`] pool, so repeated calls with the same shapes
 //! make no heap allocation.
@@ -19,6 +22,8 @@
 mod flash;
 #[cfg(target_arch = "x86_64")]
 mod flash512;
+#[cfg(target_arch = "x86_64")]
+mod flash_body;
 
 use crate::Par;
 
