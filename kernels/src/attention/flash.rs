@@ -23,8 +23,6 @@ use core::arch::x86_64::*;
 
 /// Keys per tile (the packed K and V tiles, 2 × 128 × 32 floats, stay in L1).
 pub(crate) const KB: usize = 128;
-/// Queries per register tile.
-const QB: usize = 6;
 
 /// Raw output pointer for the disjoint row/column blocks the jobs write.
 #[derive(Clone, Copy)]
@@ -231,5 +229,7 @@ use core::arch::x86_64::{
 
 /// `f32` lanes of [`V`].
 const LANES: usize = 8;
+/// Queries per register tile.
+const QB: usize = 6;
 
 super::flash_body::flash_kernel!("avx2,fma", [6, 5, 4, 3, 2]);
