@@ -214,14 +214,18 @@ impl TokenLayer for Dinov3Layer {
         let dh = c / self.heads;
         let np = self.rope.len();
         assert!(n >= np && x.len() == n * c, "dinov3 layer: token shape");
+        let mut timer = crate::backbone::StageTimer::start("    dinov3");
         let y = self.norm1.apply(x);
+        timer.mark("ln1");
         // (n, 3C) [q | k | v]; RoPE on the patch rows of q and k
         let mut qkv = self.qkv.apply(&y, n, par);
+        timer.mark("qkv");
         for (p, row) in qkv.chunks_exact_mut(3 * c).skip(n - np).enumerate() {
             for head in row[..2 * c].chunks_exact_mut(dh) {
                 self.rope.rotate(head, p);
             }
         }
+        timer.mark("rope");
         // every element written by the attention
         let mut att = Buf::<f32>::for_overwrite(n * c);
         let shape = AttnShape {
@@ -238,16 +242,21 @@ impl TokenLayer for Dinov3Layer {
         };
         crate::layers::flops::attention(1, n, n, c);
         attention(&qkv, &qkv[c..], &qkv[2 * c..], None, &shape, &mut att, par);
+        timer.mark("attn");
         let o = self.o_proj.apply(&att, n, par);
+        timer.mark("o_proj");
         add_residual_on(x, &o, Some(&self.ls1), self.ls1.len(), par);
         let y = self.norm2.apply(x);
+        timer.mark("res+ln2");
         let hidden = self.mlp.up.d_out;
         // every element written by `up` (beta = 0)
         let mut h = Buf::<f32>::for_overwrite(n * hidden);
         match &self.mlp.gate {
             Some(gate) => {
                 let g = gate.apply(&y, n, par);
+                timer.mark("gate");
                 self.mlp.up.forward(&y, n, &mut h, par);
+                timer.mark("up");
                 // silu(g) · u, vectorised, rows dealt out to the threads
                 // (`TRACKON_NO_OPT=silu_par`: libm's `expf`, one thread)
                 if opt_enabled("silu_par") {
@@ -261,7 +270,10 @@ impl TokenLayer for Dinov3Layer {
             }
             None => self.mlp.up.forward_act(&y, n, Act::Gelu, &mut h, par),
         }
+        timer.mark("act");
         let o = self.mlp.down.apply(&h, n, par);
+        timer.mark("down");
         add_residual_on(x, &o, Some(&self.ls2), self.ls2.len(), par);
+        timer.finish("res");
     }
 }
