@@ -248,7 +248,7 @@ macro_rules! with_kernel {
                     break 'dispatch $body;
                 }
                 if crate::cpu::avx2() {
-                    let $kern = &avx2::Avx2Kernel;
+                    let $kern = &avx2::Avx2Kernel::new();
                     break 'dispatch $body;
                 }
             }

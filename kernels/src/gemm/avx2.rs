@@ -1,11 +1,31 @@
 //! AVX2+FMA 6×16 GEMM micro-kernel: 12 ymm accumulators, two B vectors and
 //! one broadcast A value per step.
+//!
+//! The depth loop is unrolled by four and prefetches the packed A stream
+//! (which, in this tile's B-outer order, comes from L2 while the B panel
+//! stays in L1) and the C tile, as the AVX-512 tile does for its own
+//! streams. `TRACKON_NO_OPT=gemm_avx2_prefetch` runs the plain loop; both
+//! do the same FMAs in the same order per accumulator, so the same bits.
 
 use super::blocked::MicroKernel;
 use core::arch::x86_64::*;
 
 /// The 6×16 AVX2+FMA tile. Only constructed after AVX2+FMA were detected.
-pub(crate) struct Avx2Kernel;
+pub(crate) struct Avx2Kernel {
+    /// Run the unrolled, prefetching depth loop ([`kernel_6x16_prefetch`]);
+    /// false: the plain one ([`kernel_6x16`]).
+    prefetch: bool,
+}
+
+impl Avx2Kernel {
+    /// The tile, with the prefetching loop unless
+    /// `TRACKON_NO_OPT=gemm_avx2_prefetch`.
+    pub(crate) fn new() -> Self {
+        Self {
+            prefetch: crate::cpu::opt_enabled("gemm_avx2_prefetch"),
+        }
+    }
+}
 
 impl MicroKernel for Avx2Kernel {
     const MR: usize = 6;
@@ -25,7 +45,13 @@ impl MicroKernel for Avx2Kernel {
         relu: bool,
     ) {
         // SAFETY: forwarded contract of `MicroKernel::run` (AVX2+FMA present).
-        unsafe { kernel_6x16(kc, a, b, c, rs_c, alpha, beta, bias, relu) }
+        unsafe {
+            if self.prefetch {
+                kernel_6x16_prefetch(kc, a, b, c, rs_c, alpha, beta, bias, relu)
+            } else {
+                kernel_6x16(kc, a, b, c, rs_c, alpha, beta, bias, relu)
+            }
+        }
     }
     #[inline]
     fn gelu(&self, x: &mut [f32]) {
@@ -62,17 +88,109 @@ unsafe fn kernel_6x16(
     for _ in 0..kc {
         // SAFETY: p < kc, so ap/bp stay inside the packed panels.
         unsafe {
-            let b0 = _mm256_loadu_ps(bp);
-            let b1 = _mm256_loadu_ps(bp.add(8));
-            for (i, row) in acc.iter_mut().enumerate() {
-                let av = _mm256_broadcast_ss(&*ap.add(i));
-                row[0] = _mm256_fmadd_ps(av, b0, row[0]);
-                row[1] = _mm256_fmadd_ps(av, b1, row[1]);
-            }
+            fma_step(&mut acc, ap, bp);
             ap = ap.add(6);
             bp = bp.add(16);
         }
     }
+    // SAFETY: forwarded contract.
+    unsafe { store_tile(&acc, c, rs_c, alpha, beta, bias, relu) }
+}
+
+/// Packed A floats (16 depth steps of 6) that [`kernel_6x16_prefetch`]
+/// fetches ahead.
+const A_AHEAD: usize = 16 * 6;
+
+/// [`kernel_6x16`] with its depth loop unrolled by four, the packed A
+/// stream prefetched [`A_AHEAD`] floats ahead (two lines per four steps,
+/// which consume 96 bytes) and the C tile's rows prefetched before the
+/// loop (it is read, unless `beta == 0`, and written after it). The same
+/// FMAs in the same order per accumulator as [`kernel_6x16`].
+///
+/// # Safety
+/// As [`kernel_6x16`].
+#[target_feature(enable = "avx2,fma")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn kernel_6x16_prefetch(
+    kc: usize,
+    a: *const f32,
+    b: *const f32,
+    c: *mut f32,
+    rs_c: usize,
+    alpha: f32,
+    beta: f32,
+    bias: *const f32,
+    relu: bool,
+) {
+    for i in 0..6 {
+        // A hint, never a fault, and the address is only formed.
+        _mm_prefetch::<_MM_HINT_T0>(c.wrapping_add(i * rs_c) as *const i8);
+    }
+    let mut acc = [[_mm256_setzero_ps(); 2]; 6];
+    let mut ap = a;
+    let mut bp = b;
+    for _ in 0..kc / 4 {
+        // Past the panel's end the hints cover the next panel's start.
+        _mm_prefetch::<_MM_HINT_T0>(ap.wrapping_add(A_AHEAD) as *const i8);
+        _mm_prefetch::<_MM_HINT_T0>(ap.wrapping_add(A_AHEAD + 16) as *const i8);
+        // SAFETY: four more depth steps remain, so ap/bp (and the three
+        // steps after them) stay inside the packed panels.
+        unsafe {
+            fma_step(&mut acc, ap, bp);
+            fma_step(&mut acc, ap.add(6), bp.add(16));
+            fma_step(&mut acc, ap.add(12), bp.add(32));
+            fma_step(&mut acc, ap.add(18), bp.add(48));
+            ap = ap.add(24);
+            bp = bp.add(64);
+        }
+    }
+    for _ in 0..kc % 4 {
+        // SAFETY: a depth step remains, so ap/bp stay inside the panels.
+        unsafe {
+            fma_step(&mut acc, ap, bp);
+            ap = ap.add(6);
+            bp = bp.add(16);
+        }
+    }
+    // SAFETY: forwarded contract.
+    unsafe { store_tile(&acc, c, rs_c, alpha, beta, bias, relu) }
+}
+
+/// One depth step of the tile: `acc[i] += a[i] · b[0..16]`.
+///
+/// # Safety
+/// `a` addresses 6 floats and `b` 16; AVX2 and FMA must be available.
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+unsafe fn fma_step(acc: &mut [[__m256; 2]; 6], a: *const f32, b: *const f32) {
+    // SAFETY: as the caller promised.
+    unsafe {
+        let b0 = _mm256_loadu_ps(b);
+        let b1 = _mm256_loadu_ps(b.add(8));
+        for (i, row) in acc.iter_mut().enumerate() {
+            let av = _mm256_broadcast_ss(&*a.add(i));
+            row[0] = _mm256_fmadd_ps(av, b0, row[0]);
+            row[1] = _mm256_fmadd_ps(av, b1, row[1]);
+        }
+    }
+}
+
+/// Writes the accumulators: `C = alpha·acc + beta·C (+ bias) (ReLU)`.
+///
+/// # Safety
+/// As [`kernel_6x16`] for `c`, `bias`; AVX2 and FMA must be available.
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+#[allow(clippy::too_many_arguments)]
+unsafe fn store_tile(
+    acc: &[[__m256; 2]; 6],
+    c: *mut f32,
+    rs_c: usize,
+    alpha: f32,
+    beta: f32,
+    bias: *const f32,
+    relu: bool,
+) {
     let va = _mm256_set1_ps(alpha);
     let vb = _mm256_set1_ps(beta);
     let zero = _mm256_setzero_ps();
@@ -93,6 +211,82 @@ unsafe fn kernel_6x16(
                     r = _mm256_max_ps(r, zero);
                 }
                 _mm256_storeu_ps(p, r);
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use alloc::vec::Vec;
+
+    /// `n` deterministic values in about [−1, 1).
+    fn probe(n: usize, seed: u32) -> Vec<f32> {
+        let mut s = seed.wrapping_mul(2_654_435_761).wrapping_add(12_345);
+        (0..n)
+            .map(|_| {
+                s = s.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+                (s >> 8) as f32 / (1u32 << 23) as f32 - 1.0
+            })
+            .collect()
+    }
+
+    /// The unrolled, prefetching loop gives the plain loop's bits: every
+    /// depth remainder mod 4, with and without beta, bias and ReLU, and a
+    /// row stride wider than the tile.
+    #[test]
+    fn prefetch_loop_matches_plain_loop_bitwise() {
+        if !crate::cpu::avx2() {
+            return;
+        }
+        let rs_c = 21;
+        for kc in [0usize, 1, 2, 3, 4, 5, 7, 8, 63, 192, 257] {
+            let a = probe(6 * kc, 1);
+            let b = probe(16 * kc, 2);
+            let bias = probe(16, 3);
+            let c0 = probe(6 * rs_c, 4);
+            for (beta, with_bias, relu) in [
+                (0.0f32, false, false),
+                (1.0, true, false),
+                (0.5, false, true),
+                (1.0, true, true),
+            ] {
+                let bias_ptr = if with_bias {
+                    bias.as_ptr()
+                } else {
+                    core::ptr::null()
+                };
+                let (mut plain, mut unrolled) = (c0.clone(), c0.clone());
+                // SAFETY: AVX2+FMA checked above; a/b hold 6·kc / 16·kc
+                // floats, C 6 rows of stride rs_c ≥ 16, bias 16 floats.
+                unsafe {
+                    kernel_6x16(
+                        kc,
+                        a.as_ptr(),
+                        b.as_ptr(),
+                        plain.as_mut_ptr(),
+                        rs_c,
+                        1.25,
+                        beta,
+                        bias_ptr,
+                        relu,
+                    );
+                    kernel_6x16_prefetch(
+                        kc,
+                        a.as_ptr(),
+                        b.as_ptr(),
+                        unrolled.as_mut_ptr(),
+                        rs_c,
+                        1.25,
+                        beta,
+                        bias_ptr,
+                        relu,
+                    );
+                }
+                let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                assert_eq!(bits(&plain), bits(&unrolled), "kc {kc} beta {beta}");
+                assert_ne!(bits(&plain), bits(&c0), "kc {kc}: tile not written");
             }
         }
     }
