@@ -12,8 +12,8 @@ use core::arch::x86_64::*;
 
 /// The 6×16 AVX2+FMA tile. Only constructed after AVX2+FMA were detected.
 pub(crate) struct Avx2Kernel {
-    /// Run the unrolled, prefetching depth loop ([`kernel_6x16_prefetch`]);
-    /// false: the plain one ([`kernel_6x16`]).
+    /// Run [`kernel_6x16`]'s unrolled, prefetching depth loop; false: the
+    /// plain one.
     prefetch: bool,
 }
 
@@ -47,9 +47,9 @@ impl MicroKernel for Avx2Kernel {
         // SAFETY: forwarded contract of `MicroKernel::run` (AVX2+FMA present).
         unsafe {
             if self.prefetch {
-                kernel_6x16_prefetch(kc, a, b, c, rs_c, alpha, beta, bias, relu)
+                kernel_6x16::<true>(kc, a, b, c, rs_c, alpha, beta, bias, relu)
             } else {
-                kernel_6x16(kc, a, b, c, rs_c, alpha, beta, bias, relu)
+                kernel_6x16::<false>(kc, a, b, c, rs_c, alpha, beta, bias, relu)
             }
         }
     }
@@ -63,7 +63,16 @@ impl MicroKernel for Avx2Kernel {
     }
 }
 
-/// The micro-kernel body.
+/// Packed A floats (16 depth steps of 6) that the prefetching loop fetches
+/// ahead.
+const A_AHEAD: usize = 16 * 6;
+
+/// The micro-kernel body. With `PREFETCH` its depth loop is unrolled by
+/// four, the packed A stream is prefetched [`A_AHEAD`] floats ahead (two
+/// lines per four steps, which consume 96 bytes) and the C tile's rows
+/// before the loop (C is read, unless `beta == 0`, and written after it);
+/// without, one step per iteration and no hints. Either way the same FMAs
+/// in the same order per accumulator.
 ///
 /// # Safety
 /// As [`MicroKernel::run`]: `a` addresses `6·kc` floats, `b` `16·kc` floats,
@@ -71,7 +80,7 @@ impl MicroKernel for Avx2Kernel {
 /// `bias` null or 16 floats; AVX2 and FMA must be available.
 #[target_feature(enable = "avx2,fma")]
 #[allow(clippy::too_many_arguments)]
-unsafe fn kernel_6x16(
+unsafe fn kernel_6x16<const PREFETCH: bool>(
     kc: usize,
     a: *const f32,
     b: *const f32,
@@ -85,66 +94,30 @@ unsafe fn kernel_6x16(
     let mut acc = [[_mm256_setzero_ps(); 2]; 6];
     let mut ap = a;
     let mut bp = b;
-    for _ in 0..kc {
-        // SAFETY: p < kc, so ap/bp stay inside the packed panels.
-        unsafe {
-            fma_step(&mut acc, ap, bp);
-            ap = ap.add(6);
-            bp = bp.add(16);
+    let mut left = kc;
+    if PREFETCH {
+        for i in 0..6 {
+            // A hint, never a fault; the address is only formed.
+            _mm_prefetch::<_MM_HINT_T0>(c.wrapping_add(i * rs_c) as *const i8);
+        }
+        while left >= 4 {
+            // Past the panel's end the hints cover the next panel's start.
+            _mm_prefetch::<_MM_HINT_T0>(ap.wrapping_add(A_AHEAD) as *const i8);
+            _mm_prefetch::<_MM_HINT_T0>(ap.wrapping_add(A_AHEAD + 16) as *const i8);
+            // SAFETY: at least four depth steps remain, so ap/bp and the
+            // three steps after them stay inside the packed panels.
+            unsafe {
+                fma_step(&mut acc, ap, bp);
+                fma_step(&mut acc, ap.add(6), bp.add(16));
+                fma_step(&mut acc, ap.add(12), bp.add(32));
+                fma_step(&mut acc, ap.add(18), bp.add(48));
+                ap = ap.add(24);
+                bp = bp.add(64);
+            }
+            left -= 4;
         }
     }
-    // SAFETY: forwarded contract.
-    unsafe { store_tile(&acc, c, rs_c, alpha, beta, bias, relu) }
-}
-
-/// Packed A floats (16 depth steps of 6) that [`kernel_6x16_prefetch`]
-/// fetches ahead.
-const A_AHEAD: usize = 16 * 6;
-
-/// [`kernel_6x16`] with its depth loop unrolled by four, the packed A
-/// stream prefetched [`A_AHEAD`] floats ahead (two lines per four steps,
-/// which consume 96 bytes) and the C tile's rows prefetched before the
-/// loop (it is read, unless `beta == 0`, and written after it). The same
-/// FMAs in the same order per accumulator as [`kernel_6x16`].
-///
-/// # Safety
-/// As [`kernel_6x16`].
-#[target_feature(enable = "avx2,fma")]
-#[allow(clippy::too_many_arguments)]
-unsafe fn kernel_6x16_prefetch(
-    kc: usize,
-    a: *const f32,
-    b: *const f32,
-    c: *mut f32,
-    rs_c: usize,
-    alpha: f32,
-    beta: f32,
-    bias: *const f32,
-    relu: bool,
-) {
-    for i in 0..6 {
-        // A hint, never a fault, and the address is only formed.
-        _mm_prefetch::<_MM_HINT_T0>(c.wrapping_add(i * rs_c) as *const i8);
-    }
-    let mut acc = [[_mm256_setzero_ps(); 2]; 6];
-    let mut ap = a;
-    let mut bp = b;
-    for _ in 0..kc / 4 {
-        // Past the panel's end the hints cover the next panel's start.
-        _mm_prefetch::<_MM_HINT_T0>(ap.wrapping_add(A_AHEAD) as *const i8);
-        _mm_prefetch::<_MM_HINT_T0>(ap.wrapping_add(A_AHEAD + 16) as *const i8);
-        // SAFETY: four more depth steps remain, so ap/bp (and the three
-        // steps after them) stay inside the packed panels.
-        unsafe {
-            fma_step(&mut acc, ap, bp);
-            fma_step(&mut acc, ap.add(6), bp.add(16));
-            fma_step(&mut acc, ap.add(12), bp.add(32));
-            fma_step(&mut acc, ap.add(18), bp.add(48));
-            ap = ap.add(24);
-            bp = bp.add(64);
-        }
-    }
-    for _ in 0..kc % 4 {
+    for _ in 0..left {
         // SAFETY: a depth step remains, so ap/bp stay inside the panels.
         unsafe {
             fma_step(&mut acc, ap, bp);
@@ -152,45 +125,6 @@ unsafe fn kernel_6x16_prefetch(
             bp = bp.add(16);
         }
     }
-    // SAFETY: forwarded contract.
-    unsafe { store_tile(&acc, c, rs_c, alpha, beta, bias, relu) }
-}
-
-/// One depth step of the tile: `acc[i] += a[i] · b[0..16]`.
-///
-/// # Safety
-/// `a` addresses 6 floats and `b` 16; AVX2 and FMA must be available.
-#[target_feature(enable = "avx2,fma")]
-#[inline]
-unsafe fn fma_step(acc: &mut [[__m256; 2]; 6], a: *const f32, b: *const f32) {
-    // SAFETY: as the caller promised.
-    unsafe {
-        let b0 = _mm256_loadu_ps(b);
-        let b1 = _mm256_loadu_ps(b.add(8));
-        for (i, row) in acc.iter_mut().enumerate() {
-            let av = _mm256_broadcast_ss(&*a.add(i));
-            row[0] = _mm256_fmadd_ps(av, b0, row[0]);
-            row[1] = _mm256_fmadd_ps(av, b1, row[1]);
-        }
-    }
-}
-
-/// Writes the accumulators: `C = alpha·acc + beta·C (+ bias) (ReLU)`.
-///
-/// # Safety
-/// As [`kernel_6x16`] for `c`, `bias`; AVX2 and FMA must be available.
-#[target_feature(enable = "avx2,fma")]
-#[inline]
-#[allow(clippy::too_many_arguments)]
-unsafe fn store_tile(
-    acc: &[[__m256; 2]; 6],
-    c: *mut f32,
-    rs_c: usize,
-    alpha: f32,
-    beta: f32,
-    bias: *const f32,
-    relu: bool,
-) {
     let va = _mm256_set1_ps(alpha);
     let vb = _mm256_set1_ps(beta);
     let zero = _mm256_setzero_ps();
@@ -212,6 +146,25 @@ unsafe fn store_tile(
                 }
                 _mm256_storeu_ps(p, r);
             }
+        }
+    }
+}
+
+/// One depth step of the tile: `acc[i] += a[i] · b[0..16]`.
+///
+/// # Safety
+/// `a` addresses 6 floats and `b` 16; AVX2 and FMA must be available.
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+unsafe fn fma_step(acc: &mut [[__m256; 2]; 6], a: *const f32, b: *const f32) {
+    // SAFETY: as the caller promised.
+    unsafe {
+        let b0 = _mm256_loadu_ps(b);
+        let b1 = _mm256_loadu_ps(b.add(8));
+        for (i, row) in acc.iter_mut().enumerate() {
+            let av = _mm256_broadcast_ss(&*a.add(i));
+            row[0] = _mm256_fmadd_ps(av, b0, row[0]);
+            row[1] = _mm256_fmadd_ps(av, b1, row[1]);
         }
     }
 }
@@ -261,7 +214,7 @@ mod tests {
                 // SAFETY: AVX2+FMA checked above; a/b hold 6·kc / 16·kc
                 // floats, C 6 rows of stride rs_c ≥ 16, bias 16 floats.
                 unsafe {
-                    kernel_6x16(
+                    kernel_6x16::<false>(
                         kc,
                         a.as_ptr(),
                         b.as_ptr(),
@@ -272,7 +225,7 @@ mod tests {
                         bias_ptr,
                         relu,
                     );
-                    kernel_6x16_prefetch(
+                    kernel_6x16::<true>(
                         kc,
                         a.as_ptr(),
                         b.as_ptr(),
