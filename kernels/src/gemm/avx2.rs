@@ -1,28 +1,29 @@
 //! AVX2+FMA 6×16 GEMM micro-kernel: 12 ymm accumulators, two B vectors and
 //! one broadcast A value per step.
 //!
-//! The depth loop is unrolled by four and prefetches the packed A stream
-//! (which, in this tile's B-outer order, comes from L2 while the B panel
-//! stays in L1) and the C tile, as the AVX-512 tile does for its own
-//! streams. `TRACKON_NO_OPT=gemm_avx2_prefetch` runs the plain loop; both
-//! do the same FMAs in the same order per accumulator, so the same bits.
+//! The depth loop is unrolled by four and the C tile's rows are prefetched
+//! before it. `TRACKON_NO_OPT=gemm_avx2_unroll` runs the plain loop (one
+//! step per iteration, no hint); both do the same FMAs in the same order
+//! per accumulator, so the same bits. A software prefetch of the packed A
+//! stream as well (4, 8, 16 steps ahead; the AVX-512 tile prefetches its
+//! B stream) measured 2–5 % slower than leaving A to the hardware
+//! prefetcher (`benches/README.md` round 18).
 
 use super::blocked::MicroKernel;
 use core::arch::x86_64::*;
 
 /// The 6×16 AVX2+FMA tile. Only constructed after AVX2+FMA were detected.
 pub(crate) struct Avx2Kernel {
-    /// Run [`kernel_6x16`]'s unrolled, prefetching depth loop; false: the
-    /// plain one.
-    prefetch: bool,
+    /// Run [`kernel_6x16`]'s unrolled depth loop; false: the plain one.
+    unrolled: bool,
 }
 
 impl Avx2Kernel {
-    /// The tile, with the prefetching loop unless
-    /// `TRACKON_NO_OPT=gemm_avx2_prefetch`.
+    /// The tile, with the unrolled loop unless
+    /// `TRACKON_NO_OPT=gemm_avx2_unroll`.
     pub(crate) fn new() -> Self {
         Self {
-            prefetch: crate::cpu::opt_enabled("gemm_avx2_prefetch"),
+            unrolled: crate::cpu::opt_enabled("gemm_avx2_unroll"),
         }
     }
 }
@@ -46,7 +47,7 @@ impl MicroKernel for Avx2Kernel {
     ) {
         // SAFETY: forwarded contract of `MicroKernel::run` (AVX2+FMA present).
         unsafe {
-            if self.prefetch {
+            if self.unrolled {
                 kernel_6x16::<true>(kc, a, b, c, rs_c, alpha, beta, bias, relu)
             } else {
                 kernel_6x16::<false>(kc, a, b, c, rs_c, alpha, beta, bias, relu)
@@ -63,16 +64,11 @@ impl MicroKernel for Avx2Kernel {
     }
 }
 
-/// Packed A floats (16 depth steps of 6) that the prefetching loop fetches
-/// ahead.
-const A_AHEAD: usize = 16 * 6;
-
-/// The micro-kernel body. With `PREFETCH` its depth loop is unrolled by
-/// four, the packed A stream is prefetched [`A_AHEAD`] floats ahead (two
-/// lines per four steps, which consume 96 bytes) and the C tile's rows
-/// before the loop (C is read, unless `beta == 0`, and written after it);
-/// without, one step per iteration and no hints. Either way the same FMAs
-/// in the same order per accumulator.
+/// The micro-kernel body. With `UNROLLED` its depth loop runs four steps
+/// per iteration and the C tile's rows are prefetched before it (C is
+/// read, unless `beta == 0`, and written after the loop); without, one
+/// step per iteration and no hint. Either way the same FMAs in the same
+/// order per accumulator.
 ///
 /// # Safety
 /// As [`MicroKernel::run`]: `a` addresses `6·kc` floats, `b` `16·kc` floats,
@@ -80,7 +76,7 @@ const A_AHEAD: usize = 16 * 6;
 /// `bias` null or 16 floats; AVX2 and FMA must be available.
 #[target_feature(enable = "avx2,fma")]
 #[allow(clippy::too_many_arguments)]
-unsafe fn kernel_6x16<const PREFETCH: bool>(
+unsafe fn kernel_6x16<const UNROLLED: bool>(
     kc: usize,
     a: *const f32,
     b: *const f32,
@@ -95,15 +91,12 @@ unsafe fn kernel_6x16<const PREFETCH: bool>(
     let mut ap = a;
     let mut bp = b;
     let mut left = kc;
-    if PREFETCH {
+    if UNROLLED {
         for i in 0..6 {
             // A hint, never a fault; the address is only formed.
             _mm_prefetch::<_MM_HINT_T0>(c.wrapping_add(i * rs_c) as *const i8);
         }
         while left >= 4 {
-            // Past the panel's end the hints cover the next panel's start.
-            _mm_prefetch::<_MM_HINT_T0>(ap.wrapping_add(A_AHEAD) as *const i8);
-            _mm_prefetch::<_MM_HINT_T0>(ap.wrapping_add(A_AHEAD + 16) as *const i8);
             // SAFETY: at least four depth steps remain, so ap/bp and the
             // three steps after them stay inside the packed panels.
             unsafe {
@@ -185,11 +178,11 @@ mod tests {
             .collect()
     }
 
-    /// The unrolled, prefetching loop gives the plain loop's bits: every
+    /// The unrolled loop gives the plain loop's bits: every
     /// depth remainder mod 4, with and without beta, bias and ReLU, and a
     /// row stride wider than the tile.
     #[test]
-    fn prefetch_loop_matches_plain_loop_bitwise() {
+    fn unrolled_loop_matches_plain_loop_bitwise() {
         if !crate::cpu::avx2() {
             return;
         }
