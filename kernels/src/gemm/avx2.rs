@@ -178,9 +178,9 @@ mod tests {
             .collect()
     }
 
-    /// The unrolled loop gives the plain loop's bits: every
-    /// depth remainder mod 4, with and without beta, bias and ReLU, and a
-    /// row stride wider than the tile.
+    /// The unrolled loop gives the plain loop's bits: every depth
+    /// remainder mod 4, with and without beta, bias and ReLU, and a row
+    /// stride wider than the tile.
     #[test]
     fn unrolled_loop_matches_plain_loop_bitwise() {
         if !crate::cpu::avx2() {
