@@ -267,10 +267,13 @@ impl TokenLayer for Dinov3Layer {
                 } else {
                     silu_mul_scalar(&mut h, &g);
                 }
+                timer.mark("silu*up");
             }
-            None => self.mlp.up.forward_act(&y, n, Act::Gelu, &mut h, par),
+            None => {
+                self.mlp.up.forward_act(&y, n, Act::Gelu, &mut h, par);
+                timer.mark("up+gelu");
+            }
         }
-        timer.mark("act");
         let o = self.mlp.down.apply(&h, n, par);
         timer.mark("down");
         add_residual_on(x, &o, Some(&self.ls2), self.ls2.len(), par);
