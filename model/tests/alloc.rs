@@ -124,13 +124,18 @@ const COUNTED_PASSES: usize = 3;
 /// pool, see below). First the pool must settle: within
 /// [`SETTLE_PASSES_MAX`] passes, one whole pass allocates nothing but its
 /// results. Then [`COUNTED_PASSES`] passes are counted frame by frame:
-/// every frame allocates its result, and at most one frame in ten one
-/// buffer more. A later miss is possible because shapes depend on the data
-/// (the queries with a live memory vary from frame to frame, and with them
-/// the chunk sizes) and, with threads, on how jobs interleave: a frame that
-/// sets a new maximum for one buffer size adds that buffer to the pool once
-/// (measured on the tiny video: 2 misses in 110 sequential frames after the
-/// pool settled; 0–1 in 30 with two threads). Only the threads doing the
+/// every frame allocates its result; a frame may allocate up to one buffer
+/// more per thread, and over the counted frames there is at most one such
+/// buffer per ten frames. A later miss is possible because shapes depend
+/// on the data (the queries with a live memory vary from frame to frame,
+/// and with them the chunk sizes) and, with threads, on how jobs
+/// interleave: a job that sets a new maximum for one buffer size adds that
+/// buffer to the pool once, and two threads' jobs can each do so in the
+/// same frame (measured on the tiny video: 2 misses in 110 sequential
+/// frames after the pool settled; 0–1 in 30 with two threads, and once, in
+/// CI, two buffers in one frame, both the per-chunk output of the chunked
+/// deformable attention, whose last chunk's size varies with the data).
+/// Only the threads doing the
 /// work are counted (the test thread and the rayon workers, tagged): the
 /// test harness allocates on its own thread when it reports a test running
 /// over 60 s, which a loaded machine reaches.
@@ -181,15 +186,17 @@ fn steady_state_frames_allocate_only_their_result() {
             "{par:?}: no pass of the tiny video allocated only its results in \
              {SETTLE_PASSES_MAX} passes (the scratch pool does not settle)"
         );
-        let exact = counts.iter().filter(|&&c| c == (1, result_bytes)).count();
-        let one_more = counts
-            .iter()
-            .filter(|&&(c, b)| c == 2 && b > result_bytes)
-            .count();
+        // A frame: its result, then up to one new buffer per thread.
+        let threads = par.threads() as u64;
+        let frame_ok = |&(c, b): &(u64, u64)| {
+            (c == 1 && b == result_bytes) || (c > 1 && c <= 1 + threads && b > result_bytes)
+        };
+        let extra_buffers: u64 = counts.iter().map(|&(c, _)| c.saturating_sub(1)).sum();
         assert!(
-            exact + one_more == counts.len() && 10 * one_more <= counts.len(),
+            counts.iter().all(frame_ok) && 10 * extra_buffers <= counts.len() as u64,
             "{par:?}: after the pool settled, a frame allocated more than its result \
-             ({result_bytes} bytes) and one buffer, or more than one frame in ten did: {counts:?}"
+             ({result_bytes} bytes) and one buffer per thread ({threads}), or the frames \
+             allocated more than one buffer per ten frames beyond their results: {counts:?}"
         );
     }
 }
