@@ -133,7 +133,8 @@ const COUNTED_PASSES: usize = 3;
 /// buffer to the pool once, and two threads' jobs can each do so in the
 /// same frame (measured on the tiny video: 2 misses in 110 sequential
 /// frames after the pool settled; 0–1 in 30 with two threads, and once, in
-/// CI, two buffers in one frame, both the per-chunk output of the chunked
+/// CI, two buffers of 9 and 8 KiB in one frame; every two-thread miss
+/// traced, 2 in 960 frames, was the per-chunk output of the chunked
 /// deformable attention, whose last chunk's size varies with the data).
 /// Only the threads doing the
 /// work are counted (the test thread and the rayon workers, tagged): the
