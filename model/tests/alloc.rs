@@ -1,6 +1,7 @@
 //! Steady-state behaviour of `Tracker::step` on the tiny case
 //! (`testdata/tiny`, in the repository): heap allocations per frame (a
-//! counting global allocator), the multi-threaded paths against the
+//! counting global allocator; Track-On2 too, on seeded random weights
+//! over the tiny frames), the multi-threaded paths against the
 //! sequential one, that f16 storage really holds the weights in half
 //! precision, and (with golden data) the accuracy of f32 and f16 storage
 //! against the reference.
@@ -11,14 +12,17 @@
 mod common;
 
 use common::{have_golden, load, tiny};
-use std::sync::Mutex;
+use std::sync::{Arc, Mutex};
 use trackon_kernels::Par;
 use trackon_kernels::alloc_count::{
     CountingAlloc, live_bytes, tag_rayon_workers, tag_thread, tagged_allocations,
 };
 use trackon_model::Weights;
-use trackon_model::engine::{FrameResult, Model, ModelDims, TrackedPoint, Tracker, TrackerOptions};
+use trackon_model::engine::{
+    AnyModel, FrameResult, Model, ModelDims, TrackedPoint, Tracker, TrackerOptions,
+};
 use trackon_model::layers::{Precision, with_weight_precision};
+use trackon_model::trackon2::{self, TrackOn2Config, TrackOn2Model};
 
 /// The kernels' counting wrapper of the system allocator (no `unsafe`
 /// outside the kernels crate).
@@ -144,62 +148,111 @@ const COUNTED_PASSES: usize = 3;
 fn steady_state_frames_allocate_only_their_result() {
     let _g = LOCK.lock().unwrap_or_else(|e| e.into_inner());
     let t = tiny_case(Precision::F32, QUERIES.to_vec());
-    let result_bytes = (t.queries.len() * std::mem::size_of::<Option<TrackedPoint>>()) as u64;
-    let frames = t.frames.len() as u64;
     for par in [Par::Seq, Par::Rayon(2)] {
         let mut tr = tracker(&t, par);
-        // The loop runs inside the pool (as `Par::install` would put each
-        // step): a step called from outside is one job on rayon's shared
-        // injector queue, which allocates a block every 63 jobs.
-        tag_thread();
-        #[cfg(feature = "rayon")]
-        tag_rayon_workers();
-        let (settled, counts) = par.install(|| {
-            let mut settled = None;
-            for pass in 0..SETTLE_PASSES_MAX {
-                let (a0, b0) = tagged_allocations();
-                for f in &t.frames {
-                    drop(tr.step(f, t.wh.0, t.wh.1).expect("step"));
-                }
-                let (a1, b1) = tagged_allocations();
-                if (a1 - a0, b1 - b0) == (frames, frames * result_bytes) {
-                    settled = Some(pass);
-                    break;
-                }
-            }
-            let mut counts = Vec::with_capacity(COUNTED_PASSES * t.frames.len());
-            for _ in 0..COUNTED_PASSES {
-                for f in &t.frames {
-                    let (a0, b0) = tagged_allocations();
-                    let r = tr.step(f, t.wh.0, t.wh.1).expect("step");
-                    let (a1, b1) = tagged_allocations();
-                    counts.push((a1 - a0, b1 - b0));
-                    drop(r);
-                }
-            }
-            (settled, counts)
+        assert_steady_allocations("Track-On", par, t.frames.len(), t.queries.len(), |i| {
+            tr.step(&t.frames[i], t.wh.0, t.wh.1).expect("step")
         });
-        eprintln!(
-            "{par:?}: pool settled in pass {settled:?}; allocations per frame after (count, bytes): {counts:?}"
-        );
-        assert!(
-            settled.is_some(),
-            "{par:?}: no pass of the tiny video allocated only its results in \
-             {SETTLE_PASSES_MAX} passes (the scratch pool does not settle)"
-        );
-        // A frame: its result, then up to one new buffer per thread.
-        let threads = par.threads() as u64;
-        let frame_ok = |&(c, b): &(u64, u64)| {
-            (c == 1 && b == result_bytes) || (c > 1 && c <= 1 + threads && b > result_bytes)
-        };
-        let extra_buffers: u64 = counts.iter().map(|&(c, _)| c.saturating_sub(1)).sum();
-        assert!(
-            counts.iter().all(frame_ok) && 10 * extra_buffers <= counts.len() as u64,
-            "{par:?}: after the pool settled, a frame allocated more than its result \
-             ({result_bytes} bytes) and one buffer per thread ({threads}), or the frames \
-             allocated more than one buffer per ten frames beyond their results: {counts:?}"
-        );
     }
+}
+
+/// The same for Track-On2 (seeded random weights of a small configuration:
+/// 64×64 input, D = 32, a 4-layer DINOv3 of width 48, point memory 3) over
+/// the tiny frames, through the one tracker interface.
+#[test]
+fn trackon2_steady_state_frames_allocate_only_their_result() {
+    let _g = LOCK.lock().unwrap_or_else(|e| e.into_inner());
+    let v = serde_json::json!({
+        "args": {"input_size": [64, 64], "D": 32, "M": 2, "M_i": 3, "K": 4,
+                  "decoder_layer_num": 1, "predicton_head_layer_num": 1,
+                  "rerank_layer_num": 1, "conv_inplane": 8},
+        "dinov3": {"model_type": "dinov3_vit", "hidden_size": 48,
+                   "num_attention_heads": 2, "num_hidden_layers": 4,
+                   "intermediate_size": 64, "num_register_tokens": 4, "patch_size": 16}
+    });
+    let cfg = TrackOn2Config::for_random_weights(Some(&v)).expect("config");
+    let w = trackon2::layout::random_weights(&cfg, 7);
+    let model = TrackOn2Model::from_weights(&w, v.get("dinov3"), Some(&v), None).expect("model");
+    let model = AnyModel::TrackOn2(Arc::new(model));
+    let (frames, (fw, fh)) = tiny_frames();
+    for par in [Par::Seq, Par::Rayon(2)] {
+        let mut tr = model.tracker(TrackerOptions {
+            par,
+            ..TrackerOptions::default()
+        });
+        for q in QUERIES {
+            tr.add_query(q[0] as usize, q[1], q[2]).expect("query");
+        }
+        assert_steady_allocations("Track-On2", par, frames.len(), QUERIES.len(), |i| {
+            tr.step(&frames[i], fw, fh).expect("step")
+        });
+    }
+}
+
+/// Runs the video of `frames` frames through `step(i)` again and again on
+/// `par` (inside its pool) and checks the allocations of the steady state
+/// against the bounds of [`steady_state_frames_allocate_only_their_result`]
+/// (`queries`: the length of each result's point vector).
+fn assert_steady_allocations(
+    name: &str,
+    par: Par,
+    frames: usize,
+    queries: usize,
+    mut step: impl FnMut(usize) -> FrameResult + Send,
+) {
+    let result_bytes = (queries * std::mem::size_of::<Option<TrackedPoint>>()) as u64;
+    let n = frames as u64;
+    // The loop runs inside the pool (as `Par::install` would put each
+    // step): a step called from outside is one job on rayon's shared
+    // injector queue, which allocates a block every 63 jobs.
+    tag_thread();
+    #[cfg(feature = "rayon")]
+    tag_rayon_workers();
+    let (settled, counts) = par.install(|| {
+        let mut settled = None;
+        for pass in 0..SETTLE_PASSES_MAX {
+            let (a0, b0) = tagged_allocations();
+            for i in 0..frames {
+                drop(step(i));
+            }
+            let (a1, b1) = tagged_allocations();
+            if (a1 - a0, b1 - b0) == (n, n * result_bytes) {
+                settled = Some(pass);
+                break;
+            }
+        }
+        let mut counts = Vec::with_capacity(COUNTED_PASSES * frames);
+        for _ in 0..COUNTED_PASSES {
+            for i in 0..frames {
+                let (a0, b0) = tagged_allocations();
+                let r = step(i);
+                let (a1, b1) = tagged_allocations();
+                counts.push((a1 - a0, b1 - b0));
+                drop(r);
+            }
+        }
+        (settled, counts)
+    });
+    eprintln!(
+        "{name}, {par:?}: pool settled in pass {settled:?}; allocations per frame after (count, bytes): {counts:?}"
+    );
+    assert!(
+        settled.is_some(),
+        "{name}, {par:?}: no pass of the tiny video allocated only its results in \
+         {SETTLE_PASSES_MAX} passes (the scratch pool does not settle)"
+    );
+    // A frame: its result, then up to one new buffer per thread.
+    let threads = par.threads() as u64;
+    let frame_ok = |&(c, b): &(u64, u64)| {
+        (c == 1 && b == result_bytes) || (c > 1 && c <= 1 + threads && b > result_bytes)
+    };
+    let extra_buffers: u64 = counts.iter().map(|&(c, _)| c.saturating_sub(1)).sum();
+    assert!(
+        counts.iter().all(frame_ok) && 10 * extra_buffers <= counts.len() as u64,
+        "{name}, {par:?}: after the pool settled, a frame allocated more than its result \
+         ({result_bytes} bytes) and one buffer per thread ({threads}), or the frames \
+         allocated more than one buffer per ten frames beyond their results: {counts:?}"
+    );
 }
 
 /// The chunked multi-threaded paths (memory attention, deformable heads,

@@ -94,7 +94,36 @@ pub struct CorrTarget {
     /// ([`CorrTarget::packed`]; `pyramid.tokens` is then empty), or empty:
     /// the products pack `pyramid`'s tokens per chunk of queries. Level
     /// `l` as a bias-free layer `D → h_l·w_l`.
-    packed: Vec<Linear>,
+    packed: PackedLevels,
+}
+
+/// Most levels a [`CorrTarget`] packs once per frame. The packed levels sit
+/// in a fixed array, so that a frame's target allocates nothing beyond the
+/// scratch pool's buffers (a `Vec` of them was one heap allocation per
+/// Track-On2 frame); a target with more levels keeps its rows, and the
+/// products pack them per chunk (the same bits).
+const MAX_PACKED_LEVELS: usize = 8;
+
+/// The packed levels of a [`CorrTarget`], level `l` at index `l`; all
+/// `None` for an unpacked target.
+#[derive(Clone, Debug, Default)]
+struct PackedLevels([Option<Linear>; MAX_PACKED_LEVELS]);
+
+impl PackedLevels {
+    /// Level `l`'s packed layer, if the target is packed.
+    fn get(&self, l: usize) -> Option<&Linear> {
+        self.0.get(l)?.as_ref()
+    }
+
+    /// How many levels are packed.
+    fn len(&self) -> usize {
+        self.0.iter().filter(|l| l.is_some()).count()
+    }
+
+    /// Whether the target is unpacked.
+    fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
 }
 
 impl CorrTarget {
@@ -111,28 +140,28 @@ impl CorrTarget {
             pyramid,
             h,
             w,
-            packed: Vec::new(),
+            packed: PackedLevels::default(),
         }
     }
 
     /// The same target with every level's `(h_l·w_l, D)` tokens packed once
     /// as the GEMM's B, on `par`'s threads, unless `TRACKON_NO_OPT` names
-    /// `corr_packed`. Each chunk of queries is one product per level, and a
+    /// `corr_packed` or the target has more than [`MAX_PACKED_LEVELS`]
+    /// levels (then it stays as it is). Each chunk of queries is one product per level, and a
     /// product packs its B first: Track-On2's two correlations packed the
     /// four levels (16 MiB at the released size) once per chunk of 64
     /// queries. The same products, bit for bit ([`FusedTarget`]'s path).
     /// The packing replaces the tokens: `pyramid.tokens` is left empty
     /// (its geometry stays), so that the frame holds one copy of them.
     pub fn packed(mut self, par: Par) -> Self {
-        if opt_enabled("corr_packed") {
+        let n_levels = self.pyramid.levels.len();
+        if opt_enabled("corr_packed") && n_levels <= MAX_PACKED_LEVELS {
             let d = self.pyramid.dim;
-            self.packed = (0..self.pyramid.levels.len())
-                .map(|l| {
-                    let lv = &self.pyramid.levels[l];
-                    let w = PackedWeight::pooled(self.pyramid.level(l), lv.h * lv.w, d, par);
-                    Linear::from_packed(w)
-                })
-                .collect();
+            for l in 0..n_levels {
+                let lv = &self.pyramid.levels[l];
+                let w = PackedWeight::pooled(self.pyramid.level(l), lv.h * lv.w, d, par);
+                self.packed.0[l] = Some(Linear::from_packed(w));
+            }
             self.pyramid.tokens = Buf::default();
         }
         self

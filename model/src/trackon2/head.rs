@@ -41,12 +41,9 @@ impl FrameFeatures {
     /// Bundles the levels and `f_fused` (the correlation target normalised
     /// on `par`'s threads).
     pub fn new(levels: Levels, f_fused: Buf<f32>, d: usize, par: Par) -> Self {
-        let lv: Vec<(&[f32], usize, usize)> = levels
-            .f
-            .iter()
-            .zip(&levels.grids)
-            .map(|(f, g)| (&f[..], g.h, g.w))
-            .collect();
+        // an array, not a `Vec`: no heap allocation per frame
+        let lv: [(&[f32], usize, usize); 4] =
+            std::array::from_fn(|l| (&levels.f[l][..], levels.grids[l].h, levels.grids[l].w));
         let pyramid = Pyramid::from_levels(&lv, d);
         let corr = CorrTarget::from_levels(&lv, d, par).packed(par);
         Self {
