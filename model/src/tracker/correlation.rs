@@ -146,13 +146,14 @@ impl CorrTarget {
 
     /// The same target with every level's `(h_l·w_l, D)` tokens packed once
     /// as the GEMM's B, on `par`'s threads, unless `TRACKON_NO_OPT` names
-    /// `corr_packed` or the target has more than [`MAX_PACKED_LEVELS`]
-    /// levels (then it stays as it is). Each chunk of queries is one product per level, and a
-    /// product packs its B first: Track-On2's two correlations packed the
-    /// four levels (16 MiB at the released size) once per chunk of 64
-    /// queries. The same products, bit for bit ([`FusedTarget`]'s path).
-    /// The packing replaces the tokens: `pyramid.tokens` is left empty
-    /// (its geometry stays), so that the frame holds one copy of them.
+    /// `corr_packed` or the target has more than `MAX_PACKED_LEVELS` (8)
+    /// levels (then it stays as it is). Each chunk of queries is one
+    /// product per level, and a product packs its B first: Track-On2's two
+    /// correlations packed the four levels (16 MiB at the released size)
+    /// once per chunk of 64 queries. The same products, bit for bit
+    /// ([`FusedTarget`]'s path). The packing replaces the tokens:
+    /// `pyramid.tokens` is left empty (its geometry stays), so that the
+    /// frame holds one copy of them.
     pub fn packed(mut self, par: Par) -> Self {
         let n_levels = self.pyramid.levels.len();
         if opt_enabled("corr_packed") && n_levels <= MAX_PACKED_LEVELS {
