@@ -202,6 +202,13 @@ pub fn gemm_shared_b() -> bool {
     cached_opt(&SHARED, "gemm_shared_b")
 }
 
+/// [`opt_enabled`]`("gemm_avx2_unroll")`, cached: asked on every GEMM that
+/// runs the AVX2 tile (its unrolled depth loop, `crate::gemm::avx2`).
+pub fn gemm_avx2_unroll() -> bool {
+    static UNROLL: AtomicU8 = AtomicU8::new(UNKNOWN);
+    cached_opt(&UNROLL, "gemm_avx2_unroll")
+}
+
 /// Whether the optimisation `name` is on: all are, unless the environment
 /// variable `TRACKON_NO_OPT` lists it (comma-separated, or `all`; read
 /// once; without `std` every optimisation is on). For before/after
@@ -216,7 +223,8 @@ pub fn gemm_shared_b() -> bool {
 /// on all threads), `erf_fused` (GELU's one-rational `erf`, see
 /// [`erf_fused`]), `gemm_shared_b` (row bands of a threaded GEMM share one
 /// packed B, see [`gemm_shared_b`]), `edge_rows` (a GEMM edge tile
-/// finished a row at a time, not element by element), and the model's
+/// finished a row at a time, not element by element), `gemm_avx2_unroll`
+/// (the AVX2 tile's unrolled depth loop, see [`gemm_avx2_unroll`]), and the model's
 /// (`trackon_model::layers::parallel`).
 pub fn opt_enabled(name: &str) -> bool {
     #[cfg(feature = "std")]

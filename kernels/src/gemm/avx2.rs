@@ -23,7 +23,7 @@ impl Avx2Kernel {
     /// `TRACKON_NO_OPT=gemm_avx2_unroll`.
     pub(crate) fn new() -> Self {
         Self {
-            unrolled: crate::cpu::opt_enabled("gemm_avx2_unroll"),
+            unrolled: crate::cpu::gemm_avx2_unroll(),
         }
     }
 }
