@@ -30,7 +30,7 @@ use trackon_model::engine::{
     STAGE_NAMES, Stage, TrackerOptions, random_weights,
 };
 use trackon_model::layers::{Precision, with_weight_precision};
-use trackon_model::trackon2::{self, TrackOn2Config, TrackOn2Model};
+use trackon_model::trackon2;
 use trackon_model::zeroshot::random::random_vit_weights;
 use trackon_model::zeroshot::{BackboneName, ZeroShotModel};
 
@@ -135,11 +135,8 @@ fn build_model(a: &BenchArgs, method: MethodChoice) -> Result<AnyModel, Failure>
                 Some(p) => Some(read_json(p)?),
                 None => None,
             };
-            let cfg = TrackOn2Config::for_random_weights(json.as_ref()).map_err(Failure::Input)?;
-            let w = trackon2::layout::random_weights(&cfg, a.seed);
-            let dinov3 = json.as_ref().and_then(|v| v.get("dinov3"));
             with_weight_precision(a.precision, || {
-                TrackOn2Model::from_weights(&w, dinov3, json.as_ref(), a.memory_size)
+                trackon2::layout::random_model(json.as_ref(), a.seed, a.memory_size)
             })
             .map(|m| AnyModel::TrackOn2(Arc::new(m)))
             .map_err(Failure::Input)

@@ -112,15 +112,8 @@ fn tiny_bench_config() -> PathBuf {
     let dir = std::env::temp_dir().join(format!("trackon2-bench-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let p = dir.join("tiny.json");
-    let v = serde_json::json!({
-        "args": {"input_size": [64, 64], "D": 32, "M": 2, "M_i": 3, "K": 4,
-                  "decoder_layer_num": 1, "predicton_head_layer_num": 1,
-                  "rerank_layer_num": 1, "conv_inplane": 8},
-        "dinov3": {"model_type": "dinov3_vit", "hidden_size": 48, "num_attention_heads": 2,
-                   "num_hidden_layers": 4, "intermediate_size": 64,
-                   "num_register_tokens": 4, "patch_size": 16},
-        "support_grid": 4
-    });
+    let mut v = trackon_model::trackon2::layout::small_config_json();
+    v["support_grid"] = serde_json::json!(4);
     std::fs::write(&p, v.to_string()).unwrap();
     p
 }

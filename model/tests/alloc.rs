@@ -22,7 +22,7 @@ use trackon_model::engine::{
     AnyModel, FrameResult, Model, ModelDims, TrackedPoint, Tracker, TrackerOptions,
 };
 use trackon_model::layers::{Precision, with_weight_precision};
-use trackon_model::trackon2::{self, TrackOn2Config, TrackOn2Model};
+use trackon_model::trackon2;
 
 /// The kernels' counting wrapper of the system allocator (no `unsafe`
 /// outside the kernels crate).
@@ -156,23 +156,14 @@ fn steady_state_frames_allocate_only_their_result() {
     }
 }
 
-/// The same for Track-On2 (seeded random weights of a small configuration:
-/// 64×64 input, D = 32, a 4-layer DINOv3 of width 48, point memory 3) over
-/// the tiny frames, through the one tracker interface.
+/// The same for Track-On2 (seeded random weights of
+/// `trackon2::layout::small_config_json`) over the tiny frames, through the
+/// one tracker interface.
 #[test]
 fn trackon2_steady_state_frames_allocate_only_their_result() {
     let _g = LOCK.lock().unwrap_or_else(|e| e.into_inner());
-    let v = serde_json::json!({
-        "args": {"input_size": [64, 64], "D": 32, "M": 2, "M_i": 3, "K": 4,
-                  "decoder_layer_num": 1, "predicton_head_layer_num": 1,
-                  "rerank_layer_num": 1, "conv_inplane": 8},
-        "dinov3": {"model_type": "dinov3_vit", "hidden_size": 48,
-                   "num_attention_heads": 2, "num_hidden_layers": 4,
-                   "intermediate_size": 64, "num_register_tokens": 4, "patch_size": 16}
-    });
-    let cfg = TrackOn2Config::for_random_weights(Some(&v)).expect("config");
-    let w = trackon2::layout::random_weights(&cfg, 7);
-    let model = TrackOn2Model::from_weights(&w, v.get("dinov3"), Some(&v), None).expect("model");
+    let v = trackon2::layout::small_config_json();
+    let model = trackon2::layout::random_model(Some(&v), 7, None).expect("model");
     let model = AnyModel::TrackOn2(Arc::new(model));
     let (frames, (fw, fh)) = tiny_frames();
     for par in [Par::Seq, Par::Rayon(2)] {

@@ -204,6 +204,35 @@ pub fn random_weights(c: &TrackOn2Config, seed: u64) -> Weights {
     crate::engine::random_from_specs(&specs, seed)
 }
 
+/// A model of [`random_weights`] (seed `seed`) in the layout `json` gives
+/// ([`TrackOn2Config::for_random_weights`]; `None`: the released one),
+/// with `memory_size` slots (`None`: the configuration's). What `trackon
+/// bench --method trackon2` runs without a checkpoint.
+pub fn random_model(
+    json: Option<&Value>,
+    seed: u64,
+    memory_size: Option<usize>,
+) -> Result<super::TrackOn2Model, String> {
+    let c = TrackOn2Config::for_random_weights(json)?;
+    let w = random_weights(&c, seed);
+    let dinov3 = json.and_then(|v| v.get("dinov3"));
+    super::TrackOn2Model::from_weights(&w, dinov3, json, memory_size)
+}
+
+/// A small configuration for [`random_model`] (64×64 input, D = 32, point
+/// memory 3, a 4-layer DINOv3 of width 48): a model that builds and runs a
+/// frame in well under a second, for tests.
+pub fn small_config_json() -> Value {
+    serde_json::json!({
+        "args": {"input_size": [64, 64], "D": 32, "M": 2, "M_i": 3, "K": 4,
+                  "decoder_layer_num": 1, "predicton_head_layer_num": 1,
+                  "rerank_layer_num": 1, "conv_inplane": 8},
+        "dinov3": {"model_type": "dinov3_vit", "hidden_size": 48,
+                   "num_attention_heads": 2, "num_hidden_layers": 4,
+                   "intermediate_size": 64, "num_register_tokens": 4, "patch_size": 16}
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -228,18 +257,9 @@ mod tests {
 
     #[test]
     fn random_weights_build_a_model() {
-        let v: Value = serde_json::json!({
-            "args": {"input_size": [64, 64], "D": 32, "M": 2, "M_i": 3, "K": 4,
-                      "decoder_layer_num": 1, "predicton_head_layer_num": 1,
-                      "rerank_layer_num": 1, "conv_inplane": 8},
-            "dinov3": {"model_type": "dinov3_vit", "hidden_size": 48,
-                       "num_attention_heads": 2, "num_hidden_layers": 4,
-                       "intermediate_size": 64, "num_register_tokens": 4, "patch_size": 16}
-        });
+        let v = small_config_json();
         let c = TrackOn2Config::for_random_weights(Some(&v)).unwrap();
-        let w = random_weights(&c, 3);
-        let m =
-            super::super::TrackOn2Model::from_weights(&w, v.get("dinov3"), Some(&v), None).unwrap();
+        let m = random_model(Some(&v), 3, None).unwrap();
         assert_eq!(m.cfg, c);
         assert_eq!(m.head.memory, 3);
     }
