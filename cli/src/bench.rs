@@ -16,7 +16,7 @@
 //! `heap_allocations_per_frame` counts the allocations inside each measured
 //! `step` (the `trackon` binary's global allocator counts; the returned
 //! result is one of them, so the steady state shows 1 per frame; other
-//! binaries calling [`bench`] without the counting allocator see 0).
+//! binaries calling [`bench()`] without the counting allocator see 0).
 
 use crate::run::Failure;
 use std::path::PathBuf;

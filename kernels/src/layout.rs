@@ -11,7 +11,7 @@ const TILE: usize = 32;
 
 /// Transpose of a row-major `(rows, cols)` matrix `x` → `(cols, rows)`.
 ///
-/// Tiled ([`TILE`]), its output rows in bands over `par`'s threads;
+/// Tiled (32 × 32 tiles), its output rows in bands over `par`'s threads;
 /// bit-identical to [`transpose_naive`] (it only moves values), which
 /// `TRACKON_NO_OPT=transpose_tiled` selects instead.
 ///

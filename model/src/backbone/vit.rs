@@ -275,7 +275,7 @@ fn add_residual(x: &mut [f32], y: &[f32], gamma: Option<&[f32]>) {
     }
 }
 
-/// [`add_residual`] of `(n, dim)` maps (`dim = gamma.len()` when given) in
+/// `add_residual` of `(n, dim)` maps (`dim = gamma.len()` when given) in
 /// row chunks on `par`'s threads when `res_par` is on: the residual steps
 /// of the ViT blocks, the injectors and the extractors were one thread's
 /// pass over the tokens while the other waited. Each element gets the same

@@ -5,12 +5,12 @@
 //! calls anything: the globals it recognises (torch tensor rebuilding, numpy
 //! arrays (numeric, `S<n>` / `U<n>` strings, objects; protocol 5's
 //! `_frombuffer`), `OrderedDict`, `argparse.Namespace`, ...) are decoded into data by
-//! [`known`]; every other global stays an inert [`Value::Global`] and calling
+//! the private `known` module; every other global stays an inert [`Value::Global`] and calling
 //! it an inert [`Value::Call`].
 //!
 //! Every allocation is bounded: lengths are checked against the remaining
 //! input before anything is allocated, the memo and stack have caps, and a
-//! byte [`Budget`](arena::Budget) proportional to the input size stops inputs
+//! byte budget (`arena::Budget`) proportional to the input size stops inputs
 //! that would expand (for example one large string referenced a million times).
 
 mod arena;

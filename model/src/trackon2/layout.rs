@@ -4,7 +4,7 @@
 //! seeded random weights in both layouts (for `trackon bench --method
 //! trackon2` without a checkpoint; never for results).
 //!
-//! The adapter's modules are v1's ([`crate::config::layout::adapter_specs`]);
+//! The adapter's modules are v1's (`crate::config::layout::adapter_specs`);
 //! the rest follows `model/trackon.py`, `model/backbone.py`,
 //! `model/modules.py` (`SimpleFPN`, `MHA_Block`, `DMSMHA_Block`),
 //! `model/reranking.py` and `model/prediction_head.py` of the reference.
