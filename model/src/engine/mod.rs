@@ -17,6 +17,7 @@ mod dims;
 mod load;
 mod method;
 mod model;
+pub(crate) mod queries;
 mod random_weights;
 pub(crate) mod timing;
 mod tracker;

@@ -84,6 +84,7 @@
 //! memory stays that of the working set (formula above).
 
 use super::model::Model;
+use super::queries::StreamQueries;
 use super::timing::{Stage, StageTimes, Stopwatch};
 use crate::layers::parallel::opt_enabled;
 use crate::layers::value_ring::{CachedValues, ValuedRing};
@@ -327,14 +328,6 @@ enum Owner {
     Grid(usize),
 }
 
-/// A user query before and after it starts.
-#[derive(Clone, Copy, Debug)]
-struct UserQuery {
-    t: usize,
-    xy: [f32; 2],
-    row: Option<usize>,
-}
-
 /// Follows queries through a stream of frames, one [`step`](Self::step) per
 /// frame. Memory is fixed per started query: the rings hold
 /// `max(Kc, Ks)` slots of `D` floats.
@@ -343,7 +336,8 @@ pub struct Tracker<'m> {
     par: Par,
     threshold: f32,
     grid: usize,
-    users: Vec<UserQuery>,
+    /// The user queries (their `row`: the ring row) and the frame clock.
+    users: StreamQueries,
     /// Owner of each ring row, in the order rows were added.
     rows: Vec<Owner>,
     /// Ring rows in the reference's order (users by index, then the grid).
@@ -359,8 +353,6 @@ pub struct Tracker<'m> {
     context_time: TimeEmbedding,
     /// `γs` extended to this tracker's `Ks`.
     spatial_time: TimeEmbedding,
-    next_frame: usize,
-    frame_wh: Option<(usize, usize)>,
     record: bool,
     last_internals: Option<FrameInternals>,
     /// Per-stage seconds and operations of the last processed frame.
@@ -398,7 +390,7 @@ impl<'m> Tracker<'m> {
             par: opts.par,
             threshold,
             grid,
-            users: Vec::new(),
+            users: StreamQueries::new(),
             rows: Vec::new(),
             order: Vec::new(),
             q_init: Vec::new(),
@@ -406,8 +398,6 @@ impl<'m> Tracker<'m> {
             context,
             context_time,
             spatial_time,
-            next_frame: 0,
-            frame_wh: None,
             record: false,
             last_internals: None,
             last_times: StageTimes::default(),
@@ -483,7 +473,7 @@ impl<'m> Tracker<'m> {
 
     /// Index of the next frame [`step`](Self::step) will process.
     pub fn next_frame(&self) -> usize {
-        self.next_frame
+        self.users.next_frame()
     }
 
     /// Number of user queries added.
@@ -495,18 +485,12 @@ impl<'m> Tracker<'m> {
     /// `(x, y)`; returns its index. Positions outside the frame are accepted
     /// (sampling clamps to the border, as the reference does).
     pub fn add_query(&mut self, t: usize, x: f32, y: f32) -> Result<usize, EngineError> {
-        EngineError::check_query(t, self.next_frame, x, y)?;
-        self.users.push(UserQuery {
-            t,
-            xy: [x, y],
-            row: None,
-        });
-        Ok(self.users.len() - 1)
+        self.users.add(t, x, y)
     }
 
     /// Adds queries that start at the next frame; returns their indices.
     pub fn add_queries(&mut self, points: &[(f32, f32)]) -> Result<Vec<usize>, EngineError> {
-        let t = self.next_frame;
+        let t = self.users.next_frame();
         points
             .iter()
             .map(|&(x, y)| self.add_query(t, x, y))
@@ -533,20 +517,15 @@ impl<'m> Tracker<'m> {
         width: usize,
         height: usize,
     ) -> Result<FrameResult, EngineError> {
-        let t = self.next_frame;
-        EngineError::check_frame(t, &mut self.frame_wh, rgb.len(), width, height)?;
-        let starting_users: Buf<usize> = (0..self.users.len())
-            .filter(|&i| self.users[i].t == t && self.users[i].row.is_none())
-            .collect();
+        let (t, starting_users) = self.users.begin_frame(rgb.len(), width, height)?;
         let grid_starts = t == 0 && self.grid > 0;
-        self.next_frame += 1;
         if self.rows.is_empty() && starting_users.is_empty() && !grid_starts {
             // Nothing started: no compute at all.
             self.last_internals = None;
             self.last_times = StageTimes::default();
             return Ok(FrameResult {
                 frame: t,
-                points: vec![None; self.users.len()],
+                points: self.users.no_points(),
             });
         }
         // A copy of the handle (a reference or an `Arc` clone, no
@@ -566,7 +545,7 @@ impl<'m> Tracker<'m> {
         let mut new_pts: Vec<f32> = Vec::new();
         let mut new_owners: Vec<Owner> = Vec::new();
         for &i in &starting_users {
-            let xy = raw_to_model(self.users[i].xy, raw_hw, input_hw);
+            let xy = raw_to_model(self.users.get(i).xy, raw_hw, input_hw);
             new_pts.extend_from_slice(&xy);
             new_owners.push(Owner::User(i));
         }
@@ -582,7 +561,7 @@ impl<'m> Tracker<'m> {
             self.q_init.extend_from_slice(&q0);
             for owner in new_owners.iter().copied() {
                 if let Owner::User(i) = owner {
-                    self.users[i].row = Some(self.rows.len());
+                    self.users.start(i, self.rows.len());
                 }
                 self.rows.push(owner);
             }

@@ -11,6 +11,7 @@
 
 use super::TrackOn2Model;
 use super::head::FrameOut;
+use crate::engine::queries::StreamQueries;
 use crate::engine::timing::Stopwatch;
 use crate::engine::{
     EngineError, FrameResult, Method, PointTracker, Stage, StageTimes, TrackedPoint, TrackerOptions,
@@ -27,14 +28,6 @@ use trackon_kernels::scratch::Buf;
 enum Owner {
     User(usize),
     Grid,
-}
-
-/// A user query.
-#[derive(Clone, Copy, Debug)]
-struct UserQuery {
-    t: usize,
-    xy: [f32; 2],
-    row: Option<usize>,
 }
 
 /// What one frame computed, in tracking order (for parity tests).
@@ -58,14 +51,13 @@ pub struct Tracker2 {
     threshold: f32,
     grid: usize,
     par: Par,
-    users: Vec<UserQuery>,
+    /// The user queries (their `row`: the tracked row) and the frame clock.
+    users: StreamQueries,
     rows: Vec<Owner>,
     q_init: Vec<f32>,
     /// The point memory and the first memory-attention layer's values of
     /// its slots.
     memory: ValuedRing,
-    next_frame: usize,
-    frame_wh: Option<(usize, usize)>,
     times: StageTimes,
     record: bool,
     last: Option<FrameRecord>,
@@ -80,7 +72,7 @@ impl Tracker2 {
             threshold: opts.visibility_threshold.unwrap_or(cfg.delta_v),
             grid: opts.support_grid.unwrap_or(cfg.support_grid),
             par: opts.par,
-            users: Vec::new(),
+            users: StreamQueries::new(),
             rows: Vec::new(),
             q_init: Vec::new(),
             memory: ValuedRing::new(
@@ -88,8 +80,6 @@ impl Tracker2 {
                 cfg.d,
                 model.head.first_memory_attention(),
             ),
-            next_frame: 0,
-            frame_wh: None,
             times: StageTimes::default(),
             record: false,
             last: None,
@@ -155,19 +145,14 @@ impl Tracker2 {
         width: usize,
         height: usize,
     ) -> Result<FrameResult, EngineError> {
-        let t = self.next_frame;
-        EngineError::check_frame(t, &mut self.frame_wh, rgb.len(), width, height)?;
-        let starting: Vec<usize> = (0..self.users.len())
-            .filter(|&i| self.users[i].t == t && self.users[i].row.is_none())
-            .collect();
+        let (t, starting) = self.users.begin_frame(rgb.len(), width, height)?;
         let grid_starts = t == 0 && self.grid > 0;
-        self.next_frame += 1;
         self.last = None;
         if self.rows.is_empty() && starting.is_empty() && !grid_starts {
             self.times = StageTimes::default();
             return Ok(FrameResult {
                 frame: t,
-                points: vec![None; self.users.len()],
+                points: self.users.no_points(),
             });
         }
         let model = Arc::clone(&self.model);
@@ -177,8 +162,8 @@ impl Tracker2 {
         // start new queries: sampled from f_fused at their raw position
         let mut pts = Vec::new();
         for &i in &starting {
-            pts.extend_from_slice(&self.users[i].xy);
-            self.users[i].row = Some(self.rows.len());
+            pts.extend_from_slice(&self.users.get(i).xy);
+            self.users.start(i, self.rows.len());
             self.rows.push(Owner::User(i));
         }
         if grid_starts {
@@ -223,7 +208,7 @@ impl Tracker2 {
             .push(&out.projection2_out, &flags, &flags, mha, par);
         sw.lap(Stage::MemoryWrite);
         self.times = sw.times;
-        let mut points = vec![None; self.users.len()];
+        let mut points = self.users.no_points();
         let mut raw = Buf::with_capacity(2 * n);
         for (r, owner) in self.rows.iter().enumerate() {
             let p = [out.points_model[2 * r], out.points_model[2 * r + 1]];
@@ -259,13 +244,7 @@ impl PointTracker for Tracker2 {
     }
 
     fn add_query(&mut self, t: usize, x: f32, y: f32) -> Result<usize, EngineError> {
-        EngineError::check_query(t, self.next_frame, x, y)?;
-        self.users.push(UserQuery {
-            t,
-            xy: [x, y],
-            row: None,
-        });
-        Ok(self.users.len() - 1)
+        self.users.add(t, x, y)
     }
 
     fn step(
@@ -279,7 +258,7 @@ impl PointTracker for Tracker2 {
     }
 
     fn next_frame(&self) -> usize {
-        self.next_frame
+        self.users.next_frame()
     }
 
     fn num_queries(&self) -> usize {

@@ -3,6 +3,7 @@
 //! similarity to every token, reported at the patch centre.
 
 use super::model::{ZeroShotInternals, ZeroShotModel};
+use crate::engine::queries::StreamQueries;
 use crate::engine::{
     EngineError, FrameResult, Method, PointTracker, Stage, StageTimes, TrackedPoint,
 };
@@ -16,17 +17,6 @@ use trackon_kernels::select::argmax;
 
 /// `F.normalize`'s epsilon.
 const NORMALIZE_EPS: f32 = 1e-12;
-
-/// One user query.
-#[derive(Clone, Debug)]
-struct Query {
-    /// Start frame.
-    t: usize,
-    /// Raw pixel `(x, y)`.
-    xy: [f32; 2],
-    /// Row in `features` once started.
-    row: Option<usize>,
-}
 
 /// What one frame computed, for parity tests.
 #[derive(Clone, Debug, Default, PartialEq)]
@@ -48,13 +38,12 @@ pub struct ZeroShotFrame {
 pub struct ZeroShotTracker {
     model: Arc<ZeroShotModel>,
     par: Par,
-    queries: Vec<Query>,
+    /// The user queries (their `row`: the feature row) and the frame clock.
+    queries: StreamQueries,
     /// `(started, D)` L2-normalised query features, in start order.
     features: Vec<f32>,
     /// User index of each feature row.
     owners: Vec<usize>,
-    next_frame: usize,
-    frame_wh: Option<(usize, usize)>,
     times: StageTimes,
     capture: bool,
     last: Option<ZeroShotFrame>,
@@ -66,11 +55,9 @@ impl ZeroShotTracker {
         Self {
             model,
             par,
-            queries: Vec::new(),
+            queries: StreamQueries::new(),
             features: Vec::new(),
             owners: Vec::new(),
-            next_frame: 0,
-            frame_wh: None,
             times: StageTimes::default(),
             capture: false,
             last: None,
@@ -100,18 +87,13 @@ impl ZeroShotTracker {
         width: usize,
         height: usize,
     ) -> Result<FrameResult, EngineError> {
-        let t = self.next_frame;
-        EngineError::check_frame(t, &mut self.frame_wh, rgb.len(), width, height)?;
-        self.next_frame += 1;
+        let (t, starting) = self.queries.begin_frame(rgb.len(), width, height)?;
         self.last = None;
-        let starting: Vec<usize> = (0..self.queries.len())
-            .filter(|&i| self.queries[i].t == t && self.queries[i].row.is_none())
-            .collect();
         if self.owners.is_empty() && starting.is_empty() {
             self.times = StageTimes::default();
             return Ok(FrameResult {
                 frame: t,
-                points: vec![None; self.queries.len()],
+                points: self.queries.no_points(),
             });
         }
         let model = Arc::clone(&self.model);
@@ -134,7 +116,7 @@ impl ZeroShotTracker {
         if !starting.is_empty() {
             let mut grid = Vec::with_capacity(2 * starting.len());
             for &i in &starting {
-                let [x, y] = self.queries[i].xy;
+                let [x, y] = self.queries.get(i).xy;
                 let x_in = x / width as f32 * win as f32;
                 let y_in = y / height as f32 * hin as f32;
                 grid.push(x_in / win as f32 * 2.0 - 1.0);
@@ -148,7 +130,7 @@ impl ZeroShotTracker {
             }
             l2_normalize_rows(&mut f, d, NORMALIZE_EPS);
             for &i in &starting {
-                self.queries[i].row = Some(self.owners.len());
+                self.queries.start(i, self.owners.len());
                 self.owners.push(i);
             }
             self.features.extend_from_slice(&f);
@@ -173,7 +155,7 @@ impl ZeroShotTracker {
             &mut cost,
             par,
         );
-        let mut points = vec![None; self.queries.len()];
+        let mut points = self.queries.no_points();
         for (row, &owner) in cost.chunks_exact(p).zip(&self.owners) {
             let k = argmax(row);
             let (r, c) = (k / wf, k % wf);
@@ -201,13 +183,7 @@ impl PointTracker for ZeroShotTracker {
     }
 
     fn add_query(&mut self, t: usize, x: f32, y: f32) -> Result<usize, EngineError> {
-        EngineError::check_query(t, self.next_frame, x, y)?;
-        self.queries.push(Query {
-            t,
-            xy: [x, y],
-            row: None,
-        });
-        Ok(self.queries.len() - 1)
+        self.queries.add(t, x, y)
     }
 
     fn step(
@@ -221,7 +197,7 @@ impl PointTracker for ZeroShotTracker {
     }
 
     fn next_frame(&self) -> usize {
-        self.next_frame
+        self.queries.next_frame()
     }
 
     fn num_queries(&self) -> usize {
