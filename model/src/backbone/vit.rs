@@ -209,22 +209,7 @@ impl VitBlock {
         let qkv = self.qkv.apply(&y, n, par);
         timer.mark("qkv");
         // (n, C) attention, heads concatenated
-        let mut att = Buf::<f32>::for_overwrite(n * c);
-        let shape = AttnShape {
-            batch: 1,
-            nq: n,
-            nk: n,
-            heads: self.heads,
-            dh,
-            ldq: 3 * c,
-            ldk: 3 * c,
-            ldv: 3 * c,
-            ldo: c,
-            // `head_dim ** -0.5` is a Python double, cast to f32 in the product
-            scale: (dh as f64).powf(-0.5) as f32,
-        };
-        crate::layers::flops::attention(1, n, n, c);
-        attention(&qkv, &qkv[c..], &qkv[2 * c..], None, &shape, &mut att, par);
+        let att = packed_self_attention(&qkv, n, self.heads, dh, par);
         timer.mark("attn");
         let o = self.proj.apply(&att, n, par);
         timer.mark("proj");
@@ -273,6 +258,32 @@ fn add_residual(x: &mut [f32], y: &[f32], gamma: Option<&[f32]>) {
             }
         }
     }
+}
+
+/// Self-attention of `n` tokens from their packed projections
+/// `qkv (n, 3C)` (`q | k | v`, `C = heads·dh`) with the scale
+/// `head_dim ** -0.5`, unmasked: the `(n, C)` output, heads concatenated.
+/// The attention of both ViTs (DINOv2's here, DINOv3's in `trackon2`).
+pub fn packed_self_attention(qkv: &[f32], n: usize, heads: usize, dh: usize, par: Par) -> Buf<f32> {
+    let c = heads * dh;
+    // every element written by the attention
+    let mut att = Buf::<f32>::for_overwrite(n * c);
+    let shape = AttnShape {
+        batch: 1,
+        nq: n,
+        nk: n,
+        heads,
+        dh,
+        ldq: 3 * c,
+        ldk: 3 * c,
+        ldv: 3 * c,
+        ldo: c,
+        // `head_dim ** -0.5` is a Python double, cast to f32 in the product
+        scale: (dh as f64).powf(-0.5) as f32,
+    };
+    crate::layers::flops::attention(1, n, n, c);
+    attention(qkv, &qkv[c..], &qkv[2 * c..], None, &shape, &mut att, par);
+    att
 }
 
 /// `add_residual` of `(n, dim)` maps (`dim = gamma.len()` when given) in

@@ -7,7 +7,7 @@
 use super::config::Dinov3Config;
 use crate::backbone::adapter::TokenLayer;
 use crate::backbone::dims::Grid;
-use crate::backbone::vit::add_residual_on;
+use crate::backbone::vit::{add_residual_on, packed_self_attention};
 use crate::layers::linear::Linear;
 use crate::layers::norm::LayerNorm;
 use crate::layers::parallel::{chunk_size, for_each_rows_mut, opt_enabled};
@@ -15,7 +15,6 @@ use crate::weights::{WeightError, Weights};
 use std::sync::Arc;
 use trackon_kernels::Par;
 use trackon_kernels::activation::{silu_mul, silu_mul_scalar};
-use trackon_kernels::attention::{AttnShape, attention};
 use trackon_kernels::gemm::Act;
 use trackon_kernels::scratch::Buf;
 
@@ -226,22 +225,8 @@ impl TokenLayer for Dinov3Layer {
             }
         }
         timer.mark("rope");
-        // every element written by the attention
-        let mut att = Buf::<f32>::for_overwrite(n * c);
-        let shape = AttnShape {
-            batch: 1,
-            nq: n,
-            nk: n,
-            heads: self.heads,
-            dh,
-            ldq: 3 * c,
-            ldk: 3 * c,
-            ldv: 3 * c,
-            ldo: c,
-            scale: (dh as f64).powf(-0.5) as f32,
-        };
-        crate::layers::flops::attention(1, n, n, c);
-        attention(&qkv, &qkv[c..], &qkv[2 * c..], None, &shape, &mut att, par);
+        // (n, C) attention, heads concatenated
+        let att = packed_self_attention(&qkv, n, self.heads, dh, par);
         timer.mark("attn");
         let o = self.o_proj.apply(&att, n, par);
         timer.mark("o_proj");
