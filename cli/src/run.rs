@@ -100,8 +100,9 @@ pub fn run(cli: Cli) -> Result<(), Failure> {
 }
 
 /// Refuses `total_queries` whose working memory (`each` bytes per query,
-/// [`AnyModel::bytes_per_query`] / [`ModelDims::bytes_per_query`](trackon_model::engine::ModelDims::bytes_per_query)) exceeds
-/// half of the available memory, with a message naming the sizes.
+/// [`AnyModel::bytes_per_query`] /
+/// [`ModelDims::bytes_per_query`](trackon_model::engine::ModelDims::bytes_per_query))
+/// exceeds half of the available memory, with a message naming the sizes.
 pub fn check_query_memory(total_queries: u64, each: u64) -> Result<(), String> {
     let need = total_queries.saturating_mul(each);
     let have = mem_available();

@@ -4,9 +4,9 @@
 //! The reader is a stack machine over an object arena. It never imports or
 //! calls anything: the globals it recognises (torch tensor rebuilding, numpy
 //! arrays (numeric, `S<n>` / `U<n>` strings, objects; protocol 5's
-//! `_frombuffer`), `OrderedDict`, `argparse.Namespace`, ...) are decoded into data by
-//! the private `known` module; every other global stays an inert [`Value::Global`] and calling
-//! it an inert [`Value::Call`].
+//! `_frombuffer`), `OrderedDict`, `argparse.Namespace`, ...) are decoded
+//! into data by the private `known` module; every other global stays an
+//! inert [`Value::Global`] and calling it an inert [`Value::Call`].
 //!
 //! Every allocation is bounded: lengths are checked against the remaining
 //! input before anything is allocated, the memo and stack have caps, and a
