@@ -113,6 +113,33 @@ fn ok(out: &Output) -> String {
     String::from_utf8(out.stdout.clone()).unwrap()
 }
 
+/// Skipping the memory slots that no live row reads (the late starts of
+/// [`QUERIES`] leave masked slots in both memories for several frames)
+/// gives the bits of computing every slot (`TRACKON_NO_OPT=live_rows`):
+/// the points are printed at full f32 precision, on 1 and 2 threads.
+#[test]
+fn skipping_masked_memory_slots_keeps_every_bit() {
+    let dir = scratch("live-rows");
+    let q = query_file(&dir, &QUERIES);
+    for threads in ["1", "2"] {
+        let run = |no_opt: Option<&str>| {
+            let mut c = bin();
+            track_args(&mut c, &tiny("checkpoint.pt"), &q);
+            c.arg("--frames")
+                .arg(tiny("frames"))
+                .args(["--grid", "3", "--threads", threads]);
+            if let Some(v) = no_opt {
+                c.env("TRACKON_NO_OPT", v);
+            }
+            ok(&c.output().unwrap())
+        };
+        let skipped = run(None);
+        assert_eq!(skipped.lines().count(), 10);
+        assert_eq!(run(Some("live_rows")), skipped, "{threads} threads");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 #[test]
 fn dir_raw_and_ppm_inputs_and_both_checkpoint_formats_agree_with_the_reference() {
     let Some(outputs) = golden_tiny("outputs.safetensors") else {

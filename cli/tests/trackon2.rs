@@ -86,6 +86,30 @@ fn track_golden_case_matches_the_official_predictor() {
         }
     }
     assert!(compared > 40);
+    // Skipping the masked memory slots (the late starts leave some) gives
+    // the bits of computing every slot: the points are printed at full
+    // f32 precision.
+    let all_rows = bin()
+        .arg("track")
+        .arg("--checkpoint")
+        .arg(dir.join("checkpoint.pt"))
+        .arg("--backbone-weights")
+        .arg(dir.join("dinov3"))
+        .arg("--config")
+        .arg(dir.join("config.json"))
+        .arg("--frames")
+        .arg(dir.join("frames"))
+        .arg("--queries")
+        .arg(&qfile)
+        .args(["--threads", "1", "--no-progress"])
+        .env("TRACKON_NO_OPT", "live_rows")
+        .output()
+        .unwrap();
+    assert!(all_rows.status.success());
+    assert!(
+        all_rows.stdout == out.stdout,
+        "TRACKON_NO_OPT=live_rows changed the points"
+    );
     // without the DINOv3 weights: refused, naming the folder to obtain
     let out = bin()
         .arg("track")

@@ -19,7 +19,7 @@
 //! chunk on all threads.
 
 use crate::layers::mha::{MhaBlock, Values};
-use crate::layers::parallel::for_each_rows_mut2;
+use crate::layers::parallel::{for_each_rows_mut2, opt_enabled};
 use crate::layers::value_ring::CachedValues;
 use trackon_kernels::Par;
 use trackon_kernels::scratch::Buf;
@@ -57,7 +57,11 @@ impl MemorySeqs<'_> {
 /// Runs `block` over every sequence of `s`: `memory (u, K, D)` holds each
 /// sequence's memory rows and `q (·, D)` the queries (sequence `a`'s at
 /// row `s.rows[a]`). Returns the `(u, D)` new query tokens; unless `last`,
-/// `memory` is overwritten with the transformed memory rows. With `last`
+/// `memory` is overwritten with the transformed memory rows of the
+/// unmasked slots (a masked slot's row is a masked key in every layer, so
+/// only the live rows run through the block and the masked ones keep their
+/// input: [`MhaBlock::forward_live`], `TRACKON_NO_OPT=live_rows` to
+/// compute them all; the same bits for every row that is read). With `last`
 /// (the last layer, whose memory rows the reference never reads) only the
 /// query rows run through the block, as the only queries of their
 /// sequences, against keys and values from all `K + 1` rows: every kept
@@ -140,13 +144,27 @@ pub fn memory_layer(
                     qk.chunks_exact(n1 * d)
                         .flat_map(|r| r[k * d..].iter().copied()),
                 );
-                let out = block.forward_values(&qlast, &qk, values, c, 1, n1, Some(cm), inner);
+                // keys and values of the masked slots are not projected
+                let rows: Buf<usize> = (0..c).collect();
+                let out = block.forward_live(&qlast, &qk, values, c, 1, n1, cm, &rows, inner);
                 q_out.copy_from_slice(&out);
             } else {
-                let out = block.forward_values(&qk, &qk, values, c, n1, n1, Some(cm), inner);
-                for (j, o) in out.chunks_exact(n1 * d).enumerate() {
-                    mem[j * k * d..(j + 1) * k * d].copy_from_slice(&o[..k * d]);
-                    q_out[j * d..(j + 1) * d].copy_from_slice(&o[k * d..]);
+                // Only the live rows (unmasked slots and the query rows) run
+                // through the block: a masked slot is a masked key in every
+                // layer, so no live row reads its output, and it keeps its
+                // input (never read) instead. `TRACKON_NO_OPT=live_rows`:
+                // every row, as the reference.
+                let skip = opt_enabled("live_rows");
+                let live: Buf<usize> = (0..c * n1).filter(|&r| !(skip && cm[r])).collect();
+                let out = block.forward_live(&qk, &qk, values, c, n1, n1, cm, &live, inner);
+                for (&r, o) in live.iter().zip(out.chunks_exact(d)) {
+                    let (j, i) = (r / n1, r % n1);
+                    let dst = if i < k {
+                        &mut mem[(j * k + i) * d..(j * k + i + 1) * d]
+                    } else {
+                        &mut q_out[j * d..(j + 1) * d]
+                    };
+                    dst.copy_from_slice(o);
                 }
             }
         },

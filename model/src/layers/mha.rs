@@ -7,6 +7,7 @@ use crate::layers::norm::LayerNorm;
 use crate::weights::{WeightError, Weights};
 use trackon_kernels::Par;
 use trackon_kernels::attention::{AttnShape, attention};
+use trackon_kernels::cpu::opt_enabled;
 use trackon_kernels::gemm::Act;
 use trackon_kernels::scratch::Buf;
 
@@ -81,6 +82,32 @@ impl MultiheadAttention {
         y
     }
 
+    /// [`project`](Self::project) of only the rows `rows` (ascending) of
+    /// `x (m, D)`, or of all of them (`None`): `(m, (r1 − r0)·D)` with the
+    /// other rows zero. A GEMM row does not depend on the rows sharing the
+    /// call, so a listed row gets the bits of projecting all of them.
+    fn project_rows(
+        &self,
+        x: &[f32],
+        m: usize,
+        rows: Option<&[usize]>,
+        r0: usize,
+        r1: usize,
+        par: Par,
+    ) -> Buf<f32> {
+        let Some(rows) = rows else {
+            return self.project(x, m, r0, r1, par);
+        };
+        let (d, w) = (self.dim, (r1 - r0) * self.dim);
+        // (rows, w) the listed rows' projections
+        let ys = self.project(&gather_rows(x, rows, d), rows.len(), r0, r1, par);
+        let mut y = Buf::<f32>::zeros(m * w);
+        for (&r, row) in rows.iter().zip(ys.chunks_exact(w)) {
+            y[r * w..(r + 1) * w].copy_from_slice(row);
+        }
+        y
+    }
+
     /// The value projection `x (m, D) → (m, D)` (in-projection rows
     /// `[2D, 3D)`): the bits [`forward`](Self::forward) computes for those
     /// rows as values, whatever rows share the call (a GEMM row does not
@@ -131,6 +158,78 @@ impl MultiheadAttention {
         key_padding_mask: Option<&[bool]>,
         par: Par,
     ) -> Buf<f32> {
+        let all = Selected { q: None, k: None };
+        self.forward_selected(q, k, v, batch, nq, nk, key_padding_mask, all, par)
+    }
+
+    /// [`forward_values`](Self::forward_values) computing only the query
+    /// rows `q_rows` (ascending indices into `batch·nq`) and projecting only
+    /// the keys and values the mask keeps: `(q_rows.len(), D)`, the bits
+    /// the full call gives those rows. A masked key's row is never read by
+    /// the attention kernels, so it need not be projected; with
+    /// `key_padding_mask (batch, nk)` marking the rows of a self-attention
+    /// whose outputs nobody reads (padding, not-yet-started or occluded
+    /// memory slots), the work shrinks with the live rows.
+    /// `TRACKON_NO_OPT=live_rows` computes every row and keeps `q_rows`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn forward_live(
+        &self,
+        q: &[f32],
+        k: &[f32],
+        v: Values<'_>,
+        batch: usize,
+        nq: usize,
+        nk: usize,
+        key_padding_mask: &[bool],
+        q_rows: &[usize],
+        par: Par,
+    ) -> Buf<f32> {
+        let (mq, mk) = (batch * nq, batch * nk);
+        assert!(
+            key_padding_mask.len() >= mk,
+            "mha: key_padding_mask shorter than (batch, nk)"
+        );
+        debug_assert!(q_rows.windows(2).all(|w| w[0] < w[1]), "mha: q_rows order");
+        assert!(q_rows.last().is_none_or(|&r| r < mq), "mha: q_rows range");
+        let mask = &key_padding_mask[..mk];
+        let all_q = q_rows.len() == mq;
+        let all_k = !mask.contains(&true);
+        let mask = Some(mask);
+        if !opt_enabled("live_rows") || (all_q && all_k) {
+            let out = self.forward_values(q, k, v, batch, nq, nk, mask, par);
+            return if all_q {
+                out
+            } else {
+                gather_rows(&out, q_rows, self.dim)
+            };
+        }
+        let k_rows: Buf<usize> = (0..mk).filter(|&j| !key_padding_mask[j]).collect();
+        let sel = Selected {
+            q: (!all_q).then_some(q_rows),
+            k: (!all_k).then_some(&k_rows[..]),
+        };
+        self.forward_selected(q, k, v, batch, nq, nk, mask, sel, par)
+    }
+
+    /// The attention of [`forward_values`](Self::forward_values) projecting
+    /// only the rows `sel` lists (the others zero), with `out_proj` on the
+    /// selected query rows: `(sel.q.len(), D)`, or `(batch·nq, D)` when
+    /// `sel.q` is `None`. The in-projection GEMMs group their rows as in the
+    /// full call (one packed `[q | k]` or `[q | k | v]` where the inputs are
+    /// shared), so every computed row has the full call's bits.
+    #[allow(clippy::too_many_arguments)]
+    fn forward_selected(
+        &self,
+        q: &[f32],
+        k: &[f32],
+        v: Values<'_>,
+        batch: usize,
+        nq: usize,
+        nk: usize,
+        key_padding_mask: Option<&[bool]>,
+        sel: Selected<'_>,
+        par: Par,
+    ) -> Buf<f32> {
         let d = self.dim;
         let (mq, mk) = (batch * nq, batch * nk);
         let (Values::Raw(vs) | Values::Projected(vs)) = v;
@@ -164,49 +263,116 @@ impl MultiheadAttention {
         let mask = key_padding_mask.map(|m| &m[..mk]);
         crate::layers::flops::attention(batch, nq, nk, d);
         let shared_qk = std::ptr::eq(q, k) && nq == nk;
-        let v = match v {
+        // Rows of a shared [q | k] projection: those either side needs.
+        let union: Option<Buf<usize>> = match (sel.q, sel.k) {
+            (Some(a), Some(b)) if shared_qk => Some(union_rows(a, b)),
+            _ => None,
+        };
+        let (qs, ks) = (sel.q, sel.k);
+        let qks = union.as_ref().map(|u| &u[..]);
+        // Projects the selected rows of `x (m, D)` with in-projection rows
+        // [r0·D, r1·D).
+        let proj = |x: &[f32], m: usize, rows: Option<&[usize]>, r0: usize, r1: usize| {
+            self.project_rows(x, m, rows, r0, r1, par)
+        };
+        match v {
             Values::Projected(vp) => {
                 if shared_qk {
                     // (n, 2D) packed [q | k], the values as given
-                    let qk = self.project(q, mq, 0, 2, par);
+                    let qk = proj(q, mq, qks, 0, 2);
                     let s = shape(2 * d, 2 * d, d);
                     attention(&qk, &qk[d..], vp, mask, &s, &mut attn, par);
                 } else {
-                    let qp = self.project(q, mq, 0, 1, par); // (nq, D)
-                    let kp = self.project(k, mk, 1, 2, par); // (nk, D)
+                    let qp = proj(q, mq, qs, 0, 1); // (nq, D)
+                    let kp = proj(k, mk, ks, 1, 2); // (nk, D)
                     let s = shape(d, d, d);
                     attention(&qp, &kp, vp, mask, &s, &mut attn, par);
                 }
-                return self.out_proj.apply(&attn, mq, par);
             }
-            Values::Raw(v) => v,
-        };
-        if shared_qk && std::ptr::eq(k, v) {
-            // (n, 3D) packed [q | k | v]
-            let qkv = self.project(q, mq, 0, 3, par);
-            let s = shape(3 * d, 3 * d, 3 * d);
-            attention(&qkv, &qkv[d..], &qkv[2 * d..], mask, &s, &mut attn, par);
-        } else if shared_qk {
-            // (n, 2D) packed [q | k], (n, D) values
-            let qk = self.project(q, mq, 0, 2, par);
-            let vp = self.project(v, mk, 2, 3, par);
-            let s = shape(2 * d, 2 * d, d);
-            attention(&qk, &qk[d..], &vp, mask, &s, &mut attn, par);
-        } else if std::ptr::eq(k, v) {
-            // (nq, D) queries, (nk, 2D) packed [k | v]
-            let qp = self.project(q, mq, 0, 1, par);
-            let kv = self.project(k, mk, 1, 3, par);
-            let s = shape(d, 2 * d, 2 * d);
-            attention(&qp, &kv, &kv[d..], mask, &s, &mut attn, par);
-        } else {
-            let qp = self.project(q, mq, 0, 1, par); // (nq, D)
-            let kp = self.project(k, mk, 1, 2, par); // (nk, D)
-            let vp = self.project(v, mk, 2, 3, par); // (nk, D)
-            let s = shape(d, d, d);
-            attention(&qp, &kp, &vp, mask, &s, &mut attn, par);
+            Values::Raw(v) if shared_qk && std::ptr::eq(k, v) => {
+                // (n, 3D) packed [q | k | v]
+                let qkv = proj(q, mq, qks, 0, 3);
+                let s = shape(3 * d, 3 * d, 3 * d);
+                attention(&qkv, &qkv[d..], &qkv[2 * d..], mask, &s, &mut attn, par);
+            }
+            Values::Raw(v) if shared_qk => {
+                // (n, 2D) packed [q | k], (n, D) values
+                let qk = proj(q, mq, qks, 0, 2);
+                let vp = proj(v, mk, ks, 2, 3);
+                let s = shape(2 * d, 2 * d, d);
+                attention(&qk, &qk[d..], &vp, mask, &s, &mut attn, par);
+            }
+            Values::Raw(v) if std::ptr::eq(k, v) => {
+                // (nq, D) queries, (nk, 2D) packed [k | v]
+                let qp = proj(q, mq, qs, 0, 1);
+                let kv = proj(k, mk, ks, 1, 3);
+                let s = shape(d, 2 * d, 2 * d);
+                attention(&qp, &kv, &kv[d..], mask, &s, &mut attn, par);
+            }
+            Values::Raw(v) => {
+                let qp = proj(q, mq, qs, 0, 1); // (nq, D)
+                let kp = proj(k, mk, ks, 1, 2); // (nk, D)
+                let vp = proj(v, mk, ks, 2, 3); // (nk, D)
+                let s = shape(d, d, d);
+                attention(&qp, &kp, &vp, mask, &s, &mut attn, par);
+            }
         }
-        self.out_proj.apply(&attn, mq, par)
+        match qs {
+            None => self.out_proj.apply(&attn, mq, par),
+            Some(rows) => self
+                .out_proj
+                .apply(&gather_rows(&attn, rows, d), rows.len(), par),
+        }
     }
+}
+
+/// The rows of one attention call that [`MultiheadAttention`] projects:
+/// every row (`None`) or the listed ones, ascending.
+#[derive(Clone, Copy, Debug)]
+struct Selected<'a> {
+    /// Query rows (into `batch·nq`) computed through `out_proj`.
+    q: Option<&'a [usize]>,
+    /// Key / value rows (into `batch·nk`) projected.
+    k: Option<&'a [usize]>,
+}
+
+/// `(rows.len(), d)`: the rows `rows` of `x (·, d)`, in that order.
+fn gather_rows(x: &[f32], rows: &[usize], d: usize) -> Buf<f32> {
+    let mut y = Buf::with_capacity(rows.len() * d);
+    for &r in rows {
+        y.extend_from_slice(&x[r * d..(r + 1) * d]);
+    }
+    y
+}
+
+/// The ascending union of two ascending index lists.
+fn union_rows(a: &[usize], b: &[usize]) -> Buf<usize> {
+    let mut out = Buf::with_capacity(a.len() + b.len());
+    let (mut i, mut j) = (0, 0);
+    while i < a.len() || j < b.len() {
+        let x = match (a.get(i), b.get(j)) {
+            (Some(&x), Some(&y)) if x == y => {
+                i += 1;
+                j += 1;
+                x
+            }
+            (Some(&x), Some(&y)) if x < y => {
+                i += 1;
+                x
+            }
+            (Some(&x), None) => {
+                i += 1;
+                x
+            }
+            (_, Some(&y)) => {
+                j += 1;
+                y
+            }
+            (None, None) => unreachable!("loop condition"),
+        };
+        out.push(x);
+    }
+    out
 }
 
 /// The values of an attention call: raw rows, projected by the call, or
@@ -304,13 +470,62 @@ impl MhaBlock {
         key_padding_mask: Option<&[bool]>,
         par: Par,
     ) -> Buf<f32> {
-        let d = self.dim();
         let m = batch * nq;
-        // (m, D) attention + residual
-        let mut x = self
+        // (m, D) attention
+        let x = self
             .mha
             .forward_values(q, k, v, batch, nq, nk, key_padding_mask, par);
-        self.norm1.add_forward_par(&mut x, &q[..m * d], par);
+        self.residual_ffn(x, &q[..m * self.dim()], par)
+    }
+
+    /// [`forward_values`](Self::forward_values) of only the query rows
+    /// `q_rows` (ascending indices into `batch·nq`), projecting only the
+    /// keys and values `key_padding_mask (batch, nk)` keeps
+    /// ([`MultiheadAttention::forward_live`]): `(q_rows.len(), D)`, the
+    /// bits the full block gives those rows (every step after the attention
+    /// is row by row). For a memory self-attention whose masked slots no
+    /// live row reads, `q_rows` = the live rows skips the masked slots'
+    /// projections, `out_proj`, LayerNorms and feed-forward.
+    #[allow(clippy::too_many_arguments)]
+    pub fn forward_live(
+        &self,
+        q: &[f32],
+        k: &[f32],
+        v: Values<'_>,
+        batch: usize,
+        nq: usize,
+        nk: usize,
+        key_padding_mask: &[bool],
+        q_rows: &[usize],
+        par: Par,
+    ) -> Buf<f32> {
+        let d = self.dim();
+        let m = batch * nq;
+        if !opt_enabled("live_rows") {
+            let mask = Some(key_padding_mask);
+            let full = self.forward_values(q, k, v, batch, nq, nk, mask, par);
+            return if q_rows.len() == m {
+                full
+            } else {
+                gather_rows(&full, q_rows, d)
+            };
+        }
+        // (rows, D) attention of the rows
+        let x = self
+            .mha
+            .forward_live(q, k, v, batch, nq, nk, key_padding_mask, q_rows, par);
+        if q_rows.len() == m {
+            self.residual_ffn(x, &q[..m * d], par)
+        } else {
+            self.residual_ffn(x, &gather_rows(q, q_rows, d), par)
+        }
+    }
+
+    /// `x (m, D)` attention outputs with their residual rows `q (m, D)`:
+    /// `LN2(x' + W2·relu(W1·x'))` with `x' = LN1(q + x)`, row by row.
+    fn residual_ffn(&self, mut x: Buf<f32>, q: &[f32], par: Par) -> Buf<f32> {
+        let m = q.len() / self.dim();
+        self.norm1.add_forward_par(&mut x, q, par);
         // (m, 4D) hidden
         let mut h = Buf::<f32>::for_overwrite(m * self.linear1.d_out);
         self.linear1.forward_act(&x, m, Act::Relu, &mut h, par);
@@ -318,5 +533,96 @@ impl MhaBlock {
         let y = self.linear2.apply(&h, m, par);
         self.norm2.add_forward_par(&mut x, &y, par);
         x
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::layers::memory_attention::tests::block;
+
+    /// `n` deterministic values in about [−0.5, 0.5).
+    fn probe(n: usize, seed: usize) -> Vec<f32> {
+        (0..n)
+            .map(|i| (((i + 17 * seed) * 7919) % 1009) as f32 / 1009.0 - 0.5)
+            .collect()
+    }
+
+    fn bits(v: &[f32]) -> Vec<u32> {
+        v.iter().map(|x| x.to_bits()).collect()
+    }
+
+    /// The live rows of a self-attention (masked slots skipped) and of a
+    /// cross-attention (masked keys not projected) get the bits of the full
+    /// block, on every projection grouping (packed `[q | k | v]`, `[q | k]`
+    /// with raw and with projected values, `[k | v]`, all separate), with
+    /// sparse and dense masks, a sequence with a single live row, and on 1
+    /// and 2 threads.
+    #[test]
+    fn live_rows_give_the_full_blocks_bits() {
+        let (d, heads, batch, n) = (32, 4, 5, 7);
+        let b = block(d, heads);
+        let x = probe(batch * n * d, 1);
+        let v_raw = probe(batch * n * d, 2);
+        let v_proj = b.mha().values(&v_raw, batch * n, Par::Seq);
+        let masks: [Vec<bool>; 3] = [
+            // every other slot, the last of each sequence live
+            (0..batch * n)
+                .map(|i| i % n != n - 1 && i % 2 == 0)
+                .collect(),
+            // sequence 2 with a single live row
+            (0..batch * n)
+                .map(|i| (i / n == 2 && i % n != 3) || (i * 5) % 7 == 0 && i % n != 0)
+                .collect(),
+            // nothing masked (the full path)
+            vec![false; batch * n],
+        ];
+        for mask in &masks {
+            let live: Vec<usize> = (0..batch * n).filter(|&r| !mask[r]).collect();
+            for par in [Par::Seq, Par::Rayon(2)] {
+                // self-attention: q = k, raw values distinct, equal and projected
+                for v in [
+                    Values::Raw(&v_raw),
+                    Values::Raw(&x),
+                    Values::Projected(&v_proj),
+                ] {
+                    let full = b.forward_values(&x, &x, v, batch, n, n, Some(mask), par);
+                    let want = gather_rows(&full, &live, d);
+                    let got = b.forward_live(&x, &x, v, batch, n, n, mask, &live, par);
+                    assert_eq!(bits(&got), bits(&want), "self-attention, {par:?}");
+                    assert!(got.iter().all(|v| v.is_finite()));
+                }
+                // cross-attention of one query per sequence: keys distinct
+                // from values, and keys = values
+                let q1 = probe(batch * d, 3);
+                let rows: Vec<usize> = (0..batch).collect();
+                for v in [Values::Raw(&v_raw), Values::Raw(&x)] {
+                    let full = b.forward_values(&q1, &x, v, batch, 1, n, Some(mask), par);
+                    let got = b.forward_live(&q1, &x, v, batch, 1, n, mask, &rows, par);
+                    assert_eq!(bits(&got), bits(&full), "cross-attention, {par:?}");
+                }
+                // a subset of the query rows of a cross-attention
+                let sub = [1usize, 4];
+                let full =
+                    b.forward_values(&q1, &x, Values::Raw(&v_raw), batch, 1, n, Some(mask), par);
+                let got =
+                    b.forward_live(&q1, &x, Values::Raw(&v_raw), batch, 1, n, mask, &sub, par);
+                assert_eq!(
+                    bits(&got),
+                    bits(&gather_rows(&full, &sub, d)),
+                    "query subset"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn union_of_ascending_lists() {
+        assert_eq!(
+            &union_rows(&[1, 3, 5], &[0, 3, 6, 7])[..],
+            &[0, 1, 3, 5, 6, 7]
+        );
+        assert_eq!(&union_rows(&[], &[2])[..], &[2]);
+        assert_eq!(&union_rows(&[4], &[])[..], &[4]);
     }
 }

@@ -13,7 +13,8 @@ use trackon_kernels::scratch::Buf;
 /// SwiGLU gate vectorised on all threads), `fpn_add` (Track-On2's FPN
 /// top-down sums without the upsampled maps), `prepack` (the weights of
 /// every `MHA_Block` and deformable block packed once at load for the GEMM
-/// instead of on every call).
+/// instead of on every call), `live_rows` (the memory attention's masked
+/// slots skipped: no live row reads them).
 pub use trackon_kernels::cpu::opt_enabled;
 
 /// Calls `f(start, end, inner)` for consecutive ranges of at most `chunk`

@@ -10,8 +10,8 @@
 //! `q_init_t = q_init + query_residual(r)`.
 
 use crate::layers::linear::Linear;
-use crate::layers::mha::MhaBlock;
-use crate::layers::parallel::{chunk_size, for_each_rows_mut};
+use crate::layers::mha::{MhaBlock, Values};
+use crate::layers::parallel::{chunk_size, for_each_rows_mut, opt_enabled};
 use crate::tracker::query_decoder::{
     DecoderDims, MEMORY_CHUNK, TimeEmbedding, TrainedTimeEmbedding,
 };
@@ -158,13 +158,34 @@ impl SpatialRead {
                         .map(|(a, b)| a + b),
                 );
             }
+            // Only the unmasked slots run through the blocks: an ignored slot
+            // is a masked key in every block, so no other row reads its
+            // output; it keeps its input (finite, never read) instead
+            // (`TRACKON_NO_OPT=live_rows` computes every row, as the
+            // reference; the same bits for the rows that are read).
+            let skip = opt_enabled("live_rows");
+            let live: Buf<usize> = (0..c * ks).filter(|&r| !(skip && mask[r])).collect();
             for block in &self.memory_to_memory {
                 let kvp = with_time(&kv);
-                kv = block.forward(&kvp, &kvp, &kv, c, ks, ks, Some(&mask), inner);
+                let out = block.forward_live(
+                    &kvp,
+                    &kvp,
+                    Values::Raw(&kv),
+                    c,
+                    ks,
+                    ks,
+                    &mask,
+                    &live,
+                    inner,
+                );
+                for (&r, o) in live.iter().zip(out.chunks_exact(d)) {
+                    kv[r * d..(r + 1) * d].copy_from_slice(o);
+                }
             }
             let k = with_time(&kv);
+            let rows: Buf<usize> = (0..c).collect();
             for block in &self.query_to_memory {
-                q = block.forward(&q, &k, &kv, c, 1, ks, Some(&mask), inner);
+                q = block.forward_live(&q, &k, Values::Raw(&kv), c, 1, ks, &mask, &rows, inner);
             }
             // (c, D) residual
             self.query_residual.forward(&q, c, r_out, inner);
