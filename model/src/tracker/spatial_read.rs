@@ -178,8 +178,12 @@ impl SpatialRead {
                     &live,
                     inner,
                 );
-                for (&r, o) in live.iter().zip(out.chunks_exact(d)) {
-                    kv[r * d..(r + 1) * d].copy_from_slice(o);
+                if live.len() == c * ks {
+                    kv = out;
+                } else {
+                    for (&r, o) in live.iter().zip(out.chunks_exact(d)) {
+                        kv[r * d..(r + 1) * d].copy_from_slice(o);
+                    }
                 }
             }
             let k = with_time(&kv);
