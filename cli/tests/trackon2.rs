@@ -38,21 +38,27 @@ fn track_golden_case_matches_the_official_predictor() {
         s.push_str(&format!("{},{},{}\n", r[0], r[1], r[2]));
     }
     std::fs::write(&qfile, s).unwrap();
-    let out = bin()
-        .arg("track")
-        .arg("--checkpoint")
-        .arg(dir.join("checkpoint.pt"))
-        .arg("--backbone-weights")
-        .arg(dir.join("dinov3"))
-        .arg("--config")
-        .arg(dir.join("config.json"))
-        .arg("--frames")
-        .arg(dir.join("frames"))
-        .arg("--queries")
-        .arg(&qfile)
-        .args(["--threads", "1", "--no-progress"])
-        .output()
-        .unwrap();
+    // `track` on the golden case, with `TRACKON_NO_OPT` set to `no_opt`
+    let track = |no_opt: Option<&str>| {
+        let mut c = bin();
+        c.arg("track")
+            .arg("--checkpoint")
+            .arg(dir.join("checkpoint.pt"))
+            .arg("--backbone-weights")
+            .arg(dir.join("dinov3"))
+            .arg("--config")
+            .arg(dir.join("config.json"))
+            .arg("--frames")
+            .arg(dir.join("frames"))
+            .arg("--queries")
+            .arg(&qfile)
+            .args(["--threads", "1", "--no-progress"]);
+        if let Some(v) = no_opt {
+            c.env("TRACKON_NO_OPT", v);
+        }
+        c.output().unwrap()
+    };
+    let out = track(None);
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "{stderr}");
     assert!(stderr.contains("method trackon2"), "{stderr}");
@@ -89,22 +95,7 @@ fn track_golden_case_matches_the_official_predictor() {
     // Skipping the masked memory slots (the late starts leave some) gives
     // the bits of computing every slot: the points are printed at full
     // f32 precision.
-    let all_rows = bin()
-        .arg("track")
-        .arg("--checkpoint")
-        .arg(dir.join("checkpoint.pt"))
-        .arg("--backbone-weights")
-        .arg(dir.join("dinov3"))
-        .arg("--config")
-        .arg(dir.join("config.json"))
-        .arg("--frames")
-        .arg(dir.join("frames"))
-        .arg("--queries")
-        .arg(&qfile)
-        .args(["--threads", "1", "--no-progress"])
-        .env("TRACKON_NO_OPT", "live_rows")
-        .output()
-        .unwrap();
+    let all_rows = track(Some("live_rows"));
     assert!(all_rows.status.success());
     assert!(
         all_rows.stdout == out.stdout,

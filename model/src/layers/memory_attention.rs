@@ -18,8 +18,8 @@
 //! share the call. `TRACKON_NO_OPT=chunks` runs the whole batch as one
 //! chunk on all threads.
 
-use crate::layers::mha::{MhaBlock, Values};
-use crate::layers::parallel::{for_each_rows_mut2, opt_enabled};
+use crate::layers::mha::{MhaBlock, Values, live_rows};
+use crate::layers::parallel::for_each_rows_mut2;
 use crate::layers::value_ring::CachedValues;
 use trackon_kernels::Par;
 use trackon_kernels::scratch::Buf;
@@ -152,10 +152,8 @@ pub fn memory_layer(
                 // Only the live rows (unmasked slots and the query rows) run
                 // through the block: a masked slot is a masked key in every
                 // layer, so no live row reads its output, and it keeps its
-                // input (never read) instead. `TRACKON_NO_OPT=live_rows`:
-                // every row, as the reference.
-                let skip = opt_enabled("live_rows");
-                let live: Buf<usize> = (0..c * n1).filter(|&r| !(skip && cm[r])).collect();
+                // input (never read) instead.
+                let live = live_rows(cm);
                 let out = block.forward_live(&qk, &qk, values, c, n1, n1, cm, &live, inner);
                 for (&r, o) in live.iter().zip(out.chunks_exact(d)) {
                     let (j, i) = (r / n1, r % n1);

@@ -164,13 +164,13 @@ impl MultiheadAttention {
 
     /// [`forward_values`](Self::forward_values) computing only the query
     /// rows `q_rows` (ascending indices into `batch·nq`) and projecting only
-    /// the keys and values the mask keeps: `(q_rows.len(), D)`, the bits
-    /// the full call gives those rows. A masked key's row is never read by
-    /// the attention kernels, so it need not be projected; with
-    /// `key_padding_mask (batch, nk)` marking the rows of a self-attention
-    /// whose outputs nobody reads (padding, not-yet-started or occluded
-    /// memory slots), the work shrinks with the live rows.
-    /// `TRACKON_NO_OPT=live_rows` computes every row and keeps `q_rows`.
+    /// the keys and values [`live_rows`] keeps of `key_padding_mask (batch,
+    /// nk)`: `(q_rows.len(), D)`, the bits the full call gives those rows. A
+    /// masked key's row is never read by the attention kernels, so it need
+    /// not be projected; with the mask marking the rows of a self-attention
+    /// whose outputs nobody reads (not-yet-written, not-yet-started or
+    /// occluded memory slots) and `q_rows` = [`live_rows`] of it, the work
+    /// shrinks with the live rows.
     #[allow(clippy::too_many_arguments)]
     pub fn forward_live(
         &self,
@@ -192,23 +192,12 @@ impl MultiheadAttention {
         debug_assert!(q_rows.windows(2).all(|w| w[0] < w[1]), "mha: q_rows order");
         assert!(q_rows.last().is_none_or(|&r| r < mq), "mha: q_rows range");
         let mask = &key_padding_mask[..mk];
-        let all_q = q_rows.len() == mq;
-        let all_k = !mask.contains(&true);
-        let mask = Some(mask);
-        if !opt_enabled("live_rows") || (all_q && all_k) {
-            let out = self.forward_values(q, k, v, batch, nq, nk, mask, par);
-            return if all_q {
-                out
-            } else {
-                gather_rows(&out, q_rows, self.dim)
-            };
-        }
-        let k_rows: Buf<usize> = (0..mk).filter(|&j| !key_padding_mask[j]).collect();
+        let k_rows = live_rows(mask);
         let sel = Selected {
-            q: (!all_q).then_some(q_rows),
-            k: (!all_k).then_some(&k_rows[..]),
+            q: (q_rows.len() < mq).then_some(q_rows),
+            k: (k_rows.len() < mk).then_some(&k_rows[..]),
         };
-        self.forward_selected(q, k, v, batch, nq, nk, mask, sel, par)
+        self.forward_selected(q, k, v, batch, nq, nk, Some(mask), sel, par)
     }
 
     /// The attention of [`forward_values`](Self::forward_values) projecting
@@ -263,13 +252,13 @@ impl MultiheadAttention {
         let mask = key_padding_mask.map(|m| &m[..mk]);
         crate::layers::flops::attention(batch, nq, nk, d);
         let shared_qk = std::ptr::eq(q, k) && nq == nk;
-        // Rows of a shared [q | k] projection: those either side needs.
-        let union: Option<Buf<usize>> = match (sel.q, sel.k) {
-            (Some(a), Some(b)) if shared_qk => Some(union_rows(a, b)),
+        let (qs, ks) = (sel.q, sel.k);
+        // Rows of a shared [q | k] projection: the live rows of a
+        // self-attention (the same list on both sides), else all of them.
+        let qks = match (qs, ks) {
+            (Some(a), Some(b)) if a == b => Some(a),
             _ => None,
         };
-        let (qs, ks) = (sel.q, sel.k);
-        let qks = union.as_ref().map(|u| &u[..]);
         // Projects the selected rows of `x (m, D)` with in-projection rows
         // [r0·D, r1·D).
         let proj = |x: &[f32], m: usize, rows: Option<&[usize]>, r0: usize, r1: usize| {
@@ -336,6 +325,17 @@ struct Selected<'a> {
     k: Option<&'a [usize]>,
 }
 
+/// The rows of a self-attention over `key_padding_mask`'s sequences that
+/// any live row reads: the unmasked ones, ascending. A masked row is a
+/// masked key, so only its own output depends on it.
+/// `TRACKON_NO_OPT=live_rows`: every row, as the reference computes.
+pub fn live_rows(key_padding_mask: &[bool]) -> Buf<usize> {
+    let skip = opt_enabled("live_rows");
+    (0..key_padding_mask.len())
+        .filter(|&r| !(skip && key_padding_mask[r]))
+        .collect()
+}
+
 /// `(rows.len(), d)`: the rows `rows` of `x (·, d)`, in that order.
 fn gather_rows(x: &[f32], rows: &[usize], d: usize) -> Buf<f32> {
     let mut y = Buf::with_capacity(rows.len() * d);
@@ -343,36 +343,6 @@ fn gather_rows(x: &[f32], rows: &[usize], d: usize) -> Buf<f32> {
         y.extend_from_slice(&x[r * d..(r + 1) * d]);
     }
     y
-}
-
-/// The ascending union of two ascending index lists.
-fn union_rows(a: &[usize], b: &[usize]) -> Buf<usize> {
-    let mut out = Buf::with_capacity(a.len() + b.len());
-    let (mut i, mut j) = (0, 0);
-    while i < a.len() || j < b.len() {
-        let x = match (a.get(i), b.get(j)) {
-            (Some(&x), Some(&y)) if x == y => {
-                i += 1;
-                j += 1;
-                x
-            }
-            (Some(&x), Some(&y)) if x < y => {
-                i += 1;
-                x
-            }
-            (Some(&x), None) => {
-                i += 1;
-                x
-            }
-            (_, Some(&y)) => {
-                j += 1;
-                y
-            }
-            (None, None) => unreachable!("loop condition"),
-        };
-        out.push(x);
-    }
-    out
 }
 
 /// The values of an attention call: raw rows, projected by the call, or
@@ -480,12 +450,13 @@ impl MhaBlock {
 
     /// [`forward_values`](Self::forward_values) of only the query rows
     /// `q_rows` (ascending indices into `batch·nq`), projecting only the
-    /// keys and values `key_padding_mask (batch, nk)` keeps
+    /// keys and values [`live_rows`] keeps of `key_padding_mask (batch, nk)`
     /// ([`MultiheadAttention::forward_live`]): `(q_rows.len(), D)`, the
     /// bits the full block gives those rows (every step after the attention
     /// is row by row). For a memory self-attention whose masked slots no
-    /// live row reads, `q_rows` = the live rows skips the masked slots'
-    /// projections, `out_proj`, LayerNorms and feed-forward.
+    /// live row reads, `q_rows` = [`live_rows`] of the mask skips the masked
+    /// slots' projections, `out_proj`, LayerNorms and feed-forward
+    /// (`TRACKON_NO_OPT=live_rows`: every row, as the reference).
     #[allow(clippy::too_many_arguments)]
     pub fn forward_live(
         &self,
@@ -501,15 +472,6 @@ impl MhaBlock {
     ) -> Buf<f32> {
         let d = self.dim();
         let m = batch * nq;
-        if !opt_enabled("live_rows") {
-            let mask = Some(key_padding_mask);
-            let full = self.forward_values(q, k, v, batch, nq, nk, mask, par);
-            return if q_rows.len() == m {
-                full
-            } else {
-                gather_rows(&full, q_rows, d)
-            };
-        }
         // (rows, D) attention of the rows
         let x = self
             .mha
@@ -614,15 +576,5 @@ mod tests {
                 );
             }
         }
-    }
-
-    #[test]
-    fn union_of_ascending_lists() {
-        assert_eq!(
-            &union_rows(&[1, 3, 5], &[0, 3, 6, 7])[..],
-            &[0, 1, 3, 5, 6, 7]
-        );
-        assert_eq!(&union_rows(&[], &[2])[..], &[2]);
-        assert_eq!(&union_rows(&[4], &[])[..], &[4]);
     }
 }

@@ -10,8 +10,8 @@
 //! `q_init_t = q_init + query_residual(r)`.
 
 use crate::layers::linear::Linear;
-use crate::layers::mha::{MhaBlock, Values};
-use crate::layers::parallel::{chunk_size, for_each_rows_mut, opt_enabled};
+use crate::layers::mha::{MhaBlock, Values, live_rows};
+use crate::layers::parallel::{chunk_size, for_each_rows_mut};
 use crate::tracker::query_decoder::{
     DecoderDims, MEMORY_CHUNK, TimeEmbedding, TrainedTimeEmbedding,
 };
@@ -160,11 +160,8 @@ impl SpatialRead {
             }
             // Only the unmasked slots run through the blocks: an ignored slot
             // is a masked key in every block, so no other row reads its
-            // output; it keeps its input (finite, never read) instead
-            // (`TRACKON_NO_OPT=live_rows` computes every row, as the
-            // reference; the same bits for the rows that are read).
-            let skip = opt_enabled("live_rows");
-            let live: Buf<usize> = (0..c * ks).filter(|&r| !(skip && mask[r])).collect();
+            // output; it keeps its input (finite, never read) instead.
+            let live = live_rows(&mask);
             for block in &self.memory_to_memory {
                 let kvp = with_time(&kv);
                 let out = block.forward_live(
