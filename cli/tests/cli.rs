@@ -113,12 +113,14 @@ fn ok(out: &Output) -> String {
     String::from_utf8(out.stdout.clone()).unwrap()
 }
 
-/// Skipping the memory slots that no live row reads (the late starts of
-/// [`QUERIES`] leave masked slots in both memories for several frames)
-/// gives the bits of computing every slot (`TRACKON_NO_OPT=live_rows`):
-/// the points are printed at full f32 precision, on 1 and 2 threads.
+/// Skipping rows whose outputs nothing reads gives the bits of computing
+/// them: the memory slots that no live row reads (the late starts of
+/// [`QUERIES`] leave masked slots in both memories for several frames;
+/// `TRACKON_NO_OPT=live_rows` computes every slot) and the c3 and c4
+/// tokens of the adapter's last block (`final_c2`). The points are printed
+/// at full f32 precision, on 1 and 2 threads.
 #[test]
-fn skipping_masked_memory_slots_keeps_every_bit() {
+fn skipping_rows_no_one_reads_keeps_every_bit() {
     let dir = scratch("live-rows");
     let q = query_file(&dir, &QUERIES);
     for threads in ["1", "2"] {
@@ -135,7 +137,11 @@ fn skipping_masked_memory_slots_keeps_every_bit() {
         };
         let skipped = run(None);
         assert_eq!(skipped.lines().count(), 10);
-        assert_eq!(run(Some("live_rows")), skipped, "{threads} threads");
+        // live_rows: the masked memory slots; final_c2: the c3 and c4
+        // tokens of the adapter's last block, which f1 does not read
+        for switch in ["live_rows", "final_c2"] {
+            assert_eq!(run(Some(switch)), skipped, "{switch}, {threads} threads");
+        }
     }
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -235,6 +235,41 @@ fn interaction3() {
     check_interaction(3);
 }
 
+/// The last block with its extractors on the c2 level alone (what
+/// [`Backbone::adapter`] runs, as f1 reads only c2): the c2 tokens, the
+/// ViT tokens and the class token get the full block's bits on 1 and 2
+/// threads, and the c3 and c4 tokens keep their input.
+#[test]
+fn last_block_on_c2_alone_keeps_the_full_blocks_bits() {
+    if !have_golden("tiny/internals.safetensors") {
+        return;
+    }
+    let f = fixture();
+    let b = &f.backbone;
+    let input = || AdapterState {
+        x: Buf::from_slice(f.g("f0.interaction2.x")),
+        c: Buf::from_slice(f.g("f0.interaction2.c")),
+        cls: Buf::from_slice(f.g("f0.interaction2.cls")),
+    };
+    let n2 = b.geometry.c_grids[0].len() * b.dims.embed_dim;
+    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    for par in [Par::Seq, Par::Rayon(2)] {
+        let mut full = input();
+        b.interactions[3].forward(&mut full, &b.geometry, par);
+        let mut c2 = input();
+        b.interactions[3].forward_levels(&mut c2, &b.geometry, 1, par);
+        assert_eq!(bits(&c2.c[..n2]), bits(&full.c[..n2]), "c2 tokens, {par:?}");
+        assert_eq!(bits(&c2.x), bits(&full.x), "ViT tokens, {par:?}");
+        assert_eq!(bits(&c2.cls), bits(&full.cls), "class token, {par:?}");
+        assert_eq!(&c2.c[n2..], &input().c[n2..], "c3 and c4 tokens, {par:?}");
+        assert_ne!(
+            &full.c[n2..],
+            &input().c[n2..],
+            "the full block updates c3, c4"
+        );
+    }
+}
+
 #[test]
 fn f1_from_final_tokens() {
     if !have_golden("tiny/internals.safetensors") {

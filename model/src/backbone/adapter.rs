@@ -279,6 +279,28 @@ impl<B: TokenLayer> InteractionBlock<B> {
 
     /// Runs the block on `s` in place.
     pub fn forward(&self, s: &mut AdapterState, geo: &AdapterGeometry, par: Par) {
+        self.forward_levels(s, geo, geo.c_grids.len(), par);
+    }
+
+    /// [`InteractionBlock::forward`] with the extractors updating only the
+    /// first `levels` of the c2, c3, c4 token levels (`s.c`'s leading
+    /// rows); the tokens of the other levels keep the values the injector
+    /// read.
+    ///
+    /// Every step of an extractor works on each adapter token alone (its
+    /// MSDA queries sample the ViT tokens only; LayerNorms, residuals and
+    /// the ConvFFN's linears are row by row), except the ConvFFN's
+    /// depthwise conv, which runs on each level's own grid. So the kept
+    /// levels get the same bits as in the full block. After the last block
+    /// of Track-On v1 only the c2 tokens are read (`f1`,
+    /// [`super::Backbone::adapter`]).
+    pub fn forward_levels(
+        &self,
+        s: &mut AdapterState,
+        geo: &AdapterGeometry,
+        levels: usize,
+        par: Par,
+    ) {
         let cdim = self.injector.gamma.len();
         let n_prefix = s.cls.len();
         let mut timer = super::StageTimer::start("  interaction");
@@ -296,13 +318,16 @@ impl<B: TokenLayer> InteractionBlock<B> {
         s.cls.copy_from_slice(&t[..n_prefix]);
         s.x.copy_from_slice(&t[n_prefix..]);
         timer.mark("vit blocks");
+        // (nc, C) the kept levels' tokens, and their (nc, 1, 2) centres
+        let grids = &geo.c_grids[..levels.min(geo.c_grids.len())];
+        let nc: usize = grids.iter().map(Grid::len).sum();
         for e in std::iter::once(&self.extractor).chain(&self.extra_extractors) {
             e.forward(
-                &mut s.c,
+                &mut s.c[..nc * cdim],
                 &s.x,
-                &geo.c_refs,
+                &geo.c_refs[..nc * 2],
                 geo.vit_level,
-                &geo.c_grids,
+                grids,
                 par,
             );
         }

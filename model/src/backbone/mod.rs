@@ -21,6 +21,7 @@ pub use adapter::AdapterState;
 pub use dims::{BackboneDims, Grid};
 pub use spm::SpmOut;
 
+use crate::layers::parallel::opt_enabled;
 use crate::weights::{WeightError, Weights};
 use adapter::{AdapterGeometry, InteractionBlock};
 use output::{F1Head, TokenProjection};
@@ -121,8 +122,17 @@ impl Backbone {
             cls: Buf::from_slice(self.cls_in()),
         };
         timer.mark("patch embed");
-        for i in 0..self.interactions.len() {
-            self.interaction(i, &mut s, par);
+        // f1 reads only the c2 tokens of the last block's output, so that
+        // block's extractors update only those (the same bits;
+        // `TRACKON_NO_OPT=final_c2` updates c3 and c4 as well)
+        let last = self.interactions.len().saturating_sub(1);
+        for (i, block) in self.interactions.iter().enumerate() {
+            let levels = if i == last && opt_enabled("final_c2") {
+                1
+            } else {
+                self.geometry.c_grids.len()
+            };
+            block.forward_levels(&mut s, &self.geometry, levels, par);
         }
         timer.mark("interactions");
         let f1 = self.f1(&s.c, &spm.c1, par);

@@ -14,7 +14,8 @@ use trackon_kernels::scratch::Buf;
 /// top-down sums without the upsampled maps), `prepack` (the weights of
 /// every `MHA_Block` and deformable block packed once at load for the GEMM
 /// instead of on every call), `live_rows` (the memory attention's masked
-/// slots skipped: no live row reads them).
+/// slots skipped: no live row reads them), `final_c2` (the extractors of
+/// Track-On's last adapter block update only the c2 tokens `f1` reads).
 pub use trackon_kernels::cpu::opt_enabled;
 
 /// Calls `f(start, end, inner)` for consecutive ranges of at most `chunk`
