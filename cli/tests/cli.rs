@@ -113,15 +113,16 @@ fn ok(out: &Output) -> String {
     String::from_utf8(out.stdout.clone()).unwrap()
 }
 
-/// Skipping rows whose outputs nothing reads gives the bits of computing
-/// them: the memory slots that no live row reads (the late starts of
-/// [`QUERIES`] leave masked slots in both memories for several frames;
-/// `TRACKON_NO_OPT=live_rows` computes every slot) and the c3 and c4
-/// tokens of the adapter's last block (`final_c2`). The points are printed
-/// at full f32 precision, on 1 and 2 threads.
+/// The optimisations that skip work no output reads, or only move data,
+/// give the bits of the reference's way: the memory slots that no live row
+/// reads (the late starts of [`QUERIES`] leave masked slots in both
+/// memories for several frames; `TRACKON_NO_OPT=live_rows` computes every
+/// slot), the c3 and c4 tokens of the adapter's last block (`final_c2`),
+/// and the column-major A packer of the token projection (`pack_a_cols`).
+/// The points are printed at full f32 precision, on 1 and 2 threads.
 #[test]
-fn skipping_rows_no_one_reads_keeps_every_bit() {
-    let dir = scratch("live-rows");
+fn exact_optimisations_keep_every_bit() {
+    let dir = scratch("exact-opts");
     let q = query_file(&dir, &QUERIES);
     for threads in ["1", "2"] {
         let run = |no_opt: Option<&str>| {
@@ -137,9 +138,7 @@ fn skipping_rows_no_one_reads_keeps_every_bit() {
         };
         let skipped = run(None);
         assert_eq!(skipped.lines().count(), 10);
-        // live_rows: the masked memory slots; final_c2: the c3 and c4
-        // tokens of the adapter's last block, which f1 does not read
-        for switch in ["live_rows", "final_c2"] {
+        for switch in ["live_rows", "final_c2", "pack_a_cols"] {
             assert_eq!(run(Some(switch)), skipped, "{switch}, {threads} threads");
         }
     }

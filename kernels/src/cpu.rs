@@ -224,7 +224,9 @@ pub fn gemm_avx2_unroll() -> bool {
 /// [`erf_fused`]), `gemm_shared_b` (row bands of a threaded GEMM share one
 /// packed B, see [`gemm_shared_b`]), `edge_rows` (a GEMM edge tile
 /// finished a row at a time, not element by element), `gemm_avx2_unroll`
-/// (the AVX2 tile's unrolled depth loop, see [`gemm_avx2_unroll`]), and the model's
+/// (the AVX2 tile's unrolled depth loop, see [`gemm_avx2_unroll`]),
+/// `pack_a_cols` (a column-major A packed a depth step at a time, not a row
+/// at a time across columns), and the model's
 /// (`trackon_model::layers::parallel`).
 pub fn opt_enabled(name: &str) -> bool {
     #[cfg(feature = "std")]

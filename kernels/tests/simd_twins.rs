@@ -128,6 +128,38 @@ fn gemm_matches_scalar_awkward_shapes() {
     check_gemm(65, 97, 300, true, true, 0.5, Par::Seq);
 }
 
+/// A column-major A (a channel-major map read as tokens, packed a depth
+/// step at a time) gives the bits of the same matrix stored row-major, on
+/// every tile: panels full and partial (rows around 6 and 12), one and
+/// several depth blocks, 1 and 2 threads.
+#[test]
+fn gemm_column_major_a_keeps_the_row_major_bits() {
+    type Gemm = fn(f32, MatRef<'_>, MatRef<'_>, f32, MatMut<'_>, Par);
+    let paths: [(&str, Gemm); 3] = [
+        ("gemm", gemm),
+        ("gemm_blocked", gemm_blocked),
+        ("gemm_blocked_avx2", gemm_blocked_avx2),
+    ];
+    for (m, n, k) in [(5, 16, 9), (13, 33, 257), (97, 40, 384), (1023, 17, 70)] {
+        // (k, m) channel-major storage and its (m, k) row-major copy
+        let cm = rand_vec(k * m, (m * 7 + k) as u64);
+        let rm: Vec<f32> = (0..m * k).map(|x| cm[(x % k) * m + x / k]).collect();
+        let b = rand_vec(k * n, 3);
+        let bv = MatRef::row_major(&b, k, n);
+        for (name, f) in paths {
+            for par in [Par::Seq, Par::Rayon(2)] {
+                let mut want = vec![0.0; m * n];
+                let mut got = vec![0.0; m * n];
+                let rows = MatRef::row_major(&rm, m, k);
+                f(1.0, rows, bv, 0.0, MatMut::row_major(&mut want, m, n), par);
+                let cols = MatRef::row_major(&cm, k, m).t();
+                f(1.0, cols, bv, 0.0, MatMut::row_major(&mut got, m, n), par);
+                assert!(same_bits(&got, &want), "{name} {m}x{n}x{k} {par:?}");
+            }
+        }
+    }
+}
+
 #[test]
 fn gemm_threads_match_scalar() {
     for (m, n, k) in [

@@ -204,6 +204,7 @@ fn pack_a_any(
     dst: &mut [f32],
 ) {
     let panels = mc.div_ceil(mr);
+    let by_columns = a.rs == 1 && a.cs != 1 && crate::cpu::opt_enabled("pack_a_cols");
     for pi in 0..panels {
         let rows = (mc - pi * mr).min(mr);
         let d = &mut dst[pi * mr * kc..(pi + 1) * mr * kc];
@@ -213,6 +214,18 @@ fn pack_a_any(
         if a.cs == 1 {
             let src = &a.data[(i0 + pi * mr) * a.rs + p0..];
             pack_rows(src, a.rs, rows, mr, kc, d);
+            continue;
+        }
+        if by_columns {
+            // column-major A (a channel-major map read as tokens): each
+            // depth step's `rows` values lie side by side, so copy them as
+            // runs instead of gathering one row at a time across columns
+            // `cs` floats apart (the same values in the same places)
+            let first = i0 + pi * mr;
+            for (p, run) in d.chunks_exact_mut(mr).take(kc).enumerate() {
+                let col = (p0 + p) * a.cs + first;
+                run[..rows].copy_from_slice(&a.data[col..col + rows]);
+            }
             continue;
         }
         for i in 0..rows {
