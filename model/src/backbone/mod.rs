@@ -111,7 +111,10 @@ impl Backbone {
         f_t
     }
 
-    /// Normalised frame `(3, Hin, Win)` → `f1 (C, Hin/4, Win/4)`.
+    /// Normalised frame `(3, Hin, Win)` → `f1 (C, Hin/4, Win/4)`: every
+    /// [`Backbone::interaction`], the last with its extractors on the c2
+    /// tokens alone ([`InteractionBlock::forward_levels`]), then
+    /// [`Backbone::f1`].
     pub fn adapter(&self, frame: &[f32], par: Par) -> Buf<f32> {
         let mut timer = StageTimer::start("backbone");
         let spm = self.spm(frame, par);
