@@ -9,6 +9,17 @@ fn bin() -> Command {
     Command::new(env!("CARGO_BIN_EXE_trackon"))
 }
 
+/// `c` given the golden case's model in `dir`: the checkpoint, the DINOv3
+/// folder and the configuration.
+fn golden_model<'c>(c: &'c mut Command, dir: &std::path::Path) -> &'c mut Command {
+    c.arg("--checkpoint")
+        .arg(dir.join("checkpoint.pt"))
+        .arg("--backbone-weights")
+        .arg(dir.join("dinov3"))
+        .arg("--config")
+        .arg(dir.join("config.json"))
+}
+
 fn tensor(dir: &std::path::Path, file: &str, name: &str) -> (Vec<usize>, Vec<u8>) {
     let bytes = std::fs::read(dir.join(file)).unwrap();
     let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
@@ -41,13 +52,7 @@ fn track_golden_case_matches_the_official_predictor() {
     // `track` on the golden case, with `TRACKON_NO_OPT` set to `no_opt`
     let track = |no_opt: Option<&str>| {
         let mut c = bin();
-        c.arg("track")
-            .arg("--checkpoint")
-            .arg(dir.join("checkpoint.pt"))
-            .arg("--backbone-weights")
-            .arg(dir.join("dinov3"))
-            .arg("--config")
-            .arg(dir.join("config.json"))
+        golden_model(c.arg("track"), &dir)
             .arg("--frames")
             .arg(dir.join("frames"))
             .arg("--queries")
@@ -229,14 +234,7 @@ fn bench_trackon2_checkpoint_and_refusals() {
     let Some(dir) = trackon_testkit::golden("trackon2") else {
         return;
     };
-    let out = bin()
-        .arg("bench")
-        .arg("--checkpoint")
-        .arg(dir.join("checkpoint.pt"))
-        .arg("--backbone-weights")
-        .arg(dir.join("dinov3"))
-        .arg("--config")
-        .arg(dir.join("config.json"))
+    let out = golden_model(bin().arg("bench"), &dir)
         .args(["--frames", "1", "--warmup", "0", "--threads", "1", "--json"])
         .output()
         .unwrap();
