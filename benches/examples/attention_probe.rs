@@ -2,6 +2,9 @@
 //! the same FLOPs (`q·Kᵀ` of 405×12288 as one `linear`, 405×256 · 256×12288,
 //! counted twice), variants interleaved call by call:
 //! `cargo run --release -p trackon-benches --example attention_probe [reps]`.
+//! One shape beyond the model's: the cross-attention's 405 × 12288 with 4
+//! heads of 64 instead of 8 of 32 (the same FLOPs), which shows what the
+//! per-score work (scale, max, `exp2`, running sum) costs at head width 32.
 #![forbid(unsafe_code)]
 
 use trackon_benches::{ATTENTION_SHAPES, AttnCase, time};
@@ -15,7 +18,9 @@ fn main() {
         .and_then(|s| s.parse().ok())
         .unwrap_or(7);
     println!("shape | threads | ours | avx2 | gemm of the same FLOPs  (GFLOP/s, best of {reps})");
-    for (name, batch, nq, nk, heads, dh) in ATTENTION_SHAPES {
+    // the same FLOPs as the cross-attention at twice its head width
+    let wide_heads = ("405x12288 (4 heads of 64)", 1, 405, 12288, 4, 64);
+    for (name, batch, nq, nk, heads, dh) in ATTENTION_SHAPES.into_iter().chain([wide_heads]) {
         let AttnCase {
             q,
             k,
