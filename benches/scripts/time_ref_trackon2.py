@@ -18,7 +18,13 @@ prediction head; "other" is the rest of the frame). From frame 1 on the
 point memory is full (seeded random, unmasked entries; --no-prefill to
 skip), as `trackon bench` pre-fills it.
 
-    $REF_PY benches/scripts/time_ref_trackon2.py [--frames 7] [--threads 2] [--json OUT] [--no-prefill]
+    $REF_PY benches/scripts/time_ref_trackon2.py [--frames 7] [--threads 2] [--json OUT] [--no-prefill] [--backbone-blocks]
+
+--backbone-blocks adds the backbone's parts (the reference side of
+`TRACKON_PROFILE_BACKBONE=1 trackon bench --method trackon2`): the SPM, the
+patch embeddings, each interaction's injector, DINOv3 layers and
+extractor(s), the projections and the FPN, per-frame medians in
+`median_backbone_block_seconds`.
 
 Needs the reference venv (torch, transformers >= 4.56 with dinov3_vit) and
 the mmcv shim of ../shared/reference/harness/shim on the path (added below).
@@ -135,6 +141,8 @@ TOP_STAGES = ["frame_features", "feature_attention", "query_attention", "memory_
               "correlation", "rerank", "projection2", "prediction_head"]
 # Inside frame_features (reported, not part of the partition):
 NESTED_STAGES = ["backbone", "fpn"]
+# With --backbone-blocks, inside backbone (reported, not part of the partition):
+BLOCK_STAGES = ["spm", "embeddings", "injectors", "vit_layers", "extractors", "projections"]
 
 
 def main():
@@ -148,6 +156,9 @@ def main():
                          "holds a seeded random, unmasked entry from frame 1 on, as `trackon bench` pre-fills; "
                          "the reference's cost does not depend on it: its memory attention always runs over "
                          "all M_i + 1 slots with a key mask)")
+    ap.add_argument("--backbone-blocks", action="store_true",
+                    help="also time the backbone's parts (SPM, embeddings, injectors, DINOv3 layers, "
+                         "extractors, projections)")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
 
@@ -195,6 +206,19 @@ def main():
 
     hook(m.backbone, "backbone")
     hook(m.fpn, "fpn")
+    if a.backbone_blocks:
+        enc = m.backbone.vit_encoder
+        hook(enc.spm, "spm")
+        hook(enc.dinov3.embeddings, "embeddings")
+        for layer in enc.dinov3.layer:
+            hook(layer, "vit_layers")
+        for inter in enc.interactions:
+            hook(inter.injector, "injectors")
+            hook(inter.extractor, "extractors")
+            for ex in (inter.extra_extractors or []):
+                hook(ex, "extractors")
+        for proj in m.backbone.projections:
+            hook(proj, "projections")
     for i in range(m.decoder_layer_num):
         hook(m.feature_attention[i], "feature_attention")
         hook(m.query_attention[i], "query_attention")
@@ -232,6 +256,8 @@ def main():
     rss_after = rss_mib()
     timed = list(range(1, len(per_frame)))
     med = {k: statistics.median([stage[t][k] for t in timed]) for k in TOP_STAGES + NESTED_STAGES}
+    blocks = {k: round(statistics.median([stage[t][k] for t in timed]), 4) for k in BLOCK_STAGES} \
+        if a.backbone_blocks else None
     med["other (memory roll, glue)"] = statistics.median(
         [per_frame[t] - sum(stage[t][k] for k in TOP_STAGES) for t in timed])
     res = dict(
@@ -247,6 +273,7 @@ def main():
         per_frame_seconds=[round(x, 3) for x in per_frame],
         median_seconds_per_frame=round(statistics.median([per_frame[t] for t in timed]), 3),
         median_stage_seconds={k: round(v, 4) for k, v in med.items()},
+        median_backbone_block_seconds=blocks,
         stage_notes="frame_features = /255 + resize + backbone (ViT-Adapter + projections) + fpn; backbone and "
                     "fpn are inside it; the top-level stages and 'other' partition the frame",
         total_inference_seconds=round(total, 2),
