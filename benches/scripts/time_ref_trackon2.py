@@ -23,8 +23,8 @@ skip), as `trackon bench` pre-fills it.
 --backbone-blocks adds the backbone's parts (the reference side of
 `TRACKON_PROFILE_BACKBONE=1 trackon bench --method trackon2`): the SPM, the
 patch embeddings, each interaction's injector, DINOv3 layers and
-extractor(s), the projections and the FPN, per-frame medians in
-`median_backbone_block_seconds`.
+extractor(s) and the projections, per-frame medians in
+`median_backbone_block_seconds` (the FPN is timed either way).
 
 Needs the reference venv (torch, transformers >= 4.56 with dinov3_vit) and
 the mmcv shim of ../shared/reference/harness/shim on the path (added below).
